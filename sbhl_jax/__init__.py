@@ -1,0 +1,36 @@
+"""sbhl-jax: a fibril sliding on polymers with sacrificial bonds and hidden length.
+
+JAX implementation of Wang & Elbanna's model of crack propagation in bone at
+the scale of mineralized collagen fibrils. Units: nm, pN, s. Needs float64:
+enable `jax_enable_x64` before use.
+"""
+
+from .kinetics import BondState as BondState
+from .kinetics import BondTables as BondTables
+from .kinetics import commit as commit
+from .kinetics import init_bonds as init_bonds
+from .kinetics import k_break as k_break
+from .kinetics import k_end as k_end
+from .kinetics import k_form as k_form
+from .kinetics import make_tables as make_tables
+from .kinetics import polymer_forces as polymer_forces
+from .kinetics import trial_step as trial_step
+from .params import PolymerParams as PolymerParams
+from .params import PopulationParams as PopulationParams
+from .params import SolverParams as SolverParams
+from .population import Population as Population
+from .population import sample_population as sample_population
+from .protocol import Protocol as Protocol
+from .protocol import constant_speed as constant_speed
+from .protocol import load_unload as load_unload
+from .pull import RESULTS as RESULTS
+from .pull import EventLog as EventLog
+from .pull import PullResult as PullResult
+from .pull import pull as pull
+from .wlc import wlc_energy as wlc_energy
+from .wlc import wlc_extension as wlc_extension
+from .wlc import wlc_force as wlc_force
+from .wlc import wlc_regularised as wlc_regularised
+from .wlc import wlc_tangent as wlc_tangent
+
+__version__ = "0.1.0"

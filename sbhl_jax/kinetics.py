@@ -1,0 +1,439 @@
+"""Rate-dependent rupture of sacrificial and end bonds (paper appendix A1; Bell 1978).
+
+Rates (A1.1-A1.3), with F the polymer force of Eq. (1):
+  k_break = α0 exp(F Δx_f / kT),  k_form = β0 exp(-F Δx_b / kT),
+  k_end   = α_e exp(F Δx_e / kT).
+Integrals (A1.7-A1.8), trapezoidal in time, advanced only while the polymer is
+being stretched (no rupture on unloading, paper Fig. 5):
+  I_s += (k_break N_b - k_form N_f) dt,  N_f = Lc/b - 2 N_b   (reset after each event)
+  I_e += k_end dt.
+A sacrificial bond breaks when I_s >= θ_s (N_b -= 1, La += next loop); the
+polymer detaches when I_e >= θ_e. θ = 1 ("deterministic", the paper) or
+θ ~ Exp(1) drawn per event ("stochastic": exact first-passage sampling of the
+non-homogeneous Poisson process). All thresholds a polymer will need are drawn
+up front, so a run does not depend on how it is stepped, chunked or batched.
+
+Layout. Polymers live on one flat axis of M slots (a population of shape
+[..., P] is flattened and padded). The work every polymer needs every step
+(force, three Bell factors, the two integrals) is dense; the work only
+rupturing polymers need (next loop, new force and rates, dissipated energy,
+the event log) is done on the few blocks of `block_size` slots that hold an
+event, gathered as rows: at most `max_event_blocks` per step, further events
+wait for the next step (and the step controller shrinks the step). Events are
+applied by masking, never by Python branching, so the same code runs under
+jit, vmap and grad.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .params import PolymerParams, check_thresholds
+from .population import Population
+from .wlc import wlc_energy, wlc_force, wlc_regularised
+
+#: Exponents of the Bell factors are clipped here (exp(700) ~ 1e304): a force
+#: this far past any rupture force only ever means "breaks now".
+MAX_BELL_EXPONENT = 700.0
+
+
+def _bell(rate0, force, distance, params: PolymerParams):
+    return rate0 * jnp.exp(jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT))
+
+
+def k_break(force, params: PolymerParams):
+    """Sacrificial-bond breaking rate (1/s), Eq. (A1.1)."""
+    return _bell(params.alpha0, force, params.dx_break, params)
+
+
+def k_form(force, params: PolymerParams):
+    """Sacrificial-bond forming rate (1/s), Eq. (A1.2)."""
+    return _bell(params.beta0, -force, params.dx_form, params)
+
+
+def k_end(force, params: PolymerParams):
+    """End-bond breaking rate (1/s), Eq. (A1.3)."""
+    return _bell(params.alpha_end, force, params.dx_end, params)
+
+
+def sacrificial_rate(force, n_intact, contour_length, params: PolymerParams):
+    """Integrand of Eq. (A1.7): k_break N_b - k_form N_f (1/s); 0 once N_b = 0."""
+    n_b = n_intact.astype(force.dtype)
+    g = k_break(force, params) * n_b
+    if params.formation:
+        n_free = contour_length / params.persistence_length - 2.0 * n_b
+        g = g - k_form(force, params) * n_free
+    return jnp.where(n_intact > 0, g, 0.0)
+
+
+class BondTables(eqx.Module):
+    """What a run of bond kinetics reads but never changes (flat polymer axis M)."""
+
+    contour_length: jax.Array  # [M] nm
+    hidden_lengths: jax.Array  # [M, N] nm, release order
+    n_bonds: jax.Array  # [M] int32, bonds at the start
+    exists: jax.Array  # [M] bool (False for padding)
+    theta_s: jax.Array  # [M, N] thresholds of the successive sacrificial events
+    theta_e: jax.Array  # [M] end-bond threshold
+    shape: tuple = eqx.field(static=True)  # population shape [..., P] before flattening
+    block_size: int = eqx.field(static=True)
+    max_event_blocks: int = eqx.field(static=True)
+
+    @property
+    def n_slots(self) -> int:
+        return self.contour_length.shape[0]
+
+    @property
+    def n_real(self) -> int:
+        return math.prod(self.shape)
+
+    def unflatten(self, a):
+        """[M, ...] -> [*shape, ...] (padding dropped)."""
+        return a[: self.n_real].reshape(self.shape + a.shape[1:])
+
+
+class BondState(eqx.Module):
+    """Bond state of every polymer slot; fixed shape from step to step."""
+
+    available_length: jax.Array  # [M] nm, La
+    n_intact: jax.Array  # [M] int32, N_b
+    attached: jax.Array  # [M] bool, end bond intact (and slot exists)
+    integral_s: jax.Array  # [M] I_s, Eq. (A1.7)
+    integral_e: jax.Array  # [M] I_e, Eq. (A1.8)
+    rate_s: jax.Array  # [M] 1/s, integrand of I_s at the current state
+    rate_e: jax.Array  # [M] 1/s, integrand of I_e at the current state
+    theta_now: jax.Array  # [M] threshold of the next sacrificial event
+    event_time: jax.Array  # [M, N+1] s: k-th loop release, last column the end bond; NaN: none
+    event_extension: jax.Array  # [M, N+1] nm, extension at those events
+
+
+class Trial(eqx.Module):
+    """A trial step: the candidate state and what the step controller needs."""
+
+    state: BondState  # dense candidate: integrals and rates, events not yet applied
+    row_values: BondState  # [K, C] post-event values of the event rows
+    n_rows: jax.Array  # event rows in use
+    force_before: jax.Array  # scalar pN: total force at the new extension, before events
+    force_after: jax.Array  # scalar pN: total force after events
+    max_overshoot: jax.Array  # max I - θ over the step's events (-inf if none)
+    double_event: jax.Array  # bool: some polymer owed two sacrificial events
+    deferred: jax.Array  # bool: events in more blocks than max_event_blocks
+    released_force: jax.Array  # pN, sum of force drops by events
+    integration_error: jax.Array  # max trapezoid correction |g1 - g0| dt/2 without events
+    dissipated: jax.Array  # pN·nm, energy released by the step's events
+    n_events: jax.Array  # events applied
+    n_regularised: jax.Array  # attached polymers past z_reg
+    finite: jax.Array  # bool: all forces and integrals finite
+    # event rows, for the log
+    rows: jax.Array  # [K] int32 indices of the event blocks (n_blocks: none)
+    hit_s: jax.Array  # [K, C] bool
+    hit_e: jax.Array  # [K, C] bool
+    broken_before: jax.Array  # [K, C] int32, loops released before the step
+
+
+def make_tables(
+    population: Population,
+    thresholds: str = "deterministic",
+    key=None,
+    *,
+    block_size: int = 32,
+    max_event_blocks: int = 64,
+) -> BondTables:
+    """Flatten a population, pad it to whole blocks and draw every threshold it will need."""
+    check_thresholds("bond kinetics", thresholds)
+    if thresholds == "stochastic" and key is None:
+        raise ValueError("thresholds='stochastic' needs a PRNG key (key=...)")
+    shape = tuple(population.contour_length.shape)
+    n_bonds_max = population.hidden_lengths.shape[-1]
+    m = math.prod(shape)
+    m_pad = max(block_size, -(-m // block_size) * block_size)
+    pad = m_pad - m
+
+    def flat(a, fill):
+        a = a.reshape((m,) + a.shape[len(shape) :])
+        widths = [(0, pad)] + [(0, 0)] * (a.ndim - 1)
+        return jnp.pad(a, widths, constant_values=fill)
+
+    lc = flat(population.contour_length, 1.0)
+    h = flat(population.hidden_lengths, 0.0)
+    nb = flat(population.n_bonds.astype(jnp.int32), 0)
+    ex = flat(population.exists, False)
+    if thresholds == "deterministic":
+        th_s = jnp.ones((m_pad, n_bonds_max))
+        th_e = jnp.ones((m_pad,))
+    else:
+        # drawn in the population's own shape, so padding never changes the numbers
+        k_s, k_e = jax.random.split(key)
+        th_s = flat(jax.random.exponential(k_s, shape + (n_bonds_max,)), 1.0)
+        th_e = flat(jax.random.exponential(k_e, shape), 1.0)
+    n_blocks = m_pad // block_size
+    return BondTables(
+        contour_length=lc,
+        hidden_lengths=h,
+        n_bonds=nb,
+        exists=ex,
+        theta_s=th_s,
+        theta_e=th_e,
+        shape=shape,
+        block_size=block_size,
+        max_event_blocks=min(max_event_blocks, n_blocks),
+    )
+
+
+def _gather_last(table, index):
+    """table[m, index[m]] with index clipped into range (0 for an empty table)."""
+    n = table.shape[-1]
+    if n == 0:
+        return jnp.zeros(index.shape, table.dtype)
+    idx = jnp.clip(index, 0, n - 1)[..., None]
+    return jnp.take_along_axis(table, idx, axis=-1)[..., 0]
+
+
+def init_bonds(tables: BondTables, params: PolymerParams, extension=0.0) -> BondState:
+    """All bonds intact, integrals zero, at `extension` (nm; scalar or [M])."""
+    lc = tables.contour_length
+    la = lc - jnp.sum(tables.hidden_lengths, axis=-1)
+    n_intact = tables.n_bonds
+    attached = tables.exists
+    x = jnp.broadcast_to(jnp.asarray(extension, dtype=lc.dtype), lc.shape)
+    force = jnp.where(attached, wlc_force(x, la, params), 0.0)
+    k = tables.hidden_lengths.shape[-1] + 1
+    nan = jnp.full(lc.shape + (k,), jnp.nan)
+    return BondState(
+        available_length=la,
+        n_intact=n_intact,
+        attached=attached,
+        integral_s=jnp.zeros_like(lc),
+        integral_e=jnp.zeros_like(lc),
+        rate_s=jnp.where(attached, sacrificial_rate(force, n_intact, lc, params), 0.0),
+        rate_e=jnp.where(attached, k_end(force, params), 0.0),
+        theta_now=_gather_last(tables.theta_s, jnp.zeros_like(n_intact)),
+        event_time=nan,
+        event_extension=nan,
+    )
+
+
+def polymer_forces(extension, state: BondState, params: PolymerParams):
+    """Force (pN) of each slot at `extension` (scalar or [M]) with its current La."""
+    f = wlc_force(extension, state.available_length, params)
+    return jnp.where(state.attached, f, 0.0)
+
+
+def trial_step(
+    state: BondState,
+    tables: BondTables,
+    extension,
+    dt,
+    loading,
+    params: PolymerParams,
+) -> Trial:
+    """Advance the rate integrals over one step ending at `extension` (nm; scalar or [M]).
+
+    `loading` (bool, scalar or [M]) says where the extension grew during the
+    step; elsewhere the integrals are frozen. The candidate is accepted with
+    `commit` or dropped by the caller.
+    """
+    m, c = tables.n_slots, tables.block_size
+    n_blocks = m // c
+    k_rows = tables.max_event_blocks
+    lc = tables.contour_length
+    la = state.available_length
+    x = jnp.broadcast_to(jnp.asarray(extension, la.dtype), la.shape)
+    active = state.attached & jnp.broadcast_to(loading, la.shape)
+
+    # dense part: every slot, every step (kept lean: it sets the throughput)
+    def dense(args):
+        la, nb, att, i_s0, i_e0, g0_s, g0_e, th, th_e, lc_, act, x_ = args
+        f1 = jnp.where(att, wlc_force(x_, la, params), 0.0)
+        g1_s = jnp.where(att, sacrificial_rate(f1, nb, lc_, params), 0.0)
+        g1_e = jnp.where(att, k_end(f1, params), 0.0)
+        i_s = jnp.where(act, i_s0 + 0.5 * (g0_s + g1_s) * dt, i_s0)
+        i_e = jnp.where(act, i_e0 + 0.5 * (g0_e + g1_e) * dt, i_e0)
+        ev_s = act & (nb > 0) & (i_s >= th)
+        ev_e = act & (i_e >= th_e)
+        ev = ev_s | ev_e
+        corr = jnp.maximum(jnp.abs(g1_s - g0_s), jnp.abs(g1_e - g0_e)) * (0.5 * dt)
+        stats = (
+            jnp.max(jnp.where(act & ~ev, corr, 0.0), initial=0.0),
+            jnp.sum(f1),
+            jnp.sum(att & wlc_regularised(x_, la, params), dtype=jnp.int32),
+            jnp.all(jnp.isfinite(f1) & jnp.isfinite(i_s) & jnp.isfinite(i_e)),
+        )
+        return i_s, i_e, g1_s, g1_e, ev_s, ev_e, stats
+
+    dense_in = (
+        la,
+        state.n_intact,
+        state.attached,
+        state.integral_s,
+        state.integral_e,
+        state.rate_s,
+        state.rate_e,
+        state.theta_now,
+        tables.theta_e,
+        lc,
+        active,
+        x,
+    )
+    i_s, i_e, g1_s, g1_e, ev_s, ev_e, stats = dense(dense_in)
+    integration_error, force_before, n_reg, finite = stats
+    ev = ev_s | ev_e
+
+    # sparse part: rows of the blocks that hold an event
+    block_ev = ev.reshape(n_blocks, c).any(axis=1)
+    n_ev_blocks = jnp.sum(block_ev, dtype=jnp.int32)
+    rows = jnp.nonzero(block_ev, size=k_rows, fill_value=n_blocks)[0].astype(jnp.int32)
+    valid_row = rows < n_blocks
+
+    def take(a):
+        a2 = a.reshape((n_blocks, c) + a.shape[1:])
+        return jnp.take(a2, rows, axis=0, mode="clip")
+
+    r_ev_s = take(ev_s) & valid_row[:, None]
+    r_ev_e = take(ev_e) & valid_row[:, None]
+    r_la, r_nb, r_att = take(la), take(state.n_intact), take(state.attached)
+    r_lc, r_x = take(lc), take(x)
+    r_f1 = jnp.where(r_att, wlc_force(r_x, r_la, params), 0.0)
+    r_is, r_ie = take(i_s), take(i_e)
+    r_theta, r_theta_e = take(state.theta_now), take(tables.theta_e)
+    r_g1s, r_g1e = take(g1_s), take(g1_e)
+    r_broken = take(tables.n_bonds) - r_nb
+    r_loop = _gather_last(take(tables.hidden_lengths), r_broken)
+    r_theta_next = _gather_last(take(tables.theta_s), r_broken + 1)
+
+    la_new = jnp.where(r_ev_s, r_la + r_loop, r_la)
+    nb_new = jnp.where(r_ev_s, r_nb - 1, r_nb)
+    att_new = r_att & ~r_ev_e
+    f2 = jnp.where(att_new, wlc_force(r_x, la_new, params), 0.0)
+    g2_s = jnp.where(att_new, sacrificial_rate(f2, nb_new, r_lc, params), 0.0)
+    g2_e = jnp.where(att_new, k_end(f2, params), 0.0)
+    r_any = r_ev_s | r_ev_e
+    rate_s_new = jnp.where(r_any, g2_s, r_g1s)
+    rate_e_new = jnp.where(r_any, g2_e, r_g1e)
+    is_new = jnp.where(r_ev_s, 0.0, r_is)
+    theta_new = jnp.where(r_ev_s, r_theta_next, r_theta)
+
+    released = jnp.sum(jnp.where(r_any, r_f1 - f2, 0.0))
+    u_old = wlc_energy(r_x, r_la, params)
+    u_new = jnp.where(att_new, wlc_energy(r_x, la_new, params), 0.0)
+    dissipated = jnp.sum(jnp.where(r_any, u_old - u_new, 0.0))
+    over = jnp.maximum(
+        jnp.where(r_ev_s, r_is - r_theta, -jnp.inf), jnp.where(r_ev_e, r_ie - r_theta_e, -jnp.inf)
+    )
+    max_overshoot = jnp.max(over, initial=-jnp.inf)
+    double = jnp.any(r_ev_s & (nb_new > 0) & (r_is - r_theta >= r_theta_next))
+
+    cand = BondState(
+        available_length=la,
+        n_intact=state.n_intact,
+        attached=state.attached,
+        integral_s=i_s,
+        integral_e=i_e,
+        rate_s=g1_s,
+        rate_e=g1_e,
+        theta_now=state.theta_now,
+        event_time=state.event_time,
+        event_extension=state.event_extension,
+    )
+    row_values = BondState(
+        available_length=la_new,
+        n_intact=nb_new,
+        attached=att_new,
+        integral_s=is_new,
+        integral_e=r_ie,
+        rate_s=rate_s_new,
+        rate_e=rate_e_new,
+        theta_now=theta_new,
+        event_time=r_x,  # the row's extensions, for the log
+        event_extension=r_x,
+    )
+    # events in blocks beyond max_event_blocks are not applied: undo their
+    # integral resets by keeping them over threshold; they fire next step
+    return Trial(
+        state=cand,
+        row_values=row_values,
+        n_rows=jnp.minimum(n_ev_blocks, k_rows),
+        force_before=force_before,
+        force_after=force_before - released,
+        max_overshoot=max_overshoot,
+        double_event=double,
+        deferred=n_ev_blocks > k_rows,
+        released_force=released,
+        integration_error=integration_error,
+        dissipated=dissipated,
+        n_events=jnp.sum(r_ev_s, dtype=jnp.int32) + jnp.sum(r_ev_e, dtype=jnp.int32),
+        n_regularised=n_reg,
+        finite=finite,
+        rows=rows,
+        hit_s=r_ev_s,
+        hit_e=r_ev_e,
+        broken_before=r_broken,
+    )
+
+
+def commit(state: BondState, trial: Trial, tables: BondTables, time, accept):
+    """The new state: the trial's candidate with its events applied and logged, if `accept`.
+
+    The event rows are written in place, one block at a time.
+    """
+    c = tables.block_size
+    k = state.event_time.shape[-1]
+    cols = jnp.arange(k)
+    rv = trial.row_values
+
+    def apply(state):
+        cand = trial.state
+        arrays = (
+            state.available_length,
+            state.n_intact,
+            state.attached,
+            cand.integral_s,
+            cand.rate_s,
+            cand.rate_e,
+            state.theta_now,
+            state.event_time,
+            state.event_extension,
+        )
+
+        def put_row(j, arrays):
+            la, nb, att, i_s, g_s, g_e, th, et, ex = arrays
+            start = trial.rows[j] * c
+            hit = (trial.hit_s[j][:, None] & (cols == trial.broken_before[j][:, None])) | (
+                trial.hit_e[j][:, None] & (cols == k - 1)
+            )
+            et_rows = jax.lax.dynamic_slice(et, (start, jnp.zeros((), start.dtype)), (c, k))
+            ex_rows = jax.lax.dynamic_slice(ex, (start, jnp.zeros((), start.dtype)), (c, k))
+            et_rows = jnp.where(hit, jnp.asarray(time, et.dtype), et_rows)
+            ex_rows = jnp.where(hit, rv.event_extension[j][:, None], ex_rows)
+            dus = jax.lax.dynamic_update_slice
+            return (
+                dus(la, rv.available_length[j], (start,)),
+                dus(nb, rv.n_intact[j], (start,)),
+                dus(att, rv.attached[j], (start,)),
+                dus(i_s, rv.integral_s[j], (start,)),
+                dus(g_s, rv.rate_s[j], (start,)),
+                dus(g_e, rv.rate_e[j], (start,)),
+                dus(th, rv.theta_now[j], (start,)),
+                dus(et, et_rows, (start, jnp.zeros((), start.dtype))),
+                dus(ex, ex_rows, (start, jnp.zeros((), start.dtype))),
+            )
+
+        la, nb, att, i_s, g_s, g_e, th, et, ex = jax.lax.fori_loop(0, trial.n_rows, put_row, arrays)
+        return BondState(
+            available_length=la,
+            n_intact=nb,
+            attached=att,
+            integral_s=i_s,
+            integral_e=cand.integral_e,
+            rate_s=g_s,
+            rate_e=g_e,
+            theta_now=th,
+            event_time=et,
+            event_extension=ex,
+        )
+
+    return jax.lax.cond(accept, apply, lambda s: s, state)

@@ -1,0 +1,149 @@
+"""Parameter objects: frozen pytrees with the defaults of SPEC.md, checked when built.
+
+Units throughout: nm, pN, s (energy pN·nm, rates 1/s).
+
+Every numeric field is a pytree leaf, so a parameter object can be vmapped
+over, differentiated and saved. Fields that change array shapes or code paths
+(counts, modes) are static.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+
+from ._validation import (
+    check_choice,
+    check_count,
+    check_open_interval,
+    check_positive,
+    is_concrete,
+)
+
+#: Boltzmann constant in pN·nm/K.
+BOLTZMANN_PN_NM = 1.380649e-2
+
+THRESHOLD_MODES = ("deterministic", "stochastic")
+
+
+class PolymerParams(eqx.Module):
+    """Worm-like chain and Bell-kinetics parameters of one polymer (paper Eq. 1, A1).
+
+    Defaults are the paper's (appendix A1, after Lieou et al. 2013) at 298 K.
+    """
+
+    kT: float = 4.114  # thermal energy, pN·nm (298 K)
+    persistence_length: float = 0.1  # b, nm
+    alpha0: float = 0.3  # sacrificial-bond breaking rate at zero force, 1/s (A1.1)
+    beta0: float = 0.003  # sacrificial-bond forming rate at zero force, 1/s (A1.2)
+    alpha_end: float = 0.1  # end-bond breaking rate at zero force, 1/s (A1.3)
+    dx_break: float = 0.25  # Δx_f, transition-state distance of breaking, nm
+    dx_form: float = 0.1  # Δx_b, transition-state distance of forming, nm
+    dx_end: float = 0.15  # Δx_e, end-bond transition-state distance, nm
+    z_reg: float = 0.99  # past x/La = z_reg, Eq. (1) is continued by its tangent
+    formation: bool = eqx.field(default=True, static=True)  # keep k_form in I_s
+
+    def __check_init__(self):
+        for name in (
+            "kT",
+            "persistence_length",
+            "alpha0",
+            "beta0",
+            "alpha_end",
+            "dx_break",
+            "dx_form",
+            "dx_end",
+        ):
+            check_positive("PolymerParams", name, getattr(self, name))
+        check_open_interval("PolymerParams", "z_reg", self.z_reg, 0.0, 1.0)
+
+    @classmethod
+    def at_temperature(cls, temperature: float, **kwargs) -> PolymerParams:
+        """Build with kT = k_B T for a temperature in kelvin."""
+        check_positive("PolymerParams", "temperature", temperature)
+        return cls(kT=BOLTZMANN_PN_NM * temperature, **kwargs)
+
+
+class PopulationParams(eqx.Module):
+    """How the polymers of the interface are drawn (paper 2.2-2.3, Table 1)."""
+
+    density: float = 25.0  # D, polymers per nm of fibril
+    n_bonds: int = eqx.field(default=8, static=True)  # N, sacrificial bonds each
+    lc_min: float = 75.0  # contour length lower bound, nm
+    lc_max: float = 225.0  # contour length upper bound, nm
+    hidden_coeff: float = 1.0  # C: each hidden loop ~ U(0, C·Lc/N)
+    min_initial_length: float = 1.0  # L0 must exceed this (nm), else redraw
+
+    def __check_init__(self):
+        check_positive("PopulationParams", "density", self.density)
+        check_count("PopulationParams", "n_bonds", self.n_bonds)
+        check_positive("PopulationParams", "lc_min", self.lc_min)
+        check_positive("PopulationParams", "lc_max", self.lc_max)
+        check_positive("PopulationParams", "hidden_coeff", self.hidden_coeff)
+        check_positive("PopulationParams", "min_initial_length", self.min_initial_length)
+        if is_concrete(self.lc_min) and is_concrete(self.lc_max):
+            if float(self.lc_min) > float(self.lc_max):
+                raise ValueError(
+                    f"PopulationParams.lc_min ({self.lc_min!r}) must not exceed "
+                    f"lc_max ({self.lc_max!r})"
+                )
+            if float(self.min_initial_length) >= float(self.lc_min):
+                raise ValueError(
+                    "PopulationParams.min_initial_length "
+                    f"({self.min_initial_length!r}) must be below lc_min "
+                    f"({self.lc_min!r})"
+                )
+
+
+class SolverParams(eqx.Module):
+    """Adaptive event stepping (paper A2, vectorised), shared by all drivers.
+
+    A trial step is rejected and halved when
+    - some polymer's rate integral passes its threshold by more than
+      `event_tol` *and* the force released by the step's events exceeds
+      `release_tol` of the total polymer force (the paper's 1 + ε rule), or
+    - the trapezoid correction of some polymer's rate integral,
+      |g1 - g0| dt / 2, exceeds `integration_tol` (a local error control of
+      the integrals A1.7-A1.8 between events).
+    An accepted easy step grows the next one by `growth`, up to `dt_max`.
+    At `dt_min` a step is accepted whatever it does (counted as forced).
+    """
+
+    dt_initial: float = 1e-5  # s
+    dt_min: float = 1e-12  # s
+    dt_max: float = 1e-3  # s
+    growth: float = 1.5
+    event_tol: float = 1e-3  # ε: allowed overshoot of a threshold, in units of I
+    release_tol: float = 1e-3  # tolerated released force / total force
+    integration_tol: float = 1e-3  # allowed trapezoid correction per step, units of I
+    max_displacement_step: float = 0.5  # nm, most imposed displacement in one step
+    max_steps: int = eqx.field(default=20_000, static=True)  # output buffer size
+    max_trials: int = eqx.field(default=200_000, static=True)  # accepted + rejected
+
+    def __check_init__(self):
+        for name in (
+            "dt_initial",
+            "dt_min",
+            "dt_max",
+            "event_tol",
+            "release_tol",
+            "integration_tol",
+            "max_displacement_step",
+        ):
+            check_positive("SolverParams", name, getattr(self, name))
+        check_positive("SolverParams", "growth", self.growth)
+        if is_concrete(self.growth) and float(self.growth) < 1.0:
+            raise ValueError(f"SolverParams.growth must be >= 1, got {self.growth!r}")
+        check_count("SolverParams", "max_steps", self.max_steps)
+        check_count("SolverParams", "max_trials", self.max_trials)
+        if self.max_steps < 2:
+            raise ValueError(f"SolverParams.max_steps must be >= 2, got {self.max_steps}")
+        if is_concrete(self.dt_min) and is_concrete(self.dt_max):
+            if float(self.dt_min) > float(self.dt_max):
+                raise ValueError(
+                    f"SolverParams.dt_min ({self.dt_min!r}) must not exceed "
+                    f"dt_max ({self.dt_max!r})"
+                )
+
+
+def check_thresholds(owner: str, thresholds: str) -> None:
+    check_choice(owner, "thresholds", thresholds, THRESHOLD_MODES)

@@ -1,0 +1,187 @@
+"""Polymer populations: contour lengths, hidden loops, bond counts (paper 2.2-2.3).
+
+A `Population` is a fixed-shape pytree: `P` polymer slots, each with up to
+`N_max` hidden loops. Slots that hold no polymer have `exists = False` and carry
+no force; polymers with fewer bonds than `N_max` have `n_bonds < N_max` and
+zero-length loops past their count. So populations of different size or bond
+number pad to one shape and a sweep over D or N is one vmapped batch.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._validation import check_count, check_positive, is_concrete, require_x64
+from .params import PopulationParams
+
+
+class Population(eqx.Module):
+    """A set of polymers with sacrificial bonds and hidden length.
+
+    Loops are released in the order stored (column 0 first).
+    """
+
+    contour_length: jax.Array  # [P] nm, Lc
+    hidden_lengths: jax.Array  # [P, N_max] nm, loop lengths in release order
+    n_bonds: jax.Array  # [P] int, intact sacrificial bonds at the start (<= N_max)
+    exists: jax.Array  # [P] bool, False for padding slots
+
+    def __init__(self, contour_length, hidden_lengths, n_bonds=None, exists=None):
+        lc = jnp.asarray(contour_length, dtype=float)
+        h = jnp.asarray(hidden_lengths, dtype=float)
+        if h.ndim == lc.ndim:  # [P] given for N = 1: promote
+            h = h[..., None]
+        if lc.ndim < 1 or h.shape[:-1] != lc.shape:
+            raise ValueError(
+                "Population.hidden_lengths must have shape [P, N] with "
+                f"P = len(contour_length) = {lc.shape}, got {h.shape}"
+            )
+        n_max = h.shape[-1]
+        if n_bonds is None:
+            nb = jnp.full(lc.shape, n_max, dtype=jnp.int32)
+        else:
+            check_count("Population", "n_bonds", n_bonds)
+            nb = jnp.broadcast_to(jnp.asarray(n_bonds), lc.shape).astype(jnp.int32)
+        ex = (
+            jnp.ones(lc.shape, dtype=bool)
+            if exists is None
+            else jnp.broadcast_to(jnp.asarray(exists, dtype=bool), lc.shape)
+        )
+        if is_concrete(lc) and is_concrete(h) and is_concrete(nb) and is_concrete(ex):
+            _check_population_values(np.asarray(lc), np.asarray(h), np.asarray(nb), np.asarray(ex))
+        self.contour_length = lc
+        self.hidden_lengths = h
+        self.n_bonds = nb
+        self.exists = ex
+
+    @property
+    def n_polymers(self) -> int:
+        """Number of slots P (padding included)."""
+        return self.contour_length.shape[-1]
+
+    @property
+    def max_bonds(self) -> int:
+        return self.hidden_lengths.shape[-1]
+
+    @property
+    def initial_length(self) -> jax.Array:
+        """L0 = Lc - sum of the loops (nm)."""
+        return self.contour_length - jnp.sum(self.hidden_lengths, axis=-1)
+
+    def available_length_table(self) -> jax.Array:
+        """[P, N_max + 1] nm: La after k loops released, k = 0..N_max."""
+        cum = jnp.cumsum(self.hidden_lengths, axis=-1)
+        zero = jnp.zeros_like(self.contour_length)[..., None]
+        return self.initial_length[..., None] + jnp.concatenate([zero, cum], axis=-1)
+
+
+def _check_population_values(lc, h, nb, ex):
+    if lc.size == 0:
+        return
+    check_positive("Population", "contour_length", np.where(ex, lc, 1.0))
+    if np.any(~np.isfinite(h)) or np.any(h < 0):
+        raise ValueError("Population.hidden_lengths must be finite and >= 0")
+    if np.any(nb > h.shape[-1]):
+        raise ValueError(
+            f"Population.n_bonds must not exceed the loops stored ({h.shape[-1]}), "
+            f"got {int(nb.max())}"
+        )
+    l0 = lc - h.sum(axis=-1)
+    bad = ex & (l0 <= 0)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ValueError(
+            "Population: initial available length L0 = Lc - sum(hidden) must be "
+            f"> 0; polymer {i} has L0 = {l0.ravel()[i]!r} nm"
+        )
+
+
+def sample_population(
+    key,
+    n_polymers,
+    n_bonds,
+    params: PopulationParams | None = None,
+    *,
+    max_polymers: int | None = None,
+    max_bonds: int | None = None,
+    max_redraws: int = 64,
+) -> Population:
+    """Draw polymers as in paper 2.3: Lc ~ U(lc_min, lc_max), loops ~ U(0, C·Lc/N).
+
+    A polymer whose L0 = Lc - sum(loops) is not above `min_initial_length` is
+    redrawn whole. `n_polymers` and `n_bonds` may be traced (e.g. vmapped over a
+    density sweep) when the static `max_polymers` / `max_bonds` give the padded
+    shape; slots past `n_polymers` have `exists = False`. The same key gives the
+    same first polymers whatever the padding.
+    """
+    require_x64()
+    params = PopulationParams() if params is None else params
+    if max_polymers is None:
+        if not is_concrete(n_polymers):
+            raise ValueError("sample_population: a traced n_polymers needs max_polymers")
+        max_polymers = int(n_polymers)
+    if max_bonds is None:
+        if not is_concrete(n_bonds):
+            raise ValueError("sample_population: a traced n_bonds needs max_bonds")
+        max_bonds = int(n_bonds)
+    check_count("sample_population", "n_polymers", n_polymers)
+    check_count("sample_population", "n_bonds", n_bonds)
+    check_count("sample_population", "max_polymers", max_polymers)
+    check_count("sample_population", "max_bonds", max_bonds)
+    if is_concrete(n_polymers) and int(n_polymers) > max_polymers:
+        raise ValueError(
+            f"sample_population: n_polymers ({n_polymers}) exceeds max_polymers ({max_polymers})"
+        )
+    if is_concrete(n_bonds) and int(n_bonds) > max_bonds:
+        raise ValueError(f"sample_population: n_bonds ({n_bonds}) exceeds max_bonds ({max_bonds})")
+    return _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redraws)
+
+
+def _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redraws):
+    n_bonds = jnp.asarray(n_bonds, dtype=jnp.int32)
+    # each slot has its own key stream, so slot i is the same whatever max_polymers
+    slot_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(max_polymers))
+    bond_index = jnp.arange(max_bonds)
+
+    def draw(k, attempt):
+        k = jax.random.fold_in(k, attempt)
+        k_lc, k_h = jax.random.split(k)
+        lc = jax.random.uniform(k_lc, (), minval=params.lc_min, maxval=params.lc_max)
+        u = jax.random.uniform(k_h, (max_bonds,))
+        span = params.hidden_coeff * lc / jnp.maximum(n_bonds, 1)
+        h = jnp.where(bond_index < n_bonds, u * span, 0.0)
+        return lc, h
+
+    def one_slot(k):
+        def cond(carry):
+            attempt, lc, h = carry
+            ok = lc - jnp.sum(h) > params.min_initial_length
+            return (~ok) & (attempt < max_redraws)
+
+        def body(carry):
+            attempt, _, _ = carry
+            lc, h = draw(k, attempt + 1)
+            return attempt + 1, lc, h
+
+        lc0, h0 = draw(k, 0)
+        _, lc, h = jax.lax.while_loop(cond, body, (0, lc0, h0))
+        return lc, h
+
+    lc, h = jax.vmap(one_slot)(slot_keys)
+    # a slot that still fails after max_redraws (only for C far above 1) gets
+    # its loops scaled so L0 = min_initial_length: L0 > 0 always holds
+    excess = jnp.sum(h, axis=-1) - (lc - params.min_initial_length)
+    scale = jnp.where(
+        excess > 0, (lc - params.min_initial_length) / jnp.maximum(jnp.sum(h, axis=-1), 1e-300), 1.0
+    )
+    h = h * scale[:, None]
+    exists = jnp.arange(max_polymers) < n_polymers
+    return Population(
+        contour_length=lc,
+        hidden_lengths=h,
+        n_bonds=jnp.full((max_polymers,), n_bonds, dtype=jnp.int32),
+        exists=exists,
+    )

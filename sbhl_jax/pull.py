@@ -1,0 +1,315 @@
+"""Displacement-controlled pulling of one polymer or a bundle (paper Figs. 4-5, SPEC 11).
+
+Every polymer of the population shares one end-to-end extension x(t) given by
+a `Protocol`. Steps are adaptive with event-driven rejection (`SolverParams`):
+the whole run is one `lax.while_loop` inside one `jit`, so `pull` can be vmapped
+over populations and speeds (results then keep their padded length `max_steps`,
+with `n_steps` valid entries; called eagerly, `pull` trims them).
+"""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._validation import is_concrete, require_x64
+from .kinetics import (
+    BondState,
+    BondTables,
+    commit,
+    init_bonds,
+    make_tables,
+    polymer_forces,
+    trial_step,
+)
+from .params import PolymerParams, SolverParams, check_thresholds
+from .population import Population
+from .protocol import Protocol, constant_speed
+from .wlc import wlc_force
+
+
+class RESULTS(enum.IntEnum):
+    """Outcome of a run; the first failure sticks."""
+
+    successful = 0
+    max_steps_reached = 1
+    max_trials_reached = 2
+    nonfinite = 3
+
+    @property
+    def message(self) -> str:
+        return {
+            0: "completed",
+            1: "output buffer full: raise SolverParams.max_steps",
+            2: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
+            3: "a force or rate integral became NaN or inf",
+        }[int(self)]
+
+
+class EventLog(eqx.Module):
+    """Per-polymer record of ruptures; column k < N is the k-th loop, the last the end bond.
+
+    Entries that did not happen hold NaN. `flat()` lists events in time order.
+    """
+
+    time: jax.Array  # [..., P, N+1] s
+    extension: jax.Array  # [..., P, N+1] nm
+    force: jax.Array  # [..., P, N+1] pN, force just before the event
+
+    def flat(self) -> dict:
+        """Events as 1-D numpy arrays sorted by time: time, extension, force, kind, polymer.
+
+        kind is "sacrificial" or "end".
+        """
+        t = np.asarray(self.time)
+        if t.ndim != 2:
+            raise ValueError("EventLog.flat() works on one run; index a batch first")
+        p_idx, k_idx = np.nonzero(np.isfinite(t))
+        order = np.lexsort((k_idx, t[p_idx, k_idx]))
+        p_idx, k_idx = p_idx[order], k_idx[order]
+        n_end = t.shape[1] - 1
+        return {
+            "time": t[p_idx, k_idx],
+            "extension": np.asarray(self.extension)[p_idx, k_idx],
+            "force": np.asarray(self.force)[p_idx, k_idx],
+            "kind": np.where(k_idx == n_end, "end", "sacrificial"),
+            "polymer": p_idx,
+        }
+
+
+class PullResult(eqx.Module):
+    time: jax.Array  # [T] s, accepted steps (first entry: t = 0)
+    extension: jax.Array  # [T] nm
+    force: jax.Array  # [T] pN, summed over polymers, after the step's events
+    n_attached: jax.Array  # [T] polymers still bound
+    dissipated: jax.Array  # [T] pN·nm, cumulative energy released by ruptures
+    events: EventLog
+    n_steps: jax.Array  # valid entries in the [T] arrays
+    n_trials: jax.Array  # trial steps, accepted and rejected
+    n_forced: jax.Array  # steps accepted at dt_min against the tolerances
+    n_regularised: jax.Array  # polymer evaluations past z_reg
+    result: jax.Array  # RESULTS code
+
+    @property
+    def n_rejected(self):
+        return self.n_trials - (self.n_steps - 1)
+
+
+class _Carry(eqx.Module):
+    t: jax.Array
+    x: jax.Array
+    dt: jax.Array
+    bonds: BondState
+    n_attached: jax.Array
+    n_out: jax.Array
+    n_trials: jax.Array
+    n_forced: jax.Array
+    n_reg: jax.Array
+    dissipated: jax.Array
+    result: jax.Array
+    out_time: jax.Array
+    out_extension: jax.Array
+    out_force: jax.Array
+    out_attached: jax.Array
+    out_dissipated: jax.Array
+
+
+def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
+    dtype = tables.contour_length.dtype
+    t0 = protocol.times[0]
+    x0 = protocol(t0)
+    bonds0 = init_bonds(tables, params, x0)
+    n = solver.max_steps
+    f0 = jnp.sum(polymer_forces(x0, bonds0, params))
+    n_att0 = jnp.sum(bonds0.attached, dtype=jnp.int32)
+    # speed bound on dt: at most max_displacement_step of extension per step
+    rates = jnp.abs(jnp.diff(protocol.extensions)) / jnp.diff(protocol.times)
+    dt_cap = jnp.minimum(solver.dt_max, solver.max_displacement_step / jnp.max(rates))
+
+    def buf(v, dt_=dtype):
+        return jnp.zeros((n,), dt_).at[0].set(v)
+
+    carry = _Carry(
+        t=t0,
+        x=x0,
+        dt=jnp.minimum(solver.dt_initial, dt_cap),
+        bonds=bonds0,
+        n_attached=n_att0,
+        n_out=jnp.asarray(1, jnp.int32),
+        n_trials=jnp.asarray(0, jnp.int32),
+        n_forced=jnp.asarray(0, jnp.int32),
+        n_reg=jnp.asarray(0, jnp.int32),
+        dissipated=jnp.asarray(0.0, dtype),
+        result=jnp.asarray(int(RESULTS.successful), jnp.int32),
+        out_time=buf(t0),
+        out_extension=buf(x0),
+        out_force=buf(f0),
+        out_attached=buf(n_att0, jnp.int32),
+        out_dissipated=buf(0.0),
+    )
+    t_end = protocol.end_time
+
+    def cond(c: _Carry):
+        return (c.t < t_end) & (c.n_attached > 0) & (c.result == RESULTS.successful)
+
+    def body(c: _Carry):
+        t1 = jnp.minimum(c.t + c.dt, protocol.next_breakpoint(c.t))
+        dt = t1 - c.t
+        x1 = protocol(t1)
+        trial = trial_step(c.bonds, tables, x1, dt, x1 > c.x, params)
+        bad_event = (trial.max_overshoot > solver.event_tol) & (
+            trial.released_force > solver.release_tol * jnp.abs(trial.force_before)
+        )
+        too_coarse = (
+            bad_event
+            | trial.double_event
+            | trial.deferred
+            | (trial.integration_error > solver.integration_tol)
+        )
+        at_floor = dt <= solver.dt_min
+        accept = (~too_coarse | at_floor) & trial.finite
+        bonds = commit(c.bonds, trial, tables, t1, accept)
+        n_att = c.n_attached - jnp.sum(trial.hit_e, dtype=jnp.int32)
+        diss = c.dissipated + trial.dissipated
+        i = jnp.where(accept, c.n_out, n)  # out-of-range index: the write is dropped
+
+        def rec(buf, v):
+            return buf.at[i].set(v, mode="drop")
+
+        result = jnp.where(trial.finite, c.result, RESULTS.nonfinite)
+        n_out = c.n_out + accept
+        n_trials = c.n_trials + 1
+        t_new = jnp.where(accept, t1, c.t)
+        att_new = jnp.where(accept, n_att, c.n_attached)
+        running = (t_new < t_end) & (att_new > 0)
+        result = jnp.where(
+            (result == RESULTS.successful) & (n_out >= n) & running,
+            RESULTS.max_steps_reached,
+            result,
+        )
+        result = jnp.where(
+            (result == RESULTS.successful) & (n_trials >= solver.max_trials) & running,
+            RESULTS.max_trials_reached,
+            result,
+        )
+        return _Carry(
+            t=t_new,
+            x=jnp.where(accept, x1, c.x),
+            dt=jnp.where(
+                accept,
+                jnp.minimum(dt * solver.growth, dt_cap),
+                jnp.maximum(0.5 * dt, solver.dt_min),
+            ),
+            bonds=bonds,
+            n_attached=att_new,
+            n_out=n_out,
+            n_trials=n_trials,
+            n_forced=c.n_forced + (accept & too_coarse),
+            n_reg=c.n_reg + jnp.where(accept, trial.n_regularised, 0),
+            dissipated=jnp.where(accept, diss, c.dissipated),
+            result=result.astype(jnp.int32),
+            out_time=rec(c.out_time, t1),
+            out_extension=rec(c.out_extension, x1),
+            out_force=rec(c.out_force, trial.force_after),
+            out_attached=rec(c.out_attached, n_att),
+            out_dissipated=rec(c.out_dissipated, diss),
+        )
+
+    c = jax.lax.while_loop(cond, body, carry)
+    # pad with the last valid value, so padded outputs plot and reduce sanely
+    valid = jnp.arange(n) < c.n_out
+    last = c.n_out - 1
+
+    def pad(a):
+        return jnp.where(valid, a, a[last])
+
+    return PullResult(
+        time=pad(c.out_time),
+        extension=pad(c.out_extension),
+        force=pad(c.out_force),
+        n_attached=pad(c.out_attached),
+        dissipated=pad(c.out_dissipated),
+        events=_event_log(c.bonds, tables, params),
+        n_steps=c.n_out,
+        n_trials=c.n_trials,
+        n_forced=c.n_forced,
+        n_regularised=c.n_reg,
+        result=c.result,
+    )
+
+
+def _event_log(bonds: BondState, tables: BondTables, params: PolymerParams) -> EventLog:
+    t = tables.unflatten(bonds.event_time)
+    x = tables.unflatten(bonds.event_extension)
+    h = tables.unflatten(tables.hidden_lengths)
+    lc = tables.unflatten(tables.contour_length)
+    n = h.shape[-1]
+    cum = jnp.concatenate([jnp.zeros_like(lc)[..., None], jnp.cumsum(h, axis=-1)], axis=-1)
+    l0 = lc - cum[..., -1]
+    # loops released strictly before each event set La just before it
+    t_s = t[..., :n]
+    t_end = t[..., n:]
+    before_end = jnp.sum(jnp.isfinite(t_s) & (t_s < t_end), axis=-1)
+    k_before = jnp.concatenate(
+        [jnp.broadcast_to(jnp.arange(n), t_s.shape), before_end[..., None]], axis=-1
+    )
+    la_before = l0[..., None] + jnp.take_along_axis(cum, k_before, axis=-1)
+    f = jnp.where(jnp.isfinite(t), wlc_force(jnp.nan_to_num(x), la_before, params), jnp.nan)
+    return EventLog(time=t, extension=x, force=f)
+
+
+@jax.jit
+def _pull_jit(tables, params, protocol, solver):
+    return _run(tables, params, protocol, solver)
+
+
+def pull(
+    population: Population,
+    params: PolymerParams | None = None,
+    speed=1e3,
+    x_max=300.0,
+    *,
+    thresholds: str = "deterministic",
+    key=None,
+    protocol: Protocol | None = None,
+    solver: SolverParams | None = None,
+    throw: bool = True,
+) -> PullResult:
+    """Pull every polymer of `population` to a shared extension (SPEC 11).
+
+    speed: nm/s (ignored when `protocol` is given); x_max: nm, the end of a
+    constant-speed pull. The run stops at the protocol's end or when every
+    polymer has detached. thresholds: "deterministic" (θ = 1, the paper) or
+    "stochastic" (θ ~ Exp(1), needs `key`).
+    """
+    require_x64()
+    params = PolymerParams() if params is None else params
+    solver = SolverParams() if solver is None else solver
+    check_thresholds("pull", thresholds)
+    if protocol is None:
+        protocol = constant_speed(speed, x_max)
+    tables = make_tables(population, thresholds, key)
+    res = _pull_jit(tables, params, protocol, solver)
+    if is_concrete(res.n_steps):
+        code = RESULTS(int(res.result))
+        if throw and code != RESULTS.successful:
+            raise RuntimeError(
+                f"sb.pull stopped at t = {float(res.time[int(res.n_steps) - 1]):.6g} s: {code.message}"
+            )
+        k = int(res.n_steps)
+        res = eqx.tree_at(
+            lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated),
+            res,
+            (
+                res.time[:k],
+                res.extension[:k],
+                res.force[:k],
+                res.n_attached[:k],
+                res.dissipated[:k],
+            ),
+        )
+    return res

@@ -1,0 +1,103 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+import sbhl_jax as sb
+
+
+def test_defaults_are_the_papers():
+    p = sb.PolymerParams()
+    assert (p.alpha0, p.beta0, p.alpha_end) == (0.3, 0.003, 0.1)
+    assert (p.dx_break, p.dx_form, p.dx_end, p.persistence_length) == (0.25, 0.1, 0.15, 0.1)
+    assert p.kT == 4.114 and p.z_reg == 0.99
+    assert sb.PolymerParams.at_temperature(298.0).kT == pytest.approx(4.114, rel=1e-3)
+    q = sb.PopulationParams()
+    assert (q.density, q.n_bonds, q.lc_min, q.lc_max, q.hidden_coeff) == (25.0, 8, 75.0, 225.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    "field", ["kT", "persistence_length", "alpha0", "beta0", "alpha_end", "dx_break", "dx_form", "dx_end"]
+)
+@pytest.mark.parametrize("value", [0.0, -1.0, math.nan, math.inf])
+def test_polymer_params_reject_bad_values(field, value):
+    with pytest.raises(ValueError, match=field) as err:
+        sb.PolymerParams(**{field: value})
+    assert repr(value) in str(err.value) or "nan" in str(err.value)
+
+
+@pytest.mark.parametrize("value", [0.0, 1.0, 1.5, -0.1, math.nan])
+def test_z_reg_must_lie_in_open_unit_interval(value):
+    with pytest.raises(ValueError, match="z_reg"):
+        sb.PolymerParams(z_reg=value)
+
+
+def test_temperature_checked():
+    with pytest.raises(ValueError, match="temperature"):
+        sb.PolymerParams.at_temperature(-3.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"density": 0.0}, "density"),
+        ({"density": math.nan}, "density"),
+        ({"n_bonds": -1}, "n_bonds"),
+        ({"n_bonds": 2.5}, "n_bonds"),
+        ({"lc_min": -5.0}, "lc_min"),
+        ({"lc_min": 300.0}, "lc_min"),
+        ({"hidden_coeff": 0.0}, "hidden_coeff"),
+    ],
+)
+def test_population_params_reject_bad_values(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        sb.PopulationParams(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"dt_min": 0.0}, "dt_min"),
+        ({"dt_max": -1.0}, "dt_max"),
+        ({"event_tol": math.nan}, "event_tol"),
+        ({"growth": 0.5}, "growth"),
+        ({"dt_min": 1.0, "dt_max": 0.1}, "dt_min"),
+        ({"max_steps": 1}, "max_steps"),
+    ],
+)
+def test_solver_params_reject_bad_values(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        sb.SolverParams(**kwargs)
+
+
+def test_params_are_pytrees_that_vmap_and_differentiate():
+    p = sb.PolymerParams()
+    leaves = jax.tree_util.tree_leaves(p)
+    assert len(leaves) == 9  # every number is a leaf; `formation` is static
+    batched = jax.vmap(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(jnp.array([0.1, 0.2]))
+    assert float(batched[0]) == pytest.approx(2 * float(batched[1]))
+    g = jax.grad(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(0.1)
+    assert float(g) == pytest.approx(-float(sb.wlc_force(10.0, 100.0, p)) / 0.1)
+
+
+def eqx_replace(p, b):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda q: q.persistence_length, p, b)
+
+
+def test_entry_points_need_float64():
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, sbhl_jax as sb\n"
+        "try:\n"
+        "    sb.sample_population(jax.random.PRNGKey(0), 3, 2)\n"
+        "except RuntimeError as e:\n"
+        "    print('float64' in str(e))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"})
+    assert out.stdout.strip() == "True"
