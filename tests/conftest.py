@@ -28,5 +28,7 @@ def single_bond_params():
 @pytest.fixture
 def afm_dir():
     if not AFM_DIR.is_dir():
-        pytest.skip(f"real AFM data not found at {AFM_DIR} (it lives in ../shared, beside the repo)")
+        pytest.skip(
+            f"real AFM data not found at {AFM_DIR} (it lives in ../shared, beside the repo)"
+        )
     return AFM_DIR

@@ -18,7 +18,8 @@ def test_defaults_are_the_papers():
 
 
 @pytest.mark.parametrize(
-    "field", ["kT", "persistence_length", "alpha0", "beta0", "alpha_end", "dx_break", "dx_form", "dx_end"]
+    "field",
+    ["kT", "persistence_length", "alpha0", "beta0", "alpha_end", "dx_break", "dx_form", "dx_end"],
 )
 @pytest.mark.parametrize("value", [0.0, -1.0, math.nan, math.inf])
 def test_polymer_params_reject_bad_values(field, value):
@@ -75,7 +76,9 @@ def test_params_are_pytrees_that_vmap_and_differentiate():
     p = sb.PolymerParams()
     leaves = jax.tree_util.tree_leaves(p)
     assert len(leaves) == 9  # every number is a leaf; `formation` is static
-    batched = jax.vmap(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(jnp.array([0.1, 0.2]))
+    batched = jax.vmap(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(
+        jnp.array([0.1, 0.2])
+    )
     assert float(batched[0]) == pytest.approx(2 * float(batched[1]))
     g = jax.grad(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(0.1)
     assert float(g) == pytest.approx(-float(sb.wlc_force(10.0, 100.0, p)) / 0.1)
@@ -98,6 +101,11 @@ def test_entry_points_need_float64():
         "except RuntimeError as e:\n"
         "    print('float64' in str(e))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"},
+    )
     assert out.stdout.strip() == "True"

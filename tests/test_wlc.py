@@ -49,13 +49,19 @@ def test_closed_form_values(params):
 def test_regularisation_is_c1_and_finite(params):
     xr = params.z_reg * LA
     eps = 1e-9
-    assert float(sb.wlc_force(xr + eps, LA, params)) == pytest.approx(float(sb.wlc_force(xr - eps, LA, params)), rel=1e-6)
-    assert float(sb.wlc_tangent(xr + eps, LA, params)) == pytest.approx(float(sb.wlc_tangent(xr - eps, LA, params)), rel=1e-6)
+    assert float(sb.wlc_force(xr + eps, LA, params)) == pytest.approx(
+        float(sb.wlc_force(xr - eps, LA, params)), rel=1e-6
+    )
+    assert float(sb.wlc_tangent(xr + eps, LA, params)) == pytest.approx(
+        float(sb.wlc_tangent(xr - eps, LA, params)), rel=1e-6
+    )
     # past the pole: finite, linear, counted
     x = jnp.array([LA, 1.5 * LA, 3 * LA])
     f = sb.wlc_force(x, LA, params)
     assert np.all(np.isfinite(f))
-    np.testing.assert_allclose(np.diff(np.asarray(f)) / np.diff(np.asarray(x)), sb.wlc_tangent(xr, LA, params), rtol=1e-10)
+    np.testing.assert_allclose(
+        np.diff(np.asarray(f)) / np.diff(np.asarray(x)), sb.wlc_tangent(xr, LA, params), rtol=1e-10
+    )
     assert np.all(sb.wlc_regularised(x, LA, params))
     assert not sb.wlc_regularised(0.5 * LA, LA, params)
     g = jax.grad(lambda x: sb.wlc_energy(x, LA, params))(2 * LA)
@@ -80,5 +86,7 @@ def test_extension_inverts_force(params):
 
 def test_derivative_at_zero_is_the_gaussian_spring(params):
     k0 = 3 * params.kT / (2 * params.persistence_length * LA)
-    assert float(jax.grad(lambda x: sb.wlc_force(x, LA, params))(0.0)) == pytest.approx(k0, rel=1e-12)
+    assert float(jax.grad(lambda x: sb.wlc_force(x, LA, params))(0.0)) == pytest.approx(
+        k0, rel=1e-12
+    )
     assert float(sb.wlc_tangent(0.0, LA, params)) == pytest.approx(k0, rel=1e-12)

@@ -1,0 +1,110 @@
+"""Bond kinetics (paper appendix A1) against the analytic Bell-Evans results."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import sbhl_jax as sb
+
+L0, LOOP = 150.0, 50.0  # one polymer: available length, its one hidden loop (nm)
+
+
+def force_ramp(rate, f_max, la, params, n=4001):
+    """Extension protocol under which a polymer of available length `la` feels F = rate·t."""
+    t = jnp.linspace(0.0, f_max / rate, n)
+    return sb.Protocol(t, sb.wlc_extension(rate * t, la, params))
+
+
+def f_star(rate, params):
+    """Deterministic rupture force under a constant loading rate (theta = 1)."""
+    return (
+        params.kT / params.dx_break * np.log1p(rate * params.dx_break / (params.alpha0 * params.kT))
+    )
+
+
+@pytest.mark.parametrize("rate", [1e2, 1e3, 1e4])
+def test_rupture_at_analytic_force_under_constant_loading_rate(rate, single_bond_params):
+    p = single_bond_params
+    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
+    res = sb.pull(
+        pop, p, protocol=force_ramp(rate, 300.0, L0, p), solver=sb.SolverParams(max_steps=20_000)
+    )
+    ev = res.events.flat()
+    assert list(ev["kind"]) == ["sacrificial"]
+    expected = f_star(rate, p)
+    assert 40.0 < expected < 200.0
+    assert abs(ev["force"][0] / expected - 1) < 5e-3
+
+
+def bell_evans_cdf(f, rate, p):
+    c = p.alpha0 * p.kT / (rate * p.dx_break)
+    return 1.0 - np.exp(c * (1.0 - np.exp(f * p.dx_break / p.kT)))
+
+
+def test_stochastic_ruptures_follow_bell_evans_density(single_bond_params):
+    # 2000 identical single-bond polymers in one bundle are 2000 independent pulls
+    p = single_bond_params
+    n, rate = 2000, 1e3
+    pop = sb.Population(
+        contour_length=jnp.full(n, L0 + LOOP), hidden_lengths=jnp.full((n, 1), LOOP)
+    )
+    solver = sb.SolverParams(max_steps=60_000, max_trials=400_000, release_tol=1e-9)
+    res = sb.pull(
+        pop,
+        p,
+        protocol=force_ramp(rate, 250.0, L0, p),
+        thresholds="stochastic",
+        key=jax.random.PRNGKey(7),
+        solver=solver,
+    )
+    f = np.asarray(res.events.force[:, 0])
+    assert np.all(np.isfinite(f))  # every bond broke before 250 pN
+    ks = stats.kstest(f, lambda x: bell_evans_cdf(x, rate, p))
+    assert ks.pvalue > 0.01
+    # the mean sits near the deterministic F* (within the spread kT/dx)
+    assert abs(f.mean() - f_star(rate, p)) < p.kT / p.dx_break
+
+
+def test_no_rupture_while_unloading(params):
+    pop = sb.sample_population(jax.random.PRNGKey(2), 1, 4)
+    loaded = sb.pull(pop, params, 1e3, 300.0)
+    first = loaded.events.flat()["extension"][0]
+    # unload from just short of the first rupture, where the force is highest
+    x_turn = first - 0.05
+    proto = sb.load_unload(1e3, [x_turn, 0.3 * x_turn, 300.0])
+    res = sb.pull(pop, params, protocol=proto)
+    ev = res.events.flat()
+    t_turn, t_back = proto.times[1], proto.times[2]
+    assert not np.any((ev["time"] > float(t_turn)) & (ev["time"] <= float(t_back)))
+    # unloading retraces Eq. (1) with the La it had at the turning point
+    on_way_back = (res.time > t_turn) & (res.time < t_back)
+    la0 = float(pop.initial_length[0])
+    np.testing.assert_allclose(
+        res.force[on_way_back], sb.wlc_force(res.extension[on_way_back], la0, params), rtol=1e-12
+    )
+    # the integral was frozen, not reset: reloading ruptures sooner than from scratch,
+    # i.e. at an extension at or below the first loaded rupture
+    assert ev["extension"][0] <= first + 1e-6
+
+
+def test_formation_term_delays_rupture():
+    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
+    with_f = sb.pull(pop, sb.PolymerParams(), 1e3, 300.0).events.flat()
+    without = sb.pull(pop, sb.PolymerParams(formation=False), 1e3, 300.0).events.flat()
+    assert with_f["kind"][0] == without["kind"][0] == "sacrificial"
+    assert with_f["force"][0] > without["force"][0]
+
+
+def test_detached_polymer_carries_no_force(params):
+    pop = sb.Population(contour_length=[100.0], hidden_lengths=np.zeros((1, 0)))
+    res = sb.pull(pop, params, 1e3, 300.0)
+    ev = res.events.flat()
+    assert list(ev["kind"]) == ["end"]
+    assert float(res.force[-1]) == 0.0 and int(res.n_attached[-1]) == 0
+    # detachment dissipates the whole stored energy
+    x_end = ev["extension"][0]
+    assert float(res.dissipated[-1]) == pytest.approx(
+        float(sb.wlc_energy(x_end, 100.0, params)), rel=1e-12
+    )

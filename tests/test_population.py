@@ -1,0 +1,96 @@
+"""Polymer populations (paper 2.2-2.3)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import sbhl_jax as sb
+
+
+def test_contour_lengths_and_loops_are_uniform():
+    key = jax.random.PRNGKey(1)
+    n, n_bonds = 3000, 4
+    pop = sb.sample_population(key, n, n_bonds)
+    lc = np.asarray(pop.contour_length)
+    assert stats.kstest((lc - 75.0) / 150.0, "uniform").pvalue > 0.01
+    # each loop ~ U(0, C Lc / N): scaled by its bound it is U(0, 1)
+    u = np.asarray(pop.hidden_lengths) / (lc[:, None] / n_bonds)
+    for k in range(n_bonds):
+        assert stats.kstest(u[:, k], "uniform").pvalue > 0.01
+
+
+def test_initial_length_positive_with_redraws():
+    params = sb.PopulationParams(hidden_coeff=1.0, min_initial_length=1.0)
+    for n_bonds in (1, 2, 8):
+        pop = sb.sample_population(jax.random.PRNGKey(n_bonds), 2000, n_bonds, params)
+        assert float(jnp.min(pop.initial_length)) > 1.0
+    # C = 2 makes many draws fail: they are redrawn, never kept
+    pop = sb.sample_population(
+        jax.random.PRNGKey(0), 2000, 1, sb.PopulationParams(hidden_coeff=2.0)
+    )
+    assert float(jnp.min(pop.initial_length)) > 1.0
+    lc = np.asarray(pop.contour_length)
+    h = np.asarray(pop.hidden_lengths[:, 0])
+    # given acceptance (h < Lc - 1), h/(2 Lc) is uniform on (0, (Lc-1)/(2Lc)): about half the draws
+    assert 0.3 < np.mean(h / lc) < 0.7
+
+
+def test_zero_bonds_and_zero_polymers():
+    pop = sb.sample_population(jax.random.PRNGKey(0), 5, 0)
+    assert pop.hidden_lengths.shape == (5, 0)
+    np.testing.assert_array_equal(pop.initial_length, pop.contour_length)
+    res = sb.pull(pop, speed=1e3, x_max=300.0)
+    assert res.events.time.shape == (5, 1)
+    assert np.all(np.isfinite(res.events.time[:, 0]))  # every end bond broke
+    empty = sb.sample_population(jax.random.PRNGKey(0), 0, 3, max_polymers=4)
+    assert not bool(jnp.any(empty.exists))
+    res = sb.pull(empty, speed=1e3, x_max=10.0)
+    assert float(jnp.max(jnp.abs(res.force))) == 0.0
+
+
+def test_padded_slots_carry_no_force_and_change_nothing():
+    key = jax.random.PRNGKey(3)
+    small = sb.sample_population(key, 20, 3)
+    padded = sb.sample_population(key, 20, 3, max_polymers=32)
+    # the same first polymers whatever the padding
+    np.testing.assert_array_equal(padded.contour_length[:20], small.contour_length)
+    np.testing.assert_array_equal(padded.hidden_lengths[:20], small.hidden_lengths)
+    assert not bool(jnp.any(padded.exists[20:]))
+    a = sb.pull(small, speed=1e3, x_max=250.0)
+    b = sb.pull(padded, speed=1e3, x_max=250.0)
+    np.testing.assert_allclose(b.force, a.force, rtol=1e-12)
+    assert np.all(np.isnan(b.events.time[20:]))
+
+
+def test_density_sweep_is_one_vmapped_batch():
+    key = jax.random.PRNGKey(0)
+    counts = jnp.array([5, 10, 20])
+    pops = jax.vmap(lambda n: sb.sample_population(key, n, 2, max_polymers=20))(counts)
+    np.testing.assert_array_equal(jnp.sum(pops.exists, axis=1), counts)
+    np.testing.assert_array_equal(pops.contour_length[0], pops.contour_length[2])
+
+
+def test_explicit_population_checks():
+    with pytest.raises(ValueError, match="L0"):
+        sb.Population(contour_length=[100.0], hidden_lengths=[[60.0, 50.0]])
+    with pytest.raises(ValueError, match="contour_length"):
+        sb.Population(contour_length=[-1.0], hidden_lengths=[[0.0]])
+    with pytest.raises(ValueError, match="hidden_lengths"):
+        sb.Population(contour_length=[100.0, 90.0], hidden_lengths=[[1.0]])
+    with pytest.raises(ValueError, match="n_bonds"):
+        sb.Population(contour_length=[100.0], hidden_lengths=[[1.0]], n_bonds=3)
+    pop = sb.Population(contour_length=[100.0, 120.0], hidden_lengths=[[10.0, 5.0], [1.0, 2.0]])
+    np.testing.assert_allclose(pop.initial_length, [85.0, 117.0])
+    np.testing.assert_allclose(pop.available_length_table()[0], [85.0, 95.0, 100.0])
+
+
+def test_sample_population_bad_counts():
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="n_polymers"):
+        sb.sample_population(key, -1, 2)
+    with pytest.raises(ValueError, match="n_bonds"):
+        sb.sample_population(key, 3, 1.5)
+    with pytest.raises(ValueError, match="max_polymers"):
+        sb.sample_population(key, 10, 2, max_polymers=5)
