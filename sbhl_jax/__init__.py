@@ -5,6 +5,8 @@ the scale of mineralized collagen fibrils. Units: nm, pN, s. Needs float64:
 enable `jax_enable_x64` before use.
 """
 
+from .fibril import FibrilParams as FibrilParams
+from .fibril import SpringHistory as SpringHistory
 from .kinetics import BondState as BondState
 from .kinetics import BondTables as BondTables
 from .kinetics import commit as commit

@@ -1,0 +1,272 @@
+"""Fibril spring law with history (paper Fig. 3b; SPEC 4; after Buehler 2007).
+
+Engineering strain of spring i between blocks i and i+1: ε = (u_i - u_{i+1})/a,
+tension positive. Stress σ(ε, history); spring force s = σ A.
+
+- Elastic: σ = E ε for -ε_y <= ε <= ε_y.
+- Tension past ε_y: a saw-tooth on the rising envelope
+  σ_env(ε) = σ_y [1 + h (ε - ε_y)/(ε_f - ε_y)], σ_y = E ε_y,
+  σ = σ_env(ε) (1 - d + d frac((ε - ε_y)/Δε_t)): within each tooth the stress
+  climbs to the envelope, then drops by the fraction d (a slip event).
+- At ε >= ε_f the spring is broken: σ = 0 for good.
+- Unloading from ε_max > ε_y is elastic with slope E about the residual strain
+  ε_p = ε_max - σ(ε_max)/E; reloading follows that line back to ε_max.
+- Compression: once the stress reaches -σ_y the spring buckles and keeps no
+  compressive strength for good (σ = max(σ, 0)).
+
+History per spring: ε_max (largest strain reached), buckled, broken.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._validation import check_closed_interval, check_positive, is_concrete
+
+#: Unit conversion: 1 GPa = 1e3 pN/nm^2.
+GPA = 1e3
+
+
+def _sawtooth(eps, e_mod, eps_y, eps_f, hardening, drop, tooth):
+    """Virgin tensile curve σ(ε) (pN/nm²) for ε >= 0, before failure."""
+    sigma_y = e_mod * eps_y
+    env = sigma_y * (1.0 + hardening * (eps - eps_y) / (eps_f - eps_y))
+    phase = (eps - eps_y) / tooth
+    frac = phase - jnp.floor(phase)
+    plastic = env * (1.0 - drop + drop * frac)
+    return jnp.where(eps <= eps_y, e_mod * eps, plastic)
+
+
+def _sawtooth_np(eps, e_mod, eps_y, eps_f, hardening, drop, tooth):
+    sigma_y = e_mod * eps_y
+    env = sigma_y * (1.0 + hardening * (eps - eps_y) / (eps_f - eps_y))
+    phase = (eps - eps_y) / tooth
+    plastic = env * (1.0 - drop + drop * (phase - np.floor(phase)))
+    return np.where(eps <= eps_y, e_mod * eps, plastic)
+
+
+def energy_to_failure(e_mod, eps_y, eps_f, hardening, drop, tooth, n=400_000):
+    """∫_0^ε_f σ dε (pN/nm² = work per volume): all of it is dissipated at failure."""
+    # per tooth, on a grid aligned with the teeth (midpoint rule: σ is smooth
+    # inside a tooth, so the jumps never fall inside a cell)
+    elastic = 0.5 * e_mod * eps_y**2
+    edges = np.arange(eps_y, eps_f, tooth)
+    edges = np.append(edges, eps_f)
+    total = elastic
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = max(int(n * (hi - lo) / (eps_f - eps_y)), 8)
+        x = lo + (np.arange(m) + 0.5) * (hi - lo) / m
+        total += np.sum(_sawtooth_np(x, e_mod, eps_y, eps_f, hardening, drop, tooth)) * (hi - lo) / m
+    return total
+
+
+class FibrilParams(eqx.Module):
+    """Geometry and constitutive law of the fibril (paper 2.1, 2.3, Fig. 3b; SPEC 4-5).
+
+    `mineralization` φ in [0, 1] interpolates every law parameter linearly
+    between the unmineralized (φ = 0) and fully mineralized (φ = 1) limits.
+    The mineralized failure strain is solved so that the energy to failure is
+    `dissipation_ratio` (5, Buehler 2007) times the unmineralized one.
+    """
+
+    mineralization: float = 1.0  # φ
+    length: float = 2000.0  # L_f, nm
+    n_blocks: int = eqx.field(default=100, static=True)
+    side: float = 100.0  # l_s, nm (square section)
+    density: float = 1.5e-24  # ρ, pN·s²/nm⁴ (1500 kg/m³)
+    yield_strain: float = 0.07  # ε_y, tension and compression
+    modulus_unmineralized: float = 4.3 * GPA  # pN/nm²
+    modulus_mineralized: float = 5.7 * GPA
+    hardening_unmineralized: float = 0.0  # h
+    hardening_mineralized: float = 0.5
+    drop: float = 0.3  # d, both limits
+    tooth: float = 0.02  # Δε_t, both limits
+    failure_strain_unmineralized: float = 0.20  # ε_f
+    dissipation_ratio: float = 5.0
+    failure_strain_mineralized: float = eqx.field(default=None)  # solved if None
+
+    def __check_init__(self):
+        check_closed_interval("FibrilParams", "mineralization", self.mineralization, 0.0, 1.0)
+        for name in (
+            "length",
+            "side",
+            "density",
+            "yield_strain",
+            "modulus_unmineralized",
+            "modulus_mineralized",
+            "tooth",
+            "failure_strain_unmineralized",
+            "dissipation_ratio",
+        ):
+            check_positive("FibrilParams", name, getattr(self, name))
+        check_closed_interval("FibrilParams", "drop", self.drop, 0.0, 1.0)
+        for name in ("hardening_unmineralized", "hardening_mineralized"):
+            v = getattr(self, name)
+            if is_concrete(v) and not (np.isfinite(float(v)) and float(v) >= 0):
+                raise ValueError(f"FibrilParams.{name} must be finite and >= 0, got {v!r}")
+        if self.n_blocks < 2:
+            raise ValueError(f"FibrilParams.n_blocks must be >= 2, got {self.n_blocks!r}")
+        if is_concrete(self.failure_strain_unmineralized) and float(
+            self.failure_strain_unmineralized
+        ) <= float(self.yield_strain):
+            raise ValueError(
+                "FibrilParams.failure_strain_unmineralized "
+                f"({self.failure_strain_unmineralized!r}) must exceed yield_strain ({self.yield_strain!r})"
+            )
+
+    def __init__(self, **kwargs):
+        for k, v in kwargs.items():
+            if k not in type(self).__dataclass_fields__:
+                raise TypeError(f"FibrilParams got an unknown field {k!r}")
+        defaults = {
+            name: f.default for name, f in type(self).__dataclass_fields__.items() if name != "failure_strain_mineralized"
+        }
+        defaults.update(kwargs)
+        for k, v in defaults.items():
+            setattr(self, k, v)
+        eps_f_min = kwargs.get("failure_strain_mineralized")
+        if eps_f_min is None:
+            eps_f_min = self._solve_failure_strain()
+        self.failure_strain_mineralized = eps_f_min
+
+    def _solve_failure_strain(self):
+        """ε_f at φ = 1 with W_f(1) = ratio · W_f(0), by bisection (pure numpy)."""
+        vals = {k: float(getattr(self, k)) for k in (
+            "yield_strain", "modulus_unmineralized", "modulus_mineralized", "hardening_unmineralized",
+            "hardening_mineralized", "drop", "tooth", "failure_strain_unmineralized", "dissipation_ratio")}
+        for k, v in vals.items():
+            if not np.isfinite(v):
+                raise ValueError(f"FibrilParams.{k} must be finite, got {v!r}")
+        ey = vals["yield_strain"]
+        w0 = energy_to_failure(vals["modulus_unmineralized"], ey, vals["failure_strain_unmineralized"],
+                               vals["hardening_unmineralized"], vals["drop"], vals["tooth"], n=40_000)
+        target = vals["dissipation_ratio"] * w0
+
+        def w1(ef):
+            return energy_to_failure(vals["modulus_mineralized"], ey, ef, vals["hardening_mineralized"],
+                                     vals["drop"], vals["tooth"], n=40_000)
+
+        lo, hi = ey * (1 + 1e-9), ey + 1.0
+        while w1(hi) < target:
+            hi = ey + 2 * (hi - ey)
+            if hi > 100:
+                raise ValueError("FibrilParams: no failure strain reaches the dissipation ratio")
+        if w1(lo) > target:
+            raise ValueError(
+                "FibrilParams.dissipation_ratio too small: the mineralized fibril dissipates more "
+                "than that even failing at yield"
+            )
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if w1(mid) < target else (lo, mid)
+        return 0.5 * (lo + hi)
+
+    # law parameters at this mineralization (linear in φ)
+    def _lerp(self, a, b):
+        return a + (b - a) * self.mineralization
+
+    @property
+    def modulus(self):
+        """E (pN/nm²): 4.3 + 1.4 φ GPa."""
+        return self._lerp(self.modulus_unmineralized, self.modulus_mineralized)
+
+    @property
+    def hardening(self):
+        return self._lerp(self.hardening_unmineralized, self.hardening_mineralized)
+
+    @property
+    def failure_strain(self):
+        return self._lerp(self.failure_strain_unmineralized, self.failure_strain_mineralized)
+
+    @property
+    def block_length(self):
+        """a = L_f / n (nm)."""
+        return self.length / self.n_blocks
+
+    @property
+    def area(self):
+        """A = side² (nm²)."""
+        return self.side**2
+
+    @property
+    def block_mass(self):
+        """m = ρ A a (pN·s²/nm)."""
+        return self.density * self.area * self.block_length
+
+    @property
+    def stiffness(self):
+        """k = E A / a (pN/nm)."""
+        return self.modulus * self.area / self.block_length
+
+    @property
+    def yield_force(self):
+        """E ε_y A (pN)."""
+        return self.modulus * self.yield_strain * self.area
+
+
+class SpringHistory(eqx.Module):
+    """History of every spring: fixed-shape arrays [n - 1]."""
+
+    max_strain: jax.Array  # largest strain reached (>= 0)
+    buckled: jax.Array  # bool: compressive strength lost
+    broken: jax.Array  # bool: ε_f reached
+
+
+def init_history(n_springs: int, dtype=jnp.float64) -> SpringHistory:
+    return SpringHistory(
+        max_strain=jnp.zeros((n_springs,), dtype),
+        buckled=jnp.zeros((n_springs,), bool),
+        broken=jnp.zeros((n_springs,), bool),
+    )
+
+
+def _virgin(eps, p: FibrilParams):
+    return _sawtooth(eps, p.modulus, p.yield_strain, p.failure_strain, p.hardening, p.drop, p.tooth)
+
+
+def spring_stress(strain, history: SpringHistory, p: FibrilParams):
+    """σ (pN/nm²) at `strain` given the history (before updating it)."""
+    e_mod = p.modulus
+    eps_max = history.max_strain
+    # elastic line through (ε_max, σ(ε_max)); for ε_max <= ε_y it is σ = E ε
+    sigma_max = _virgin(eps_max, p)
+    eps_p = eps_max - sigma_max / e_mod
+    on_line = e_mod * (strain - eps_p)
+    beyond = strain > eps_max
+    sigma = jnp.where(beyond, _virgin(jnp.maximum(strain, 0.0), p), on_line)
+    sigma = jnp.where(strain >= p.failure_strain, 0.0, sigma)
+    # compression: limited by buckling at -σ_y, none at all once buckled
+    sigma_y = e_mod * p.yield_strain
+    sigma = jnp.where(history.buckled, jnp.maximum(sigma, 0.0), jnp.maximum(sigma, -sigma_y))
+    return jnp.where(history.broken, 0.0, sigma)
+
+
+def spring_tangent(strain, history: SpringHistory, p: FibrilParams):
+    """dσ/dε (pN/nm²) of `spring_stress` at fixed history."""
+    return jax.vmap(jax.grad(lambda e, h: spring_stress(e, h, p)))(strain, history) if strain.ndim else jax.grad(
+        lambda e: spring_stress(e, history, p)
+    )(strain)
+
+
+def update_history(strain, history: SpringHistory, p: FibrilParams) -> SpringHistory:
+    """History after a converged step at `strain`."""
+    sigma_y = p.modulus * p.yield_strain
+    sigma = spring_stress(strain, history, p)
+    compressive_limit = (sigma <= -sigma_y * (1 - 1e-12)) & (strain < 0)
+    return SpringHistory(
+        max_strain=jnp.maximum(history.max_strain, strain),
+        buckled=history.buckled | compressive_limit,
+        broken=history.broken | (strain >= p.failure_strain),
+    )
+
+
+def stored_energy(strain, history: SpringHistory, p: FibrilParams):
+    """Recoverable elastic energy per volume (pN/nm²): ½ σ²/E on the current elastic line.
+
+    Zero for a broken spring; in compression after buckling only the tensile part.
+    """
+    sigma = spring_stress(strain, history, p)
+    return 0.5 * sigma**2 / p.modulus
