@@ -56,10 +56,12 @@ def energy_to_failure(e_mod, eps_y, eps_f, hardening, drop, tooth, n=400_000):
     edges = np.arange(eps_y, eps_f, tooth)
     edges = np.append(edges, eps_f)
     total = elastic
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         m = max(int(n * (hi - lo) / (eps_f - eps_y)), 8)
         x = lo + (np.arange(m) + 0.5) * (hi - lo) / m
-        total += np.sum(_sawtooth_np(x, e_mod, eps_y, eps_f, hardening, drop, tooth)) * (hi - lo) / m
+        total += (
+            np.sum(_sawtooth_np(x, e_mod, eps_y, eps_f, hardening, drop, tooth)) * (hi - lo) / m
+        )
     return total
 
 
@@ -118,11 +120,13 @@ class FibrilParams(eqx.Module):
             )
 
     def __init__(self, **kwargs):
-        for k, v in kwargs.items():
+        for k in kwargs:
             if k not in type(self).__dataclass_fields__:
                 raise TypeError(f"FibrilParams got an unknown field {k!r}")
         defaults = {
-            name: f.default for name, f in type(self).__dataclass_fields__.items() if name != "failure_strain_mineralized"
+            name: f.default
+            for name, f in type(self).__dataclass_fields__.items()
+            if name != "failure_strain_mineralized"
         }
         defaults.update(kwargs)
         for k, v in defaults.items():
@@ -134,20 +138,45 @@ class FibrilParams(eqx.Module):
 
     def _solve_failure_strain(self):
         """ε_f at φ = 1 with W_f(1) = ratio · W_f(0), by bisection (pure numpy)."""
-        vals = {k: float(getattr(self, k)) for k in (
-            "yield_strain", "modulus_unmineralized", "modulus_mineralized", "hardening_unmineralized",
-            "hardening_mineralized", "drop", "tooth", "failure_strain_unmineralized", "dissipation_ratio")}
+        vals = {
+            k: float(getattr(self, k))
+            for k in (
+                "yield_strain",
+                "modulus_unmineralized",
+                "modulus_mineralized",
+                "hardening_unmineralized",
+                "hardening_mineralized",
+                "drop",
+                "tooth",
+                "failure_strain_unmineralized",
+                "dissipation_ratio",
+            )
+        }
         for k, v in vals.items():
             if not np.isfinite(v):
                 raise ValueError(f"FibrilParams.{k} must be finite, got {v!r}")
         ey = vals["yield_strain"]
-        w0 = energy_to_failure(vals["modulus_unmineralized"], ey, vals["failure_strain_unmineralized"],
-                               vals["hardening_unmineralized"], vals["drop"], vals["tooth"], n=40_000)
+        w0 = energy_to_failure(
+            vals["modulus_unmineralized"],
+            ey,
+            vals["failure_strain_unmineralized"],
+            vals["hardening_unmineralized"],
+            vals["drop"],
+            vals["tooth"],
+            n=40_000,
+        )
         target = vals["dissipation_ratio"] * w0
 
         def w1(ef):
-            return energy_to_failure(vals["modulus_mineralized"], ey, ef, vals["hardening_mineralized"],
-                                     vals["drop"], vals["tooth"], n=40_000)
+            return energy_to_failure(
+                vals["modulus_mineralized"],
+                ey,
+                ef,
+                vals["hardening_mineralized"],
+                vals["drop"],
+                vals["tooth"],
+                n=40_000,
+            )
 
         lo, hi = ey * (1 + 1e-9), ey + 1.0
         while w1(hi) < target:
@@ -246,9 +275,11 @@ def spring_stress(strain, history: SpringHistory, p: FibrilParams):
 
 def spring_tangent(strain, history: SpringHistory, p: FibrilParams):
     """dσ/dε (pN/nm²) of `spring_stress` at fixed history."""
-    return jax.vmap(jax.grad(lambda e, h: spring_stress(e, h, p)))(strain, history) if strain.ndim else jax.grad(
-        lambda e: spring_stress(e, history, p)
-    )(strain)
+    return (
+        jax.vmap(jax.grad(lambda e, h: spring_stress(e, h, p)))(strain, history)
+        if strain.ndim
+        else jax.grad(lambda e: spring_stress(e, history, p))(strain)
+    )
 
 
 def update_history(strain, history: SpringHistory, p: FibrilParams) -> SpringHistory:
@@ -270,3 +301,46 @@ def stored_energy(strain, history: SpringHistory, p: FibrilParams):
     """
     sigma = spring_stress(strain, history, p)
     return 0.5 * sigma**2 / p.modulus
+
+
+def virgin_work(strain, p: FibrilParams):
+    """∫_0^ε σ_virgin dε (pN/nm²) in closed form, for 0 <= ε <= ε_f.
+
+    Inside tooth j the integrand σ_y (1 + c(jΔ + τ)) (1 - d + d τ/Δ) is a
+    quadratic in τ, c = h/(ε_f - ε_y), so whole teeth sum in closed form.
+    """
+    e_mod, ey, d, dt_ = p.modulus, p.yield_strain, p.drop, p.tooth
+    sy = e_mod * ey
+    c = p.hardening / (p.failure_strain - ey)
+    eps = jnp.minimum(strain, p.failure_strain)
+    s = jnp.maximum(eps - ey, 0.0)
+    k = jnp.floor(s / dt_)
+    r = s - k * dt_
+    whole = (k + c * dt_ * k * (k - 1) / 2) * (1 - d / 2) * dt_ + k * c * dt_**2 * (
+        (1 - d) / 2 + d / 3
+    )
+    base = 1 + c * k * dt_
+    part = base * ((1 - d) * r + d * r**2 / (2 * dt_)) + c * (
+        (1 - d) * r**2 / 2 + d * r**3 / (3 * dt_)
+    )
+    elastic = 0.5 * e_mod * jnp.minimum(jnp.maximum(eps, 0.0), ey) ** 2
+    return elastic + sy * jnp.where(eps > ey, whole + part, 0.0)
+
+
+def dissipated_energy(history: SpringHistory, p: FibrilParams):
+    """Energy per volume (pN/nm²) each spring has dissipated, from its history.
+
+    Plastic work W_virgin(ε_max) - ½σ(ε_max)²/E once yielded; all of
+    W_virgin(ε_f) once broken; ½σ_y²/E lost at buckling (the compressive
+    elastic energy at the buckling stress).
+    """
+    e_mod = p.modulus
+    sigma_max = _virgin(history.max_strain, p)
+    plastic = jnp.where(
+        history.max_strain > p.yield_strain,
+        virgin_work(history.max_strain, p) - 0.5 * sigma_max**2 / e_mod,
+        0.0,
+    )
+    plastic = jnp.where(history.broken, virgin_work(p.failure_strain, p), plastic)
+    buckling = jnp.where(history.buckled, 0.5 * (e_mod * p.yield_strain) ** 2 / e_mod, 0.0)
+    return plastic + buckling

@@ -116,7 +116,10 @@ class SolverParams(eqx.Module):
     release_tol: float = 1e-3  # tolerated released force / total force
     integration_tol: float = 1e-3  # allowed trapezoid correction per step, units of I
     max_displacement_step: float = 0.5  # nm, most imposed displacement in one step
-    max_steps: int = eqx.field(default=20_000, static=True)  # output buffer size
+    newton_rtol: float = 1e-9  # quasistatic equilibrium: |R| <= rtol · force scale
+    newton_max_iter: int = eqx.field(default=25, static=True)
+    output_interval: float = 1e-3  # s, chain runs: simulated time between outputs
+    max_steps: int = eqx.field(default=20_000, static=True)  # pull output buffer size
     max_trials: int = eqx.field(default=200_000, static=True)  # accepted + rejected
 
     def __check_init__(self):
@@ -128,6 +131,8 @@ class SolverParams(eqx.Module):
             "release_tol",
             "integration_tol",
             "max_displacement_step",
+            "newton_rtol",
+            "output_interval",
         ):
             check_positive("SolverParams", name, getattr(self, name))
         check_positive("SolverParams", "growth", self.growth)

@@ -43,7 +43,8 @@ def write_curves_csv(path, results, labels, label_name="speed_nm_per_s"):
                 np.asarray(res.time),
                 np.asarray(res.extension),
                 np.asarray(res.force),
-                np.asarray(res.n_attached), strict=False,
+                np.asarray(res.n_attached),
+                strict=False,
             ):
                 w.writerow([label, f"{row[0]:.9g}", f"{row[1]:.9g}", f"{row[2]:.9g}", int(row[3])])
 

@@ -43,8 +43,12 @@ def test_limits_and_magnitudes():
     # peak of the mineralized envelope: sigma_y (1 + h) ~ 0.6 GPa (Buehler 2007)
     assert p1.modulus * p1.yield_strain * (1 + p1.hardening) == pytest.approx(0.6 * GPA, rel=0.01)
     assert p1.stiffness == pytest.approx(2.85e6)  # pN/nm, SPEC 5
-    assert p1.yield_force == pytest.approx(3.99e6, rel=1e-3) and p0.yield_force == pytest.approx(3.01e6, rel=1e-3)
-    assert p1.block_mass == pytest.approx(1500 * (100e-9) ** 2 * 20e-9 * 1e3, rel=1e-12)  # kg -> pN s^2/nm
+    assert p1.yield_force == pytest.approx(3.99e6, rel=1e-3) and p0.yield_force == pytest.approx(
+        3.01e6, rel=1e-3
+    )
+    assert p1.block_mass == pytest.approx(
+        1500 * (100e-9) ** 2 * 20e-9 * 1e3, rel=1e-12
+    )  # kg -> pN s^2/nm
     half = sb.FibrilParams(mineralization=0.5)
     assert half.modulus == pytest.approx(5.0 * GPA) and half.hardening == pytest.approx(0.25)
 
@@ -69,7 +73,9 @@ def test_residual_strain_after_unloading():
     eps_p = e_max - s_max / p.modulus
     # the unloading branch is the elastic line through (e_max, s_max), zero at eps_p
     unload = path[3001:]
-    np.testing.assert_allclose(sig[3001:][unload > eps_p], (p.modulus * (unload - eps_p))[unload > eps_p], rtol=1e-9)
+    np.testing.assert_allclose(
+        sig[3001:][unload > eps_p], (p.modulus * (unload - eps_p))[unload > eps_p], rtol=1e-9
+    )
     assert 0.05 < eps_p < e_max
     # reloading follows the same line back to e_max, then the virgin curve
     s_back = spring_stress(jnp.array([0.5 * (eps_p + e_max)]), h, p)[0]
@@ -102,3 +108,14 @@ def test_bad_fibril_params():
         sb.FibrilParams(n_blocks=1)
     with pytest.raises(TypeError, match="unknown"):
         sb.FibrilParams(modulus=3.0)
+
+
+def test_closed_form_virgin_work_matches_quadrature():
+    from sbhl_jax.fibril import virgin_work
+
+    for phi in (0.0, 0.4, 1.0):
+        p = sb.FibrilParams(mineralization=phi)
+        for e_end in (0.03, 0.1, 0.137, float(p.failure_strain) * 0.999):
+            eps = np.linspace(0.0, e_end, 200_001)
+            sig, _ = drive(eps, p)
+            assert float(virgin_work(e_end, p)) == pytest.approx(np.trapezoid(sig, eps), rel=2e-5)

@@ -58,10 +58,10 @@ def reference_ruptures(lc, loops, params, speed):
             if n_b
             else None
         )
+
         def i_e(t):
-            return (
-                    i_e0 + integrate.quad(g_e, t0, t, epsabs=1e-12, epsrel=1e-10, limit=400)[0] - 1.0
-                )  # noqa: E731
+            return i_e0 + integrate.quad(g_e, t0, t, epsabs=1e-12, epsrel=1e-10, limit=400)[0] - 1.0  # noqa: E731
+
         t_s = (
             optimize.brentq(i_s, t0 + 1e-15, t_hi, xtol=1e-15) if n_b and i_s(t_hi) > 0 else np.inf
         )

@@ -1,0 +1,256 @@
+"""The fibril chain on its polymer layer (paper 2.1, 2.3, A2; SPEC 5-6).
+
+n blocks of length a = L_f/n joined by n - 1 nonlinear springs (`fibril.py`).
+Block 0 is the edge block, moved at u_0 = v_0 t; block n - 1 is the free end.
+Every block carries its own polymers, whose extension is the block's
+displacement from the start. Quasistatic equilibrium of block i >= 1:
+
+    R_i = s_{i-1} - s_i - F_p,i(u_i) = 0,   s_{n-1} = 0,
+
+with s_j = A σ(ε_j), ε_j = (u_j - u_{j+1})/a (tension positive).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._validation import check_choice, check_positive, is_concrete
+from .fibril import FibrilParams, SpringHistory, dissipated_energy, spring_stress, stored_energy
+from .kinetics import BondState, BondTables, make_tables
+from .params import THRESHOLD_MODES, PolymerParams, PopulationParams, SolverParams
+from .population import Population, sample_population
+from .wlc import wlc_energy, wlc_force, wlc_tangent
+
+
+class LoadingParams(eqx.Module):
+    """Displacement control of the edge block (paper 2.3)."""
+
+    speed: float = 1000.0  # v_0, nm/s (1 µm/s)
+    duration: float = 0.3  # s; a run stops earlier once every polymer has detached
+
+    def __check_init__(self):
+        check_positive("LoadingParams", "speed", self.speed)
+        check_positive("LoadingParams", "duration", self.duration)
+
+
+class ChainConfig(eqx.Module):
+    """Everything a chain run needs. Defaults: the paper's Fig. 6 case (SPEC 11)."""
+
+    fibril: FibrilParams = eqx.field(default_factory=FibrilParams)
+    population: PopulationParams = eqx.field(default_factory=PopulationParams)
+    polymer: PolymerParams = eqx.field(default_factory=PolymerParams)
+    loading: LoadingParams = eqx.field(default_factory=LoadingParams)
+    solver: SolverParams = eqx.field(default_factory=lambda: SolverParams(dt_max=5e-4))
+    thresholds: str = eqx.field(default="deterministic", static=True)
+    max_polymers_per_block: int | None = eqx.field(default=None, static=True)  # padding for sweeps
+    output_rows: int | None = eqx.field(default=None, static=True)  # fixed by resolved()
+
+    def __check_init__(self):
+        check_choice("ChainConfig", "thresholds", self.thresholds, THRESHOLD_MODES)
+        if is_concrete(self.population.density) and self.max_polymers_per_block is not None:
+            if self.polymers_per_block_exact() > self.max_polymers_per_block:
+                raise ValueError(
+                    f"ChainConfig.max_polymers_per_block ({self.max_polymers_per_block}) is below "
+                    f"round(D·a) = {self.polymers_per_block_exact()}"
+                )
+
+    def polymers_per_block_exact(self) -> int:
+        """P = round(D·a) (needs a concrete density)."""
+        return int(np.round(float(self.population.density) * float(self.fibril.block_length)))
+
+    def resolved(self) -> ChainConfig:
+        """This config with the static block width fixed (done before any jit)."""
+        width = self.max_polymers_per_block
+        if width is None:
+            width = self.polymers_per_block_exact()
+        rows = self.output_rows
+        if rows is None:
+            rows = int(float(self.loading.duration) / float(self.solver.output_interval) + 1e-9) + 2
+        return dataclasses.replace(self, max_polymers_per_block=width, output_rows=rows)
+
+    @property
+    def slots_per_block(self) -> int:
+        """Static width of each block's polymer array."""
+        if self.max_polymers_per_block is not None:
+            return self.max_polymers_per_block
+        return self.polymers_per_block_exact()
+
+
+def sample_chain_population(key, config: ChainConfig) -> Population:
+    """Polymers of every block, shape [n_blocks, slots]; block i draws from fold_in(key, i)."""
+    n = config.fibril.n_blocks
+    width = config.slots_per_block
+    p_real = jnp.round(config.population.density * config.fibril.block_length).astype(jnp.int32)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    nb = config.population.n_bonds
+    return jax.vmap(
+        lambda k: sample_population(
+            k, p_real, nb, config.population, max_polymers=width, max_bonds=nb
+        )
+    )(keys)
+
+
+def chain_tables(key, config: ChainConfig) -> BondTables:
+    k_pop, k_theta = jax.random.split(key)
+    pop = sample_chain_population(k_pop, config)
+    return make_tables(
+        pop, config.thresholds, k_theta if config.thresholds == "stochastic" else None
+    )
+
+
+def _per_block(a, tables: BondTables):
+    n, width = tables.shape
+    return a[: n * width].reshape(n, width)
+
+
+def block_polymer_force(u, bonds: BondState, tables: BondTables, params: PolymerParams):
+    """F_p,i (pN) and dF_p,i/du_i (pN/nm) of every block at displacements u [n]."""
+    la = _per_block(bonds.available_length, tables)
+    att = _per_block(bonds.attached, tables)
+    x = u[:, None]
+    f = jnp.sum(jnp.where(att, wlc_force(x, la, params), 0.0), axis=1)
+    k = jnp.sum(jnp.where(att, wlc_tangent(x, la, params), 0.0), axis=1)
+    return f, k
+
+
+def block_polymer_energy(u, bonds: BondState, tables: BondTables, params: PolymerParams):
+    la = _per_block(bonds.available_length, tables)
+    att = _per_block(bonds.attached, tables)
+    return jnp.sum(jnp.where(att, wlc_energy(u[:, None], la, params), 0.0))
+
+
+def attached_per_block(bonds: BondState, tables: BondTables):
+    return jnp.sum(_per_block(bonds.attached, tables), axis=1, dtype=jnp.int32)
+
+
+def crack_length(bonds: BondState, tables: BondTables, fibril: FibrilParams):
+    """a·(j+1) for the farthest block j with blocks 0..j all detached; 0 if block 0 holds (SPEC 5)."""
+    detached = attached_per_block(bonds, tables) == 0
+    leading = jnp.cumprod(detached.astype(jnp.int32))
+    return fibril.block_length * jnp.sum(leading)
+
+
+def strains(u, fibril: FibrilParams):
+    return (u[:-1] - u[1:]) / fibril.block_length
+
+
+def spring_forces(u, history: SpringHistory, fibril: FibrilParams):
+    """s_j = A σ(ε_j) (pN), j = 0..n-2."""
+    return fibril.area * spring_stress(strains(u, fibril), history, fibril)
+
+
+def _spring_stiffness(u, history, fibril):
+    eps = strains(u, fibril)
+    dsig = jax.vmap(jax.grad(lambda e, h: spring_stress(e, h, fibril)))(eps, history)
+    return fibril.area * dsig / fibril.block_length
+
+
+def residual(u, history, bonds, tables, config: ChainConfig):
+    """R_i for the free blocks i = 1..n-1 (pN), and the force scale it is judged against."""
+    s = spring_forces(u, history, config.fibril)
+    f, _ = block_polymer_force(u, bonds, tables, config.polymer)
+    s_ext = jnp.concatenate([s, jnp.zeros((1,), s.dtype)])
+    r = s_ext[:-1] - s_ext[1:] - f[1:]
+    scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(s)), jnp.max(jnp.abs(f))), 1.0)
+    return r, scale
+
+
+def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
+    """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
+
+    Returns (u, converged, iterations).
+    """
+    fib, sol = config.fibril, config.solver
+    # a whisper of stiffness keeps the tangent regular when a broken spring
+    # leaves blocks without any support; it never enters the residual
+    k_reg = 1e-12 * fib.stiffness
+
+    def step(u):
+        s_k = _spring_stiffness(u, history, fib)
+        _, f_k = block_polymer_force(u, bonds, tables, config.polymer)
+        r, scale = residual(u, history, bonds, tables, config)
+        k_ext = jnp.concatenate([s_k, jnp.zeros((1,), s_k.dtype)])  # K_{n-1} = 0
+        diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - k_reg
+        lower = jnp.concatenate([jnp.zeros((1,), s_k.dtype), s_k[1:]])  # dR_i/du_{i-1}
+        upper = jnp.concatenate([s_k[1:], jnp.zeros((1,), s_k.dtype)])  # dR_i/du_{i+1}
+        delta = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -r[:, None])[:, 0]
+        # trust region: no update moves a spring strain by more than a quarter
+        # tooth, so Newton cannot leap across the softening branches of the law
+        d_full = jnp.concatenate([jnp.zeros((1,), delta.dtype), delta])
+        d_eps = jnp.max(jnp.abs(d_full[:-1] - d_full[1:])) / fib.block_length
+        shrink = jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
+        return u.at[1:].add(shrink * delta), jnp.max(jnp.abs(r)) / scale
+
+    def cond(c):
+        _, it, err, _ = c
+        return (err > sol.newton_rtol) & (it < sol.newton_max_iter) & jnp.isfinite(err)
+
+    def body(c):
+        u, it, _, _ = c
+        u_new, err = step(u)
+        return u_new, it + 1, err, u
+
+    r0, scale0 = residual(u_guess, history, bonds, tables, config)
+    err0 = jnp.max(jnp.abs(r0)) / scale0
+    u, it, err, u_prev = jax.lax.while_loop(cond, body, (u_guess, jnp.asarray(0), err0, u_guess))
+    # err is the residual of u_prev (the iterate before the last update); the
+    # last update only improves a converging Newton iteration, so check it
+    r_fin, scale_fin = residual(u, history, bonds, tables, config)
+    err_fin = jnp.max(jnp.abs(r_fin)) / scale_fin
+    converged = (err_fin <= sol.newton_rtol) | ((err <= sol.newton_rtol) & (it == 0))
+    converged = converged & jnp.all(jnp.isfinite(u))
+    return u, converged, it
+
+
+class Energy(eqx.Module):
+    """Energy account (pN·nm), SPEC 6."""
+
+    external_work: jax.Array
+    stored_springs: jax.Array
+    stored_polymers: jax.Array
+    kinetic: jax.Array
+    dissipated_polymers: jax.Array
+    dissipated_fibril: jax.Array
+
+    @property
+    def stored(self):
+        return self.stored_springs + self.stored_polymers + self.kinetic
+
+    @property
+    def dissipated(self):
+        return self.dissipated_polymers + self.dissipated_fibril
+
+    @property
+    def balance_error(self):
+        """W - (stored + dissipated): the time-discretisation error."""
+        return self.external_work - self.stored - self.dissipated
+
+
+def energy_account(
+    u, history, bonds, tables, config: ChainConfig, external_work, dissipated_polymers, kinetic=0.0
+):
+    fib = config.fibril
+    volume = fib.area * fib.block_length
+    eps = strains(u, fib)
+    return Energy(
+        external_work=external_work,
+        stored_springs=volume * jnp.sum(stored_energy(eps, history, fib)),
+        stored_polymers=block_polymer_energy(u, bonds, tables, config.polymer),
+        kinetic=jnp.asarray(kinetic, u.dtype),
+        dissipated_polymers=dissipated_polymers,
+        dissipated_fibril=volume * jnp.sum(dissipated_energy(history, fib)),
+    )
+
+
+def reaction_force(u, history, bonds, tables, config: ChainConfig):
+    """R = s_0 + F_p,0 (pN): what holds the edge block where the loading puts it."""
+    s = spring_forces(u[:2], jax.tree.map(lambda a: a[:1], history), config.fibril)
+    la = _per_block(bonds.available_length, tables)[0]
+    att = _per_block(bonds.attached, tables)[0]
+    f0 = jnp.sum(jnp.where(att, wlc_force(u[0], la, config.polymer), 0.0))
+    return s[0] + f0

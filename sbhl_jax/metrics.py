@@ -1,0 +1,113 @@
+"""Derived metrics of a chain run (SPEC 8), computed on the host with numpy.
+
+The crack grows in jumps of one block length a. The running crack speed is
+a / (time between successive jumps). The stable regime starts at initiation
+and ends at the first jump whose running speed exceeds `kappa` times the
+stable speed fitted so far (a least-squares line of crack length vs time over
+the jumps of the regime), or at a quasistatic instability. The critical crack
+size is the crack length at that end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _valid(result, name):
+    k = int(np.asarray(result.n_outputs))
+    return np.asarray(getattr(result, name))[:k]
+
+
+def crack_jumps(time, crack):
+    """Times at which the crack first reaches each new length, and those lengths."""
+    time, crack = np.asarray(time), np.asarray(crack)
+    grew = np.concatenate([[crack[0] > 0], np.diff(crack) > 0])
+    return time[grew], crack[grew]
+
+
+def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3):
+    """(stable speed nm/s, index of the last jump in the regime, whether it ended by runaway)."""
+    n = len(t_jump)
+    if n < 2:
+        return np.nan, n - 1, False
+    end = n - 1
+    speed = np.nan
+    for j in range(1, n):
+        m = j  # jumps 0..j-1 belong to the regime so far
+        if m >= min_points:
+            speed = np.polyfit(t_jump[:m], c_jump[:m], 1)[0]
+            dt = t_jump[j] - t_jump[j - 1]
+            running = (c_jump[j] - c_jump[j - 1]) / dt if dt > 0 else np.inf
+            if running > kappa * speed:
+                return speed, j - 1, True
+    m = n
+    if m >= 2:
+        speed = np.polyfit(t_jump[:m], c_jump[:m], 1)[0]
+    return speed, end, False
+
+
+def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
+    """Metrics of one run (or a list per run for a batched result), SPEC 8.
+
+    Returns initiation_time (s), stable_speed (nm/s), critical_length (nm),
+    critical_time (s), dynamic_onset ('runaway', 'instability' or 'none'),
+    peak_f_avg (pN/nm), edge_displacement_at_peak (nm), edge_displacement_at_failure
+    (nm), energy_dissipated (pN·nm, total), energy_dissipated_critical (pN·nm, up to
+    the critical size), initiation_toughness (pN·nm dissipated at initiation),
+    instability_time (s, NaN if none), and the curves dissipated_vs_time and
+    dissipated_vs_crack (arrays).
+    """
+    n_out = np.asarray(result.n_outputs)
+    if n_out.ndim:
+        import jax
+
+        return [
+            crack_metrics(jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points)
+            for i in range(n_out.shape[0])
+        ]
+    t = _valid(result, "time")
+    c = _valid(result, "crack_length")
+    f_avg = _valid(result, "f_avg")
+    u0 = _valid(result, "edge_displacement")
+    n_att = _valid(result, "n_attached")
+    k = int(n_out)
+    diss = np.asarray(result.energy["dissipated"])[:k]
+    inst = float(np.asarray(result.instability_time))
+
+    t_j, c_j = crack_jumps(t, c)
+    initiation = float(t_j[0]) if len(t_j) else np.nan
+    speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points)
+    if len(t_j):
+        crit_len, crit_time = float(c_j[last]), float(t_j[last])
+        onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")
+        if np.isfinite(inst) and inst < crit_time:
+            crit_time = inst
+            crit_len = float(c[np.searchsorted(t, inst, side="right") - 1])
+            onset = "instability"
+    else:
+        crit_len, crit_time, onset = np.nan, np.nan, "instability" if np.isfinite(inst) else "none"
+    i_peak = int(np.argmax(f_avg))
+    failed = np.nonzero(n_att == 0)[0]
+    i_fail = int(failed[0]) if len(failed) else k - 1
+
+    def at_time(curve, when):
+        if not np.isfinite(when):
+            return np.nan
+        return float(curve[min(np.searchsorted(t, when), k - 1)])
+
+    return {
+        "initiation_time": initiation,
+        "stable_speed": float(speed),
+        "critical_length": crit_len,
+        "critical_time": crit_time,
+        "dynamic_onset": onset,
+        "peak_f_avg": float(f_avg[i_peak]),
+        "edge_displacement_at_peak": float(u0[i_peak]),
+        "edge_displacement_at_failure": float(u0[i_fail]),
+        "energy_dissipated": float(diss[-1]),
+        "energy_dissipated_critical": at_time(diss, crit_time),
+        "initiation_toughness": at_time(diss, initiation),
+        "instability_time": inst,
+        "dissipated_vs_time": (t, diss),
+        "dissipated_vs_crack": (c, diss),
+    }

@@ -1,0 +1,299 @@
+"""Quasistatic solver with adaptive event stepping (paper A2; SPEC 7).
+
+Per step: move the edge block to u_0 = v_0 t1, solve equilibrium by Newton on
+the tridiagonal tangent with the polymers' available lengths of the step's
+start, then advance the bond kinetics of every polymer at its block's new
+displacement. The step is rejected and halved when Newton fails or when the
+kinetics ask for it (see `SolverParams`: threshold overshoot with a large
+force release, a double event, events in too many blocks, a coarse rate
+integral); it grows by `growth` when accepted. Newton failing at `dt_min` is a
+quasistatic instability (an unstable crack, or a softening spring): the run
+stops and reports its time.
+
+A stepper is `init_state(...)` and `run_chunk(...)`: a chunk advances a fixed
+number of trial steps (or to the end), so a long run is a Python loop over
+chunks whose results do not depend on the chunk size.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .chain import (
+    ChainConfig,
+    attached_per_block,
+    block_polymer_force,
+    crack_length,
+    energy_account,
+    newton_equilibrium,
+    reaction_force,
+    spring_forces,
+    strains,
+)
+from .fibril import SpringHistory, init_history, update_history
+from .kinetics import BondState, BondTables, commit, init_bonds, trial_step
+
+
+class RESULTS(enum.IntEnum):
+    """Outcome of a chain run; the first failure sticks."""
+
+    successful = 0
+    qs_instability = 1
+    nonfinite = 2
+    max_trials_reached = 3
+
+    @property
+    def message(self) -> str:
+        return {
+            0: "completed",
+            1: "quasistatic instability: equilibrium lost at the minimum step",
+            2: "a displacement or force became NaN or inf",
+            3: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
+        }[int(self)]
+
+
+MODE_QUASISTATIC = 0
+MODE_DYNAMIC = 1
+
+ENERGY_FIELDS = (
+    "external_work",
+    "stored_springs",
+    "stored_polymers",
+    "kinetic",
+    "dissipated_polymers",
+    "dissipated_fibril",
+)
+
+
+class Outputs(eqx.Module):
+    """Fixed-size output buffers, one row per output time."""
+
+    time: jax.Array  # [T] s
+    edge_displacement: jax.Array  # [T] nm
+    crack_length: jax.Array  # [T] nm
+    interface_force: jax.Array  # [T] pN
+    n_attached: jax.Array  # [T]
+    block_displacement: jax.Array  # [T, n] nm
+    spring_force: jax.Array  # [T, n-1] pN
+    energy: jax.Array  # [T, 6] pN·nm, ENERGY_FIELDS
+    mode: jax.Array  # [T] MODE_*
+
+
+class QSState(eqx.Module):
+    t: jax.Array
+    u: jax.Array  # [n] nm
+    velocity: (
+        jax.Array
+    )  # [n] nm/s, from the last accepted step (a predictor, and for a dynamic switch)
+    dt: jax.Array
+    bonds: BondState
+    history: SpringHistory
+    external_work: jax.Array  # pN·nm
+    reaction: jax.Array  # pN, R after the last step's events
+    dissipated_polymers: jax.Array
+    n_attached: jax.Array
+    n_trials: jax.Array
+    n_accepted: jax.Array
+    n_forced: jax.Array
+    n_newton: jax.Array
+    result: jax.Array
+    fail_time: jax.Array
+    fail_block: jax.Array
+    n_out: jax.Array
+    out: Outputs
+
+
+def n_outputs(config: ChainConfig) -> int:
+    if config.output_rows is None:
+        raise ValueError("ChainConfig.output_rows unset: call config.resolved() first")
+    return config.output_rows
+
+
+def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode):
+    fib = config.fibril
+    f, _ = block_polymer_force(u, bonds, tables, config.polymer)
+    e = jnp.stack([getattr(energy, k) for k in ENERGY_FIELDS])
+
+    def put(buf, v):
+        return buf.at[i].set(v, mode="drop")
+
+    return Outputs(
+        time=put(out.time, t),
+        edge_displacement=put(out.edge_displacement, u[0]),
+        crack_length=put(out.crack_length, crack_length(bonds, tables, fib)),
+        interface_force=put(out.interface_force, jnp.sum(f)),
+        n_attached=put(out.n_attached, jnp.sum(attached_per_block(bonds, tables), dtype=jnp.int32)),
+        block_displacement=put(out.block_displacement, u),
+        spring_force=put(out.spring_force, spring_forces(u, history, fib)),
+        energy=put(out.energy, e),
+        mode=put(out.mode, jnp.asarray(mode, jnp.int32)),
+    )
+
+
+def init_state(tables: BondTables, config: ChainConfig) -> QSState:
+    """The unloaded chain at t = 0, with its first output recorded."""
+    n = config.fibril.n_blocks
+    dtype = tables.contour_length.dtype
+    u = jnp.zeros((n,), dtype)
+    bonds = init_bonds(tables, config.polymer, 0.0)
+    history = init_history(n - 1, dtype)
+    t_out = n_outputs(config)
+    out = Outputs(
+        time=jnp.zeros((t_out,), dtype),
+        edge_displacement=jnp.zeros((t_out,), dtype),
+        crack_length=jnp.zeros((t_out,), dtype),
+        interface_force=jnp.zeros((t_out,), dtype),
+        n_attached=jnp.zeros((t_out,), jnp.int32),
+        block_displacement=jnp.zeros((t_out, n), dtype),
+        spring_force=jnp.zeros((t_out, n - 1), dtype),
+        energy=jnp.zeros((t_out, len(ENERGY_FIELDS)), dtype),
+        mode=jnp.zeros((t_out,), jnp.int32),
+    )
+    zero = jnp.asarray(0.0, dtype)
+    energy = energy_account(u, history, bonds, tables, config, zero, zero)
+    out = _record(out, 0, zero, u, bonds, history, tables, config, energy, MODE_QUASISTATIC)
+    sol, load = config.solver, config.loading
+    return QSState(
+        t=zero,
+        u=u,
+        velocity=jnp.zeros_like(u).at[0].set(load.speed),
+        dt=jnp.minimum(sol.dt_initial, _dt_cap(config)),
+        bonds=bonds,
+        history=history,
+        external_work=zero,
+        reaction=zero,
+        dissipated_polymers=zero,
+        n_attached=jnp.sum(bonds.attached, dtype=jnp.int32),
+        n_trials=jnp.asarray(0, jnp.int32),
+        n_accepted=jnp.asarray(0, jnp.int32),
+        n_forced=jnp.asarray(0, jnp.int32),
+        n_newton=jnp.asarray(0, jnp.int32),
+        result=jnp.asarray(int(RESULTS.successful), jnp.int32),
+        fail_time=jnp.asarray(jnp.nan, dtype),
+        fail_block=jnp.asarray(-1, jnp.int32),
+        n_out=jnp.asarray(1, jnp.int32),
+        out=out,
+    )
+
+
+def _dt_cap(config: ChainConfig):
+    sol = config.solver
+    return jnp.minimum(
+        jnp.minimum(sol.dt_max, sol.output_interval),
+        sol.max_displacement_step / config.loading.speed,
+    )
+
+
+def running(state: QSState, config: ChainConfig):
+    return (
+        (state.t < config.loading.duration)
+        & (state.n_attached > 0)
+        & (state.result == RESULTS.successful)
+    )
+
+
+def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
+    """One trial step: accepted (and recorded when an output time is due) or rejected."""
+    sol, load, fib = config.solver, config.loading, config.fibril
+    n = fib.n_blocks
+    width = tables.shape[1]
+    t1 = jnp.minimum(state.t + state.dt, load.duration)
+    dt = t1 - state.t
+    guess = state.u + state.velocity * dt
+    guess = guess.at[0].set(load.speed * t1)
+    u1, converged, iters = newton_equilibrium(guess, state.history, state.bonds, tables, config)
+
+    # kinetics at the new displacements; each polymer loads when its block moves forward
+    x_slots = jnp.pad(jnp.repeat(u1, width), (0, tables.n_slots - n * width))
+    loading = jnp.pad(jnp.repeat(u1 > state.u, width), (0, tables.n_slots - n * width))
+    trial = trial_step(state.bonds, tables, x_slots, dt, loading, config.polymer)
+    # release judged against the interface force: events matter through equilibrium
+    bad_event = (trial.max_overshoot > sol.event_tol) & (
+        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
+    )
+    too_coarse = (
+        bad_event
+        | trial.double_event
+        | trial.deferred
+        | (trial.integration_error > sol.integration_tol)
+    )
+    at_floor = dt <= sol.dt_min * (1 + 1e-9)
+    finite = jnp.all(jnp.isfinite(u1)) & trial.finite
+    accept = converged & finite & (~too_coarse | at_floor)
+    unstable = ~converged & at_floor
+
+    bonds = commit(state.bonds, trial, tables, t1, accept)
+    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
+    history = update_history(strains(u1, fib), state.history, fib)
+    r_post = reaction_force(u1, history, bonds, tables, config)
+    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
+    diss = state.dissipated_polymers + trial.dissipated
+
+    # outputs: the first accepted step at or past the next output time
+    t_next = state.n_out.astype(t1.dtype) * sol.output_interval
+    due = accept & (t1 >= t_next * (1 - 1e-12))
+    n_att = jnp.sum(bonds.attached, dtype=jnp.int32)
+    ended = (t1 >= load.duration) | (n_att == 0)
+    write = accept & (due | ended)
+    energy = energy_account(u1, history, bonds, tables, config, work, diss)
+    out = jax.lax.cond(
+        write,
+        lambda o: _record(
+            o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC
+        ),
+        lambda o: o,
+        state.out,
+    )
+
+    def pick(new, old):
+        return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
+
+    result = state.result
+    result = jnp.where(unstable, RESULTS.qs_instability, result)
+    result = jnp.where(~jnp.all(jnp.isfinite(u1)) & at_floor, RESULTS.nonfinite, result)
+    result = jnp.where(
+        (result == RESULTS.successful) & (state.n_trials + 1 >= sol.max_trials),
+        RESULTS.max_trials_reached,
+        result,
+    )
+    bad_block = jnp.argmax(~jnp.isfinite(u1)).astype(jnp.int32)
+    failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
+    grow = jnp.minimum(dt * sol.growth, _dt_cap(config))
+    shrink = jnp.maximum(0.5 * dt, sol.dt_min)
+    return QSState(
+        t=jnp.where(accept, t1, state.t),
+        u=pick(u1, state.u),
+        velocity=pick((u1 - state.u) / dt, state.velocity),
+        dt=jnp.where(accept, grow, shrink),
+        bonds=bonds,
+        history=pick(history, state.history),
+        external_work=jnp.where(accept, work, state.external_work),
+        reaction=jnp.where(accept, r_post, state.reaction),
+        dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
+        n_attached=jnp.where(accept, n_att, state.n_attached),
+        n_trials=state.n_trials + 1,
+        n_accepted=state.n_accepted + accept,
+        n_forced=state.n_forced + (accept & too_coarse),
+        n_newton=state.n_newton + iters,
+        result=result.astype(jnp.int32),
+        fail_time=jnp.where(failed_now, t1, state.fail_time),
+        fail_block=jnp.where(
+            failed_now & (result == RESULTS.nonfinite), bad_block, state.fail_block
+        ),
+        n_out=state.n_out + write,
+        out=out,
+    )
+
+
+def run_chunk(state: QSState, tables: BondTables, config: ChainConfig, n_trials: int) -> QSState:
+    """Advance at most `n_trials` trial steps, or to the end of the run."""
+    stop_at = state.n_trials + n_trials
+
+    def cond(s):
+        return running(s, config) & (s.n_trials < stop_at)
+
+    return jax.lax.while_loop(cond, lambda s: step(s, tables, config), state)

@@ -1,0 +1,174 @@
+"""The chain, its quasistatic solver, energy account and drivers (SPEC 5-8)."""
+
+import os
+import subprocess
+import sys
+import textwrap
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import optimize
+
+import sbhl_jax as sb
+from sbhl_jax.chain import chain_tables, newton_equilibrium, residual
+from sbhl_jax.fibril import init_history
+from sbhl_jax.kinetics import init_bonds
+
+
+def small_config(**solver):
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+        population=sb.PopulationParams(density=1.0, n_bonds=3),
+        loading=sb.LoadingParams(duration=0.25),
+        solver=sb.SolverParams(dt_max=5e-4, **solver),
+    ).resolved()
+
+
+def test_newton_matches_independent_root_finder():
+    cfg = small_config()
+    tables = chain_tables(jax.random.PRNGKey(0), cfg)
+    bonds = init_bonds(tables, cfg.polymer, 0.0)
+    hist = init_history(cfg.fibril.n_blocks - 1)
+    u0 = 2.0  # a load step from rest, guess: the unloaded chain
+    guess = jnp.zeros((cfg.fibril.n_blocks,)).at[0].set(u0)
+    u, converged, it = newton_equilibrium(guess, hist, bonds, tables, cfg)
+    assert bool(converged)
+
+    def r(free):
+        full = jnp.concatenate([jnp.array([u0]), jnp.asarray(free)])
+        return np.asarray(residual(full, hist, bonds, tables, cfg)[0])
+
+    ref = optimize.root(r, np.full(cfg.fibril.n_blocks - 1, u0), method="hybr", tol=1e-13)
+    scale = float(residual(u, hist, bonds, tables, cfg)[1])
+    assert np.max(np.abs(r(ref.x))) < 1e-9 * scale  # the reference did converge
+    np.testing.assert_allclose(np.asarray(u[1:]), ref.x, rtol=1e-10, atol=1e-9)
+    # the polymers hold the fibril back: displacements decrease away from the edge
+    assert np.all(np.diff(np.asarray(u)) < 0)
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    return sb.simulate(small_config(), jax.random.PRNGKey(3))
+
+
+def test_energy_balance_small_chain(small_run):
+    e = small_run.energy
+    k = int(small_run.n_outputs)
+    w = np.asarray(e["external_work"])[:k]
+    err = np.asarray(e["balance_error"])[:k]
+    assert w[-1] > 0
+    assert np.max(np.abs(err)) <= 1e-3 * w[-1]
+    # everything detached: nothing stays stored in the polymers
+    assert int(small_run.n_attached[k - 1]) == 0
+    assert float(e["stored_polymers"][k - 1]) == 0.0
+
+
+def test_run_is_complete_and_monotone(small_run):
+    k = int(small_run.n_outputs)
+    assert int(small_run.result) == 0
+    assert np.all(np.diff(np.asarray(small_run.time[:k])) > 0)
+    np.testing.assert_allclose(
+        small_run.edge_displacement[:k], 1000.0 * small_run.time[:k], rtol=1e-12
+    )
+    assert np.all(np.diff(np.asarray(small_run.crack_length[:k])) >= 0)
+    assert float(small_run.crack_length[k - 1]) == pytest.approx(160.0)
+    np.testing.assert_allclose(small_run.f_avg, small_run.interface_force / 160.0)
+
+
+def test_results_identical_for_any_chunk_size():
+    cfg = small_config()
+    a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
+    b = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=100_000)
+    for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
+
+
+def test_ensemble_matches_single_runs():
+    cfg = small_config()
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
+    ens = sb.simulate_ensemble(cfg, keys)
+    assert ens.time.shape[0] == 3
+    one = sb.simulate(cfg, keys[1])
+    k = int(one.n_outputs)
+    assert int(ens.n_outputs[1]) == k
+    np.testing.assert_allclose(ens.crack_length[1, :k], one.crack_length[:k], rtol=1e-10)
+    np.testing.assert_allclose(
+        ens.interface_force[1, :k], one.interface_force[:k], rtol=1e-9, atol=1e-6
+    )
+
+
+def test_sharded_ensemble_equals_unsharded():
+    code = textwrap.dedent(
+        """
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        import sbhl_jax as sb
+        assert len(jax.local_devices()) == 2
+        cfg = sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+                             population=sb.PopulationParams(density=1.0, n_bonds=3),
+                             loading=sb.LoadingParams(duration=0.25))
+        keys = jax.random.split(jax.random.PRNGKey(2), 2)
+        a = sb.simulate_ensemble(cfg, keys, shard=True)
+        b = sb.simulate_ensemble(cfg, keys, shard=False)
+        np.testing.assert_allclose(a.crack_length, b.crack_length, rtol=1e-10)
+        np.testing.assert_allclose(a.interface_force, b.interface_force, rtol=1e-9, atol=1e-6)
+        print("SHARDED-OK")
+        """
+    )
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
+
+
+def test_config_errors_name_field_and_value():
+    with pytest.raises(ValueError, match="speed"):
+        sb.LoadingParams(speed=-1.0)
+    with pytest.raises(ValueError, match="thresholds"):
+        sb.ChainConfig(thresholds="maybe")
+    with pytest.raises(ValueError, match="density"):
+        sb.ChainConfig(population=sb.PopulationParams(density=0.0))
+    with pytest.raises(ValueError, match="polymers per block"):
+        sb.simulate(sb.ChainConfig(population=sb.PopulationParams(density=0.01)))
+    with pytest.raises(TypeError, match="ChainConfig"):
+        sb.simulate({"density": 25})
+
+
+def synthetic(times, cracks, f=None, inst=np.nan):
+    k = len(times)
+    f = np.linspace(0, 1, k) if f is None else f
+    return types.SimpleNamespace(
+        time=np.asarray(times),
+        crack_length=np.asarray(cracks),
+        f_avg=np.asarray(f),
+        edge_displacement=1000 * np.asarray(times),
+        n_attached=np.where(np.asarray(cracks) >= 100, 0, 5),
+        n_outputs=k,
+        energy={"dissipated": np.linspace(0, 10, k)},
+        instability_time=inst,
+    )
+
+
+def test_crack_metrics_on_a_known_history():
+    # crack jumps every 1 ms (20 nm / ms = 2e4 nm/s) for 5 blocks, then runs away
+    t = np.round(np.arange(0, 0.0121, 0.0005), 6)
+    c = np.zeros_like(t)
+    for j, tj in enumerate([0.002, 0.003, 0.004, 0.005, 0.006]):
+        c[t >= tj] = 20.0 * (j + 1)
+    c[t >= 0.0065] = 140.0
+    c[t >= 0.0070] = 200.0
+    m = sb.crack_metrics(synthetic(t, c))
+    assert m["initiation_time"] == pytest.approx(0.002)
+    assert m["stable_speed"] == pytest.approx(2e4, rel=1e-9)
+    assert m["critical_length"] == pytest.approx(100.0)
+    assert m["dynamic_onset"] == "runaway"
+    # a quasistatic instability before the runaway ends the stable regime there
+    m2 = sb.crack_metrics(synthetic(t, c, inst=0.0045))
+    assert m2["critical_length"] == pytest.approx(60.0) and m2["dynamic_onset"] == "instability"
