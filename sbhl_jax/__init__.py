@@ -37,10 +37,12 @@ from .wlc import wlc_tangent as wlc_tangent
 
 __version__ = "0.1.0"
 
+from . import metrics as metrics
 from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population
 from .metrics import crack_metrics as crack_metrics
+from .quasistatic import RESULTS as QS_RESULTS  # noqa: F401  (chain outcomes; pull has RESULTS)
 from .simulate import SimulationResult as SimulationResult
 from .simulate import simulate as simulate
 from .simulate import simulate_ensemble as simulate_ensemble

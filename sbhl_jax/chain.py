@@ -163,7 +163,8 @@ def residual(u, history, bonds, tables, config: ChainConfig):
 def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
     """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
 
-    Returns (u, converged, iterations).
+    Returns (u, converged, iterations, finite_per_block): the last flags blocks
+    whose displacement or residual is not finite (block 0: the edge).
     """
     fib, sol = config.fibril, config.solver
     # a whisper of stiffness keeps the tangent regular when a broken spring
@@ -203,8 +204,9 @@ def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
     r_fin, scale_fin = residual(u, history, bonds, tables, config)
     err_fin = jnp.max(jnp.abs(r_fin)) / scale_fin
     converged = (err_fin <= sol.newton_rtol) | ((err <= sol.newton_rtol) & (it == 0))
-    converged = converged & jnp.all(jnp.isfinite(u))
-    return u, converged, it
+    finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r_fin)])
+    converged = converged & jnp.all(finite)
+    return u, converged, it, finite
 
 
 class Energy(eqx.Module):

@@ -100,6 +100,9 @@ class QSState(eqx.Module):
     n_accepted: jax.Array
     n_forced: jax.Array
     n_newton: jax.Array
+    rejections: (
+        jax.Array
+    )  # [5] by cause: Newton, event overshoot, double event, deferred, integration
     result: jax.Array
     fail_time: jax.Array
     fail_block: jax.Array
@@ -172,6 +175,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         n_accepted=jnp.asarray(0, jnp.int32),
         n_forced=jnp.asarray(0, jnp.int32),
         n_newton=jnp.asarray(0, jnp.int32),
+        rejections=jnp.zeros((5,), jnp.int32),
         result=jnp.asarray(int(RESULTS.successful), jnp.int32),
         fail_time=jnp.asarray(jnp.nan, dtype),
         fail_block=jnp.asarray(-1, jnp.int32),
@@ -205,7 +209,9 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     dt = t1 - state.t
     guess = state.u + state.velocity * dt
     guess = guess.at[0].set(load.speed * t1)
-    u1, converged, iters = newton_equilibrium(guess, state.history, state.bonds, tables, config)
+    u1, converged, iters, finite_blocks = newton_equilibrium(
+        guess, state.history, state.bonds, tables, config
+    )
 
     # kinetics at the new displacements; each polymer loads when its block moves forward
     x_slots = jnp.pad(jnp.repeat(u1, width), (0, tables.n_slots - n * width))
@@ -222,7 +228,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         | (trial.integration_error > sol.integration_tol)
     )
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
-    finite = jnp.all(jnp.isfinite(u1)) & trial.finite
+    finite = jnp.all(finite_blocks) & trial.finite
     accept = converged & finite & (~too_coarse | at_floor)
     unstable = ~converged & at_floor
 
@@ -253,14 +259,14 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
 
     result = state.result
-    result = jnp.where(unstable, RESULTS.qs_instability, result)
-    result = jnp.where(~jnp.all(jnp.isfinite(u1)) & at_floor, RESULTS.nonfinite, result)
+    result = jnp.where(unstable & finite, RESULTS.qs_instability, result)
+    result = jnp.where(~finite & at_floor, RESULTS.nonfinite, result)
     result = jnp.where(
         (result == RESULTS.successful) & (state.n_trials + 1 >= sol.max_trials),
         RESULTS.max_trials_reached,
         result,
     )
-    bad_block = jnp.argmax(~jnp.isfinite(u1)).astype(jnp.int32)
+    bad_block = jnp.argmax(~finite_blocks).astype(jnp.int32)
     failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
     grow = jnp.minimum(dt * sol.growth, _dt_cap(config))
     shrink = jnp.maximum(0.5 * dt, sol.dt_min)
@@ -279,6 +285,17 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         n_accepted=state.n_accepted + accept,
         n_forced=state.n_forced + (accept & too_coarse),
         n_newton=state.n_newton + iters,
+        rejections=state.rejections
+        + (~accept).astype(jnp.int32)
+        * jnp.stack(
+            [
+                ~converged,
+                bad_event,
+                trial.double_event,
+                trial.deferred,
+                trial.integration_error > sol.integration_tol,
+            ]
+        ).astype(jnp.int32),
         result=result.astype(jnp.int32),
         fail_time=jnp.where(failed_now, t1, state.fail_time),
         fail_block=jnp.where(

@@ -83,6 +83,12 @@ def _to_result(state: QSState, config: ChainConfig) -> SimulationResult:
             "accepted_steps": state.n_accepted,
             "forced_steps": state.n_forced,
             "newton_iterations": state.n_newton,
+            # a rejected step counts under every cause that applied
+            "rejected_newton": state.rejections[..., 0],
+            "rejected_event_overshoot": state.rejections[..., 1],
+            "rejected_double_event": state.rejections[..., 2],
+            "rejected_deferred_events": state.rejections[..., 3],
+            "rejected_integration": state.rejections[..., 4],
         },
         fibril_length=float(config.fibril.length),
         block_length=float(config.fibril.block_length),

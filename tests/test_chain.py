@@ -34,7 +34,7 @@ def test_newton_matches_independent_root_finder():
     hist = init_history(cfg.fibril.n_blocks - 1)
     u0 = 2.0  # a load step from rest, guess: the unloaded chain
     guess = jnp.zeros((cfg.fibril.n_blocks,)).at[0].set(u0)
-    u, converged, it = newton_equilibrium(guess, hist, bonds, tables, cfg)
+    u, converged, it, _ = newton_equilibrium(guess, hist, bonds, tables, cfg)
     assert bool(converged)
 
     def r(free):
@@ -172,3 +172,31 @@ def test_crack_metrics_on_a_known_history():
     # a quasistatic instability before the runaway ends the stable regime there
     m2 = sb.crack_metrics(synthetic(t, c, inst=0.0045))
     assert m2["critical_length"] == pytest.approx(60.0) and m2["dynamic_onset"] == "instability"
+
+
+def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
+    # a thin fibril (10 nm side: yield force 30 nN) on a strong interface: the
+    # first spring yields and softens, equilibrium is lost, the run says when
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0, side=10.0, mineralization=0.0),
+        population=sb.PopulationParams(density=5.0, n_bonds=2),
+        loading=sb.LoadingParams(duration=0.25),
+    )
+    res = sb.simulate(cfg, jax.random.PRNGKey(0))
+    k = int(res.n_outputs)
+    assert int(res.result) == sb.QS_RESULTS.qs_instability
+    t_inst = float(res.instability_time)
+    assert 0.0 < t_inst < 0.25
+    assert np.all(np.isfinite(np.asarray(res.block_displacement[:k])))
+    yield_force = float(cfg.fibril.yield_force)
+    assert float(np.max(res.spring_force[:k])) >= 0.98 * yield_force  # it got there by yielding
+
+
+def test_nan_in_the_state_stops_with_step_and_block():
+    import equinox as eqx
+
+    cfg = small_config()
+    # bypass validation to plant a NaN stiffness in the polymer law
+    bad = eqx.tree_at(lambda c: c.polymer.kT, cfg, jnp.nan)
+    with pytest.raises(FloatingPointError, match=r"trial step \d+.*block \d+"):
+        sb.simulate(bad, jax.random.PRNGKey(0))

@@ -1,0 +1,33 @@
+"""Agreement with the independent NumPy/SciPy implementation in benchmarks/."""
+
+import pathlib
+import sys
+
+import jax
+import numpy as np
+
+import sbhl_jax as sb
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+from numpy_reference import run_reference  # noqa: E402
+
+
+def test_same_population_same_crack_history():
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+        population=sb.PopulationParams(density=1.0, n_bonds=3),
+        loading=sb.LoadingParams(duration=0.25),
+    )
+    key = jax.random.PRNGKey(3)
+    ref = run_reference(cfg, key)
+    res = sb.simulate(cfg, key)
+    k = int(res.n_outputs)
+    assert ref["result"] == "successful" and len(ref["time"]) == k
+    t_j, c_j = sb.metrics.crack_jumps(np.asarray(res.time[:k]), np.asarray(res.crack_length[:k]))
+    t_r, c_r = sb.metrics.crack_jumps(ref["time"], ref["crack_length"])
+    np.testing.assert_array_equal(c_j, c_r)
+    np.testing.assert_allclose(t_j, t_r, rtol=1e-6)
+    scale = ref["interface_force"].max()
+    np.testing.assert_allclose(
+        np.asarray(res.interface_force[:k]), ref["interface_force"], atol=1e-9 * scale
+    )
