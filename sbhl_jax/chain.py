@@ -150,62 +150,66 @@ def _spring_stiffness(u, history, fibril):
     return fibril.area * dsig / fibril.block_length
 
 
-def residual(u, history, bonds, tables, config: ChainConfig):
-    """R_i for the free blocks i = 1..n-1 (pN), and the force scale it is judged against."""
-    s = spring_forces(u, history, config.fibril)
-    f, _ = block_polymer_force(u, bonds, tables, config.polymer)
-    s_ext = jnp.concatenate([s, jnp.zeros((1,), s.dtype)])
+def _evaluate(u, history, bonds, tables, config: ChainConfig):
+    """Residual R_i (i = 1..n-1), its force scale, and the tridiagonal tangent, in one pass."""
+    fib = config.fibril
+    s = spring_forces(u, history, fib)
+    s_k = _spring_stiffness(u, history, fib)
+    f, f_k = block_polymer_force(u, bonds, tables, config.polymer)
+    zero = jnp.zeros((1,), s.dtype)
+    s_ext = jnp.concatenate([s, zero])
     r = s_ext[:-1] - s_ext[1:] - f[1:]
     scale = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(s)), jnp.max(jnp.abs(f))), 1.0)
+    k_ext = jnp.concatenate([s_k, zero])  # K_{n-1} = 0
+    # a whisper of stiffness keeps the tangent regular when a broken spring
+    # leaves blocks without any support; it never enters the residual
+    diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - 1e-12 * fib.stiffness
+    lower = jnp.concatenate([zero, s_k[1:]])  # dR_i/du_{i-1}
+    upper = jnp.concatenate([s_k[1:], zero])  # dR_i/du_{i+1}
+    return r, scale, (lower, diag, upper)
+
+
+def residual(u, history, bonds, tables, config: ChainConfig):
+    """R_i for the free blocks i = 1..n-1 (pN), and the force scale it is judged against."""
+    r, scale, _ = _evaluate(u, history, bonds, tables, config)
     return r, scale
 
 
 def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
     """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
 
-    Returns (u, converged, iterations, finite_per_block): the last flags blocks
-    whose displacement or residual is not finite (block 0: the edge).
+    Each iteration evaluates residual and tangent once. Returns (u, converged,
+    iterations, finite_per_block): the last flags blocks whose displacement or
+    residual is not finite (block 0: the edge).
     """
     fib, sol = config.fibril, config.solver
-    # a whisper of stiffness keeps the tangent regular when a broken spring
-    # leaves blocks without any support; it never enters the residual
-    k_reg = 1e-12 * fib.stiffness
 
-    def step(u):
-        s_k = _spring_stiffness(u, history, fib)
-        _, f_k = block_polymer_force(u, bonds, tables, config.polymer)
-        r, scale = residual(u, history, bonds, tables, config)
-        k_ext = jnp.concatenate([s_k, jnp.zeros((1,), s_k.dtype)])  # K_{n-1} = 0
-        diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - k_reg
-        lower = jnp.concatenate([jnp.zeros((1,), s_k.dtype), s_k[1:]])  # dR_i/du_{i-1}
-        upper = jnp.concatenate([s_k[1:], jnp.zeros((1,), s_k.dtype)])  # dR_i/du_{i+1}
+    def err_of(r, scale):
+        return jnp.max(jnp.abs(r)) / scale
+
+    def cond(c):
+        _, r, scale, _, it = c
+        err = err_of(r, scale)
+        return (err > sol.newton_rtol) & (it < sol.newton_max_iter) & jnp.isfinite(err)
+
+    def body(c):
+        u, r, _, (lower, diag, upper), it = c
         delta = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -r[:, None])[:, 0]
         # trust region: no update moves a spring strain by more than a quarter
         # tooth, so Newton cannot leap across the softening branches of the law
         d_full = jnp.concatenate([jnp.zeros((1,), delta.dtype), delta])
         d_eps = jnp.max(jnp.abs(d_full[:-1] - d_full[1:])) / fib.block_length
         shrink = jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
-        return u.at[1:].add(shrink * delta), jnp.max(jnp.abs(r)) / scale
+        u = u.at[1:].add(shrink * delta)
+        r, scale, tangent = _evaluate(u, history, bonds, tables, config)
+        return u, r, scale, tangent, it + 1
 
-    def cond(c):
-        _, it, err, _ = c
-        return (err > sol.newton_rtol) & (it < sol.newton_max_iter) & jnp.isfinite(err)
-
-    def body(c):
-        u, it, _, _ = c
-        u_new, err = step(u)
-        return u_new, it + 1, err, u
-
-    r0, scale0 = residual(u_guess, history, bonds, tables, config)
-    err0 = jnp.max(jnp.abs(r0)) / scale0
-    u, it, err, u_prev = jax.lax.while_loop(cond, body, (u_guess, jnp.asarray(0), err0, u_guess))
-    # err is the residual of u_prev (the iterate before the last update); the
-    # last update only improves a converging Newton iteration, so check it
-    r_fin, scale_fin = residual(u, history, bonds, tables, config)
-    err_fin = jnp.max(jnp.abs(r_fin)) / scale_fin
-    converged = (err_fin <= sol.newton_rtol) | ((err <= sol.newton_rtol) & (it == 0))
-    finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r_fin)])
-    converged = converged & jnp.all(finite)
+    r0, scale0, tangent0 = _evaluate(u_guess, history, bonds, tables, config)
+    u, r, scale, _, it = jax.lax.while_loop(
+        cond, body, (u_guess, r0, scale0, tangent0, jnp.asarray(0))
+    )
+    finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r)])
+    converged = (err_of(r, scale) <= sol.newton_rtol) & jnp.all(finite)
     return u, converged, it, finite
 
 

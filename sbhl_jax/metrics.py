@@ -25,6 +25,24 @@ def crack_jumps(time, crack):
     return time[grew], crack[grew]
 
 
+def exact_crack_jumps(block_detach_time, block_length):
+    """Crack-tip arrival times from each block's detachment time (SPEC 5's crack tip).
+
+    The tip reaches block j when blocks 0..j have all detached: at the running
+    maximum of their detachment times. Returns (times, crack lengths) of the jumps.
+    """
+    td = np.asarray(block_detach_time, float)
+    if td.size == 0 or not np.isfinite(td[0]):
+        return np.array([]), np.array([])
+    finite = np.isfinite(td)
+    n_lead = int(np.argmin(finite)) if not finite.all() else td.size
+    arrival = np.maximum.accumulate(td[:n_lead])
+    lengths = block_length * (np.arange(n_lead) + 1.0)
+    # blocks that join at the same instant make one jump to the farthest of them
+    last = np.concatenate([arrival[1:] > arrival[:-1], [True]])
+    return arrival[last], lengths[last]
+
+
 def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3):
     """(stable speed nm/s, index of the last jump in the regime, whether it ended by runaway)."""
     n = len(t_jump)
@@ -74,7 +92,10 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
     diss = np.asarray(result.energy["dissipated"])[:k]
     inst = float(np.asarray(result.instability_time))
 
-    t_j, c_j = crack_jumps(t, c)
+    if getattr(result, "block_detach_time", None) is not None:
+        t_j, c_j = exact_crack_jumps(result.block_detach_time, result.block_length)
+    else:
+        t_j, c_j = crack_jumps(t, c)
     initiation = float(t_j[0]) if len(t_j) else np.nan
     speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points)
     if len(t_j):
@@ -82,7 +103,8 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
         onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")
         if np.isfinite(inst) and inst < crit_time:
             crit_time = inst
-            crit_len = float(c[np.searchsorted(t, inst, side="right") - 1])
+            before = t_j <= inst
+            crit_len = float(c_j[before][-1]) if before.any() else 0.0
             onset = "instability"
     else:
         crit_len, crit_time, onset = np.nan, np.nan, "instability" if np.isfinite(inst) else "none"

@@ -96,6 +96,7 @@ class QSState(eqx.Module):
     reaction: jax.Array  # pN, R after the last step's events
     dissipated_polymers: jax.Array
     n_attached: jax.Array
+    block_detach_time: jax.Array  # [n] s, when each block lost its last polymer (NaN: not yet)
     n_trials: jax.Array
     n_accepted: jax.Array
     n_forced: jax.Array
@@ -171,6 +172,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         reaction=zero,
         dissipated_polymers=zero,
         n_attached=jnp.sum(bonds.attached, dtype=jnp.int32),
+        block_detach_time=jnp.where(attached_per_block(bonds, tables) == 0, zero, jnp.nan),
         n_trials=jnp.asarray(0, jnp.int32),
         n_accepted=jnp.asarray(0, jnp.int32),
         n_forced=jnp.asarray(0, jnp.int32),
@@ -245,15 +247,14 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     n_att = jnp.sum(bonds.attached, dtype=jnp.int32)
     ended = (t1 >= load.duration) | (n_att == 0)
     write = accept & (due | ended)
-    energy = energy_account(u1, history, bonds, tables, config, work, diss)
-    out = jax.lax.cond(
-        write,
-        lambda o: _record(
+
+    def record(o):  # the energy account is only needed where it is recorded
+        energy = energy_account(u1, history, bonds, tables, config, work, diss)
+        return _record(
             o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC
-        ),
-        lambda o: o,
-        state.out,
-    )
+        )
+
+    out = jax.lax.cond(write, record, lambda o: o, state.out)
 
     def pick(new, old):
         return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
@@ -281,6 +282,11 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         reaction=jnp.where(accept, r_post, state.reaction),
         dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
         n_attached=jnp.where(accept, n_att, state.n_attached),
+        block_detach_time=jnp.where(
+            accept & jnp.isnan(state.block_detach_time) & (attached_per_block(bonds, tables) == 0),
+            t1,
+            state.block_detach_time,
+        ),
         n_trials=state.n_trials + 1,
         n_accepted=state.n_accepted + accept,
         n_forced=state.n_forced + (accept & too_coarse),

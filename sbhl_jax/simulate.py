@@ -34,6 +34,7 @@ class SimulationResult(eqx.Module):
     spring_force: jax.Array  # [T, n-1] pN
     mode: jax.Array  # [T] 0 quasistatic, 1 dynamic
     n_attached: jax.Array  # [T]
+    block_detach_time: jax.Array  # [n] s, exact time each block lost its last polymer (NaN: never)
     n_outputs: jax.Array  # valid rows
     result: jax.Array  # RESULTS code
     instability_time: jax.Array  # s, NaN if none
@@ -73,6 +74,7 @@ def _to_result(state: QSState, config: ChainConfig) -> SimulationResult:
         spring_force=pad(o.spring_force),
         mode=pad(o.mode),
         n_attached=pad(o.n_attached),
+        block_detach_time=state.block_detach_time,
         n_outputs=n_valid,
         result=state.result,
         instability_time=jnp.where(
