@@ -71,8 +71,12 @@ def main(argv=None):
         "--n-blocks", type=int, default=100, help="reduce for a quick look (paper: 100)"
     )
     ap.add_argument("--out", default=None, help="output folder (default: results/figN)")
+    ap.add_argument("--values", type=float, nargs="+", default=None, help="override the study's values")
     args = ap.parse_args(argv)
-    study = STUDIES[args.fig]
+    study = dict(STUDIES[args.fig])
+    if args.values is not None:
+        cast = int if study["param"] == "n_bonds" else float
+        study["values"] = [cast(v) for v in args.values]
     out = pathlib.Path(args.out or f"results/fig{args.fig}")
     out.mkdir(parents=True, exist_ok=True)
 

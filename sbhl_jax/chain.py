@@ -20,7 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._validation import check_choice, check_positive, is_concrete
-from .fibril import FibrilParams, SpringHistory, dissipated_energy, spring_stress, stored_energy
+from .fibril import (
+    FibrilParams,
+    SpringHistory,
+    dissipated_energy,
+    spring_stress,
+    spring_tangent,
+    stored_energy,
+)
 from .kinetics import BondState, BondTables, make_tables
 from .params import THRESHOLD_MODES, PolymerParams, PopulationParams, SolverParams
 from .population import Population, sample_population
@@ -145,9 +152,8 @@ def spring_forces(u, history: SpringHistory, fibril: FibrilParams):
 
 
 def _spring_stiffness(u, history, fibril):
-    eps = strains(u, fibril)
-    dsig = jax.vmap(jax.grad(lambda e, h: spring_stress(e, h, fibril)))(eps, history)
-    return fibril.area * dsig / fibril.block_length
+    """ds_j/du_j = A σ'(ε_j)/a (pN/nm)."""
+    return fibril.area * spring_tangent(strains(u, fibril), history, fibril) / fibril.block_length
 
 
 def _evaluate(u, history, bonds, tables, config: ChainConfig):
