@@ -71,7 +71,9 @@ def main(argv=None):
         "--n-blocks", type=int, default=100, help="reduce for a quick look (paper: 100)"
     )
     ap.add_argument("--out", default=None, help="output folder (default: results/figN)")
-    ap.add_argument("--values", type=float, nargs="+", default=None, help="override the study's values")
+    ap.add_argument(
+        "--values", type=float, nargs="+", default=None, help="override the study's values"
+    )
     args = ap.parse_args(argv)
     study = dict(STUDIES[args.fig])
     if args.values is not None:
