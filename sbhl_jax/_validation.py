@@ -6,8 +6,6 @@ are tracers and were already checked when the object was first built.
 
 from __future__ import annotations
 
-import math
-
 import jax
 import numpy as np
 
@@ -89,7 +87,3 @@ def require_x64() -> None:
             "overflow float32). Enable it before any JAX work: "
             "`jax.config.update('jax_enable_x64', True)` or JAX_ENABLE_X64=1."
         )
-
-
-def isfinite_scalar(x) -> bool:
-    return math.isfinite(float(x))

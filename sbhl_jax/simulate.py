@@ -17,7 +17,6 @@ import numpy as np
 
 from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
-from .kinetics import BondTables
 from .quasistatic import ENERGY_FIELDS, RESULTS, QSState, init_state, run_chunk
 
 
@@ -230,8 +229,3 @@ def simulate_ensemble(
     if throw:
         _raise_on_failure(res, state)
     return res
-
-
-def tables_for(key, config: ChainConfig) -> BondTables:
-    """The frozen polymer tables a run with this key uses (for inspection)."""
-    return jax.jit(chain_tables)(key, config)
