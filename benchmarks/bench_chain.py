@@ -47,7 +47,9 @@ def main(argv=None):
     _chunk_jit.lower(state, tables, cfg, n_trials=2000).compile()
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    state = _drive(state, tables, cfg, 2000, progress=False)
+    state = _drive(
+        state, tables, cfg, lambda s, t: _chunk_jit(s, t, cfg, n_trials=2000), progress=False
+    )
     jax.block_until_ready(state)
     t_run = time.perf_counter() - t0
     res = _to_result(state, cfg)

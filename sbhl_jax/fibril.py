@@ -40,29 +40,34 @@ def _sawtooth(eps, e_mod, eps_y, eps_f, hardening, drop, tooth):
     return jnp.where(eps <= eps_y, e_mod * eps, plastic)
 
 
-def _sawtooth_np(eps, e_mod, eps_y, eps_f, hardening, drop, tooth):
-    sigma_y = e_mod * eps_y
-    env = sigma_y * (1.0 + hardening * (eps - eps_y) / (eps_f - eps_y))
-    phase = (eps - eps_y) / tooth
-    plastic = env * (1.0 - drop + drop * (phase - np.floor(phase)))
-    return np.where(eps <= eps_y, e_mod * eps, plastic)
+def _virgin_work(eps, e_mod, eps_y, eps_f, hardening, drop, tooth, xp=jnp):
+    """∫_0^ε σ_virgin dε (pN/nm²) in closed form, for 0 <= ε <= ε_f.
+
+    Inside tooth j the integrand σ_y (1 + c(jΔ + τ)) (1 - d + d τ/Δ) is a
+    quadratic in τ, c = h/(ε_f - ε_y), so whole teeth sum in closed form.
+    `xp` is numpy for the construction-time bisection, jax.numpy otherwise.
+    """
+    d, dt_ = drop, tooth
+    sy = e_mod * eps_y
+    c = hardening / (eps_f - eps_y)
+    eps = xp.minimum(eps, eps_f)
+    s = xp.maximum(eps - eps_y, 0.0)
+    k = xp.floor(s / dt_)
+    r = s - k * dt_
+    whole = (k + c * dt_ * k * (k - 1) / 2) * (1 - d / 2) * dt_ + k * c * dt_**2 * (
+        (1 - d) / 2 + d / 3
+    )
+    base = 1 + c * k * dt_
+    part = base * ((1 - d) * r + d * r**2 / (2 * dt_)) + c * (
+        (1 - d) * r**2 / 2 + d * r**3 / (3 * dt_)
+    )
+    elastic = 0.5 * e_mod * xp.minimum(xp.maximum(eps, 0.0), eps_y) ** 2
+    return elastic + sy * xp.where(eps > eps_y, whole + part, 0.0)
 
 
-def energy_to_failure(e_mod, eps_y, eps_f, hardening, drop, tooth, n=400_000):
-    """∫_0^ε_f σ dε (pN/nm² = work per volume): all of it is dissipated at failure."""
-    # per tooth, on a grid aligned with the teeth (midpoint rule: σ is smooth
-    # inside a tooth, so the jumps never fall inside a cell)
-    elastic = 0.5 * e_mod * eps_y**2
-    edges = np.arange(eps_y, eps_f, tooth)
-    edges = np.append(edges, eps_f)
-    total = elastic
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        m = max(int(n * (hi - lo) / (eps_f - eps_y)), 8)
-        x = lo + (np.arange(m) + 0.5) * (hi - lo) / m
-        total += (
-            np.sum(_sawtooth_np(x, e_mod, eps_y, eps_f, hardening, drop, tooth)) * (hi - lo) / m
-        )
-    return total
+def energy_to_failure(e_mod, eps_y, eps_f, hardening, drop, tooth):
+    """∫_0^ε_f σ dε (pN/nm², work per volume): all of it is dissipated at failure."""
+    return float(_virgin_work(eps_f, e_mod, eps_y, eps_f, hardening, drop, tooth, xp=np))
 
 
 class FibrilParams(eqx.Module):
@@ -163,7 +168,6 @@ class FibrilParams(eqx.Module):
             vals["hardening_unmineralized"],
             vals["drop"],
             vals["tooth"],
-            n=40_000,
         )
         target = vals["dissipation_ratio"] * w0
 
@@ -175,7 +179,6 @@ class FibrilParams(eqx.Module):
                 vals["hardening_mineralized"],
                 vals["drop"],
                 vals["tooth"],
-                n=40_000,
             )
 
         lo, hi = ey * (1 + 1e-9), ey + 1.0
@@ -304,27 +307,10 @@ def stored_energy(strain, history: SpringHistory, p: FibrilParams):
 
 
 def virgin_work(strain, p: FibrilParams):
-    """∫_0^ε σ_virgin dε (pN/nm²) in closed form, for 0 <= ε <= ε_f.
-
-    Inside tooth j the integrand σ_y (1 + c(jΔ + τ)) (1 - d + d τ/Δ) is a
-    quadratic in τ, c = h/(ε_f - ε_y), so whole teeth sum in closed form.
-    """
-    e_mod, ey, d, dt_ = p.modulus, p.yield_strain, p.drop, p.tooth
-    sy = e_mod * ey
-    c = p.hardening / (p.failure_strain - ey)
-    eps = jnp.minimum(strain, p.failure_strain)
-    s = jnp.maximum(eps - ey, 0.0)
-    k = jnp.floor(s / dt_)
-    r = s - k * dt_
-    whole = (k + c * dt_ * k * (k - 1) / 2) * (1 - d / 2) * dt_ + k * c * dt_**2 * (
-        (1 - d) / 2 + d / 3
+    """∫_0^ε σ_virgin dε (pN/nm²) in closed form, for 0 <= ε <= ε_f."""
+    return _virgin_work(
+        strain, p.modulus, p.yield_strain, p.failure_strain, p.hardening, p.drop, p.tooth
     )
-    base = 1 + c * k * dt_
-    part = base * ((1 - d) * r + d * r**2 / (2 * dt_)) + c * (
-        (1 - d) * r**2 / 2 + d * r**3 / (3 * dt_)
-    )
-    elastic = 0.5 * e_mod * jnp.minimum(jnp.maximum(eps, 0.0), ey) ** 2
-    return elastic + sy * jnp.where(eps > ey, whole + part, 0.0)
 
 
 def dissipated_energy(history: SpringHistory, p: FibrilParams):

@@ -244,7 +244,8 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     # outputs: the first accepted step at or past the next output time
     t_next = state.n_out.astype(t1.dtype) * sol.output_interval
     due = accept & (t1 >= t_next * (1 - 1e-12))
-    n_att = jnp.sum(bonds.attached, dtype=jnp.int32)
+    att_block = attached_per_block(bonds, tables)  # padding slots are never attached
+    n_att = jnp.sum(att_block, dtype=jnp.int32)
     ended = (t1 >= load.duration) | (n_att == 0)
     write = accept & (due | ended)
 
@@ -283,7 +284,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
         n_attached=jnp.where(accept, n_att, state.n_attached),
         block_detach_time=jnp.where(
-            accept & jnp.isnan(state.block_detach_time) & (attached_per_block(bonds, tables) == 0),
+            accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
             t1,
             state.block_detach_time,
         ),

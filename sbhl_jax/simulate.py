@@ -140,15 +140,15 @@ def _progress(state, config, started, stream):
     stream.flush()
 
 
-def _drive(state, tables, config, chunk_size, progress):
+def _drive(state, tables, config, chunk, progress):
+    """Call the jitted `chunk(state, tables)` until every run has ended."""
     started = _time.perf_counter()
-    stream = sys.stderr
     while not _done(state, config):
-        state = _chunk_jit(state, tables, config, n_trials=chunk_size)
+        state = chunk(state, tables)
         if progress:
-            _progress(state, config, started, stream)
+            _progress(state, config, started, sys.stderr)
     if progress:
-        stream.write("\n")
+        sys.stderr.write("\n")
     return state
 
 
@@ -183,7 +183,9 @@ def simulate(
     config = config.resolved()
     key = jax.random.PRNGKey(0) if key is None else key
     tables, state = _setup(key, config)
-    state = _drive(state, tables, config, chunk_size, progress)
+    state = _drive(
+        state, tables, config, lambda s, t: _chunk_jit(s, t, config, n_trials=chunk_size), progress
+    )
     res = _to_result(state, config)
     if throw:
         _raise_on_failure(res, state)
@@ -218,13 +220,7 @@ def simulate_ensemble(
         spec = NamedSharding(mesh, PartitionSpec("batch"))
         tables, state = jax.device_put((tables, state), spec)
     chunk = jax.jit(jax.vmap(lambda s, t: run_chunk(s, t, config, chunk_size)))
-    started = _time.perf_counter()
-    while not _done(state, config):
-        state = chunk(state, tables)
-        if progress:
-            _progress(state, config, started, sys.stderr)
-    if progress:
-        sys.stderr.write("\n")
+    state = _drive(state, tables, config, chunk, progress)
     res = _to_result(state, config)
     if throw:
         _raise_on_failure(res, state)
