@@ -16,9 +16,11 @@ about a minute per run on 2 cores.
 
 import argparse
 import csv
+import hashlib
 import json
 import pathlib
 import time
+import types
 
 import jax
 
@@ -49,6 +51,65 @@ SCALARS = (
 )
 
 
+RUN_FIELDS = (
+    "time",
+    "edge_displacement",
+    "crack_length",
+    "interface_force",
+    "f_avg",
+    "n_attached",
+    "block_detach_time",
+    "n_outputs",
+    "result",
+    "instability_time",
+)
+
+
+def _run_name(cfg, seed):
+    """A cache file name that changes whenever anything in the config does."""
+    # what a quasistatic interface-failure run depends on (the dynamic solver's
+    # settings enter only through its mode: these studies do not switch)
+    key = (cfg.fibril, cfg.population, cfg.polymer, cfg.loading, cfg.solver, cfg.thresholds)
+    digest = hashlib.sha256((repr(key) + cfg.dynamic.mode).encode()).hexdigest()[:16]
+    return f"run_{digest}_seed{seed}.npz"
+
+
+def cached_run(cache, cfg, seed):
+    """Run (cfg, seed) or load it from `cache`; a cached run is a SimpleNamespace.
+
+    What is kept is what `sb.crack_metrics` and the figures read, so metrics can
+    be recomputed (new kappa or window) without re-running.
+    """
+    path = cache / _run_name(cfg, seed)
+    if not path.exists():
+        t0 = time.perf_counter()
+        res = sb.simulate(cfg, jax.random.PRNGKey(seed))
+        wall = time.perf_counter() - t0
+        k = int(res.n_outputs)
+        arrays = {f: np.asarray(getattr(res, f)) for f in RUN_FIELDS}
+        for f in (
+            "time",
+            "edge_displacement",
+            "crack_length",
+            "interface_force",
+            "f_avg",
+            "n_attached",
+        ):
+            arrays[f] = arrays[f][:k]
+        arrays["dissipated"] = np.asarray(res.energy["dissipated"])[:k]
+        arrays["block_length"] = np.asarray(res.block_length)
+        arrays["wall_s"] = np.asarray(wall)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)  # a killed run leaves no half-written cache entry
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    res = types.SimpleNamespace(**{f: d[f] for f in RUN_FIELDS})
+    res.energy = {"dissipated": d["dissipated"]}
+    res.block_length = float(d["block_length"])
+    return res, float(d["wall_s"])
+
+
 def config_for(study, value, n_blocks):
     s = dict(study)
     s[s.pop("param")] = value
@@ -74,6 +135,13 @@ def main(argv=None):
     ap.add_argument(
         "--values", type=float, nargs="+", default=None, help="override the study's values"
     )
+    ap.add_argument(
+        "--cache", default=None, help="folder of per-run results, reused (default: OUT/runs)"
+    )
+    ap.add_argument("--kappa", type=float, default=3.0, help="runaway factor (SPEC 8)")
+    ap.add_argument(
+        "--window", type=int, default=3, help="jumps in the running crack speed (SPEC 8)"
+    )
     args = ap.parse_args(argv)
     study = dict(STUDIES[args.fig])
     if args.values is not None:
@@ -83,18 +151,19 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
 
     runs, curves = [], {}
+    cache = pathlib.Path(args.cache or out / "runs")
+    cache.mkdir(parents=True, exist_ok=True)
     for value in study["values"]:
         cfg = config_for(study, value, args.n_blocks)
         for seed in range(args.seeds):
-            t0 = time.perf_counter()
-            res = sb.simulate(cfg, jax.random.PRNGKey(seed))
-            m = sb.crack_metrics(res)
+            res, wall = cached_run(cache, cfg, seed)
+            m = sb.crack_metrics(res, kappa=args.kappa, window=args.window)
             k = int(res.n_outputs)
             runs.append(
                 {
                     "value": value,
                     "seed": seed,
-                    "wall_s": time.perf_counter() - t0,
+                    "wall_s": wall,
                     "result": int(res.result),
                     **{key: m[key] for key in SCALARS},
                 }
@@ -114,7 +183,7 @@ def main(argv=None):
                     f"{key} = {m[key]:.4g}"
                     for key in ("initiation_time", "stable_speed", "critical_length")
                 )
-                + f" ({runs[-1]['wall_s']:.1f} s)",
+                + f" ({wall:.1f} s)",
                 flush=True,
             )
 

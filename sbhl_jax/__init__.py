@@ -17,6 +17,7 @@ from .kinetics import k_form as k_form
 from .kinetics import make_tables as make_tables
 from .kinetics import polymer_forces as polymer_forces
 from .kinetics import trial_step as trial_step
+from .params import DynamicParams as DynamicParams
 from .params import PolymerParams as PolymerParams
 from .params import PopulationParams as PopulationParams
 from .params import SolverParams as SolverParams
@@ -41,6 +42,7 @@ from . import metrics as metrics
 from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population
+from .dynamic import DYN_RESULTS as DYN_RESULTS
 from .metrics import crack_metrics as crack_metrics
 from .quasistatic import RESULTS as QS_RESULTS  # noqa: F401  (chain outcomes; pull has RESULTS)
 from .simulate import SimulationResult as SimulationResult

@@ -29,7 +29,7 @@ from .fibril import (
     stored_energy,
 )
 from .kinetics import BondState, BondTables, make_tables
-from .params import THRESHOLD_MODES, PolymerParams, PopulationParams, SolverParams
+from .params import THRESHOLD_MODES, DynamicParams, PolymerParams, PopulationParams, SolverParams
 from .population import Population, sample_population
 from .wlc import wlc_energy, wlc_force, wlc_tangent
 
@@ -53,6 +53,7 @@ class ChainConfig(eqx.Module):
     polymer: PolymerParams = eqx.field(default_factory=PolymerParams)
     loading: LoadingParams = eqx.field(default_factory=LoadingParams)
     solver: SolverParams = eqx.field(default_factory=lambda: SolverParams(dt_max=5e-4))
+    dynamic: DynamicParams = eqx.field(default_factory=DynamicParams)
     thresholds: str = eqx.field(default="deterministic", static=True)
     max_polymers_per_block: int | None = eqx.field(default=None, static=True)  # padding for sweeps
     output_rows: int | None = eqx.field(default=None, static=True)  # fixed by resolved()

@@ -2,7 +2,8 @@
 
 The crack grows in jumps of one block length a. The running crack speed is
 a / (time between successive jumps). The stable regime starts at initiation
-and ends at the first jump whose running speed exceeds `kappa` times the
+and ends at the first jump whose running speed (over the last `window` jumps)
+exceeds `kappa` times the
 stable speed fitted so far (a least-squares line of crack length vs time over
 the jumps of the regime), or at a quasistatic instability. The critical crack
 size is the crack length at that end.
@@ -43,8 +44,14 @@ def exact_crack_jumps(block_detach_time, block_length):
     return arrival[last], lengths[last]
 
 
-def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3):
-    """(stable speed nm/s, index of the last jump in the regime, whether it ended by runaway)."""
+def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3, window=1):
+    """(stable speed nm/s, index of the last jump in the regime, whether it ended by runaway).
+
+    The running speed at jump j is taken over the last `window` jumps,
+    (c_j - c_{j-w}) / (t_j - t_{j-w}): with w > 1 one fast jump (two blocks
+    detaching almost together, which the random contour lengths make common)
+    does not end the regime, a sustained acceleration does.
+    """
     n = len(t_jump)
     if n < 2:
         return np.nan, n - 1, False
@@ -54,8 +61,9 @@ def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3):
         m = j  # jumps 0..j-1 belong to the regime so far
         if m >= min_points:
             speed = np.polyfit(t_jump[:m], c_jump[:m], 1)[0]
-            dt = t_jump[j] - t_jump[j - 1]
-            running = (c_jump[j] - c_jump[j - 1]) / dt if dt > 0 else np.inf
+            i = max(j - window, 0)
+            dt = t_jump[j] - t_jump[i]
+            running = (c_jump[j] - c_jump[i]) / dt if dt > 0 else np.inf
             if running > kappa * speed:
                 return speed, j - 1, True
     m = n
@@ -64,7 +72,7 @@ def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3):
     return speed, end, False
 
 
-def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
+def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int = 1) -> dict:
     """Metrics of one run (or a list per run for a batched result), SPEC 8.
 
     Returns initiation_time (s), stable_speed (nm/s), critical_length (nm),
@@ -80,7 +88,7 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
         import jax
 
         return [
-            crack_metrics(jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points)
+            crack_metrics(jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points, window)
             for i in range(n_out.shape[0])
         ]
     t = _valid(result, "time")
@@ -97,7 +105,7 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3) -> dict:
     else:
         t_j, c_j = crack_jumps(t, c)
     initiation = float(t_j[0]) if len(t_j) else np.nan
-    speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points)
+    speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points, window)
     if len(t_j):
         crit_len, crit_time = float(c_j[last]), float(t_j[last])
         onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")

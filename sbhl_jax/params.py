@@ -150,5 +150,83 @@ class SolverParams(eqx.Module):
                 )
 
 
+SCHEMES = ("newton", "predictor_corrector")
+MODES = ("auto", "quasistatic", "dynamic")
+
+
+class DynamicParams(eqx.Module):
+    """Newmark-beta solver and the quasistatic-to-dynamic switch (SPEC 7).
+
+    `mode`: "auto" runs quasistatically and switches to dynamic when the largest
+    spring strain reaches (1 - switch_margin) ε_y or at a quasistatic
+    instability; "quasistatic" never switches; "dynamic" integrates from t = 0.
+    The dynamic phase ends `settle_time` after the first spring failure, when
+    every polymer has detached, after `max_duration`, or at the end of loading.
+    """
+
+    mode: str = eqx.field(default="auto", static=True)
+    scheme: str = eqx.field(default="newton", static=True)
+    beta: float = 0.25
+    gamma: float = 0.5
+    dt_initial: float = 1e-12  # s
+    dt_min: float = 1e-18  # s
+    dt_max: float = 1e-6  # s
+    growth: float = 1.5
+    corrector_rtol: float = 1e-6  # predictor-corrector: relative change of u and v (paper A2)
+    max_corrector_iter: int = eqx.field(default=100, static=True)
+    newton_rtol: float = 1e-10  # Newton: |residual| <= rtol · force scale, or
+    newton_utol: float = 1e-9  # nm: the last update moved no block by more than this
+    newton_max_iter: int = eqx.field(default=25, static=True)
+    strain_step: float = 1e-3  # most |Δε| in one step of a spring near or past yield
+    displacement_step: float = 0.2  # nm, most |Δu| of any free block in one step
+    local_error_tol: float = float("inf")  # nm, Zienkiewicz-Xie estimate per step (off)
+    unload_hysteresis: float = 0.01  # nm a block must retreat before its polymers unload
+    switch_margin: float = 0.02  # δ: switch at (1 - δ) ε_y
+    settle_time: float = 1e-9  # s simulated after the first spring failure
+    max_duration: float = 1e-3  # s, longest dynamic phase
+    output_interval: float = 1e-11  # s between dynamic outputs
+    output_rows: int = eqx.field(default=4000, static=True)
+    max_steps: int = eqx.field(default=1_000_000, static=True)  # trial steps
+
+    def __check_init__(self):
+        check_choice("DynamicParams", "mode", self.mode, MODES)
+        check_choice("DynamicParams", "scheme", self.scheme, SCHEMES)
+        for name in (
+            "beta",
+            "gamma",
+            "dt_initial",
+            "dt_min",
+            "dt_max",
+            "corrector_rtol",
+            "newton_rtol",
+            "newton_utol",
+            "strain_step",
+            "displacement_step",
+            "unload_hysteresis",
+            "settle_time",
+            "max_duration",
+            "output_interval",
+        ):
+            check_positive("DynamicParams", name, getattr(self, name))
+        if is_concrete(self.local_error_tol) and not float(self.local_error_tol) > 0.0:
+            raise ValueError(
+                f"DynamicParams.local_error_tol must be > 0 (inf: off), got {self.local_error_tol!r}"
+            )
+        check_positive("DynamicParams", "growth", self.growth)
+        if is_concrete(self.growth) and float(self.growth) < 1.0:
+            raise ValueError(f"DynamicParams.growth must be >= 1, got {self.growth!r}")
+        if is_concrete(self.switch_margin) and not 0.0 <= float(self.switch_margin) < 1.0:
+            raise ValueError(
+                f"DynamicParams.switch_margin must lie in [0, 1), got {self.switch_margin!r}"
+            )
+        for name in ("max_corrector_iter", "newton_max_iter", "output_rows", "max_steps"):
+            check_count("DynamicParams", name, getattr(self, name))
+        if is_concrete(self.dt_min) and is_concrete(self.dt_max):
+            if float(self.dt_min) > float(self.dt_max):
+                raise ValueError(
+                    f"DynamicParams.dt_min ({self.dt_min!r}) must not exceed dt_max ({self.dt_max!r})"
+                )
+
+
 def check_thresholds(owner: str, thresholds: str) -> None:
     check_choice(owner, "thresholds", thresholds, THRESHOLD_MODES)

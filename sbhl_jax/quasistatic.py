@@ -45,6 +45,7 @@ class RESULTS(enum.IntEnum):
     qs_instability = 1
     nonfinite = 2
     max_trials_reached = 3
+    switched = 4  # handed over to the dynamic solver (DynamicParams.mode = "auto")
 
     @property
     def message(self) -> str:
@@ -53,6 +54,7 @@ class RESULTS(enum.IntEnum):
             1: "quasistatic instability: equilibrium lost at the minimum step",
             2: "a displacement or force became NaN or inf",
             3: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
+            4: "switched to the dynamic solver near yield",
         }[int(self)]
 
 
@@ -79,6 +81,7 @@ class Outputs(eqx.Module):
     n_attached: jax.Array  # [T]
     block_displacement: jax.Array  # [T, n] nm
     spring_force: jax.Array  # [T, n-1] pN
+    polymer_force: jax.Array  # [T, n] pN, F_p,i of each block
     energy: jax.Array  # [T, 6] pN·nm, ENERGY_FIELDS
     mode: jax.Array  # [T] MODE_*
 
@@ -133,6 +136,7 @@ def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode)
         n_attached=put(out.n_attached, jnp.sum(attached_per_block(bonds, tables), dtype=jnp.int32)),
         block_displacement=put(out.block_displacement, u),
         spring_force=put(out.spring_force, spring_forces(u, history, fib)),
+        polymer_force=put(out.polymer_force, f),
         energy=put(out.energy, e),
         mode=put(out.mode, jnp.asarray(mode, jnp.int32)),
     )
@@ -154,6 +158,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         n_attached=jnp.zeros((t_out,), jnp.int32),
         block_displacement=jnp.zeros((t_out, n), dtype),
         spring_force=jnp.zeros((t_out, n - 1), dtype),
+        polymer_force=jnp.zeros((t_out, n), dtype),
         energy=jnp.zeros((t_out, len(ENERGY_FIELDS)), dtype),
         mode=jnp.zeros((t_out,), jnp.int32),
     )
@@ -231,6 +236,18 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     )
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
     finite = jnp.all(finite_blocks) & trial.finite
+    if config.dynamic.mode == "auto":
+        # switch (SPEC 7) at the first step whose largest spring strain reaches
+        # (1 - δ) ε_y; a step that would pass ε_y itself is halved instead, so the
+        # dynamic phase always starts before yield
+        eps_top = jnp.max(strains(u1, fib))
+        to_switch = eps_top >= (1.0 - config.dynamic.switch_margin) * fib.yield_strain
+        past_yield = (eps_top >= fib.yield_strain) & (
+            jnp.max(state.history.max_strain) < fib.yield_strain
+        )
+        too_coarse = too_coarse | (past_yield & ~at_floor)
+    else:
+        to_switch = jnp.asarray(False)
     accept = converged & finite & (~too_coarse | at_floor)
     unstable = ~converged & at_floor
 
@@ -261,6 +278,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
 
     result = state.result
+    result = jnp.where(accept & to_switch, RESULTS.switched, result)
     result = jnp.where(unstable & finite, RESULTS.qs_instability, result)
     result = jnp.where(~finite & at_floor, RESULTS.nonfinite, result)
     result = jnp.where(

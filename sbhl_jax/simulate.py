@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import sys
 import time as _time
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import dynamic
 from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
+from .dynamic import DYN_RESULTS, DynState
 from .quasistatic import ENERGY_FIELDS, RESULTS, QSState, init_state, run_chunk
 
 
@@ -31,6 +34,7 @@ class SimulationResult(eqx.Module):
     energy: dict  # name -> [T] pN·nm (ENERGY_FIELDS, stored, dissipated, balance_error)
     block_displacement: jax.Array  # [T, n] nm
     spring_force: jax.Array  # [T, n-1] pN
+    polymer_force: jax.Array  # [T, n] pN, F_p,i of each block
     mode: jax.Array  # [T] 0 quasistatic, 1 dynamic
     n_attached: jax.Array  # [T]
     block_detach_time: jax.Array  # [n] s, exact time each block lost its last polymer (NaN: never)
@@ -38,59 +42,121 @@ class SimulationResult(eqx.Module):
     result: jax.Array  # RESULTS code
     instability_time: jax.Array  # s, NaN if none
     stats: dict  # trial / accepted / forced steps, Newton iterations
+    switch_time: jax.Array = None  # s, start of the dynamic phase (NaN: none)
+    break_time: jax.Array = None  # s, first spring failure in the dynamic phase (NaN: none)
+    dynamic_result: jax.Array = None  # DYN_RESULTS code of the dynamic phase (-1: none)
+    # every polymer's events (SPEC 3): [M, N+1] slots (blocks × polymers, padded),
+    # column k < N the k-th loop release, column N the end bond; NaN: not (yet)
+    event_time: jax.Array = None  # s
+    event_extension: jax.Array = None  # nm, the block's displacement at the event
     fibril_length: float = eqx.field(static=True, default=2000.0)
     block_length: float = eqx.field(static=True, default=20.0)
 
 
-def _to_result(state: QSState, config: ChainConfig) -> SimulationResult:
+def _merge_rows(qs_out, n_qs, dyn_out, n_dyn):
+    """Quasistatic rows 0..n_qs-1, then dynamic rows 0..n_dyn-1, then the last row repeated."""
+
+    def one(q, nq, d, nd):
+        rows = jnp.arange(q.shape[0] + d.shape[0])
+        total = nq + nd
+        r = jnp.where(rows < total, rows, total - 1)
+        from_q = q[jnp.clip(r, 0, q.shape[0] - 1)]
+        from_d = d[jnp.clip(r - nq, 0, d.shape[0] - 1)]
+        pick = (r < nq).reshape((-1,) + (1,) * (q.ndim - 1))
+        return jnp.where(pick, from_q, from_d)
+
+    def merge(q, d):
+        if n_qs.ndim == 0:
+            return one(q, n_qs, d, n_dyn)
+        return jax.vmap(one)(q, n_qs, d, n_dyn)
+
+    return jax.tree.map(merge, qs_out, dyn_out)
+
+
+def _to_result(
+    state: QSState, config: ChainConfig, dyn: DynState | None = None
+) -> SimulationResult:
     o = state.out
     n_valid = state.n_out
+    if dyn is not None:
+        n_dyn = jnp.minimum(dyn.n_out, config.dynamic.output_rows)  # the rest were dropped
+        o = _merge_rows(o, state.n_out, dyn.out, n_dyn)
+        n_valid = state.n_out + n_dyn
+    else:
 
-    def pad_one(a, n):
-        rows = jnp.arange(a.shape[0])
-        return a[jnp.where(rows < n, rows, n - 1)]
+        def pad_one(a, n):
+            rows = jnp.arange(a.shape[0])
+            return a[jnp.where(rows < n, rows, n - 1)]
 
-    def pad(a):
-        # rows past the last output repeat it: padded outputs plot and reduce sanely
-        if n_valid.ndim == 0:
-            return pad_one(a, n_valid)
-        return jax.vmap(pad_one)(a, n_valid)
+        def pad(a):
+            # rows past the last output repeat it: padded outputs plot and reduce sanely
+            if n_valid.ndim == 0:
+                return pad_one(a, n_valid)
+            return jax.vmap(pad_one)(a, n_valid)
 
-    e = pad(o.energy)
+        o = jax.tree.map(pad, o)
+
+    e = o.energy
     energy = {k: e[..., i] for i, k in enumerate(ENERGY_FIELDS)}
     energy["stored"] = energy["stored_springs"] + energy["stored_polymers"] + energy["kinetic"]
     energy["dissipated"] = energy["dissipated_polymers"] + energy["dissipated_fibril"]
     energy["balance_error"] = energy["external_work"] - energy["stored"] - energy["dissipated"]
-    f_int = pad(o.interface_force)
+    f_int = o.interface_force
+    nan = jnp.full_like(state.t, jnp.nan)
+    stats = {
+        "trial_steps": state.n_trials,
+        "accepted_steps": state.n_accepted,
+        "forced_steps": state.n_forced,
+        "newton_iterations": state.n_newton,
+        # a rejected step counts under every cause that applied
+        "rejected_newton": state.rejections[..., 0],
+        "rejected_event_overshoot": state.rejections[..., 1],
+        "rejected_double_event": state.rejections[..., 2],
+        "rejected_deferred_events": state.rejections[..., 3],
+        "rejected_integration": state.rejections[..., 4],
+    }
+    if dyn is not None:
+        stats.update(
+            {
+                "dynamic_trial_steps": dyn.n_trials,
+                "dynamic_accepted_steps": dyn.n_accepted,
+                "dynamic_iterations": dyn.n_iter,
+                "dynamic_rejected_convergence": dyn.rejections[..., 0],
+                "dynamic_rejected_events": dyn.rejections[..., 1]
+                + dyn.rejections[..., 2]
+                + dyn.rejections[..., 3]
+                + dyn.rejections[..., 4],
+                "dynamic_rejected_motion": dyn.rejections[..., 5],
+                "dynamic_outputs_dropped": jnp.maximum(dyn.n_out - config.dynamic.output_rows, 0),
+            }
+        )
+    active = None if dyn is None else _dyn_active(dyn)
     return SimulationResult(
-        time=pad(o.time),
-        edge_displacement=pad(o.edge_displacement),
-        crack_length=pad(o.crack_length),
+        time=o.time,
+        edge_displacement=o.edge_displacement,
+        crack_length=o.crack_length,
         interface_force=f_int,
         f_avg=f_int / config.fibril.length,
         energy=energy,
-        block_displacement=pad(o.block_displacement),
-        spring_force=pad(o.spring_force),
-        mode=pad(o.mode),
-        n_attached=pad(o.n_attached),
-        block_detach_time=state.block_detach_time,
+        block_displacement=o.block_displacement,
+        spring_force=o.spring_force,
+        polymer_force=o.polymer_force,
+        mode=o.mode,
+        n_attached=o.n_attached,
+        block_detach_time=state.block_detach_time if dyn is None else dyn.block_detach_time,
         n_outputs=n_valid,
         result=state.result,
         instability_time=jnp.where(
             state.result == RESULTS.qs_instability, state.fail_time, jnp.nan
         ),
-        stats={
-            "trial_steps": state.n_trials,
-            "accepted_steps": state.n_accepted,
-            "forced_steps": state.n_forced,
-            "newton_iterations": state.n_newton,
-            # a rejected step counts under every cause that applied
-            "rejected_newton": state.rejections[..., 0],
-            "rejected_event_overshoot": state.rejections[..., 1],
-            "rejected_double_event": state.rejections[..., 2],
-            "rejected_deferred_events": state.rejections[..., 3],
-            "rejected_integration": state.rejections[..., 4],
-        },
+        stats=stats,
+        switch_time=nan if dyn is None else jnp.where(active, dyn.t_switch, jnp.nan),
+        break_time=nan if dyn is None else dyn.t_break,
+        dynamic_result=jnp.full_like(state.result, -1)
+        if dyn is None
+        else jnp.where(active, dyn.result, -1),
+        event_time=(state.bonds if dyn is None else dyn.bonds).event_time,
+        event_extension=(state.bonds if dyn is None else dyn.bonds).event_extension,
         fibril_length=float(config.fibril.length),
         block_length=float(config.fibril.block_length),
     )
@@ -119,6 +185,38 @@ def _done(state, config) -> bool:
     )
 
 
+def _dyn_active(dyn: DynState):
+    """Runs that have a dynamic phase (the others were given t_end = t_switch)."""
+    return dyn.t_end > dyn.t_switch
+
+
+def _dyn_done(dyn: DynState, config) -> bool:
+    return not bool(np.any(np.asarray(jax.jit(dynamic.running, static_argnums=1)(dyn, config))))
+
+
+def _dyn_init(state, tables, config):
+    """The dynamic phase's start, for every run that switched (or all, in mode "dynamic")."""
+    dyn = dynamic.init_from_quasistatic(state, tables, config)
+    if config.dynamic.mode == "dynamic":
+        go = jnp.asarray(True)
+    else:
+        go = (state.result == RESULTS.switched) | (state.result == RESULTS.qs_instability)
+    return eqx.tree_at(lambda d: d.t_end, dyn, jnp.where(go, dyn.t_end, dyn.t_switch))
+
+
+_dyn_init_jit = jax.jit(_dyn_init)
+_dyn_chunk_jit = jax.jit(dynamic.run_chunk, static_argnames=("n_trials",))
+
+
+def _wants_dynamic(state, config) -> bool:
+    if config.dynamic.mode == "quasistatic":
+        return False
+    if config.dynamic.mode == "dynamic":
+        return True
+    r = np.asarray(state.result)
+    return bool(np.any((r == RESULTS.switched) | (r == RESULTS.qs_instability)))
+
+
 def _check_config(config: ChainConfig):
     if not isinstance(config, ChainConfig):
         raise TypeError(f"simulate needs a ChainConfig, got {type(config).__name__}")
@@ -140,19 +238,40 @@ def _progress(state, config, started, stream):
     stream.flush()
 
 
-def _drive(state, tables, config, chunk, progress):
+def _drive(state, tables, config, chunk, progress, done=_done, show=_progress):
     """Call the jitted `chunk(state, tables)` until every run has ended."""
     started = _time.perf_counter()
-    while not _done(state, config):
+    while not done(state, config):
         state = chunk(state, tables)
         if progress:
-            _progress(state, config, started, sys.stderr)
+            show(state, config, started, sys.stderr)
     if progress:
         sys.stderr.write("\n")
     return state
 
 
-def _raise_on_failure(result: SimulationResult, state: QSState):
+def _dyn_progress(state, config, started, stream):
+    t = float(np.max(np.asarray(state.t - state.t_switch)))
+    stream.write(
+        f"\r[dynamic] t - t_switch = {t * 1e9:10.3f} ns  steps = {int(np.max(np.asarray(state.n_trials)))}"
+        f"  ({_time.perf_counter() - started:5.1f} s)"
+    )
+    stream.flush()
+
+
+def _run(state, tables, config, qs_chunk, dyn_chunk, progress, batched):
+    """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7)."""
+    if config.dynamic.mode != "dynamic":
+        state = _drive(state, tables, config, qs_chunk, progress)
+    if not _wants_dynamic(state, config):
+        return state, None
+    init = jax.jit(jax.vmap(lambda s, t: _dyn_init(s, t, config))) if batched else None
+    dyn = init(state, tables) if batched else _dyn_init_jit(state, tables, config)
+    dyn = _drive(dyn, tables, config, dyn_chunk, progress, done=_dyn_done, show=_dyn_progress)
+    return state, dyn
+
+
+def _raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | None = None):
     codes = np.atleast_1d(np.asarray(result.result))
     blocks = np.atleast_1d(np.asarray(state.fail_block))
     times = np.atleast_1d(np.asarray(state.fail_time))
@@ -165,6 +284,26 @@ def _raise_on_failure(result: SimulationResult, state: QSState):
             )
         if code == RESULTS.max_trials_reached:
             raise RuntimeError(f"run {i}: {RESULTS(code).message}")
+    if dyn is None:
+        return
+    dropped = int(np.max(np.asarray(result.stats["dynamic_outputs_dropped"])))
+    if dropped:
+        warnings.warn(
+            f"{dropped} dynamic outputs did not fit in DynamicParams.output_rows: raise it "
+            "or output_interval (the run itself is complete; its last rows are missing)",
+            stacklevel=3,
+        )
+    codes = np.atleast_1d(np.asarray(result.dynamic_result))
+    blocks = np.atleast_1d(np.asarray(dyn.fail_block))
+    times = np.atleast_1d(np.asarray(dyn.fail_time))
+    trials = np.atleast_1d(np.asarray(dyn.n_trials))
+    for i, code in enumerate(codes):
+        if code > 0:
+            err = FloatingPointError if code == DYN_RESULTS.nonfinite else RuntimeError
+            raise err(
+                f"run {i}, dynamic phase: {DYN_RESULTS(code).message} at dynamic step "
+                f"{int(trials[i])}, t = {times[i]:.9g} s, block {int(blocks[i])}"
+            )
 
 
 def simulate(
@@ -175,20 +314,28 @@ def simulate(
     progress: bool = False,
     throw: bool = True,
 ) -> SimulationResult:
-    """One quasistatic chain run (SPEC 7). A quasistatic instability is a result, not an
-    error: it ends the run and its time is `instability_time`."""
+    """One chain run (SPEC 7): quasistatic, switching to the dynamic solver near yield or
+    at a quasistatic instability (`config.dynamic.mode`). A quasistatic instability is a
+    result, not an error: its time is `instability_time`, and in mode "auto" the run
+    continues dynamically from the last equilibrium."""
     require_x64()
     config = ChainConfig() if config is None else config
     _check_config(config)
     config = config.resolved()
     key = jax.random.PRNGKey(0) if key is None else key
     tables, state = _setup(key, config)
-    state = _drive(
-        state, tables, config, lambda s, t: _chunk_jit(s, t, config, n_trials=chunk_size), progress
+    state, dyn = _run(
+        state,
+        tables,
+        config,
+        lambda s, t: _chunk_jit(s, t, config, n_trials=chunk_size),
+        lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
+        progress,
+        batched=False,
     )
-    res = _to_result(state, config)
+    res = _to_result(state, config, dyn)
     if throw:
-        _raise_on_failure(res, state)
+        _raise_on_failure(res, state, dyn)
     return res
 
 
@@ -220,8 +367,9 @@ def simulate_ensemble(
         spec = NamedSharding(mesh, PartitionSpec("batch"))
         tables, state = jax.device_put((tables, state), spec)
     chunk = jax.jit(jax.vmap(lambda s, t: run_chunk(s, t, config, chunk_size)))
-    state = _drive(state, tables, config, chunk, progress)
-    res = _to_result(state, config)
+    dyn_chunk = jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, chunk_size)))
+    state, dyn = _run(state, tables, config, chunk, dyn_chunk, progress, batched=True)
+    res = _to_result(state, config, dyn)
     if throw:
-        _raise_on_failure(res, state)
+        _raise_on_failure(res, state, dyn)
     return res

@@ -181,6 +181,7 @@ def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
         fibril=sb.FibrilParams(n_blocks=8, length=160.0, side=10.0, mineralization=0.0),
         population=sb.PopulationParams(density=5.0, n_bonds=2),
         loading=sb.LoadingParams(duration=0.25),
+        dynamic=sb.DynamicParams(mode="quasistatic"),  # no switch here: see test_dynamic.py
     )
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)

@@ -1,0 +1,468 @@
+"""Dynamic solver: Newmark-beta on the chain's equations of motion (paper A2; SPEC 7).
+
+    m ü_i = s_{i-1} - s_i - F_p,i(u_i),  i = 1..n-1,  u_0 = v_0 t     (A2.1)
+
+Newmark (A2.2-A2.3), γ = 1/2, β = 1/4 (average acceleration: second order,
+unconditionally stable, no numerical damping):
+
+    u_{t+Δt} = u_t + Δt v_t + Δt² [(1/2 - β) a_t + β a_{t+Δt}]
+    v_{t+Δt} = v_t + Δt [(1 - γ) a_t + γ a_{t+Δt}]
+
+The implicit a_{t+Δt} is found either by the paper's predictor-corrector
+(fixed-point) iteration, a ← F(u(a))/m, to a relative change of
+`corrector_rtol` in displacements and velocities, which converges only while
+β Δt² ω_max² < 1 (Δt below about sqrt(m/k) ≈ 1e-11 s), or by Newton on the
+tridiagonal tangent of  m (u - u_pred)/(β Δt²) - F(u) = 0, which takes any
+step. Newton is the default: the approach to yield after a switch spans
+~1e-5 s of nearly static motion, which the fixed-point iteration would have to
+cross in 1e-11 s steps.
+
+Step control: as in the quasistatic solver (events, double events, deferred
+events, rate-integral error), plus the motion itself: no spring strain may
+change by more than `strain_step` and no free block move by more than
+`displacement_step` in one step. This resolves the fast motions (a yielding
+spring's recoil, a fibril breaking: Δt ≈ 1e-12 s) and lets the step grow to
+`dt_max` while the motion is slow. The Zienkiewicz-Xie local error estimate,
+e = |β - 1/6| Δt² |a_{t+Δt} - a_t|, is available (`local_error_tol`) but off by
+default: the model has no damping, every bond rupture sets the chain ringing
+at ω ≈ 2 sqrt(k/m) with amplitudes of 1e-5 nm, and the estimate would then
+hold Δt near 1/ω for good, although the unresolved ringing (bounded, since
+average acceleration neither damps nor amplifies) changes no force by more
+than 1e-4 of its value. A step that fails to converge is halved down to
+`dt_min`; there the run stops with an error naming time and block.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .chain import (
+    _evaluate,
+    attached_per_block,
+    energy_account,
+    reaction_force,
+    strains,
+)
+from .fibril import SpringHistory, spring_tangent, update_history
+from .kinetics import BondState, BondTables, commit, trial_step
+from .params import DynamicParams
+from .quasistatic import ENERGY_FIELDS, MODE_DYNAMIC, Outputs, QSState, _record
+
+
+class DYN_RESULTS(enum.IntEnum):
+    successful = 0
+    not_converged = 1  # the implicit step failed at dt_min
+    nonfinite = 2
+    max_steps_reached = 3
+
+    @property
+    def message(self) -> str:
+        return {
+            0: "completed",
+            1: "the Newmark step did not converge at the minimum time step",
+            2: "a displacement or force became NaN or inf",
+            3: "too many dynamic steps: raise DynamicParams.max_steps",
+        }[int(self)]
+
+
+# --------------------------------------------------------------------------
+# the Newmark step on free degrees of freedom (generic: tests drive it directly)
+
+
+def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None):
+    """One Newmark step of  m ü = F(u)  for the free dofs.
+
+    evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du). `trust(u, du)`
+    optionally shrinks a Newton update (a factor in (0, 1]); `guess` is Newton's
+    starting u_{t+Δt} (default: the constant-acceleration predictor). Returns
+    (u1, v1, a1, converged, iterations, worst_dof).
+    """
+    beta, gamma = p.beta, p.gamma
+    u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
+    v_pred = v + dt * (1.0 - gamma) * a
+    c = beta * dt**2
+
+    if p.scheme == "predictor_corrector":
+        # the paper's iteration: assume a, correct u and v, recompute a
+        def cond(s):
+            _, _, done, it = s
+            return ~done & (it < p.max_corrector_iter)
+
+        def body(s):
+            a_k, _, _, it = s
+            u_k = u_pred + c * a_k
+            f, _, _ = evaluate(u_k)
+            a_new = f / mass
+            du = c * jnp.abs(a_new - a_k)
+            dv = gamma * dt * jnp.abs(a_new - a_k)
+            u_new = u_pred + c * a_new
+            v_new = v_pred + gamma * dt * a_new
+            tiny = 1e-300
+            done = (
+                jnp.max(du) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(u_new)), tiny)
+            ) & (jnp.max(dv) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(v_new)), tiny))
+            done = done | (jnp.max(du) == 0.0)
+            return a_new, du, done, it + 1
+
+        a1, du, converged, it = jax.lax.while_loop(
+            cond, body, (a, jnp.zeros_like(a), jnp.asarray(False), jnp.asarray(0))
+        )
+        converged = converged & jnp.all(jnp.isfinite(a1))
+        u1 = u_pred + c * a1
+        worst = jnp.argmax(jnp.where(jnp.isfinite(du), du, jnp.inf))
+    else:
+        # Newton on the correction w = u_{t+Δt} - u_start from a starting point:
+        #   g(w) = m (u_start - u_pred)/(β Δt²) + m w/(β Δt²) - F(u_start + w) = 0.
+        # The unknown is a small displacement, so neither a tiny Δt (m/(β Δt²) huge)
+        # nor the aliased accelerations of ringing at Δt above 1/ω (|β Δt² a| huge)
+        # costs digits of u, as Newton on u or on a would
+        u_start = u_pred + c * a if guess is None else guess
+        m_eff = mass / c
+        g_start = m_eff * (u_start - u_pred)
+
+        def resid(w):
+            f, scale, (lo, di, up) = evaluate(u_start + w)
+            inertia = g_start + m_eff * w
+            g = inertia - f
+            return g, jnp.maximum(scale, jnp.max(jnp.abs(inertia))), (-lo, m_eff - di, -up)
+
+        def err(g, scale):
+            return jnp.max(jnp.abs(g)) / jnp.maximum(scale, 1e-300)
+
+        def done(g, scale, dw):
+            # force residual small, or the last update below `newton_utol`
+            return (err(g, scale) <= p.newton_rtol) | (dw <= p.newton_utol)
+
+        def cond(s):
+            _, g, scale, _, dw, it = s
+            return ~done(g, scale, dw) & (it < p.newton_max_iter) & jnp.isfinite(err(g, scale))
+
+        def body(s):
+            w, g, _, (lo, di, up), _, it = s
+            dw = jax.lax.linalg.tridiagonal_solve(lo, di, up, -g[:, None])[:, 0]
+            if trust is not None:
+                dw = dw * trust(u_start + w, dw)
+            w = w + dw
+            g, scale, tang = resid(w)
+            return w, g, scale, tang, jnp.max(jnp.abs(dw)), it + 1
+
+        w0 = jnp.zeros_like(u)
+        g0, s0, t0 = resid(w0)
+        w, g, scale, _, dw, it = jax.lax.while_loop(
+            cond, body, (w0, g0, s0, t0, jnp.asarray(jnp.inf, u.dtype), jnp.asarray(0))
+        )
+        converged = done(g, scale, dw) & jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(g))
+        u1 = u_start + w
+        a1 = ((u_start - u_pred) + w) / c
+        worst = jnp.argmax(jnp.where(jnp.isfinite(g), jnp.abs(g), jnp.inf))
+    v1 = v_pred + gamma * dt * a1
+    return u1, v1, a1, converged, it, worst
+
+
+def local_error(a0, a1, dt, p: DynamicParams):
+    """Zienkiewicz-Xie estimate of Newmark's local displacement error (nm), per dof."""
+    return jnp.abs(p.beta - 1.0 / 6.0) * dt**2 * jnp.abs(a1 - a0)
+
+
+# --------------------------------------------------------------------------
+# the chain
+
+
+class DynState(eqx.Module):
+    t: jax.Array
+    u: jax.Array  # [n] nm
+    velocity: jax.Array  # [n] nm/s
+    acceleration: jax.Array  # [n] nm/s² (block 0: 0)
+    u_peak: jax.Array  # [n] nm, largest displacement of each block so far
+    dt: jax.Array
+    bonds: BondState
+    history: SpringHistory
+    external_work: jax.Array
+    reaction: jax.Array
+    dissipated_polymers: jax.Array
+    n_attached: jax.Array
+    block_detach_time: jax.Array
+    t_switch: jax.Array  # s, start of the dynamic phase
+    t_break: jax.Array  # s, first spring failure (NaN: none)
+    t_end: jax.Array  # s, the phase ends here (moves to t_break + settle_time)
+    n_trials: jax.Array
+    n_accepted: jax.Array
+    n_iter: jax.Array
+    rejections: jax.Array  # [6] convergence, overshoot, double, deferred, integration, local error
+    result: jax.Array
+    fail_time: jax.Array
+    fail_block: jax.Array
+    n_out: jax.Array
+    t_out: jax.Array  # s, time of the last output row
+    out: Outputs
+
+
+def _chain_dofs(u0_next, history, bonds, tables, config):
+    """evaluate(u_free) for newmark_step, with the edge block at u0_next."""
+
+    def evaluate(u_free):
+        u = jnp.concatenate([u0_next[None], u_free])
+        return _evaluate(u, history, bonds, tables, config)
+
+    fib = config.fibril
+
+    def trust(u_free, du):
+        # as in the quasistatic Newton, no update moves a strain by more than a quarter
+        # tooth, but only for springs near or past yield, where the law softens: an
+        # elastic chain ringing at steps far above 1/ω needs full Newton updates
+        d_full = jnp.concatenate([jnp.zeros((1,), du.dtype), du])
+        u = jnp.concatenate([u0_next[None], u_free])
+        eps = strains(u, fib)
+        d_eps = jnp.abs(d_full[:-1] - d_full[1:]) / fib.block_length
+        near = (jnp.abs(eps) + d_eps >= 0.9 * fib.yield_strain) | (
+            history.max_strain >= fib.yield_strain
+        )
+        d_eps = jnp.max(jnp.where(near, d_eps, 0.0))
+        return jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
+
+    return evaluate, trust
+
+
+def kinetic_energy(v, config):
+    """Σ_{i>=1} m v_i² / 2 (pN·nm); the edge block's is imposed and constant."""
+    return 0.5 * config.fibril.block_mass * jnp.sum(v[1:] ** 2)
+
+
+def _empty_outputs(config, dtype, n):
+    rows = config.dynamic.output_rows
+    return Outputs(
+        time=jnp.zeros((rows,), dtype),
+        edge_displacement=jnp.zeros((rows,), dtype),
+        crack_length=jnp.zeros((rows,), dtype),
+        interface_force=jnp.zeros((rows,), dtype),
+        n_attached=jnp.zeros((rows,), jnp.int32),
+        block_displacement=jnp.zeros((rows, n), dtype),
+        spring_force=jnp.zeros((rows, n - 1), dtype),
+        polymer_force=jnp.zeros((rows, n), dtype),
+        energy=jnp.zeros((rows, len(ENERGY_FIELDS)), dtype),
+        mode=jnp.zeros((rows,), jnp.int32),
+    )
+
+
+def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
+    """Continue dynamically from a quasistatic state: displacements, bonds and spring
+    history as they are, velocities from the last accepted quasistatic step, and the
+    accelerations of the residual forces there (zero up to the Newton tolerance)."""
+    n = config.fibril.n_blocks
+    dtype = qs.u.dtype
+    p = config.dynamic
+    r, _, (lower, diag, upper) = _evaluate(qs.u, qs.history, qs.bonds, tables, config)
+    acc = jnp.concatenate([jnp.zeros((1,), dtype), r / config.fibril.block_mass])
+    velocity = qs.velocity.at[0].set(config.loading.speed)
+    if p.mode == "dynamic":
+        # a run that starts dynamic starts smoothly: the free blocks get the velocities
+        # of the quasistatic response to the edge's motion, J v = -(∂R/∂u_0) v_0,
+        # instead of a jerk that would leave the whole chain ringing
+        fib = config.fibril
+        first = jax.tree.map(lambda a: a[:1], qs.history)
+        k0 = fib.area * spring_tangent(strains(qs.u, fib)[:1], first, fib) / fib.block_length
+        rhs = jnp.zeros((n - 1,), dtype).at[0].set(-k0[0] * config.loading.speed)
+        v_free = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, rhs[:, None])[:, 0]
+        velocity = velocity.at[1:].set(v_free)
+    return DynState(
+        t=qs.t,
+        u=qs.u,
+        velocity=velocity,
+        acceleration=acc,
+        u_peak=qs.u,
+        dt=jnp.asarray(p.dt_initial, dtype),
+        bonds=qs.bonds,
+        history=qs.history,
+        external_work=qs.external_work,
+        reaction=qs.reaction,
+        dissipated_polymers=qs.dissipated_polymers,
+        n_attached=qs.n_attached,
+        block_detach_time=qs.block_detach_time,
+        t_switch=qs.t,
+        t_break=jnp.asarray(jnp.nan, dtype),
+        t_end=jnp.minimum(qs.t + p.max_duration, config.loading.duration),
+        n_trials=jnp.asarray(0, jnp.int32),
+        n_accepted=jnp.asarray(0, jnp.int32),
+        n_iter=jnp.asarray(0, jnp.int32),
+        rejections=jnp.zeros((6,), jnp.int32),
+        result=jnp.asarray(int(DYN_RESULTS.successful), jnp.int32),
+        fail_time=jnp.asarray(jnp.nan, dtype),
+        fail_block=jnp.asarray(-1, jnp.int32),
+        n_out=jnp.asarray(0, jnp.int32),
+        t_out=qs.t - 2 * p.output_interval,  # the first accepted step is recorded
+        out=_empty_outputs(config, dtype, n),
+    )
+
+
+def running(state: DynState, config):
+    return (
+        (state.t < state.t_end) & (state.n_attached > 0) & (state.result == DYN_RESULTS.successful)
+    )
+
+
+def step(state: DynState, tables: BondTables, config) -> DynState:
+    """One Newmark trial step with the quasistatic solver's event rules."""
+    p, sol, load, fib = config.dynamic, config.solver, config.loading, config.fibril
+    n = fib.n_blocks
+    width = tables.shape[1]
+    t1 = jnp.minimum(state.t + state.dt, state.t_end)
+    dt = t1 - state.t
+    u0_next = load.speed * t1
+    evaluate, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
+    uf, vf, af, converged, iters, worst = newmark_step(
+        evaluate,
+        state.u[1:],
+        state.velocity[1:],
+        state.acceleration[1:],
+        dt,
+        fib.block_mass,
+        p,
+        trust=trust,
+        # Newton starts from the chain translated with the edge: near the answer for
+        # slow motion, and not thrown off by the aliased accelerations of ringing at
+        # steps above 1/ω (the constant-acceleration predictor can land Newton on a
+        # spurious, buckled branch of the spring law there)
+        guess=state.u[1:] + (u0_next - state.u[0]),
+    )
+    zero = jnp.zeros((1,), uf.dtype)
+    u1 = jnp.concatenate([u0_next[None], uf])
+    v1 = jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf])
+    a1 = jnp.concatenate([zero, af])
+
+    x_slots = jnp.pad(jnp.repeat(u1, width), (0, tables.n_slots - n * width))
+    # a block loads its polymers unless it has retreated by more than
+    # `unload_hysteresis` from its largest displacement: the ringing that every
+    # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
+    loading_block = u1 > state.u_peak - p.unload_hysteresis
+    loading = jnp.pad(jnp.repeat(loading_block, width), (0, tables.n_slots - n * width))
+    trial = trial_step(state.bonds, tables, x_slots, dt, loading, config.polymer)
+    bad_event = (trial.max_overshoot > sol.event_tol) & (
+        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
+    )
+    coarse_integral = trial.integration_error > sol.integration_tol
+    # the strain of a spring near or past yield is resolved to `strain_step` (its
+    # saw-tooth law has teeth of 0.02); elastic springs are resolved through the
+    # block motion, and a broken one carries nothing
+    eps0, eps1 = strains(state.u, fib), strains(u1, fib)
+    plastic = (
+        jnp.maximum(jnp.maximum(eps0, eps1), state.history.max_strain)
+        >= (1.0 - p.switch_margin) * fib.yield_strain
+    )
+    d_eps = jnp.max(jnp.where(plastic & ~state.history.broken, jnp.abs(eps1 - eps0), 0.0))
+    d_u = jnp.max(jnp.abs(uf - state.u[1:]))
+    # how much of its motion allowance the step used (> 1: too coarse); motion
+    # scales with Δt, so the next step is sized from it rather than by halving
+    used = jnp.maximum(d_eps / p.strain_step, d_u / p.displacement_step)
+    used = jnp.maximum(
+        used, jnp.max(local_error(state.acceleration[1:], af, dt, p)) / p.local_error_tol
+    )
+    used = jnp.where(jnp.isfinite(used), used, jnp.inf)
+    coarse_motion = used > 1.0
+    too_coarse = bad_event | trial.double_event | trial.deferred | coarse_integral | coarse_motion
+    at_floor = dt <= p.dt_min * (1 + 1e-9)
+    finite = jnp.all(jnp.isfinite(u1)) & trial.finite
+    accept = converged & finite & (~too_coarse | at_floor)
+
+    bonds = commit(state.bonds, trial, tables, t1, accept)
+    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
+    history = update_history(strains(u1, fib), state.history, fib)
+    r_post = reaction_force(u1, history, bonds, tables, config)
+    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
+    diss = state.dissipated_polymers + trial.dissipated
+    att_block = attached_per_block(bonds, tables)
+    n_att = jnp.sum(att_block, dtype=jnp.int32)
+
+    broke_now = accept & jnp.any(history.broken & ~state.history.broken) & jnp.isnan(state.t_break)
+    t_break = jnp.where(broke_now, t1, state.t_break)
+    t_end = jnp.where(broke_now, jnp.minimum(state.t_end, t1 + p.settle_time), state.t_end)
+
+    # one row per output_interval at most, and one per step where steps are longer
+    t_next = state.t_out + p.output_interval
+    ended = (t1 >= t_end) | (n_att == 0)
+    write = accept & ((t1 >= t_next * (1 - 1e-15)) | ended)
+
+    def record(o):
+        energy = energy_account(
+            u1, history, bonds, tables, config, work, diss, kinetic_energy(v1, config)
+        )
+        return _record(o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_DYNAMIC)
+
+    out = jax.lax.cond(write, record, lambda o: o, state.out)
+
+    def pick(new, old):
+        return jax.tree.map(lambda x, y: jnp.where(accept, x, y), new, old)
+
+    result = state.result
+    # a diverging corrector ends in inf: that is a failure to converge, not a NaN
+    result = jnp.where(~converged & at_floor, DYN_RESULTS.not_converged, result)
+    result = jnp.where(converged & ~finite & at_floor, DYN_RESULTS.nonfinite, result)
+    result = jnp.where(
+        (result == DYN_RESULTS.successful) & (state.n_trials + 1 >= p.max_steps),
+        DYN_RESULTS.max_steps_reached,
+        result,
+    )
+    failed_now = (result != DYN_RESULTS.successful) & (state.result == DYN_RESULTS.successful)
+    bad_block = jnp.where(
+        jnp.all(jnp.isfinite(u1)), (worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
+    ).astype(jnp.int32)
+    fit = 0.9 / jnp.maximum(used, 1e-300)  # the step that would have used 90 % of it
+    grow = jnp.clip(dt * jnp.minimum(p.growth, fit), p.dt_min, p.dt_max)
+    shrink_by = jnp.where(coarse_motion & converged, jnp.clip(fit, 0.1, 0.5), 0.5)
+    shrink = jnp.maximum(dt * shrink_by, p.dt_min)
+    return DynState(
+        t=jnp.where(accept, t1, state.t),
+        u=pick(u1, state.u),
+        velocity=pick(v1, state.velocity),
+        acceleration=pick(a1, state.acceleration),
+        u_peak=jnp.where(accept, jnp.maximum(state.u_peak, u1), state.u_peak),
+        dt=jnp.where(accept, grow, shrink),
+        bonds=bonds,
+        history=pick(history, state.history),
+        external_work=jnp.where(accept, work, state.external_work),
+        reaction=jnp.where(accept, r_post, state.reaction),
+        dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
+        n_attached=jnp.where(accept, n_att, state.n_attached),
+        block_detach_time=jnp.where(
+            accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
+            t1,
+            state.block_detach_time,
+        ),
+        t_switch=state.t_switch,
+        t_break=t_break,
+        t_end=t_end,
+        n_trials=state.n_trials + 1,
+        n_accepted=state.n_accepted + accept,
+        n_iter=state.n_iter + iters,
+        rejections=state.rejections
+        + (~accept).astype(jnp.int32)
+        * jnp.stack(
+            [
+                ~converged,
+                bad_event,
+                trial.double_event,
+                trial.deferred,
+                coarse_integral,
+                coarse_motion,
+            ]
+        ).astype(jnp.int32),
+        result=result.astype(jnp.int32),
+        fail_time=jnp.where(failed_now, t1, state.fail_time),
+        fail_block=jnp.where(failed_now, bad_block, state.fail_block),
+        n_out=state.n_out + write,
+        t_out=jnp.where(write, t1, state.t_out),
+        out=out,
+    )
+
+
+def run_chunk(state: DynState, tables: BondTables, config, n_trials: int) -> DynState:
+    """Advance at most `n_trials` dynamic trial steps, or to the end of the phase."""
+    stop_at = state.n_trials + n_trials
+
+    def cond(s):
+        return running(s, config) & (s.n_trials < stop_at)
+
+    return jax.lax.while_loop(cond, lambda s: step(s, tables, config), state)

@@ -1,0 +1,220 @@
+"""Dynamic Newmark-beta solver (issue 4): closed forms, convergence order, energy,
+switching from the quasistatic solver, and agreement of the two solvers (T7)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sbhl_jax as sb
+from sbhl_jax.dynamic import kinetic_energy, newmark_step
+from sbhl_jax.params import DynamicParams
+
+SCHEMES = ("newton", "predictor_corrector")
+
+
+def _linear(k_diag, k_off):
+    """evaluate(u) for F = -K u with a symmetric tridiagonal K."""
+    k_diag = jnp.asarray(k_diag)
+    k_off = jnp.asarray(k_off)
+    lower = jnp.concatenate([jnp.zeros(1), -k_off])
+    upper = jnp.concatenate([-k_off, jnp.zeros(1)])
+
+    def evaluate(u):
+        ku = k_diag * u
+        ku = ku.at[1:].add(k_off * u[:-1]).at[:-1].add(k_off * u[1:])
+        return -ku, jnp.max(jnp.abs(ku)) + 1.0, (lower, -k_diag, upper)
+
+    return evaluate
+
+
+def _integrate(evaluate, u0, v0, mass, dt, n_steps, params):
+    a0 = evaluate(u0)[0] / mass
+
+    def body(c, _):
+        u, v, a = c
+        u, v, a, conv, _, _ = newmark_step(evaluate, u, v, a, dt, mass, params)
+        return (u, v, a), (u, v, conv)
+
+    _, (us, vs, conv) = jax.lax.scan(body, (u0, v0, a0), None, length=n_steps)
+    return us, vs, conv
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_oscillator_closed_form_second_order(scheme):
+    # m ü = -k u, u(0) = 1: u = cos(ω t); Newmark's error at a fixed time ∝ Δt²
+    k, m, t_end = 4.0, 1.0, 2.0
+    p = DynamicParams(scheme=scheme, corrector_rtol=1e-13, newton_rtol=1e-13)
+    evaluate = _linear([k], [])
+    counts = np.array([50, 100, 200, 400])
+    errors = []
+    for n_steps in counts:
+        us, _, conv = _integrate(
+            evaluate, jnp.ones(1), jnp.zeros(1), m, t_end / n_steps, int(n_steps), p
+        )
+        assert bool(jnp.all(conv))
+        errors.append(abs(float(us[-1, 0]) - np.cos(np.sqrt(k / m) * t_end)))
+    slope = np.polyfit(np.log(counts), np.log(errors), 1)[0]
+    assert -2.1 < slope < -1.9, (errors, slope)
+    assert errors[-1] < 3e-5
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_linear_chain_conserves_energy(scheme):
+    # a free-free chain of 12 unit masses on unit springs, grounded at one end by a
+    # weak spring; average acceleration conserves the discrete energy of a linear system
+    n, k, m = 12, 1.0, 1.0
+    k_diag = np.full(n, 2 * k)
+    k_diag[-1] = k  # free end
+    k_diag[0] = k + 0.1 * k
+    evaluate = _linear(k_diag, np.full(n - 1, k))
+    u0 = jnp.asarray(np.random.default_rng(0).normal(size=n))
+    # Newton is exact on a linear system; the fixed-point corrector stops at a relative
+    # change of corrector_rtol, and at the paper's 1e-6 the energy drifts by 6e-5 over
+    # 10⁴ steps: the drift is the corrector's tolerance, not Newmark's
+    p = DynamicParams(scheme=scheme, corrector_rtol=1e-10)
+    us, vs, conv = _integrate(evaluate, u0, jnp.zeros(n), m, 0.1, 10_000, p)
+    assert bool(jnp.all(conv))
+
+    def energy(u, v):
+        f = evaluate(u)[0]
+        return 0.5 * m * jnp.sum(v**2) - 0.5 * jnp.dot(u, f)
+
+    e0 = float(energy(u0, jnp.zeros(n)))
+    drift = np.max(np.abs(np.asarray(jax.vmap(energy)(us, vs)) - e0)) / e0
+    assert drift < 1e-6, drift
+
+
+def _small_chain(**kw):
+    fib = dict(n_blocks=6, length=120.0, mineralization=1.0)
+    fib.update(kw.pop("fibril", {}))
+    pop = dict(density=1.5, n_bonds=2)
+    pop.update(kw.pop("population", {}))
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(**fib), population=sb.PopulationParams(**pop), **kw
+    )
+
+
+def test_dynamic_run_energy_balance_with_events():
+    # dynamic from t = 0 at a high pulling speed, through every event to full detachment
+    cfg = _small_chain(
+        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
+        dynamic=DynamicParams(
+            mode="dynamic", max_duration=5e-3, output_interval=2e-5, output_rows=400
+        ),
+    )
+    res = sb.simulate(cfg, jax.random.PRNGKey(1))
+    k = int(res.n_outputs)
+    assert int(res.dynamic_result) == 0
+    assert np.all(np.asarray(res.mode[1:k]) == 1)  # row 0 is the initial state
+    assert int(res.n_attached[k - 1]) == 0  # ran through every event
+    w = float(res.energy["external_work"][k - 1])
+    err = float(res.energy["balance_error"][k - 1])
+    assert w > 0 and abs(err) <= 1e-3 * w, (err, w)
+    assert float(res.energy["dissipated_polymers"][k - 1]) > 0.5 * w
+
+
+def test_quasistatic_and_dynamic_agree_in_stable_regime():
+    # T7 (Fig. A2.1): the same chain, both solvers, elastic fibril: the same polymers
+    # rupture at the same times and extensions, i.e. the same force-extension history
+    base = dict(
+        loading=sb.LoadingParams(speed=1e5, duration=3e-3),
+        solver=sb.SolverParams(dt_max=5e-4, output_interval=1e-5),
+    )
+    qs = sb.simulate(
+        _small_chain(**base, dynamic=DynamicParams(mode="quasistatic")), jax.random.PRNGKey(2)
+    )
+    dy = sb.simulate(
+        _small_chain(
+            **base,
+            dynamic=DynamicParams(
+                mode="dynamic", max_duration=3e-3, output_interval=1e-5, output_rows=400
+            ),
+        ),
+        jax.random.PRNGKey(2),
+    )
+    # the whole rupture history: every loop release and end-bond rupture of every
+    # polymer happens at the same time and extension in both (the interface force
+    # is a sawtooth of these events, so sampled curves are compared through them)
+    et_q, et_d = np.asarray(qs.event_time), np.asarray(dy.event_time)
+    ex_q, ex_d = np.asarray(qs.event_extension), np.asarray(dy.event_extension)
+    np.testing.assert_array_equal(np.isnan(et_q), np.isnan(et_d))
+    hit = ~np.isnan(et_q)
+    assert hit.sum() > 300
+    # (both solvers place an event within event_tol = 1e-3 of its threshold integral;
+    # measured: 3.7e-4 relative in time and extension over 540 events)
+    np.testing.assert_allclose(et_d[hit], et_q[hit], rtol=1e-3)
+    np.testing.assert_allclose(ex_d[hit], ex_q[hit], rtol=1e-3)
+    np.testing.assert_allclose(
+        np.asarray(dy.block_detach_time), np.asarray(qs.block_detach_time), rtol=1e-4
+    )
+
+
+def test_switch_near_yield_fibril_breaks_first():
+    # T6 on a reduced chain: unmineralized, a thin fibril (yield force 0.12 µN) on a
+    # dense polymer layer that holds more: the quasistatic run switches to dynamic
+    # at (1 - δ) ε_y; only the first spring yields and breaks, the rest unload
+    # elastically, and no block detaches
+    cfg = _small_chain(
+        fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
+        population=dict(density=10.0, n_bonds=2),
+        dynamic=DynamicParams(
+            settle_time=2e-10, max_duration=5e-3, output_interval=1e-11, output_rows=4000
+        ),
+    )
+    res = sb.simulate(cfg, jax.random.PRNGKey(0))
+    k = int(res.n_outputs)
+    assert int(res.result) == int(sb.QS_RESULTS.switched)
+    assert int(res.dynamic_result) == 0
+    t_switch, t_break = float(res.switch_time), float(res.break_time)
+    assert np.isfinite(t_switch) and np.isfinite(t_break) and t_break > t_switch
+    mode = np.asarray(res.mode[:k])
+    assert mode[0] == 0 and mode[-1] == 1 and np.all(np.diff(mode) >= 0)
+    s = np.asarray(res.spring_force[:k])
+    yield_force = float(cfg.fibril.yield_force)
+    assert np.max(s[:, 1:]) < yield_force  # springs 1.. stay elastic
+    assert s[-1, 0] == 0.0  # spring 0 broken
+    assert np.all(np.isnan(np.asarray(res.block_detach_time)[1:]))  # no crack along the interface
+    u = np.asarray(res.block_displacement[:k])
+    dyn = mode == 1
+    assert np.all(u[-1, 1:] < np.max(u[dyn][:, 1:], axis=0))  # blocks 1.. unload
+    w = float(res.energy["external_work"][k - 1])
+    assert abs(float(res.energy["balance_error"][k - 1])) <= 1e-3 * w
+
+
+def test_kinetic_energy_counts_free_blocks():
+    cfg = _small_chain().resolved()
+    v = jnp.arange(6.0)
+    assert float(kinetic_energy(v, cfg)) == pytest.approx(
+        0.5 * float(cfg.fibril.block_mass) * float(jnp.sum(v[1:] ** 2))
+    )
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        (dict(mode="fast"), "mode"),
+        (dict(scheme="rk4"), "scheme"),
+        (dict(dt_initial=-1.0), "dt_initial"),
+        (dict(corrector_rtol=0.0), "corrector_rtol"),
+        (dict(switch_margin=1.5), "switch_margin"),
+        (dict(dt_min=1e-3, dt_max=1e-6), "dt_min"),
+        (dict(growth=0.5), "growth"),
+    ],
+)
+def test_bad_dynamic_params(kw, field):
+    with pytest.raises(ValueError, match=field):
+        DynamicParams(**kw)
+
+
+def test_unconverged_step_at_floor_names_time_and_block():
+    # the fixed-point corrector cannot converge with steps far above sqrt(m/k), and
+    # the floor forbids halving: the run stops with an error, never NaN
+    cfg = _small_chain(
+        loading=sb.LoadingParams(speed=1e5, duration=1e-3),
+        dynamic=DynamicParams(
+            mode="dynamic", scheme="predictor_corrector", dt_initial=1e-8, dt_min=1e-8
+        ),
+    )
+    with pytest.raises(RuntimeError, match=r"dynamic phase.*t = .* s, block \d+"):
+        sb.simulate(cfg, jax.random.PRNGKey(0))
