@@ -35,14 +35,16 @@ def config(reduced: bool) -> sb.ChainConfig:
     if reduced:
         # a thin fibril (yield force 0.12 µN) on a layer that holds more: same mechanism
         fibril = sb.FibrilParams(n_blocks=10, length=200.0, mineralization=0.0, side=20.0)
-        population = sb.PopulationParams(density=10.0, n_bonds=2)
+        population = sb.PopulationParams(density=12.0, n_bonds=2)
     else:
         fibril = sb.FibrilParams(mineralization=0.0)
         population = sb.PopulationParams(density=25.0, n_bonds=8)
     return sb.ChainConfig(
         fibril=fibril,
         population=population,
-        dynamic=DynamicParams(settle_time=2e-10, output_interval=1e-12, output_rows=8000),
+        dynamic=DynamicParams(
+            settle_time=2e-10, max_duration=5e-3, output_interval=1e-12, output_rows=8000
+        ),
     )
 
 
@@ -72,20 +74,25 @@ def main(argv=None):
     strain = (u[:, :-1] - u[:, 1:]) / a
     f_poly = np.asarray(res.polymer_force[:k])
 
-    fig, ax = plotting.figure(1, 1, figsize=(6, 4))
+    fig, (ax, ax_z) = plotting.figure(1, 2, figsize=(10, 4))
     for i in range(1, 6):
-        ax.plot((t[dyn] - t_switch) * 1e9, u[dyn, i], lw=0.9, label=f"block {i}")
-    if np.isfinite(t_break):
-        ax.axvline((t_break - t_switch) * 1e9, color="0.5", ls=":", lw=0.8, label="spring 0 fails")
-    ax.set_xlabel("time after the switch (ns)")
+        ax.plot((t[dyn] - t_switch) * 1e6, u[dyn, i], lw=0.9, label=f"block {i}")
+    ax.set_xlabel("time after the switch (µs)")
     ax.set_ylabel("displacement (nm)")
     ax.legend(frameon=False, fontsize=7)
+    if np.isfinite(t_break):
+        # (b) the failure itself, in ns (the paper's Fig. 11b)
+        near = dyn & (t >= t_break - 0.05e-9)
+        for i in range(1, 6):
+            ax_z.plot((t[near] - t_break) * 1e9, u[near, i], lw=0.9, label=f"block {i}")
+        ax_z.set_xlabel("time after spring 0 fails (ns)")
+        ax_z.set_ylabel("displacement (nm)")
     plotting.save(fig, out / "fig11.png")
 
     fig, (ax_s, ax_p) = plotting.figure(1, 2, figsize=(10, 4))
     for j in range(5):
         ax_s.plot(strain[:, j] * a, s[:, j] * 1e-6, lw=0.9, label=f"spring {j}")
-        ax_p.plot(u[dyn, j], f_poly[dyn, j] * 1e-3, lw=0.9, label=f"block {j}")
+        ax_p.plot(u[dyn, j + 1], f_poly[dyn, j + 1] * 1e-3, lw=0.9, label=f"block {j + 1}")
     ax_s.axhline(float(cfg.fibril.yield_force) * 1e-6, color="0.5", ls=":", lw=0.8)
     ax_s.set_xlabel("spring extension (nm)")
     ax_s.set_ylabel("spring force (µN)")

@@ -235,6 +235,7 @@ def main(argv=None):
         ax_a.set_ylabel("crack length (nm)")
         key, label = "stable_speed", "stable crack speed (nm/s)"
     ax_a.legend(frameon=False, fontsize=7)
+    ax_a.tick_params(axis="x", labelrotation=30)
     means = [summary[str(v)][key]["mean"] for v in vals]
     stds = [summary[str(v)][key]["std"] for v in vals]
     ax_b.errorbar(vals, means, yerr=stds, color="tab:red", marker="o", capsize=3)
