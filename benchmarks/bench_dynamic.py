@@ -1,0 +1,107 @@
+"""The dynamic phase of the fibril-breakage run (issue 4's benchmark): paper scale,
+unmineralized (φ = 0), D = 25/nm, N = 8. The quasistatic phase runs to the switch
+at (1 - δ) ε_y; then the Newmark solver runs through yield and failure to
+`settle_time` after it. Prints each phase's wall time (compile apart) and the
+dynamic steps/s.
+
+    python benchmarks/bench_dynamic.py [--n-blocks 100] [--density 25] [--settle 2e-10] [--max-steps N]
+"""
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import sbhl_jax as sb  # noqa: E402
+from sbhl_jax.simulate import (  # noqa: E402
+    _chunk_jit,
+    _drive,
+    _dyn_chunk_jit,
+    _dyn_done,
+    _dyn_init_jit,
+    _setup,
+    _to_result,
+)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--n-blocks", type=int, default=100)
+    ap.add_argument("--density", type=float, default=25.0)
+    ap.add_argument("--settle", type=float, default=2e-10, help="s simulated after the failure")
+    ap.add_argument("--max-steps", type=int, default=1_000_000, help="dynamic trial steps at most")
+    args = ap.parse_args(argv)
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(
+            n_blocks=args.n_blocks, length=20.0 * args.n_blocks, mineralization=0.0
+        ),
+        population=sb.PopulationParams(density=args.density, n_bonds=8),
+        dynamic=sb.DynamicParams(
+            settle_time=args.settle, max_duration=5e-3, output_rows=4000, max_steps=args.max_steps
+        ),
+    ).resolved()
+    key = jax.random.PRNGKey(0)
+    n_poly = args.n_blocks * cfg.slots_per_block
+
+    t0 = time.perf_counter()
+    tables, state = _setup(key, cfg)
+    state = _drive(state, tables, cfg, lambda s, t: _chunk_jit(s, t, cfg, n_trials=2000), False)
+    jax.block_until_ready(state)
+    t_qs = time.perf_counter() - t0
+    print(
+        f"{args.n_blocks} blocks, {n_poly} polymers: quasistatic phase {t_qs:.1f} s incl. compile, "
+        f"{int(state.n_trials)} trial steps, ended with result {int(state.result)} at t = {float(state.t):.5f} s"
+    )
+    if int(state.result) not in (int(sb.QS_RESULTS.switched), int(sb.QS_RESULTS.qs_instability)):
+        print("no switch: the interface failed first")
+        return
+    dyn = _dyn_init_jit(state, tables, cfg)
+    t0 = time.perf_counter()
+    _dyn_chunk_jit.lower(dyn, tables, cfg, n_trials=2000).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dyn = _drive(
+        dyn,
+        tables,
+        cfg,
+        lambda s, t: _dyn_chunk_jit(s, t, cfg, n_trials=2000),
+        True,
+        done=_dyn_done,
+        show=lambda s, c, started, stream: stream.write(
+            f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, {int(s.n_trials)} steps"
+        ),
+    )
+    jax.block_until_ready(dyn)
+    t_dyn = time.perf_counter() - t0
+    res = _to_result(state, cfg, dyn)
+    steps = int(dyn.n_trials)
+    print(
+        f"dynamic phase: {t_dyn:.1f} s (target <= 30 s), compile {t_compile:.1f} s, "
+        f"{steps} trial / {int(dyn.n_accepted)} accepted steps, {steps / t_dyn:.0f} steps/s, "
+        f"{n_poly * steps / t_dyn:.3e} polymer-steps/s; result {int(dyn.result)}"
+    )
+    print(
+        f"switch {float(res.switch_time):.6f} s, spring failure {float(res.break_time):.6f} s "
+        f"({(float(res.break_time) - float(res.switch_time)) * 1e3:.3f} ms later)"
+    )
+    k = int(res.n_outputs)
+    s = np.asarray(res.spring_force[:k])
+    print(
+        "largest spring forces (µN):",
+        np.round(s.max(axis=0)[:6] * 1e-6, 3),
+        f"yield {float(cfg.fibril.yield_force) * 1e-6:.3f}",
+    )
+    e = res.energy
+    print(
+        f"energy balance error {float(e['balance_error'][k - 1]) / float(e['external_work'][k - 1]):.2e} of W"
+    )
+
+
+if __name__ == "__main__":
+    main()
