@@ -36,6 +36,7 @@ def main(argv=None):
     ap.add_argument("--density", type=float, default=25.0)
     ap.add_argument("--settle", type=float, default=2e-10, help="s simulated after the failure")
     ap.add_argument("--max-steps", type=int, default=1_000_000, help="dynamic trial steps at most")
+    ap.add_argument("--dt-max", type=float, default=None, help="DynamicParams.dt_max (s)")
     args = ap.parse_args(argv)
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(
@@ -43,7 +44,11 @@ def main(argv=None):
         ),
         population=sb.PopulationParams(density=args.density, n_bonds=8),
         dynamic=sb.DynamicParams(
-            settle_time=args.settle, max_duration=5e-3, output_rows=4000, max_steps=args.max_steps
+            settle_time=args.settle,
+            max_duration=5e-3,
+            output_rows=4000,
+            max_steps=args.max_steps,
+            **({} if args.dt_max is None else {"dt_max": args.dt_max}),
         ),
     ).resolved()
     key = jax.random.PRNGKey(0)
@@ -92,6 +97,7 @@ def main(argv=None):
     )
     k = int(res.n_outputs)
     s = np.asarray(res.spring_force[:k])
+    print(f"detached blocks: {int(np.sum(np.isfinite(np.asarray(res.block_detach_time))))}")
     print(
         "largest spring forces (µN):",
         np.round(s.max(axis=0)[:6] * 1e-6, 3),
