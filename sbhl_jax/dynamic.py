@@ -42,15 +42,21 @@ import jax.numpy as jnp
 
 from .chain import (
     _evaluate,
-    attached_per_block,
     energy_account,
-    reaction_force,
     strains,
 )
-from .fibril import SpringHistory, spring_tangent, update_history
-from .kinetics import BondState, BondTables, commit, trial_step
+from .fibril import SpringHistory, spring_tangent
+from .kinetics import BondState, BondTables
 from .params import DynamicParams
-from .quasistatic import ENERGY_FIELDS, MODE_DYNAMIC, Outputs, QSState, _record
+from .quasistatic import (
+    ENERGY_FIELDS,
+    MODE_DYNAMIC,
+    Outputs,
+    QSState,
+    _record,
+    account_step,
+    kinetics_trial,
+)
 
 
 class DYN_RESULTS(enum.IntEnum):
@@ -306,9 +312,7 @@ def running(state: DynState, config):
 
 def step(state: DynState, tables: BondTables, config) -> DynState:
     """One Newmark trial step with the quasistatic solver's event rules."""
-    p, sol, load, fib = config.dynamic, config.solver, config.loading, config.fibril
-    n = fib.n_blocks
-    width = tables.shape[1]
+    p, load, fib = config.dynamic, config.loading, config.fibril
     t1 = jnp.minimum(state.t + state.dt, state.t_end)
     dt = t1 - state.t
     u0_next = load.speed * t1
@@ -333,17 +337,13 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     v1 = jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf])
     a1 = jnp.concatenate([zero, af])
 
-    x_slots = jnp.pad(jnp.repeat(u1, width), (0, tables.n_slots - n * width))
     # a block loads its polymers unless it has retreated by more than
     # `unload_hysteresis` from its largest displacement: the ringing that every
     # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
-    loading_block = u1 > state.u_peak - p.unload_hysteresis
-    loading = jnp.pad(jnp.repeat(loading_block, width), (0, tables.n_slots - n * width))
-    trial = trial_step(state.bonds, tables, x_slots, dt, loading, config.polymer)
-    bad_event = (trial.max_overshoot > sol.event_tol) & (
-        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
+    kt = kinetics_trial(
+        state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
     )
-    coarse_integral = trial.integration_error > sol.integration_tol
+    trial, bad_event, coarse_integral = kt.trial, kt.bad_event, kt.coarse_integral
     # the strain of a spring near or past yield is resolved to `strain_step` (its
     # saw-tooth law has teeth of 0.02); elastic springs are resolved through the
     # block motion, and a broken one carries nothing
@@ -362,18 +362,14 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     )
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
     coarse_motion = used > 1.0
-    too_coarse = bad_event | trial.double_event | trial.deferred | coarse_integral | coarse_motion
+    too_coarse = kt.too_coarse | coarse_motion
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
     accept = converged & finite & (~too_coarse | at_floor)
 
-    bonds = commit(state.bonds, trial, tables, t1, accept)
-    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
-    history = update_history(strains(u1, fib), state.history, fib)
-    r_post = reaction_force(u1, history, bonds, tables, config)
-    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
-    diss = state.dissipated_polymers + trial.dissipated
-    att_block = attached_per_block(bonds, tables)
+    bonds, history, work, diss, r_post, att_block = account_step(
+        state, kt, tables, config, u1, t1, accept
+    )
     n_att = jnp.sum(att_block, dtype=jnp.int32)
 
     broke_now = accept & jnp.any(history.broken & ~state.history.broken) & jnp.isnan(state.t_break)

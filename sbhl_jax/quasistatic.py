@@ -207,11 +207,50 @@ def running(state: QSState, config: ChainConfig):
     )
 
 
+class KineticsTrial(eqx.Module):
+    """The bond kinetics of a trial step at the solved displacements, and its verdicts."""
+
+    trial: object  # kinetics.Trial
+    bad_event: jax.Array  # overshoot with a large force release (the 1 + ε rule)
+    coarse_integral: jax.Array  # trapezoid correction of a rate integral too large
+    too_coarse: jax.Array  # any event rule asks for a shorter step
+
+
+def kinetics_trial(bonds, tables, config, u1, dt, loading_block) -> KineticsTrial:
+    """Advance every polymer's rate integrals to its block's displacement u1 [n] (shared by
+    the quasistatic and the dynamic stepper); `loading_block` [n] says which blocks load."""
+    sol = config.solver
+    n, width = config.fibril.n_blocks, tables.shape[1]
+    pad = (0, tables.n_slots - n * width)
+    x_slots = jnp.pad(jnp.repeat(u1, width), pad)
+    loading = jnp.pad(jnp.repeat(loading_block, width), pad)
+    trial = trial_step(bonds, tables, x_slots, dt, loading, config.polymer)
+    # release judged against the interface force: events matter through equilibrium
+    bad_event = (trial.max_overshoot > sol.event_tol) & (
+        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
+    )
+    coarse_integral = trial.integration_error > sol.integration_tol
+    too_coarse = bad_event | trial.double_event | trial.deferred | coarse_integral
+    return KineticsTrial(trial, bad_event, coarse_integral, too_coarse)
+
+
+def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept):
+    """Commit the events (where accepted) and advance the spring history and the energy
+    account over the step: (bonds, history, work, dissipated, reaction after the events,
+    attached per block)."""
+    fib = config.fibril
+    bonds = commit(state.bonds, kt.trial, tables, t1, accept)
+    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
+    history = update_history(strains(u1, fib), state.history, fib)
+    r_post = reaction_force(u1, history, bonds, tables, config)
+    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
+    diss = state.dissipated_polymers + kt.trial.dissipated
+    return bonds, history, work, diss, r_post, attached_per_block(bonds, tables)
+
+
 def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     """One trial step: accepted (and recorded when an output time is due) or rejected."""
     sol, load, fib = config.solver, config.loading, config.fibril
-    n = fib.n_blocks
-    width = tables.shape[1]
     t1 = jnp.minimum(state.t + state.dt, load.duration)
     dt = t1 - state.t
     guess = state.u + state.velocity * dt
@@ -221,19 +260,8 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     )
 
     # kinetics at the new displacements; each polymer loads when its block moves forward
-    x_slots = jnp.pad(jnp.repeat(u1, width), (0, tables.n_slots - n * width))
-    loading = jnp.pad(jnp.repeat(u1 > state.u, width), (0, tables.n_slots - n * width))
-    trial = trial_step(state.bonds, tables, x_slots, dt, loading, config.polymer)
-    # release judged against the interface force: events matter through equilibrium
-    bad_event = (trial.max_overshoot > sol.event_tol) & (
-        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
-    )
-    too_coarse = (
-        bad_event
-        | trial.double_event
-        | trial.deferred
-        | (trial.integration_error > sol.integration_tol)
-    )
+    kt = kinetics_trial(state.bonds, tables, config, u1, dt, u1 > state.u)
+    trial, bad_event, too_coarse = kt.trial, kt.bad_event, kt.too_coarse
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
     finite = jnp.all(finite_blocks) & trial.finite
     if config.dynamic.mode == "auto":
@@ -251,18 +279,14 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     accept = converged & finite & (~too_coarse | at_floor)
     unstable = ~converged & at_floor
 
-    bonds = commit(state.bonds, trial, tables, t1, accept)
-    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
-    history = update_history(strains(u1, fib), state.history, fib)
-    r_post = reaction_force(u1, history, bonds, tables, config)
-    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
-    diss = state.dissipated_polymers + trial.dissipated
+    bonds, history, work, diss, r_post, att_block = account_step(
+        state, kt, tables, config, u1, t1, accept
+    )
 
     # outputs: the first accepted step at or past the next output time
     t_next = state.n_out.astype(t1.dtype) * sol.output_interval
     due = accept & (t1 >= t_next * (1 - 1e-12))
-    att_block = attached_per_block(bonds, tables)  # padding slots are never attached
-    n_att = jnp.sum(att_block, dtype=jnp.int32)
+    n_att = jnp.sum(att_block, dtype=jnp.int32)  # padding slots are never attached
     ended = (t1 >= load.duration) | (n_att == 0)
     write = accept & (due | ended)
 
@@ -318,7 +342,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
                 bad_event,
                 trial.double_event,
                 trial.deferred,
-                trial.integration_error > sol.integration_tol,
+                kt.coarse_integral,
             ]
         ).astype(jnp.int32),
         result=result.astype(jnp.int32),
