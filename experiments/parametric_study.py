@@ -51,22 +51,19 @@ SCALARS = (
 )
 
 
-RUN_FIELDS = (
+CURVE_FIELDS = (  # [T] per output row, kept up to n_outputs
     "time",
     "edge_displacement",
     "crack_length",
     "interface_force",
     "f_avg",
     "n_attached",
-    "block_detach_time",
-    "n_outputs",
-    "result",
-    "instability_time",
 )
+RUN_FIELDS = CURVE_FIELDS + ("block_detach_time", "n_outputs", "result", "instability_time")
 
 
 def _run_name(cfg, seed):
-    """A cache file name that changes whenever anything in the config does."""
+    """A cache file name that changes whenever a setting the run depends on does."""
     # what a quasistatic interface-failure run depends on (the dynamic solver's
     # settings enter only through its mode: these studies do not switch)
     key = (cfg.fibril, cfg.population, cfg.polymer, cfg.loading, cfg.solver, cfg.thresholds)
@@ -87,14 +84,7 @@ def cached_run(cache, cfg, seed):
         wall = time.perf_counter() - t0
         k = int(res.n_outputs)
         arrays = {f: np.asarray(getattr(res, f)) for f in RUN_FIELDS}
-        for f in (
-            "time",
-            "edge_displacement",
-            "crack_length",
-            "interface_force",
-            "f_avg",
-            "n_attached",
-        ):
+        for f in CURVE_FIELDS:
             arrays[f] = arrays[f][:k]
         arrays["dissipated"] = np.asarray(res.energy["dissipated"])[:k]
         arrays["block_length"] = np.asarray(res.block_length)
