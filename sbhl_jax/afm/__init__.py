@@ -1,0 +1,3 @@
+"""AFM single-molecule force spectroscopy: loading, preprocessing and fitting curves."""
+
+from .curves import AFMCurve as AFMCurve

@@ -1,0 +1,38 @@
+"""One AFM force-extension curve, normalised (nm, pN, tension positive)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class AFMCurve:
+    """A retraction curve: extension from the contact point (nm), force (pN, tension > 0).
+
+    `speed` (nm/s) and `spring_constant` (pN/nm) are None when the file does not
+    say; `metadata` keeps whatever else the file's header carried.
+    """
+
+    extension: np.ndarray  # [T] nm
+    force: np.ndarray  # [T] pN
+    name: str
+    source: str = ""  # the file it came from
+    speed: float | None = None  # retraction speed, nm/s
+    spring_constant: float | None = None  # cantilever, pN/nm
+    metadata: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        x = np.asarray(self.extension, dtype=float)
+        f = np.asarray(self.force, dtype=float)
+        if x.ndim != 1 or x.shape != f.shape:
+            raise ValueError(
+                f"AFMCurve {self.name!r}: extension {x.shape} and force {f.shape} must be "
+                "1-D arrays of one length"
+            )
+        object.__setattr__(self, "extension", x)
+        object.__setattr__(self, "force", f)
+
+    def __len__(self) -> int:
+        return int(self.extension.shape[0])
