@@ -47,4 +47,6 @@ from .metrics import crack_metrics as crack_metrics
 from .quasistatic import RESULTS as QS_RESULTS  # noqa: F401  (chain outcomes; pull has RESULTS)
 from .simulate import SimulationResult as SimulationResult
 from .simulate import simulate as simulate
+from .simulate import simulate_batch as simulate_batch
 from .simulate import simulate_ensemble as simulate_ensemble
+from .simulate import stack_configs as stack_configs

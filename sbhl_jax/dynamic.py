@@ -57,6 +57,7 @@ from .quasistatic import (
     account_step,
     kinetics_trial,
 )
+from .quasistatic import RESULTS as QS_RESULTS
 
 
 class DYN_RESULTS(enum.IntEnum):
@@ -290,7 +291,12 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         block_detach_time=qs.block_detach_time,
         t_switch=qs.t,
         t_break=jnp.asarray(jnp.nan, dtype),
-        t_end=jnp.minimum(qs.t + p.max_duration, config.loading.duration),
+        # a runaway crack is followed to full detachment (or the end of loading)
+        t_end=jnp.where(
+            qs.result == QS_RESULTS.runaway,
+            config.loading.duration,
+            jnp.minimum(qs.t + p.max_duration, config.loading.duration),
+        ),
         n_trials=jnp.asarray(0, jnp.int32),
         n_accepted=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),

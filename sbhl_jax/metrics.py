@@ -72,6 +72,11 @@ def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3, window=1):
     return speed, end, False
 
 
+def _speed(t, c):
+    """Least-squares slope of crack length vs time (nm/s); NaN with fewer than 2 jumps."""
+    return float(np.polyfit(t, c, 1)[0]) if len(t) >= 2 else np.nan
+
+
 def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int = 1) -> dict:
     """Metrics of one run (or a list per run for a batched result), SPEC 8.
 
@@ -80,8 +85,10 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
     peak_f_avg (pN/nm), edge_displacement_at_peak (nm), edge_displacement_at_failure
     (nm), energy_dissipated (pN·nm, total), energy_dissipated_critical (pN·nm, up to
     the critical size), initiation_toughness (pN·nm dissipated at initiation),
-    instability_time (s, NaN if none), and the curves dissipated_vs_time and
-    dissipated_vs_crack (arrays).
+    instability_time (s, NaN if none), runaway_speed (nm/s, least-squares speed of the
+    jumps from the critical size to the end), dynamic_speed (nm/s, the same over the
+    jumps of a dynamic phase, from the crack length at the switch; NaN without one), and
+    the curves dissipated_vs_time and dissipated_vs_crack (arrays).
     """
     n_out = np.asarray(result.n_outputs)
     if n_out.ndim:
@@ -116,6 +123,14 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
             onset = "instability"
     else:
         crit_len, crit_time, onset = np.nan, np.nan, "instability" if np.isfinite(inst) else "none"
+    switch = getattr(result, "switch_time", None)
+    switch = np.nan if switch is None else float(np.asarray(switch))
+    runaway_speed = _speed(t_j[last:], c_j[last:]) if len(t_j) else np.nan
+    if np.isfinite(switch) and len(t_j):
+        first = max(int(np.searchsorted(t_j, switch)) - 1, 0)  # the crack at the switch
+        dynamic_speed = _speed(t_j[first:], c_j[first:]) if t_j[-1] >= switch else np.nan
+    else:
+        dynamic_speed = np.nan
     i_peak = int(np.argmax(f_avg))
     failed = np.nonzero(n_att == 0)[0]
     i_fail = int(failed[0]) if len(failed) else k - 1
@@ -138,6 +153,8 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
         "energy_dissipated_critical": at_time(diss, crit_time),
         "initiation_toughness": at_time(diss, initiation),
         "instability_time": inst,
+        "runaway_speed": runaway_speed,
+        "dynamic_speed": dynamic_speed,
         "dissipated_vs_time": (t, diss),
         "dissipated_vs_crack": (c, diss),
     }

@@ -162,6 +162,14 @@ class DynamicParams(eqx.Module):
     instability; "quasistatic" never switches; "dynamic" integrates from t = 0.
     The dynamic phase ends `settle_time` after the first spring failure, when
     every polymer has detached, after `max_duration`, or at the end of loading.
+
+    `follow_runaway` (mode "auto"): also switch when the interface crack runs away,
+    by SPEC 8's rule evaluated as the run goes (the running speed over the last
+    `runaway_window` jumps exceeds `runaway_kappa` times the least-squares speed of
+    the jumps so far, after `runaway_min_jumps` of them), and follow the crack
+    dynamically to full detachment (`max_duration` does not apply to that phase).
+    Off by default: the crack runs at mm/s against elastic waves at km/s, so the
+    quasistatic answer stands (MODEL.md).
     """
 
     mode: str = eqx.field(default="auto", static=True)
@@ -184,6 +192,10 @@ class DynamicParams(eqx.Module):
     switch_margin: float = 0.02  # δ: switch at (1 - δ) ε_y
     settle_time: float = 1e-9  # s simulated after the first spring failure
     max_duration: float = 1e-3  # s, longest dynamic phase
+    follow_runaway: bool = eqx.field(default=False, static=True)
+    runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)
+    runaway_window: int = eqx.field(default=3, static=True)  # jumps in the running speed
+    runaway_min_jumps: int = eqx.field(default=3, static=True)  # before a speed is fitted
     output_interval: float = 1e-11  # s between dynamic outputs
     output_rows: int = eqx.field(default=4000, static=True)
     max_steps: int = eqx.field(default=1_000_000, static=True)  # trial steps
@@ -219,8 +231,24 @@ class DynamicParams(eqx.Module):
             raise ValueError(
                 f"DynamicParams.switch_margin must lie in [0, 1), got {self.switch_margin!r}"
             )
-        for name in ("max_corrector_iter", "newton_max_iter", "output_rows", "max_steps"):
+        for name in (
+            "max_corrector_iter",
+            "newton_max_iter",
+            "output_rows",
+            "max_steps",
+            "runaway_window",
+            "runaway_min_jumps",
+        ):
             check_count("DynamicParams", name, getattr(self, name))
+        check_positive("DynamicParams", "runaway_kappa", self.runaway_kappa)
+        if self.runaway_window < 1:
+            raise ValueError(
+                f"DynamicParams.runaway_window must be >= 1, got {self.runaway_window!r}"
+            )
+        if not isinstance(self.follow_runaway, bool):
+            raise TypeError(
+                f"DynamicParams.follow_runaway must be True or False, got {self.follow_runaway!r}"
+            )
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):
             if float(self.dt_min) > float(self.dt_max):
                 raise ValueError(

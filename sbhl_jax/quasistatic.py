@@ -46,6 +46,7 @@ class RESULTS(enum.IntEnum):
     nonfinite = 2
     max_trials_reached = 3
     switched = 4  # handed over to the dynamic solver (DynamicParams.mode = "auto")
+    runaway = 5  # handed over at a crack runaway (DynamicParams.follow_runaway)
 
     @property
     def message(self) -> str:
@@ -55,6 +56,7 @@ class RESULTS(enum.IntEnum):
             2: "a displacement or force became NaN or inf",
             3: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
             4: "switched to the dynamic solver near yield",
+            5: "switched to the dynamic solver at a crack runaway",
         }[int(self)]
 
 
@@ -112,6 +114,61 @@ class QSState(eqx.Module):
     fail_block: jax.Array
     n_out: jax.Array
     out: Outputs
+    jumps: CrackJumps
+
+
+class CrackJumps(eqx.Module):
+    """The crack tip's jumps so far, for SPEC 8's runaway rule evaluated online.
+
+    A jump is an accepted step after which more leading blocks have lost every polymer.
+    Times are kept from the first jump (t - t_first) so the least-squares sums keep
+    their digits.
+    """
+
+    tip: jax.Array  # leading blocks detached (crack length / a)
+    count: jax.Array  # jumps in the stable regime so far
+    t_first: jax.Array  # s, the first jump (crack initiation); NaN before
+    sums: jax.Array  # [5]: Στ, Σc, Στ², Στc over the regime's jumps (τ = t - t_first), count
+    recent: jax.Array  # [w, 2]: (τ, c) of the last w jumps, oldest first
+
+
+def _init_jumps(window: int, dtype) -> CrackJumps:
+    return CrackJumps(
+        tip=jnp.asarray(0, jnp.int32),
+        count=jnp.asarray(0, jnp.int32),
+        t_first=jnp.asarray(jnp.nan, dtype),
+        sums=jnp.zeros((4,), dtype),
+        recent=jnp.zeros((window, 2), dtype),
+    )
+
+
+def _advance_jumps(jumps: CrackJumps, att_block, t1, accept, config: ChainConfig):
+    """(new jumps, whether this step's jump is a runaway), SPEC 8 as in `metrics.stable_regime`."""
+    p, a = config.dynamic, config.fibril.block_length
+    tip = jnp.sum(jnp.cumprod(att_block == 0), dtype=jnp.int32)
+    jump = accept & (tip > jumps.tip)
+    t_first = jnp.where(jump & (jumps.count == 0), t1, jumps.t_first)
+    tau, c = t1 - t_first, tip.astype(t1.dtype) * a
+    m = jumps.count.astype(t1.dtype)
+    s_t, s_c, s_tt, s_tc = jumps.sums
+    denom = m * s_tt - s_t**2
+    speed = jnp.where(denom > 0, (m * s_tc - s_t * s_c) / jnp.where(denom > 0, denom, 1.0), jnp.nan)
+    w = p.runaway_window
+    oldest = jumps.recent[jnp.maximum(w - jumps.count, 0)]  # jump max(j - w, 0)
+    dtau = tau - oldest[0]
+    running = jnp.where(dtau > 0, (c - oldest[1]) / jnp.where(dtau > 0, dtau, 1.0), jnp.inf)
+    runaway = jump & (jumps.count >= p.runaway_min_jumps) & (running > p.runaway_kappa * speed)
+    grow = jump & ~runaway
+    new = CrackJumps(
+        tip=jnp.where(accept, jnp.maximum(tip, jumps.tip), jumps.tip),
+        count=jumps.count + grow,
+        t_first=t_first,
+        sums=jnp.where(grow, jumps.sums + jnp.stack([tau, c, tau**2, tau * c]), jumps.sums),
+        recent=jnp.where(
+            grow, jnp.roll(jumps.recent, -1, axis=0).at[-1].set(jnp.stack([tau, c])), jumps.recent
+        ),
+    )
+    return new, runaway
 
 
 def n_outputs(config: ChainConfig) -> int:
@@ -188,6 +245,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         fail_block=jnp.asarray(-1, jnp.int32),
         n_out=jnp.asarray(1, jnp.int32),
         out=out,
+        jumps=_init_jumps(config.dynamic.runaway_window, dtype),
     )
 
 
@@ -282,6 +340,8 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     bonds, history, work, diss, r_post, att_block = account_step(
         state, kt, tables, config, u1, t1, accept
     )
+    jumps, runaway = _advance_jumps(state.jumps, att_block, t1, accept, config)
+    runaway = runaway & (config.dynamic.mode == "auto") & config.dynamic.follow_runaway
 
     # outputs: the first accepted step at or past the next output time
     t_next = state.n_out.astype(t1.dtype) * sol.output_interval
@@ -303,6 +363,9 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
 
     result = state.result
     result = jnp.where(accept & to_switch, RESULTS.switched, result)
+    result = jnp.where(
+        runaway & (result == RESULTS.successful) & (n_att > 0), RESULTS.runaway, result
+    )
     result = jnp.where(unstable & finite, RESULTS.qs_instability, result)
     result = jnp.where(~finite & at_floor, RESULTS.nonfinite, result)
     result = jnp.where(
@@ -352,6 +415,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         ),
         n_out=state.n_out + write,
         out=out,
+        jumps=jumps,
     )
 
 

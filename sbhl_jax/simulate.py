@@ -7,6 +7,7 @@ often control comes back to Python: the step sequence is the same.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time as _time
 import warnings
@@ -136,7 +137,7 @@ def _to_result(
         edge_displacement=o.edge_displacement,
         crack_length=o.crack_length,
         interface_force=f_int,
-        f_avg=f_int / config.fibril.length,
+        f_avg=f_int / jnp.expand_dims(jnp.asarray(config.fibril.length), -1),
         energy=energy,
         block_displacement=o.block_displacement,
         spring_force=o.spring_force,
@@ -157,8 +158,8 @@ def _to_result(
         else jnp.where(active, dyn.result, -1),
         event_time=(state.bonds if dyn is None else dyn.bonds).event_time,
         event_extension=(state.bonds if dyn is None else dyn.bonds).event_extension,
-        fibril_length=float(config.fibril.length),
-        block_length=float(config.fibril.block_length),
+        fibril_length=float(np.ravel(np.asarray(config.fibril.length))[0]),
+        block_length=float(np.ravel(np.asarray(config.fibril.block_length))[0]),
     )
 
 
@@ -176,9 +177,10 @@ _chunk_jit = jax.jit(_chunk, static_argnames=("n_trials",))
 
 
 def _done(state, config) -> bool:
+    # duration is a scalar, or one per run for a batch of configs (simulate_batch)
     return not bool(
         np.any(
-            (np.asarray(state.t) < float(config.loading.duration))
+            (np.asarray(state.t) < np.asarray(config.loading.duration))
             & (np.asarray(state.n_attached) > 0)
             & (np.asarray(state.result) == RESULTS.successful)
         )
@@ -190,8 +192,11 @@ def _dyn_active(dyn: DynState):
     return dyn.t_end > dyn.t_switch
 
 
+_running_jit = jax.jit(lambda dyn: dynamic.running(dyn, None))
+
+
 def _dyn_done(dyn: DynState, config) -> bool:
-    return not bool(np.any(np.asarray(jax.jit(dynamic.running, static_argnums=1)(dyn, config))))
+    return not bool(np.any(np.asarray(_running_jit(dyn))))
 
 
 def _dyn_init(state, tables, config):
@@ -200,7 +205,11 @@ def _dyn_init(state, tables, config):
     if config.dynamic.mode == "dynamic":
         go = jnp.asarray(True)
     else:
-        go = (state.result == RESULTS.switched) | (state.result == RESULTS.qs_instability)
+        go = (
+            (state.result == RESULTS.switched)
+            | (state.result == RESULTS.qs_instability)
+            | (state.result == RESULTS.runaway)
+        )
     return eqx.tree_at(lambda d: d.t_end, dyn, jnp.where(go, dyn.t_end, dyn.t_switch))
 
 
@@ -214,7 +223,8 @@ def _wants_dynamic(state, config) -> bool:
     if config.dynamic.mode == "dynamic":
         return True
     r = np.asarray(state.result)
-    return bool(np.any((r == RESULTS.switched) | (r == RESULTS.qs_instability)))
+    handed = (RESULTS.switched, RESULTS.qs_instability, RESULTS.runaway)
+    return bool(np.any(np.isin(r, handed)))
 
 
 def _check_config(config: ChainConfig):
@@ -230,7 +240,7 @@ def _check_config(config: ChainConfig):
 def _progress(state, config, started, stream):
     t = float(np.max(np.asarray(state.t)))
     crack = float(np.max(np.asarray(state.out.crack_length)))
-    frac = min(t / float(config.loading.duration), 1.0)
+    frac = min(t / float(np.max(np.asarray(config.loading.duration))), 1.0)
     bar = "#" * int(30 * frac)
     stream.write(
         f"\r[{bar:<30}] t = {t:.4f} s  crack = {crack:7.1f} nm  ({_time.perf_counter() - started:5.1f} s)"
@@ -370,6 +380,103 @@ def simulate_ensemble(
     dyn_chunk = jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, chunk_size)))
     state, dyn = _run(state, tables, config, chunk, dyn_chunk, progress, batched=True)
     res = _to_result(state, config, dyn)
+    if throw:
+        _raise_on_failure(res, state, dyn)
+    return res
+
+
+def stack_configs(configs) -> ChainConfig:
+    """One ChainConfig whose every leaf has a leading batch axis, from a list of configs.
+
+    The configs may differ in any numeric parameter (density, mineralization, rates,
+    speed, ...). They must agree on the static choices (n_blocks, n_bonds, thresholds,
+    solver modes) and on the chain length and loading duration, which size the outputs.
+    Every config is padded to the widest block (`max_polymers_per_block`) and the longest
+    output buffer, so a sweep over D is one batch (SPEC 2).
+    """
+    configs = list(configs)
+    if not configs:
+        raise ValueError("stack_configs needs at least one ChainConfig")
+    for i, c in enumerate(configs):
+        if not isinstance(c, ChainConfig):
+            raise TypeError(f"stack_configs: item {i} is a {type(c).__name__}, not a ChainConfig")
+        _check_config(c)
+    res = [c.resolved() for c in configs]
+    width = max(c.max_polymers_per_block for c in res)
+    rows = max(c.output_rows for c in res)
+    res = [dataclasses.replace(c, max_polymers_per_block=width, output_rows=rows) for c in res]
+    ref_def = jax.tree.structure(res[0])
+    for i, c in enumerate(res[1:], start=1):
+        if jax.tree.structure(c) != ref_def:
+            raise ValueError(
+                f"stack_configs: config {i} differs from config 0 in a static choice "
+                f"(n_blocks, n_bonds, thresholds, solver modes or iteration limits): {_static_diff(res[0], c)}"
+            )
+    for name, get in (
+        ("fibril.length", lambda c: c.fibril.length),
+        ("loading.duration", lambda c: c.loading.duration),
+        ("solver.output_interval", lambda c: c.solver.output_interval),
+    ):
+        vals = {float(get(c)) for c in res}
+        if len(vals) > 1:
+            raise ValueError(
+                f"stack_configs: every config of a batch needs the same {name}; got {sorted(vals)}"
+            )
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *res)
+
+
+def _static_diff(a, b) -> str:
+    """The first static field (dotted path) in which two configs differ."""
+    for f in dataclasses.fields(a):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, eqx.Module):
+            if jax.tree.structure(va) != jax.tree.structure(vb):
+                inner = _static_diff(va, vb)
+                return f"{f.name}.{inner}" if inner else f.name
+        elif f.metadata.get("static", False) and va != vb:
+            return f"{f.name} ({va!r} vs {vb!r})"
+    return ""
+
+
+def simulate_batch(
+    configs,
+    keys=None,
+    *,
+    chunk_size: int = 2000,
+    progress: bool = False,
+    throw: bool = True,
+) -> SimulationResult:
+    """Runs of different configs (and keys) as one vmapped batch: a parameter sweep.
+
+    `configs`: a list of ChainConfig (see `stack_configs` for what may differ), `keys`:
+    one PRNG key per config (default: PRNGKey(0) for all). Results gain a leading axis in
+    the order of `configs`; each run's numbers are those of `simulate(config, key)`.
+    """
+    require_x64()
+    batch = stack_configs(configs)
+    n = jax.tree.leaves(batch)[0].shape[0]
+    keys = jnp.stack([jax.random.PRNGKey(0)] * n) if keys is None else jnp.asarray(keys)
+    if keys.shape[0] != n:
+        raise ValueError(f"simulate_batch: {n} configs but {keys.shape[0]} keys")
+    tables, state = jax.jit(jax.vmap(lambda k, c: _setup(k, c)))(keys, batch)
+    qs_chunk = jax.jit(jax.vmap(lambda s, t, c: run_chunk(s, t, c, chunk_size)))
+    dyn_chunk = jax.jit(jax.vmap(lambda s, t, c: dynamic.run_chunk(s, t, c, chunk_size)))
+    mode = batch.dynamic.mode
+    if mode != "dynamic":
+        state = _drive(state, tables, batch, lambda s, t: qs_chunk(s, t, batch), progress)
+    dyn = None
+    if _wants_dynamic(state, batch):
+        dyn = jax.jit(jax.vmap(_dyn_init))(state, tables, batch)
+        dyn = _drive(
+            dyn,
+            tables,
+            batch,
+            lambda s, t: dyn_chunk(s, t, batch),
+            progress,
+            done=_dyn_done,
+            show=_dyn_progress,
+        )
+    res = _to_result(state, batch, dyn)
     if throw:
         _raise_on_failure(res, state, dyn)
     return res

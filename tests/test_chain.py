@@ -234,3 +234,53 @@ def test_exact_crack_jumps_from_detachment_times():
     np.testing.assert_allclose(t, [0.3, 0.35])
     np.testing.assert_allclose(c, [40.0, 80.0])
     assert exact_crack_jumps(np.array([np.nan, 0.1]), 20.0)[0].size == 0
+
+
+def _batch_member(density, mineralization, width=None):
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=4, length=80.0, mineralization=mineralization),
+        population=sb.PopulationParams(density=density, n_bonds=2),
+        loading=sb.LoadingParams(speed=1e4, duration=0.05),
+        max_polymers_per_block=width,
+    )
+
+
+def test_batch_of_configs_gives_each_run_its_own_numbers():
+    # a sweep over D and φ as one vmapped batch: padded to the widest block (SPEC 2)
+    configs = [_batch_member(3.0, 1.0), _batch_member(5.0, 0.0)]
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    batch = sb.simulate_batch(configs, keys)
+    for i, (d, phi) in enumerate(((3.0, 1.0), (5.0, 0.0))):
+        # the single runs at the batch's block width (100 slots), so one compile serves both
+        one = sb.simulate(_batch_member(d, phi, width=100), keys[i])
+        k = int(one.n_outputs)
+        assert int(batch.n_outputs[i]) == k
+        np.testing.assert_array_equal(np.asarray(batch.time[i, :k]), np.asarray(one.time[:k]))
+        # padding slots add exact zeros; only the order of the polymer sums can differ
+        for name in ("interface_force", "edge_displacement", "crack_length"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(batch, name)[i, :k]),
+                np.asarray(getattr(one, name)[:k]),
+                rtol=1e-12,
+                atol=1e-9,
+            )
+        np.testing.assert_allclose(
+            float(batch.energy["dissipated"][i, k - 1]),
+            float(one.energy["dissipated"][k - 1]),
+            rtol=1e-12,
+        )
+
+
+def test_stack_configs_names_what_differs():
+    import equinox as eqx
+
+    a = _batch_member(3.0, 1.0)
+    with pytest.raises(ValueError, match="n_blocks"):
+        sb.stack_configs([a, sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=7, length=80.0))])
+    with pytest.raises(ValueError, match="fibril.length"):
+        shorter = eqx.tree_at(lambda c: c.fibril, a, sb.FibrilParams(n_blocks=4, length=100.0))
+        sb.stack_configs([a, shorter])
+    with pytest.raises(ValueError, match="2 configs but 3 keys"):
+        sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
+    with pytest.raises(TypeError, match="item 1"):
+        sb.stack_configs([a, "fibril"])

@@ -218,3 +218,42 @@ def test_unconverged_step_at_floor_names_time_and_block():
     )
     with pytest.raises(RuntimeError, match=r"dynamic phase.*t = .* s, block \d+"):
         sb.simulate(cfg, jax.random.PRNGKey(0))
+
+
+def _runaway_config(follow):
+    # 10 blocks of 20 nm, 20 polymers each: the crack starts at ~0.0178 s and, with
+    # seed 2, runs away (SPEC 8, window 1) at its fourth jump
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=10, length=200.0),
+        population=sb.PopulationParams(density=1.0, n_bonds=1),
+        loading=sb.LoadingParams(duration=0.3, speed=1e4),
+        dynamic=DynamicParams(
+            follow_runaway=follow, runaway_window=1, output_interval=1e-5, output_rows=3000
+        ),
+    )
+
+
+def test_runaway_crack_is_followed_dynamically_to_full_detachment():
+    key = jax.random.PRNGKey(2)
+    qs = sb.simulate(_runaway_config(False), key)
+    dy = sb.simulate(_runaway_config(True), key)
+    m_qs = sb.crack_metrics(qs, window=1)
+    assert m_qs["dynamic_onset"] == "runaway"
+    # the online rule switches at the very jump the offline metric says ends the regime
+    t_j, _ = sb.metrics.exact_crack_jumps(qs.block_detach_time, qs.block_length)
+    runaway_jump = t_j[np.searchsorted(t_j, m_qs["critical_time"]) + 1]
+    assert int(dy.result) == sb.QS_RESULTS.runaway
+    assert float(dy.switch_time) == pytest.approx(runaway_jump, rel=1e-12)
+    # the dynamic phase carries the crack to the free end
+    k = int(dy.n_outputs)
+    assert int(dy.dynamic_result) == 0 and int(dy.n_attached[k - 1]) == 0
+    assert np.all(np.asarray(dy.mode[:k])[np.asarray(dy.time[:k]) > float(dy.switch_time)] == 1)
+    assert abs(float(dy.energy["balance_error"][k - 1])) <= 1e-3 * float(
+        dy.energy["external_work"][k - 1]
+    )
+    # at mm/s against km/s waves inertia changes nothing: the dynamic crack speed is the
+    # quasistatic one (to the event tolerance, 1e-3 per event)
+    m_dy = sb.crack_metrics(dy, window=1)
+    assert np.isfinite(m_dy["dynamic_speed"]) and np.isnan(m_qs["dynamic_speed"])
+    assert m_dy["dynamic_speed"] == pytest.approx(m_qs["runaway_speed"], rel=1e-2)
+    assert m_dy["critical_length"] == m_qs["critical_length"]
