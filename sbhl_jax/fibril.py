@@ -83,7 +83,7 @@ class FibrilParams(eqx.Module):
     length: float = 2000.0  # L_f, nm
     n_blocks: int = eqx.field(default=100, static=True)
     side: float = 100.0  # l_s, nm (square section)
-    density: float = 1.5e-24  # ρ, pN·s²/nm⁴ (1500 kg/m³)
+    density: float = 1.5e-21  # ρ, pN·s²/nm⁴ (1500 kg/m³: 1 pN·s²/nm⁴ = 1e24 kg/m³)
     yield_strain: float = 0.07  # ε_y, tension and compression
     modulus_unmineralized: float = 4.3 * GPA  # pN/nm²
     modulus_mineralized: float = 5.7 * GPA

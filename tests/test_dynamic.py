@@ -184,9 +184,10 @@ def test_switch_near_yield_fibril_breaks_first():
 
 def test_kinetic_energy_counts_free_blocks():
     cfg = _small_chain().resolved()
-    v = jnp.arange(6.0)
+    v = jnp.arange(6.0) * 1e9  # nm/s
+    # abs=0: the default absolute tolerance of approx (1e-12) would accept anything here
     assert float(kinetic_energy(v, cfg)) == pytest.approx(
-        0.5 * float(cfg.fibril.block_mass) * float(jnp.sum(v[1:] ** 2))
+        0.5 * float(cfg.fibril.block_mass) * float(jnp.sum(v[1:] ** 2)), rel=1e-12, abs=0
     )
 
 

@@ -46,9 +46,11 @@ def test_limits_and_magnitudes():
     assert p1.yield_force == pytest.approx(3.99e6, rel=1e-3) and p0.yield_force == pytest.approx(
         3.01e6, rel=1e-3
     )
-    assert p1.block_mass == pytest.approx(
-        1500 * (100e-9) ** 2 * 20e-9 * 1e3, rel=1e-12
-    )  # kg -> pN s^2/nm
+    # ρ A a = 3e-19 kg, and 1 pN·s²/nm = 1e-3 kg; abs=0, since pytest.approx's default
+    # absolute tolerance (1e-12) would pass any mass this small
+    assert p1.block_mass == pytest.approx(1500 * (100e-9) ** 2 * 20e-9 * 1e3, rel=1e-12, abs=0)
+    # the dynamic time scale of SPEC 7: sqrt(m/k) ≈ 1e-11 s
+    assert 0.9e-11 < float(np.sqrt(p1.block_mass / p1.stiffness)) < 1.1e-11
     half = sb.FibrilParams(mineralization=0.5)
     assert half.modulus == pytest.approx(5.0 * GPA) and half.hardening == pytest.approx(0.25)
 
