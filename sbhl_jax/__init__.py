@@ -38,7 +38,10 @@ from .wlc import wlc_tangent as wlc_tangent
 
 __version__ = "0.1.0"
 
+from . import afm as afm
 from . import metrics as metrics
+from .afm import AFMCurve as AFMCurve
+from .afm import load_afm as load_afm
 from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population
