@@ -6,3 +6,11 @@ from .io import load_csv as load_csv
 from .io import load_fodis as load_fodis
 from .io import load_jpk as load_jpk
 from .io import save_csv as save_csv
+from .preprocess import Peaks as Peaks
+from .preprocess import PreparedCurve as PreparedCurve
+from .preprocess import PreparedSet as PreparedSet
+from .preprocess import Preprocessing as Preprocessing
+from .preprocess import detect_peaks as detect_peaks
+from .preprocess import fit_baseline as fit_baseline
+from .preprocess import prepare_curve as prepare_curve
+from .preprocess import prepare_curves as prepare_curves
