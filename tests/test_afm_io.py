@@ -204,3 +204,112 @@ def test_real_jpk_retract_segment(afm_dir):
     # the README: about 8 peaks between 150 and 260 nm, up to about 340 pN, pulling positive
     pulled = (curve.extension > 150.0) & (curve.extension < 260.0)
     assert 300.0 < curve.force[pulled].max() < 360.0
+
+
+# ---------------------------------------------------------------- preprocessing
+
+
+def _marko_siggia(x, contour_length, p):
+    z = x / contour_length
+    return KT / p * (0.25 / (1.0 - z) ** 2 - 0.25 + z)
+
+
+def _rupture_extension(force, contour_length, p):
+    """x with Eq. (1) = force, by bisection (independent of sb.wlc_extension)."""
+    lo, hi = 0.0, 1.0 - 1e-12
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _marko_siggia(mid, 1.0, p) < force else (lo, mid)
+    return 0.5 * (lo + hi) * contour_length
+
+
+SAW_LC = np.array([60.0, 95.0, 130.0, 170.0])  # nm
+SAW_FR = np.array([120.0, 180.0, 150.0, 250.0])  # pN
+SAW_P = 0.4  # nm
+
+
+def _sawtooth(noise, seed=0, offset=7.0, repulsive=True, dx=0.25):
+    """Eq. (1) on each Lc until its rupture force, then the next; a repulsive wall
+    (30 pN/nm) before the contact at x = 0, a baseline offset, Gaussian noise (pN)."""
+    x = np.arange(-10.0 if repulsive else 0.0, 250.0, dx)
+    x_rupture = np.array(
+        [_rupture_extension(F, L, SAW_P) for L, F in zip(SAW_LC, SAW_FR, strict=True)]
+    )
+    j = np.searchsorted(x_rupture, x)  # the segment each sample lies on
+    attached = (x >= 0) & (j < len(SAW_LC))
+    lc = SAW_LC[np.minimum(j, len(SAW_LC) - 1)]
+    f = np.where(attached, _marko_siggia(np.where(attached, x, 0.0), lc, SAW_P), 0.0)
+    f = np.where(x < 0, 30.0 * x, f)
+    rng = np.random.default_rng(seed)
+    return sb.AFMCurve(x, f + offset + rng.normal(0.0, noise, x.size), name=f"saw{seed}")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sawtooth_peaks_and_contour_lengths(seed):
+    """10 pN noise: every rupture found, none extra, Lc within 3 %, contact within 1 nm."""
+    prepared = sb.afm.prepare_curve(_sawtooth(noise=10.0, seed=seed))
+    peaks = prepared.peaks
+    assert len(peaks) == len(SAW_LC)
+    assert abs(prepared.contact_extension) < 1.0  # the wall's zero is at x = 0
+    assert prepared.noise == pytest.approx(10.0, rel=0.25)
+    np.testing.assert_allclose(peaks.contour_length, SAW_LC, rtol=0.03)
+    np.testing.assert_allclose(peaks.delta_contour_length, np.diff(SAW_LC), atol=3.0)
+    # each peak just before its rupture, and the drop is most of the force
+    x_rupture = [_rupture_extension(F, L, SAW_P) for L, F in zip(SAW_LC, SAW_FR, strict=True)]
+    np.testing.assert_allclose(peaks.extension, x_rupture, atol=2.0)
+    assert (peaks.force_drop > 0.5 * SAW_FR - 40.0).all()
+    # branches tile the curve: each starts after the previous peak, ends at its own
+    assert (peaks.branch_start[1:] > peaks.branch_end[:-1]).all()
+    assert (peaks.branch_end >= peaks.index - 3).all()
+
+
+def test_noise_free_sawtooth_exact_contour_lengths():
+    prepared = sb.afm.prepare_curve(_sawtooth(noise=0.0, offset=0.0, repulsive=False))
+    assert prepared.contact_extension == 0.0 and prepared.noise == 0.0
+    # the smoothed peak sits a sample or two before the rupture, still on Eq. (1)
+    np.testing.assert_allclose(prepared.peaks.contour_length, SAW_LC, rtol=2e-3)
+
+
+def test_flat_curve_skipped_with_warning_and_counted():
+    rng = np.random.default_rng(0)
+    x = np.arange(-5.0, 300.0, 0.25)
+    flat = sb.AFMCurve(x, np.where(x < 0, 30.0 * x, 0.0) + rng.normal(0, 10.0, x.size), name="flat")
+    with pytest.warns(UserWarning, match="'flat': no rupture peak"):
+        result = sb.afm.prepare_curves([_sawtooth(10.0), flat, _sawtooth(10.0, seed=1)])
+    assert result.n_skipped == 1 and result.skipped == ["flat"]
+    assert [p.name for p in result.curves] == ["saw0", "saw1"] and result.n_curves == 3
+
+
+def test_preprocess_bad_input():
+    with pytest.raises(ValueError, match="Preprocessing.far_fraction"):
+        sb.afm.Preprocessing(far_fraction=1.5)
+    x = np.linspace(0.0, 100.0, 50)
+    with pytest.raises(ValueError, match="'nan': non-finite"):
+        sb.afm.prepare_curve(sb.AFMCurve(x, np.where(x > 50, np.nan, 0.0), name="nan"))
+    with pytest.raises(ValueError, match="'down'.*does not increase"):
+        sb.afm.prepare_curve(sb.AFMCurve(x[::-1], x, name="down"))
+
+
+# ---------------------------------------------------------------- per-peak WLC fit
+
+
+def test_fit_branch_recovers_noise_free_wlc():
+    x = np.linspace(0.0, 92.0, 300)
+    fit = sb.afm.fit_branch(x, _marko_siggia(x, 100.0, 0.5), persistence_length=0.4)
+    assert fit.persistence_length == pytest.approx(0.5, rel=1e-3)
+    assert fit.contour_length == pytest.approx(100.0, rel=1e-3)
+    assert np.sqrt(np.mean(fit.residuals**2)) < 1e-6
+
+
+def test_fit_per_peak_on_sawtooth():
+    exact = sb.afm.fit_per_peak(
+        sb.afm.prepare_curve(_sawtooth(noise=0.0, offset=0.0, repulsive=False))
+    )
+    np.testing.assert_allclose(exact.persistence_length, SAW_P, rtol=1e-3)
+    np.testing.assert_allclose(exact.contour_length, SAW_LC, rtol=1e-3)
+    assert exact.n_params == 8 and exact.rms_total < 1e-6
+    noisy = sb.afm.fit_per_peak(sb.afm.prepare_curve(_sawtooth(noise=10.0, seed=1)))
+    # with 10 pN noise: the residual RMS is the noise, (p, L) within 4 standard errors
+    assert noisy.rms_total == pytest.approx(10.0, rel=0.15)
+    assert (np.abs(noisy.persistence_length - SAW_P) < 4 * noisy.persistence_length_se).all()
+    assert (np.abs(noisy.contour_length - SAW_LC) < 4 * noisy.contour_length_se + 0.5).all()

@@ -14,3 +14,8 @@ from .preprocess import detect_peaks as detect_peaks
 from .preprocess import fit_baseline as fit_baseline
 from .preprocess import prepare_curve as prepare_curve
 from .preprocess import prepare_curves as prepare_curves
+from .wlc_fit import BranchFit as BranchFit
+from .wlc_fit import PerPeakWLCFit as PerPeakWLCFit
+from .wlc_fit import fit_branch as fit_branch
+from .wlc_fit import fit_per_peak as fit_per_peak
+from .wlc_fit import marko_siggia as marko_siggia
