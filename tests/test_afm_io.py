@@ -228,10 +228,10 @@ SAW_FR = np.array([120.0, 180.0, 150.0, 250.0])  # pN
 SAW_P = 0.4  # nm
 
 
-def _sawtooth(noise, seed=0, offset=7.0, repulsive=True, dx=0.25):
+def _sawtooth(noise, seed=0, offset=7.0, repulsive=True, dx=0.25, x_max=250.0):
     """Eq. (1) on each Lc until its rupture force, then the next; a repulsive wall
     (30 pN/nm) before the contact at x = 0, a baseline offset, Gaussian noise (pN)."""
-    x = np.arange(-10.0 if repulsive else 0.0, 250.0, dx)
+    x = np.arange(-10.0 if repulsive else 0.0, x_max, dx)
     x_rupture = np.array(
         [_rupture_extension(F, L, SAW_P) for L, F in zip(SAW_LC, SAW_FR, strict=True)]
     )
@@ -268,6 +268,16 @@ def test_noise_free_sawtooth_exact_contour_lengths():
     assert prepared.contact_extension == 0.0 and prepared.noise == 0.0
     # the smoothed peak sits a sample or two before the rupture, still on Eq. (1)
     np.testing.assert_allclose(prepared.peaks.contour_length, SAW_LC, rtol=2e-3)
+
+
+def test_late_detachment_baseline_refitted_past_the_last_rupture():
+    """The last rupture (152.5 nm) lies in the far 20 % of a curve ending at 175 nm."""
+    prepared = sb.afm.prepare_curve(_sawtooth(noise=10.0, seed=3, x_max=175.0))
+    assert prepared.baseline_ok and len(prepared.peaks) == len(SAW_LC)
+    assert prepared.curve.metadata["baseline_from_raw_nm"] > 152.5
+    assert prepared.baseline[0] == pytest.approx(7.0, abs=3.0)  # the offset, pN
+    assert prepared.noise == pytest.approx(10.0, rel=0.25)
+    np.testing.assert_allclose(prepared.peaks.contour_length, SAW_LC, rtol=0.03)
 
 
 def test_flat_curve_skipped_with_warning_and_counted():

@@ -4,8 +4,10 @@ The algorithm (docs/afm.md, parameters in `Preprocessing`):
 1. Baseline: a polynomial (degree 0 or 1) fitted to the far part of the
    retraction, the last `far_fraction` of the extension range, where the tip is
    free; points more than `clip` noise units from the fit are dropped and the fit
-   repeated (so a late rupture reaching into that part does not tilt it). The
-   noise sigma is 1.4826 x the median absolute residual there (raw force, pN).
+   repeated. The noise sigma is 1.4826 x the median absolute residual there (raw
+   force, pN). When the last rupture lies inside that part (a late detachment),
+   everything is redone with the baseline fitted past it (+ `window_nm`); with
+   fewer than `min_points` samples there the curve is flagged `baseline_ok=False`.
 2. Contact point: the first sample c where the smoothed, baseline-subtracted
    force comes within one sigma of zero out of the repulsive (indentation) start
    of the retraction, refined to the zero of a line through the raw samples within
@@ -152,10 +154,15 @@ def moving_average(y, n):
     return np.convolve(padded, kernel, mode="valid")
 
 
-def fit_baseline(extension, force, settings: Preprocessing = Preprocessing()):
-    """(coefficients, sigma pN) of the baseline on the far `far_fraction` of the curve."""
+def fit_baseline(extension, force, settings: Preprocessing = Preprocessing(), start=None):
+    """(coefficients, sigma pN) of the baseline on the samples with extension >= start.
+
+    `start` (raw nm) defaults to the far part: the last `far_fraction` of the range.
+    """
     x0, x1 = np.min(extension), np.max(extension)
-    far = extension >= x1 - settings.far_fraction * (x1 - x0)
+    if start is None:
+        start = x1 - settings.far_fraction * (x1 - x0)
+    far = extension >= start
     if far.sum() < settings.baseline_degree + 3:
         raise ValueError(f"only {int(far.sum())} samples in the baseline part of the curve")
     keep = far.copy()
@@ -264,8 +271,28 @@ def _contact_extension(x, f0, c, noise, settings):
 def prepare_curve(curve: AFMCurve, settings: Preprocessing = Preprocessing()) -> PreparedCurve:
     """Baseline, contact point and rupture peaks of one retraction curve (steps 1-4)."""
     _check_curve(curve, settings)
+    x = curve.extension
+    x_far = x.max() - settings.far_fraction * (x.max() - x.min())
+    prepared = _prepare(curve, settings, x_far)
+    peaks = prepared.peaks
+    x_last = peaks.extension[-1] + prepared.contact_extension if len(peaks) else -np.inf
+    if x_last >= x_far:
+        # the tether held into the far part: the baseline is what lies past its rupture
+        start = x_last + settings.window_nm
+        if (x >= start).sum() >= settings.min_points:
+            return _prepare(curve, settings, start)
+        warnings.warn(
+            f"AFM curve {curve.name!r}: a rupture at {peaks.extension[-1]:.1f} nm leaves fewer "
+            f"than {settings.min_points} samples of baseline; baseline and noise are unreliable",
+            stacklevel=2,
+        )
+        return dataclasses.replace(prepared, baseline_ok=False)
+    return prepared
+
+
+def _prepare(curve, settings, baseline_start):
     x, f = curve.extension, curve.force
-    coef, noise = fit_baseline(x, f, settings)
+    coef, noise = fit_baseline(x, f, settings, start=baseline_start)
     f0 = f - np.polyval(coef, x)
     reached = np.flatnonzero(smoothed(x, f0, settings) >= -noise)
     if reached.size == 0:
@@ -279,19 +306,14 @@ def prepare_curve(curve: AFMCurve, settings: Preprocessing = Preprocessing()) ->
         curve,
         extension=x_c,
         force=f0[c:],
-        metadata={**curve.metadata, "contact_extension_raw": x_contact, "noise_pN": noise},
+        metadata={
+            **curve.metadata,
+            "contact_extension_raw": x_contact,
+            "noise_pN": noise,
+            "baseline_from_raw_nm": float(baseline_start),
+        },
     )
-    x_far = x.max() - settings.far_fraction * (x.max() - x.min())
-    baseline_ok = not (len(peaks) and peaks.extension[-1] + x_contact >= x_far)
-    if not baseline_ok:
-        warnings.warn(
-            f"AFM curve {curve.name!r}: a rupture at {peaks.extension[-1]:.1f} nm lies in the "
-            f"baseline part (last {settings.far_fraction:.0%} of the extension); baseline and "
-            "noise are unreliable",
-            stacklevel=2,
-        )
     return PreparedCurve(
-        baseline_ok=baseline_ok,
         curve=prepared,
         raw=curve,
         smoothed_force=smoothed(x_c, f0[c:], settings),
