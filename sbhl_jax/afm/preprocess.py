@@ -14,9 +14,10 @@ The algorithm (docs/afm.md, parameters in `Preprocessing`):
    `window_nm` before c whose smoothed force is below -k_height sigma (the steep repulsive
    wall). Extension is measured from that zero; earlier samples are dropped.
 3. Peaks: the force is smoothed by a moving average over `smooth_nm`. A sample is
-   a rupture peak when it is the maximum of the smoothed force within
-   +- `window_nm`, its smoothed force exceeds `k_height` sigma, and within the
-   next `window_nm` the smoothed force drops by more than `k_drop` sigma.
+   a rupture candidate when it is the maximum of the smoothed force within
+   +- `smooth_nm`, its smoothed force exceeds `k_height` sigma, and within the
+   next `window_nm` the smoothed force drops by more than `k_drop` sigma; of
+   candidates closer than `window_nm` only the highest is kept.
 4. Contour length at each peak by inverting Eq. (1) (Marko-Siggia WLC):
    Lc = x / z(F), F = kT/p [1/(4 (1-z)^2) - 1/4 + z], p = `persistence_length`.
 The rising branch of peak j runs from the lowest raw force after peak j-1 (the
@@ -41,7 +42,7 @@ class Preprocessing:
     baseline_degree: int = 0  # 0: offset; 1: offset and drift slope
     clip: float = 3.0  # baseline outliers beyond clip·sigma are refitted without
     smooth_nm: float = 1.0  # moving-average width of the smoothed force, nm
-    window_nm: float = 3.0  # peak is the maximum within +- window; drop looked for within it
+    window_nm: float = 3.0  # the drop is looked for within it; peaks at least this far apart
     k_height: float = 3.0  # peak force above k_height·sigma
     k_drop: float = 3.0  # force drop after the peak above k_drop·sigma
     min_extension_nm: float = 0.0  # ignore peaks closer to the contact (surface adhesion)
@@ -216,9 +217,11 @@ def detect_peaks(extension, force, noise, settings: Preprocessing = Preprocessin
     spacing = float(np.median(np.diff(extension)))
     smooth = smoothed(extension, force, settings)
     w = _points(settings.window_nm, spacing)
+    m = _points(settings.smooth_nm, spacing)
     n = len(force)
-    padded = np.concatenate([np.full(w, -np.inf), smooth, np.full(w, -np.inf)])
-    local_max = np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1).max(axis=1)
+    # local maximum within +- smooth_nm: a plateau that ends in a rupture still counts
+    padded = np.concatenate([np.full(m, -np.inf), smooth, np.full(m, -np.inf)])
+    local_max = np.lib.stride_tricks.sliding_window_view(padded, 2 * m + 1).max(axis=1)
     after = np.concatenate([smooth[1:], np.full(w, np.inf)])
     drop = smooth - np.lib.stride_tricks.sliding_window_view(after, w).min(axis=1)
     is_peak = (
@@ -227,9 +230,12 @@ def detect_peaks(extension, force, noise, settings: Preprocessing = Preprocessin
         & (drop > settings.k_drop * noise)
         & (extension >= settings.min_extension_nm)
     )
-    index = np.flatnonzero(is_peak)
-    # a flat top gives equal neighbours: keep the first of each run
-    index = index[np.concatenate([[True], np.diff(index) > w])] if index.size else index
+    # of candidates closer than window_nm, the highest is the rupture
+    index = []
+    for i in np.flatnonzero(is_peak)[np.argsort(-smooth[is_peak], kind="stable")]:
+        if all(abs(int(i) - j) > w for j in index):
+            index.append(int(i))
+    index = np.array(sorted(index), dtype=int)
     half = _points(settings.smooth_nm, spacing) // 2 + 1
     ends, starts = [], []
     for k, i in enumerate(index):
