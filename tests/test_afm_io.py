@@ -178,6 +178,46 @@ def test_load_afm_directory_list_and_missing_extra(tmp_path, monkeypatch):
         sb.load_afm(tmp_path / "nope.txt")
 
 
+def test_afmformats_tab_round_trip(tmp_path):
+    """A vendor-neutral afmformats .tab file (approach + retract) through load_afm."""
+    afmformats = pytest.importorskip("afmformats", reason="optional extra 'afm' not installed")
+    from afmformats.mod_force_distance import AFMForceDistance
+
+    n = 40
+    x = np.r_[np.linspace(300.0, 0.0, n // 2), np.linspace(0.0, 300.0, n // 2)]  # nm
+    f = np.r_[np.zeros(n // 2), np.linspace(0.0, 100.0, n // 2)]  # pN, tension
+    data = {
+        "force": -f * 1e-12,  # afmformats: N, compressive positive
+        "segment": np.r_[np.zeros(n // 2), np.ones(n // 2)].astype(np.uint8),
+        "tip position": x * 1e-9,
+        "height (measured)": x * 1e-9,
+        "time": np.arange(n) * 1e-3,
+    }
+    meta = {
+        "spring constant": 0.05,
+        "speed retract": 5e-7,
+        "speed approach": 5e-7,
+        "imaging mode": "force-distance",
+        "path": str(tmp_path / "a.tab"),
+        "enum": 0,
+        "sensitivity": 1e-8,
+        "duration": 1.0,
+        "point count": n,
+    }
+    AFMForceDistance(data, meta).export_data(tmp_path / "a.tab", fmt="tab")
+    assert afmformats.__name__ == "afmformats"
+    (curve,) = sb.load_afm(tmp_path / "a.tab")
+    np.testing.assert_allclose(curve.extension, x[n // 2 :], rtol=1e-7, atol=1e-6)
+    np.testing.assert_allclose(curve.force, f[n // 2 :], rtol=1e-7, atol=1e-6)
+    assert curve.speed == pytest.approx(500.0) and curve.spring_constant == pytest.approx(50.0)
+    # without a tip position (JPK binaries): separation = height + F/k
+    del data["tip position"]
+    AFMForceDistance(data, meta).export_data(tmp_path / "b.tab", fmt="tab")
+    (curve,) = sb.load_afm(tmp_path / "b.tab")
+    x_tip = x[n // 2 :] - f[n // 2 :] / 50.0  # nm: pulling bends the tip towards the surface
+    np.testing.assert_allclose(curve.extension, x_tip, rtol=1e-7, atol=1e-6)
+
+
 # ---------------------------------------------------------------- real files
 
 

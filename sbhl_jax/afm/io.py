@@ -311,20 +311,25 @@ def _load_afmformats(path) -> list[AFMCurve]:
         retract = np.asarray(fd["segment"], dtype=bool)  # afmformats: 0 approach, 1 retract
         if not retract.any():
             raise ValueError(f"{path}: curve {k} has no retract segment")
-        if "tip position" not in fd.columns:
-            # separation from height needs the instrument's sign conventions: not guessed here
-            raise ValueError(
-                f"{path}: curve {k} has no 'tip position' (tip-sample separation) column; "
-                f"columns: {list(fd.columns)}"
-            )
         md = fd.metadata
         spring = md.get("spring constant")  # N/m
         speed = md.get("speed retract")  # m/s
-        # afmformats: force in N, compressive (indentation) positive, like JPK
+        force_n = np.asarray(fd["force"], dtype=float)  # N, compressive (indentation) positive
+        if "tip position" in fd.columns:
+            separation = np.asarray(fd["tip position"], dtype=float)
+        elif "height (measured)" in fd.columns and spring:
+            # JPK's relation (the text exports satisfy it to 1e-10 m): separation =
+            # measured height + deflection, deflection = F / k; origin fixed by `preprocess`
+            separation = np.asarray(fd["height (measured)"], dtype=float) + force_n / spring
+        else:
+            raise ValueError(
+                f"{path}: curve {k} has neither 'tip position' nor 'height (measured)' with a "
+                f"spring constant; columns: {list(fd.columns)}"
+            )
         curves.append(
             AFMCurve(
-                extension=np.asarray(fd["tip position"])[retract] * M_TO_NM,
-                force=-np.asarray(fd["force"])[retract] * N_TO_PN,
+                extension=separation[retract] * M_TO_NM,
+                force=-force_n[retract] * N_TO_PN,
                 name=f"{path.stem}#{k}",
                 source=str(path),
                 speed=abs(float(speed)) * M_TO_NM if speed else None,
