@@ -121,7 +121,12 @@ def test_jpk_round_trip_retract_sign_and_metadata(tmp_path):
     assert curve.spring_constant == pytest.approx(50.0)  # 0.05 N/m = 50 pN/nm
     assert curve.metadata["segments"] == ["extend", "pause", "retract"]
     assert curve.metadata["segment_points"] == [20, 5, 64]
+    # the synthetic height column rises 305 nm over 63 ms of segment time
+    assert curve.metadata["speed_measured_nm_per_s"] == pytest.approx(305.0 / 0.063, rel=1e-9)
     assert sb.load_afm(path)[0].name == "jpk-force-save-0001"
+    text = path.read_text().replace("# force-settings.relative-z-start: 2e-06\n", "")
+    path.write_text(text)
+    assert load_jpk(path).speed == pytest.approx(305.0 / 0.063, rel=1e-9)  # no header speed
 
 
 def test_jpk_malformed_and_missing_retract(tmp_path):
@@ -241,6 +246,8 @@ def test_real_jpk_retract_segment(afm_dir):
     k_header = float(k_line.split(":")[1]) * 1e3  # N/m -> pN/nm
     assert curve.spring_constant == pytest.approx(k_header, rel=1e-12)
     assert curve.speed == pytest.approx(500.0, rel=1e-12)
+    # the head really moved at that speed (smoothed capacitive sensor against time)
+    assert curve.metadata["speed_measured_nm_per_s"] == pytest.approx(500.0, rel=2e-3)
     # the README: about 8 peaks between 150 and 260 nm, up to about 340 pN, pulling positive
     pulled = (curve.extension > 150.0) & (curve.extension < 260.0)
     assert 300.0 < curve.force[pulled].max() < 360.0

@@ -125,8 +125,9 @@ def _header_value(text):
 def load_jpk(path) -> AFMCurve:
     """The retract segment of a JPK text export, tension positive, nm and pN.
 
-    speed (nm/s) = relative-z-start / retract-scan-time; spring_constant (pN/nm)
-    from the retract segment's `springConstant` (N/m).
+    speed (nm/s) = relative-z-start / retract-scan-time (else the slope of the
+    measured head height against time, kept in metadata either way);
+    spring_constant (pN/nm) from the retract segment's `springConstant` (N/m).
     """
     path, lines = _read_lines(path)
     header: dict = {}  # the file's header, before the first segment
@@ -201,10 +202,23 @@ def load_jpk(path) -> AFMCurve:
     speed = None
     if isinstance(z_start, float) and isinstance(t_retract, float) and t_retract > 0:
         speed = abs(z_start) * M_TO_NM / t_retract
+    # the measured head height against time: a check on the header, and the speed
+    # when the header does not give it
+    measured = None
+    for height in ("smoothedCapacitiveSensorHeight", "capacitiveSensorHeight", "height"):
+        if height in columns and "time" in columns and len(data) > 2:
+            t = data[:, columns.index("time")]
+            if np.ptp(t) > 0:
+                slope = np.polyfit(t, data[:, columns.index(height)], 1)[0]
+                measured = abs(float(slope)) * M_TO_NM
+            break
+    if speed is None:
+        speed = measured
     metadata = {
         "format": "jpk",
         "segments": names,
         "segment_points": [len(s["rows"]) for s in segments],
+        "speed_measured_nm_per_s": measured,
         "columns": columns,
         "units": units,
         "header": header,
