@@ -31,6 +31,7 @@ import warnings
 
 import numpy as np
 
+from .._validation import require_x64
 from .curves import AFMCurve
 
 
@@ -185,7 +186,7 @@ def _check_curve(curve: AFMCurve, settings: Preprocessing):
         raise ValueError(f"{where}: {len(curve)} samples, need at least {settings.min_points}")
     if not (np.isfinite(curve.extension).all() and np.isfinite(curve.force).all()):
         raise ValueError(f"{where}: non-finite extension or force")
-    if not curve.extension[-1] > curve.extension[0]:
+    if not (curve.extension[-1] > curve.extension[0] and np.median(np.diff(curve.extension)) > 0):
         raise ValueError(f"{where}: extension does not increase; is it a retraction curve?")
 
 
@@ -276,6 +277,7 @@ def _contact_extension(x, f0, c, noise, settings):
 
 def prepare_curve(curve: AFMCurve, settings: Preprocessing = Preprocessing()) -> PreparedCurve:
     """Baseline, contact point and rupture peaks of one retraction curve (steps 1-4)."""
+    require_x64()  # the WLC inversion runs in JAX
     _check_curve(curve, settings)
     x = curve.extension
     x_far = x.max() - settings.far_fraction * (x.max() - x.min())
