@@ -310,6 +310,16 @@ def test_sawtooth_peaks_and_contour_lengths(seed):
     assert (peaks.branch_end >= peaks.index - 3).all()
 
 
+def test_rupture_extensions_on_the_curves_own_axis():
+    curve = _sawtooth(noise=10.0, seed=4)
+    shifted = sb.AFMCurve(curve.extension + 40.0, curve.force, name="shifted")  # another origin
+    x_rupture = [_rupture_extension(F, L, SAW_P) for L, F in zip(SAW_LC, SAW_FR, strict=True)]
+    np.testing.assert_allclose(sb.afm.rupture_extensions(curve), x_rupture, atol=2.0)
+    np.testing.assert_allclose(
+        sb.afm.rupture_extensions(shifted), sb.afm.rupture_extensions(curve) + 40.0, atol=1e-9
+    )
+
+
 def test_noise_free_sawtooth_exact_contour_lengths():
     prepared = sb.afm.prepare_curve(_sawtooth(noise=0.0, offset=0.0, repulsive=False))
     assert prepared.contact_extension == 0.0 and prepared.noise == 0.0

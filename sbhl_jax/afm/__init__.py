@@ -14,6 +14,7 @@ from .preprocess import detect_peaks as detect_peaks
 from .preprocess import fit_baseline as fit_baseline
 from .preprocess import prepare_curve as prepare_curve
 from .preprocess import prepare_curves as prepare_curves
+from .preprocess import rupture_extensions as rupture_extensions
 from .wlc_fit import BranchFit as BranchFit
 from .wlc_fit import PerPeakWLCFit as PerPeakWLCFit
 from .wlc_fit import fit_branch as fit_branch

@@ -333,6 +333,13 @@ def _prepare(curve, settings, baseline_start):
     )
 
 
+def rupture_extensions(curve: AFMCurve, settings: Preprocessing = Preprocessing()) -> np.ndarray:
+    """[K] extensions (nm, increasing; the last is the detachment) of the rupture peaks,
+    on the given curve's own extension axis; empty when it has none."""
+    prepared = prepare_curve(curve, settings)
+    return prepared.peaks.extension + prepared.contact_extension
+
+
 def prepare_curves(curves, settings: Preprocessing = Preprocessing()) -> PreparedSet:
     """Prepare each curve; a curve without peaks is skipped with a warning and counted."""
     kept, skipped = [], []
