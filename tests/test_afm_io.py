@@ -172,6 +172,7 @@ def test_load_afm_directory_list_and_missing_extra(tmp_path, monkeypatch):
     _write_jpk(tmp_path / "b.txt", [("extend", x, f), ("retract", x, f)])
     save_csv(sb.AFMCurve(x, f, name="c"), tmp_path / "c.csv")
     (tmp_path / "README.md").write_text("not a curve")
+    (tmp_path / "plot.png").write_bytes(b"\x89PNG")
     curves = sb.load_afm(tmp_path)
     assert [c.name for c in curves] == ["a#0", "a#1", "b", "c"]
     assert len(sb.load_afm([tmp_path / "b.txt", tmp_path / "c.csv"])) == 2

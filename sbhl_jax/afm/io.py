@@ -32,6 +32,8 @@ N_PER_M_TO_PN_PER_NM = 1e3  # 1 N/m = 1e12 pN / 1e9 nm
 
 #: Suffixes `load_afm` reads itself; any other file goes to afmformats.
 TEXT_SUFFIXES = (".txt", ".dat", ".tsv", ".csv")
+#: Vendor files afmformats reads (its recipes); a directory's other files are ignored.
+VENDOR_SUFFIXES = (".jpk-force", ".jpk-force-map", ".jpk-qi-data", ".ibw", ".h5", ".hdf5", ".tab")
 
 CSV_COLUMNS = ("extension_nm", "force_pN")
 
@@ -71,7 +73,7 @@ def load_fodis(path) -> list[AFMCurve]:
     rows, linenos, n_cols = [], [], None
     for lineno, line in enumerate(lines, start=1):
         tokens = line.split()
-        if not tokens:
+        if not tokens or tokens[0].startswith("#"):
             continue
         if n_cols is None:
             n_cols = len(tokens)
@@ -367,10 +369,11 @@ def _load_file(path) -> list[AFMCurve]:
 
 
 def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
-    """Curves from a file, a directory (its files, sorted, not recursing) or a list of paths.
+    """Curves from a file, a directory (its curve files, sorted, not recursing) or a list.
 
     Text files are told apart by content (JPK header, CSV header, else Fodis
-    columns); other suffixes go through afmformats (extra `afm`).
+    columns); other suffixes go through afmformats (extra `afm`). In a directory
+    only files with a suffix of TEXT_SUFFIXES or VENDOR_SUFFIXES are read.
     """
     if isinstance(path, (str, os.PathLike)):
         p = pathlib.Path(path)
@@ -378,7 +381,9 @@ def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
             files = sorted(
                 f
                 for f in p.iterdir()
-                if f.is_file() and not f.name.startswith(".") and f.suffix.lower() != ".md"
+                if f.is_file()
+                and not f.name.startswith(".")
+                and f.suffix.lower() in TEXT_SUFFIXES + VENDOR_SUFFIXES
             )
             if not files:
                 raise ValueError(f"{p}: directory holds no curve files")
