@@ -33,7 +33,7 @@ def summarise(label, prepared, fit):
     print(f"\n== {label}: {prepared.n_curves} curves")
     print(f"curves with peaks: {len(prepared.curves)}, skipped (no peak): {prepared.n_skipped}")
     print(
-        "baseline unreliable (a rupture in the baseline part):",
+        "baseline unreliable (too few samples past the last rupture):",
         sum(not p.baseline_ok for p in prepared.curves),
     )
     print(
