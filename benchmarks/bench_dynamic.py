@@ -4,7 +4,7 @@ at (1 - δ) ε_y; then the Newmark solver runs through yield and failure to
 `settle_time` after it. Prints each phase's wall time (compile apart) and the
 dynamic steps/s.
 
-    python benchmarks/bench_dynamic.py [--n-blocks 100] [--density 25] [--settle 2e-10] [--max-steps N]
+    python benchmarks/bench_dynamic.py [--n-blocks 100] [--density 25] [--settle 5e-9] [--max-steps N]
 """
 
 import argparse
@@ -34,7 +34,7 @@ def main(argv=None):
     )
     ap.add_argument("--n-blocks", type=int, default=100)
     ap.add_argument("--density", type=float, default=25.0)
-    ap.add_argument("--settle", type=float, default=2e-10, help="s simulated after the failure")
+    ap.add_argument("--settle", type=float, default=5e-9, help="s simulated after the failure")
     ap.add_argument("--max-steps", type=int, default=1_000_000, help="dynamic trial steps at most")
     ap.add_argument("--dt-max", type=float, default=None, help="DynamicParams.dt_max (s)")
     args = ap.parse_args(argv)

@@ -43,7 +43,11 @@ def config(reduced: bool) -> sb.ChainConfig:
         fibril=fibril,
         population=population,
         dynamic=DynamicParams(
-            settle_time=2e-10, max_duration=5e-3, output_interval=1e-12, output_rows=8000
+            # a few periods of the recoil after the failure (2π sqrt(m/k) ≈ 0.1-1 ns)
+            settle_time=5e-9,
+            max_duration=5e-3,
+            output_interval=1e-11,
+            output_rows=8000,
         ),
     )
 
@@ -82,7 +86,7 @@ def main(argv=None):
     ax.legend(frameon=False, fontsize=7)
     if np.isfinite(t_break):
         # (b) the failure itself, in ns (the paper's Fig. 11b)
-        near = dyn & (t >= t_break - 0.05e-9)
+        near = dyn & (t >= t_break - 0.5e-9)
         for i in range(1, 6):
             ax_z.plot((t[near] - t_break) * 1e9, u[near, i], lw=0.9, label=f"block {i}")
         ax_z.set_xlabel("time after spring 0 fails (ns)")
