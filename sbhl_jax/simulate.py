@@ -19,6 +19,7 @@ import numpy as np
 from . import dynamic
 from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
+from .checkpoint import open_checkpoint
 from .dynamic import DYN_RESULTS, DynState
 from .quasistatic import ENERGY_FIELDS, RESULTS, QSState, init_state, run_chunk
 
@@ -238,11 +239,13 @@ def _progress(state, config, started, stream):
     stream.flush()
 
 
-def _drive(state, tables, config, chunk, progress, done=_done, show=_progress):
-    """Call the jitted `chunk(state, tables)` until every run has ended."""
+def _drive(state, tables, config, chunk, progress, done=_done, show=_progress, save=None):
+    """Call the jitted `chunk(state, tables)` until every run has ended (`save(state)` after each)."""
     started = _time.perf_counter()
     while not done(state, config):
         state = chunk(state, tables)
+        if save is not None:
+            save(state)
         if progress:
             show(state, config, started, sys.stderr)
     if progress:
@@ -259,15 +262,32 @@ def _dyn_progress(state, config, started, stream):
     stream.flush()
 
 
-def _run(state, tables, config, qs_chunk, dyn_chunk, progress, batched):
-    """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7)."""
+def _run(state, tables, config, qs_chunk, dyn_chunk, progress, batched, ckpt=None):
+    """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7).
+
+    With a `Checkpoint`, each phase starts from its saved state, if any, and saves after
+    every chunk; the dynamic phase's start is recomputed from the final quasistatic state."""
+    save = {} if ckpt is None else {p: ckpt.saver(p) for p in ("quasistatic", "dynamic")}
+    if ckpt is not None:
+        state = ckpt.restore("quasistatic", state)
     if config.dynamic.mode != "dynamic":
-        state = _drive(state, tables, config, qs_chunk, progress)
+        state = _drive(state, tables, config, qs_chunk, progress, save=save.get("quasistatic"))
     if not _wants_dynamic(state, config):
         return state, None
     init = jax.jit(jax.vmap(lambda s, t: _dyn_init(s, t, config))) if batched else None
     dyn = init(state, tables) if batched else _dyn_init_jit(state, tables, config)
-    dyn = _drive(dyn, tables, config, dyn_chunk, progress, done=_dyn_done, show=_dyn_progress)
+    if ckpt is not None:
+        dyn = ckpt.restore("dynamic", dyn)
+    dyn = _drive(
+        dyn,
+        tables,
+        config,
+        dyn_chunk,
+        progress,
+        done=_dyn_done,
+        show=_dyn_progress,
+        save=save.get("dynamic"),
+    )
     return state, dyn
 
 
@@ -313,16 +333,22 @@ def simulate(
     chunk_size: int = 2000,
     progress: bool = False,
     throw: bool = True,
+    checkpoint=None,
 ) -> SimulationResult:
     """One chain run (SPEC 7): quasistatic, switching to the dynamic solver near yield or
     at a quasistatic instability (`config.dynamic.mode`). A quasistatic instability is a
     result, not an error: its time is `instability_time`, and in mode "auto" the run
-    continues dynamically from the last equilibrium."""
+    continues dynamically from the last equilibrium.
+
+    `checkpoint`: a folder (or a `Checkpoint`); the state is saved there after every
+    chunk, and a folder holding a checkpoint of the same config and key is continued
+    from it, with results identical to an uninterrupted run (`checkpoint.py`)."""
     require_x64()
     config = ChainConfig() if config is None else config
     _check_config(config)
     config = config.resolved()
     key = jax.random.PRNGKey(0) if key is None else key
+    ckpt = None if checkpoint is None else open_checkpoint(checkpoint, config, key)
     tables, state = _setup(key, config)
     state, dyn = _run(
         state,
@@ -332,6 +358,7 @@ def simulate(
         lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
         progress,
         batched=False,
+        ckpt=ckpt,
     )
     res = _to_result(state, config, dyn)
     if throw:

@@ -1,0 +1,514 @@
+"""The `sbhl` command line: simulate, pull, sweep, figure, fit, report.
+
+Every run writes a run directory (`rundir.py`); `sbhl report` redraws it
+without re-running. `sbhl simulate` checkpoints every chunk and continues a
+killed run with `--resume` (`checkpoint.py`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+EXAMPLES = {
+    "simulate": """examples:
+  sbhl simulate --preset paper --out runs/fig6          # the paper's Fig. 6 case, ~1 min on 2 cores
+  sbhl simulate --preset smoke --seeds 4 --out runs/smoke
+  sbhl simulate --config my_run.toml --set population.density=10 --set thresholds=stochastic
+  sbhl simulate --preset paper --out runs/fig6 --resume  # continue a killed run
+""",
+    "pull": """examples:
+  sbhl pull --preset paper --out runs/pull                # one polymer, N = 4, 10³ nm/s (Fig. 4)
+  sbhl pull --set pull.n_polymers=100 --set pull.speed=1e4 --seeds 3
+  sbhl pull --set "pull.waypoints=[100, 40, 150, 70, 300]"  # load-unload (Fig. 5)
+""",
+    "sweep": """examples:
+  sbhl sweep --param population.density=5,10,15,20,25 --seeds 8 --out runs/density
+  sbhl sweep --preset smoke --param population.n_bonds=0,2,4 --seeds 2
+""",
+    "figure": """examples:
+  sbhl figure 4                 # paper Fig. 4 into results/fig4
+  sbhl figure 9 --quick         # Fig. 9 on 20 blocks and 2 seeds
+  sbhl figure all --quick --out results/quick
+""",
+    "report": """examples:
+  sbhl report runs/fig6         # metrics.json and the PNGs again, from results.npz
+  sbhl report runs/fig6 --kappa 2 --window 3
+""",
+    "fit": """examples:
+  sbhl fit ../shared/data/afm/*.csv --out runs/fit
+""",
+}
+
+# figure name -> (script, its arguments, what --quick adds)
+FIGURES = {
+    "4": ("fig4_polymer_pulling.py", [], []),
+    "5": ("fig5_load_unload.py", [], []),
+    **{
+        str(n): ("parametric_study.py", ["--fig", str(n)], ["--n-blocks", "20", "--seeds", "2"])
+        for n in (6, 7, 8, 9, 10)
+    },
+    "11": ("fig11_12_fibril_breakage.py", [], ["--reduced"]),
+    "12": ("fig11_12_fibril_breakage.py", [], ["--reduced"]),
+    "A2.1": ("figA21_solver_comparison.py", [], []),
+}
+FIGURE_DIRS = {"11": "fig11_12", "12": "fig11_12", "A2.1": "figA21"}
+
+
+class CLIError(ValueError):
+    """Bad command-line input: printed as `sbhl: error: ...`, exit status 2."""
+
+
+def _config_args(p, kind):
+    p.add_argument(
+        "--preset", default="paper", help="starting config: paper or smoke (default: paper)"
+    )
+    p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="F.toml",
+        help="run file(s), applied in order",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override one field, after the run files (repeatable)",
+    )
+    p.add_argument("--seeds", type=int, default=1, help="number of seeds (default: 1)")
+    p.add_argument(
+        "--first-seed", type=int, default=0, help="seeds are first-seed, first-seed+1, ..."
+    )
+    p.add_argument("--out", default=None, help=f"run directory (default: runs/{kind}-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--overwrite", action="store_true", help="replace a run already in --out")
+
+
+def _metric_args(p):
+    p.add_argument("--kappa", type=float, default=3.0, help="runaway factor of SPEC 8 (default: 3)")
+    p.add_argument(
+        "--window", type=int, default=1, help="jumps in the running crack speed (default: 1)"
+    )
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="sbhl",
+        description="sbhl-jax: a collagen fibril sliding on polymers with sacrificial bonds and "
+        "hidden length (Wang & Elbanna). Units: nm, pN, s.",
+        epilog="run `sbhl COMMAND --help` for each command's options and examples",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, help_):
+        return sub.add_parser(
+            name,
+            help=help_,
+            description=help_,
+            epilog=EXAMPLES[name],
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+
+    p = add("simulate", "run the fibril chain (one run per seed), checkpointed every chunk")
+    _config_args(p, "simulate")
+    p.add_argument("--chunk-size", type=int, default=2000, help="trial steps between checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
+    _metric_args(p)
+
+    p = add("pull", "pull polymers to a shared extension (paper Figs. 4-5)")
+    _config_args(p, "pull")
+
+    p = add("sweep", "one ensemble of seeds per value of one parameter, metrics vs value")
+    _config_args(p, "sweep")
+    p.add_argument(
+        "--param",
+        required=True,
+        metavar="SECTION.KEY=V1,V2,...",
+        help="the parameter and its values",
+    )
+    p.add_argument("--chunk-size", type=int, default=2000, help="trial steps per jitted chunk")
+    p.add_argument(
+        "--resume", action="store_true", help="skip the values already finished in --out"
+    )
+    _metric_args(p)
+
+    p = add("figure", "reproduce a paper figure by running its script in experiments/")
+    p.add_argument("name", choices=[*FIGURES, "all"], help="figure number, A2.1, or all")
+    p.add_argument("--out", default="results", help="parent folder (default: results)")
+    p.add_argument("--quick", action="store_true", help="reduced sizes where the script has them")
+
+    p = add("fit", "fit polymer parameters to AFM force curves")
+    p.add_argument("files", nargs="+", help="AFM curve files")
+    p.add_argument("--out", default=None, help="run directory (default: runs/fit-<time>)")
+
+    p = add("report", "recompute metrics and redraw the figures of a run directory")
+    p.add_argument("run_dir")
+    _metric_args(p)
+    return ap
+
+
+# ---------------------------------------------------------------------------- helpers
+
+
+def _out_dir(args, kind) -> pathlib.Path:
+    if args.out:
+        return pathlib.Path(args.out)
+    return pathlib.Path("runs") / f"{kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _prepare(out: pathlib.Path, args, kind: str, fingerprint: str, config_toml: str, spec: dict):
+    """Check `out` before any work: refuse to mix runs, say why. Returns the old run.json."""
+    from . import runfile
+    from .rundir import read_json
+
+    info_path = out / "run.json"
+    if getattr(args, "resume", False):
+        if not info_path.exists():
+            raise CLIError(f"--resume: {out} holds no run (no run.json); start it without --resume")
+        old = read_json(info_path)
+        if old.get("kind") != kind:
+            raise CLIError(f"--resume: {out} holds a {old.get('kind')} run, not a {kind} run")
+        if old.get("fingerprint") != fingerprint:
+            why = []
+            if old.get("package_version") != _version():
+                why.append(f"package version {old.get('package_version')} -> {_version()}")
+            why += runfile.diff((out / "config.toml").read_text(), config_toml)
+            why += [f"{k}: {old.get(k)} -> {v}" for k, v in spec.items() if old.get(k) != v]
+            raise CLIError(
+                f"--resume: {out} was run with another config, so its checkpoint cannot continue "
+                "this one: " + ("; ".join(why) or "fingerprint differs")
+            )
+        return read_json(info_path)
+    if info_path.exists():
+        if not args.overwrite:
+            raise CLIError(
+                f"{out} already holds a run; pass --resume to continue it, --overwrite to replace it, "
+                "or choose another --out"
+            )
+        shutil.rmtree(out)
+    return None
+
+
+def _version():
+    from . import __version__
+
+    return __version__
+
+
+def _seeds(args):
+    if args.seeds < 1:
+        raise CLIError(f"--seeds must be >= 1, got {args.seeds}")
+    return list(range(args.first_seed, args.first_seed + args.seeds))
+
+
+def _log(args, msg):
+    if not getattr(args, "quiet", False):
+        sys.stderr.write(msg + "\n")
+        sys.stderr.flush()
+
+
+# ---------------------------------------------------------------------------- commands
+
+
+def cmd_simulate(args, argv):
+    import jax
+
+    from . import rundir, runfile
+    from .checkpoint import Checkpoint
+    from .simulate import simulate
+
+    config = runfile.build("simulate", args.preset, args.config, args.set).resolved()
+    seeds = _seeds(args)
+    if args.chunk_size < 1:
+        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    config_toml = runfile.to_toml(config, f"sbhl simulate: resolved config (preset {args.preset})")
+    fp = runfile.fingerprint(config_toml, seeds, _version())
+    out = _out_dir(args, "simulate")
+    old = _prepare(out, args, "simulate", fp, config_toml, {"seeds": seeds})
+    if old is not None and old.get("status") == "complete":
+        _log(args, f"{out}: already complete; redrawing")
+        rundir.report(out, args.kappa, args.window)
+        return 0
+
+    out.mkdir(parents=True, exist_ok=True)
+    rundir.write_atomic(out / "config.toml", config_toml)
+    info = {
+        "kind": "simulate",
+        "preset": args.preset,
+        "seeds": seeds,
+        "fingerprint": fp,
+        "lengths": [float(config.fibril.length), float(config.fibril.block_length)],
+        "status": "running",
+        **rundir.provenance(argv),
+        "timings": (old or {}).get("timings", {}),
+    }
+    rundir.write_json(out / "run.json", info)
+    _log(args, f"sbhl simulate -> {out}")
+
+    per_seed = []
+    for seed in seeds:
+        ck_dir = out / "checkpoint" / f"seed_{seed}"
+        done_path = ck_dir / "result.npz"
+        if done_path.exists():
+            _log(args, f"seed {seed}: finished before, loaded")
+            per_seed.append(rundir.load_npz(done_path))
+            continue
+        ckpt = Checkpoint(ck_dir)
+        t0 = time.perf_counter()
+        res = simulate(
+            config,
+            jax.random.PRNGKey(seed),
+            chunk_size=args.chunk_size,
+            progress=not args.quiet,
+            checkpoint=ckpt,
+        )
+        wall = time.perf_counter() - t0
+        if ckpt.resumed["quasistatic"] or ckpt.resumed["dynamic"]:
+            _log(args, f"seed {seed}: resumed from checkpoint (chunks {ckpt.chunks})")
+        arrays = rundir.result_arrays(res)
+        rundir.save_npz(done_path, arrays)
+        per_seed.append(arrays)
+        info["timings"][str(seed)] = {
+            "wall_s": wall,  # the first seed of a process includes compilation
+            "resumed": bool(ckpt.resumed["quasistatic"] or ckpt.resumed["dynamic"]),
+            "trial_steps": int(arrays["stats.trial_steps"]),
+        }
+        rundir.write_json(out / "run.json", info)
+        _log(args, f"seed {seed}: {wall:.1f} s, {int(arrays['stats.trial_steps'])} trial steps")
+
+    rundir.save_npz(out / "results.npz", rundir.stack(per_seed))
+    info["status"] = "complete"
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rundir.write_json(out / "run.json", info)
+    shutil.rmtree(out / "checkpoint", ignore_errors=True)
+    rundir.report(out, args.kappa, args.window)
+    return 0
+
+
+def cmd_pull(args, argv):
+    import jax
+
+    from . import rundir, runfile
+    from .population import sample_population
+    from .protocol import load_unload
+    from .pull import pull
+
+    config = runfile.build("pull", args.preset, args.config, args.set)
+    seeds = _seeds(args)
+    config_toml = runfile.to_toml(config, f"sbhl pull: resolved config (preset {args.preset})")
+    fp = runfile.fingerprint(config_toml, seeds, _version())
+    out = _out_dir(args, "pull")
+    _prepare(out, args, "pull", fp, config_toml, {"seeds": seeds})
+    out.mkdir(parents=True, exist_ok=True)
+    rundir.write_atomic(out / "config.toml", config_toml)
+    info = {
+        "kind": "pull",
+        "preset": args.preset,
+        "seeds": seeds,
+        "fingerprint": fp,
+        "status": "running",
+    }
+    info.update(rundir.provenance(argv), timings={})
+    rundir.write_json(out / "run.json", info)
+    pp = config.pull
+    protocol = load_unload(pp.speed, list(pp.waypoints)) if pp.waypoints else None
+    per_seed = []
+    for seed in seeds:
+        k_pop, k_theta = jax.random.split(jax.random.PRNGKey(seed))
+        pop = sample_population(k_pop, pp.n_polymers, config.population.n_bonds, config.population)
+        t0 = time.perf_counter()
+        res = pull(
+            pop,
+            config.polymer,
+            pp.speed,
+            pp.x_max,
+            thresholds=pp.thresholds,
+            key=k_theta if pp.thresholds == "stochastic" else None,
+            protocol=protocol,
+            solver=config.solver,
+        )
+        info["timings"][str(seed)] = {"wall_s": time.perf_counter() - t0}
+        per_seed.append(rundir.result_arrays(res))
+        _log(
+            args,
+            f"seed {seed}: {int(res.n_steps)} steps, {info['timings'][str(seed)]['wall_s']:.1f} s",
+        )
+    rundir.save_npz(out / "results.npz", rundir.stack(per_seed))
+    info["status"] = "complete"
+    rundir.write_json(out / "run.json", info)
+    rundir.report(out)
+    return 0
+
+
+def _parse_param(text):
+    from . import runfile
+
+    name, sep, values = text.partition("=")
+    parts = name.strip().split(".")
+    if not sep or not values.strip() or not 1 <= len(parts) <= 2:
+        raise CLIError(f"--param {text!r}: expected section.key=v1,v2,...")
+    vals = [runfile.parse_value(v.strip()) for v in values.split(",")]
+    return name.strip(), vals
+
+
+def cmd_sweep(args, argv):
+    import jax
+
+    from . import rundir, runfile
+    from .simulate import simulate_ensemble
+
+    base = runfile.build("simulate", args.preset, args.config, args.set)
+    name, values = _parse_param(args.param)
+    seeds = _seeds(args)
+    # every value's config is built (and checked) before any run starts
+    configs = [
+        runfile.apply(
+            base, runfile.parse_set(f"{name}={runfile._toml_value(v)}"), f"--param {name}={v}"
+        ).resolved()
+        for v in values
+    ]
+    config_toml = runfile.to_toml(
+        base.resolved(), f"sbhl sweep: base config (preset {args.preset})"
+    )
+    fp = runfile.fingerprint(config_toml + f"{name}={values!r}", seeds, _version())
+    out = _out_dir(args, "sweep")
+    spec = {"seeds": seeds, "param": name, "values": values}
+    old = _prepare(out, args, "sweep", fp, config_toml, spec)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "values").mkdir(exist_ok=True)
+    rundir.write_atomic(out / "config.toml", config_toml)
+    info = {
+        "kind": "sweep",
+        "preset": args.preset,
+        "param": name,
+        "values": values,
+        "seeds": seeds,
+        "fingerprint": fp,
+        "lengths": [[float(c.fibril.length), float(c.fibril.block_length)] for c in configs],
+        "status": "running",
+        **rundir.provenance(argv),
+        "timings": (old or {}).get("timings", {}),
+    }
+    rundir.write_json(out / "run.json", info)
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
+    for i, (v, cfg) in enumerate(zip(values, configs, strict=True)):
+        path = out / "values" / f"{i}.npz"
+        if path.exists():
+            _log(args, f"{name} = {v}: finished before, kept")
+            continue
+        _log(args, f"{name} = {v} ({i + 1}/{len(values)}), {len(seeds)} seeds")
+        t0 = time.perf_counter()
+        res = simulate_ensemble(cfg, keys, chunk_size=args.chunk_size, progress=not args.quiet)
+        rundir.save_npz(path, rundir.result_arrays(res))
+        info["timings"][str(v)] = {"wall_s": time.perf_counter() - t0}
+        rundir.write_json(out / "run.json", info)
+    info["status"] = "complete"
+    rundir.write_json(out / "run.json", info)
+    rundir.report(out, args.kappa, args.window)
+    return 0
+
+
+def experiments_dir() -> pathlib.Path:
+    """experiments/ of the source checkout this package was installed from."""
+    here = pathlib.Path(os.environ.get("SBHL_EXPERIMENTS", ""))
+    if os.environ.get("SBHL_EXPERIMENTS"):
+        return here
+    return pathlib.Path(__file__).resolve().parents[1] / "experiments"
+
+
+def cmd_figure(args, argv):
+    exp = experiments_dir()
+    if not (exp / "parametric_study.py").exists():
+        raise CLIError(
+            f"sbhl figure runs the scripts in the repository's experiments/ folder, not found at {exp}: "
+            "clone the repository and `pip install -e .` from it (or set SBHL_EXPERIMENTS)"
+        )
+    names = [n for n in FIGURES if n != "12"] if args.name == "all" else [args.name]
+    env = dict(os.environ)
+    root = str(exp.parent)
+    env["PYTHONPATH"] = root + os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else root
+    for n in names:
+        script, extra, quick = FIGURES[n]
+        folder = FIGURE_DIRS.get(n, f"fig{n}")
+        cmd = [
+            sys.executable,
+            str(exp / script),
+            *extra,
+            "--out",
+            str(pathlib.Path(args.out) / folder),
+        ]
+        if args.quick:
+            cmd += quick
+        sys.stderr.write("+ " + " ".join(cmd) + "\n")
+        rc = subprocess.call(cmd, env=env)
+        if rc != 0:
+            raise CLIError(f"figure {n}: {script} exited with status {rc}")
+    return 0
+
+
+def cmd_fit(args, argv):
+    import sbhl_jax as sb
+
+    if not hasattr(sb, "fit_afm") or not hasattr(sb, "load_afm"):
+        raise CLIError("sbhl fit needs sbhl_jax.afm.fit_afm, not yet merged")
+    from . import rundir
+
+    missing = [f for f in args.files if not pathlib.Path(f).exists()]
+    if missing:
+        raise CLIError(f"no such AFM file: {', '.join(missing)}")
+    curves = [c for f in args.files for c in sb.load_afm(f)]
+    fit = sb.fit_afm(curves)
+    out = _out_dir(args, "fit")
+    out.mkdir(parents=True, exist_ok=True)
+    rundir.write_atomic(out / "report.txt", str(fit.report))
+    rundir.write_json(
+        out / "run.json", {"kind": "fit", "files": args.files, **rundir.provenance(argv)}
+    )
+    print(fit.report)
+    return 0
+
+
+def cmd_report(args, argv):
+    from . import rundir
+
+    rundir.report(args.run_dir, args.kappa, args.window)
+    return 0
+
+
+COMMANDS = {
+    "simulate": cmd_simulate,
+    "pull": cmd_pull,
+    "sweep": cmd_sweep,
+    "figure": cmd_figure,
+    "fit": cmd_fit,
+    "report": cmd_report,
+}
+
+
+def main(argv=None) -> int:
+    """Entry point of `sbhl`; returns the exit status (2 for bad input, with a message)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the Bell rates overflow float32
+    from .checkpoint import CheckpointMismatch
+    from .rundir import RunDirError
+    from .runfile import ConfigError
+
+    try:
+        return COMMANDS[args.command](args, argv)
+    except (CLIError, ConfigError, CheckpointMismatch, RunDirError) as err:
+        sys.stderr.write(f"sbhl {args.command}: error: {err}\n")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,405 @@
+"""Run directories: what a command-line run leaves on disk, and redrawing from it.
+
+A run directory holds
+- `config.toml`: the resolved config (a run file that rebuilds it),
+- `run.json`: kind, package version, git commit (when there is one), seeds,
+  command line, fingerprint, timings (s) and status,
+- `results.npz`: every array of the results, runs stacked on a leading seed axis
+  (dict fields flattened as `energy.<name>`, `stats.<name>`),
+- `metrics.json`: SPEC 8's scalar metrics per seed with their mean and std
+  (NaN written as null),
+- PNG figures, redrawn by `report` from `results.npz` alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from . import plotting
+from .metrics import crack_metrics, exact_crack_jumps
+from .pull import EventLog, PullResult
+from .simulate import SimulationResult
+
+SCALARS = (
+    "initiation_time",
+    "stable_speed",
+    "critical_length",
+    "critical_time",
+    "peak_f_avg",
+    "edge_displacement_at_peak",
+    "edge_displacement_at_failure",
+    "energy_dissipated",
+    "energy_dissipated_critical",
+    "initiation_toughness",
+    "instability_time",
+)
+UNITS = {
+    "initiation_time": "s",
+    "stable_speed": "nm/s",
+    "critical_length": "nm",
+    "critical_time": "s",
+    "peak_f_avg": "pN/nm",
+    "edge_displacement_at_peak": "nm",
+    "edge_displacement_at_failure": "nm",
+    "energy_dissipated": "pN·nm",
+    "energy_dissipated_critical": "pN·nm",
+    "initiation_toughness": "pN·nm",
+    "instability_time": "s",
+}
+
+
+class RunDirError(ValueError):
+    """A run directory that is missing, incomplete or of another kind."""
+
+
+# ---------------------------------------------------------------------------- files
+
+
+def write_atomic(path, data: bytes | str):
+    path = pathlib.Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    write_atomic(path, json.dumps(_jsonable(obj), indent=2) + "\n")
+
+
+def read_json(path):
+    return json.loads(pathlib.Path(path).read_text())
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic | np.ndarray) and np.ndim(x) == 0:
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None  # standard JSON has no NaN
+    return x
+
+
+def save_npz(path, arrays: dict):
+    path = pathlib.Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_npz(path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def git_commit() -> dict:
+    """Commit and dirty flag of the source checkout the package runs from (None if none)."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        if head.returncode != 0:
+            return {"commit": None, "dirty": None}
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def provenance(argv) -> dict:
+    import jax
+
+    from . import __version__
+
+    return {
+        "package_version": __version__,
+        "git": git_commit(),
+        "command": ["sbhl", *argv],
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "platform": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+# ---------------------------------------------------------------------------- results
+
+
+def result_arrays(res) -> dict:
+    """Every array field of a `SimulationResult` or `PullResult` as numpy (dicts flattened)."""
+    out = {}
+    for f in dataclasses.fields(res):
+        v = getattr(res, f.name)
+        if v is None or f.metadata.get("static", False):
+            continue
+        if isinstance(v, dict):
+            out.update({f"{f.name}.{k}": np.asarray(a) for k, a in v.items()})
+        elif isinstance(v, EventLog):
+            out.update(
+                {f"events.{g.name}": np.asarray(getattr(v, g.name)) for g in dataclasses.fields(v)}
+            )
+        else:
+            out[f.name] = np.asarray(v)
+    return out
+
+
+def stack(results: list[dict]) -> dict:
+    """Per-seed array dicts stacked on a leading seed axis."""
+    return {k: np.stack([r[k] for r in results]) for k in results[0]}
+
+
+def simulation_result(arrays: dict, fibril_length: float, block_length: float) -> SimulationResult:
+    """A `SimulationResult` (numpy leaves) rebuilt from `result_arrays` output."""
+    fields = {}
+    for k, v in arrays.items():
+        head, _, tail = k.partition(".")
+        if tail:
+            fields.setdefault(head, {})[tail] = v
+        else:
+            fields[k] = v
+    return SimulationResult(**fields, fibril_length=fibril_length, block_length=block_length)
+
+
+def pull_result(arrays: dict) -> PullResult:
+    ev = {k.split(".", 1)[1]: v for k, v in arrays.items() if k.startswith("events.")}
+    rest = {k: v for k, v in arrays.items() if not k.startswith("events.")}
+    return PullResult(**rest, events=EventLog(**ev))
+
+
+def index(tree, i):
+    import jax
+
+    return jax.tree.map(lambda a: a[i], tree)
+
+
+def scalar_metrics(res, kappa=3.0, window=1) -> dict:
+    m = crack_metrics(res, kappa=kappa, window=window)
+    out = {k: m[k] for k in SCALARS}
+    out["dynamic_onset"] = m["dynamic_onset"]
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Mean and std over runs of each scalar metric (NaN runs left out, counted)."""
+    out = {}
+    for k in SCALARS:
+        vals = np.array([np.nan if r[k] is None else r[k] for r in rows], float)
+        ok = np.isfinite(vals)
+        out[k] = {
+            "mean": float(np.mean(vals[ok])) if ok.any() else None,
+            "std": float(np.std(vals[ok])) if ok.any() else None,
+            "n": int(ok.sum()),
+            "unit": UNITS[k],
+        }
+    return out
+
+
+# ---------------------------------------------------------------------------- figures
+
+
+def draw_simulation(out, res: SimulationResult, seeds) -> list[pathlib.Path]:
+    """crack length vs time, f_avg vs edge displacement, energies vs time (one line per seed)."""
+    fig, (ax_c, ax_f, ax_e) = plotting.figure(1, 3, figsize=(14, 4))
+    for i, seed in enumerate(seeds):
+        r = index(res, i)
+        k = int(r.n_outputs)
+        t = np.asarray(r.time)[:k]
+        t_j, c_j = exact_crack_jumps(r.block_detach_time, r.block_length)
+        ax_c.step(
+            np.concatenate([[0.0], t_j]),
+            np.concatenate([[0.0], c_j]),
+            where="post",
+            lw=0.9,
+            label=f"seed {seed}",
+        )
+        ax_f.plot(np.asarray(r.edge_displacement)[:k], np.asarray(r.f_avg)[:k], lw=0.9)
+        ax_e.plot(t, np.asarray(r.energy["external_work"])[:k], lw=0.9, color=f"C{i}")
+        ax_e.plot(t, np.asarray(r.energy["dissipated"])[:k], lw=0.9, ls="--", color=f"C{i}")
+    ax_c.set_xlabel("time (s)")
+    ax_c.set_ylabel("crack length (nm)")
+    ax_c.legend(frameon=False, fontsize=7)
+    ax_f.set_xlabel("edge displacement (nm)")
+    ax_f.set_ylabel("f_avg (pN/nm)")
+    ax_e.set_xlabel("time (s)")
+    ax_e.set_ylabel("energy (pN·nm): work —, dissipated --")
+    return [plotting.save(fig, pathlib.Path(out) / "simulation.png")]
+
+
+def draw_pull(out, res: PullResult, seeds) -> list[pathlib.Path]:
+    fig, ax = plotting.figure(figsize=(6, 4))
+    for i, seed in enumerate(seeds):
+        r = index(res, i)
+        k = int(r.n_steps)
+        ax.plot(np.asarray(r.extension)[:k], np.asarray(r.force)[:k], lw=0.9, label=f"seed {seed}")
+    ax.set_xlabel("extension (nm)")
+    ax.set_ylabel("force (pN, summed over polymers)")
+    ax.legend(frameon=False, fontsize=7)
+    return [plotting.save(fig, pathlib.Path(out) / "pull.png")]
+
+
+SWEEP_PANELS = ("stable_speed", "critical_length", "peak_f_avg", "energy_dissipated")
+
+
+def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
+    """Mean ± std over seeds of four metrics vs the swept value."""
+    fig, axes = plotting.figure(1, len(SWEEP_PANELS), figsize=(4 * len(SWEEP_PANELS), 3.6))
+    x = np.asarray(values, float)
+    for ax, key in zip(axes, SWEEP_PANELS, strict=True):
+        s = [summarise(rows)[key] for rows in rows_by_value]
+        mean = np.array([np.nan if d["mean"] is None else d["mean"] for d in s])
+        std = np.array([np.nan if d["std"] is None else d["std"] for d in s])
+        ax.errorbar(x, mean, yerr=std, marker="o", capsize=3, color="tab:red")
+        ax.set_xlabel(param)
+        ax.set_ylabel(f"{key} ({UNITS[key]})")
+    fig.suptitle(f"mean ± std over {len(rows_by_value[0])} seeds")
+    return [plotting.save(fig, pathlib.Path(out) / "sweep.png")]
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def metrics_of_simulation(res, seeds, kappa, window) -> dict:
+    rows = [scalar_metrics(index(res, i), kappa, window) for i in range(len(seeds))]
+    return {
+        "kappa": kappa,
+        "window": window,
+        "per_seed": dict(zip(map(str, seeds), rows, strict=True)),
+        "summary": summarise(rows),
+    }
+
+
+def metrics_of_pull(res, seeds) -> dict:
+    rows = {}
+    for i, seed in enumerate(seeds):
+        r = index(res, i)
+        k = int(r.n_steps)
+        ev = r.events.flat()
+        sac = ev["kind"] == "sacrificial"
+        rows[str(seed)] = {
+            "peak_force": float(np.max(np.asarray(r.force)[:k])),  # pN
+            "n_sacrificial_ruptures": int(sac.sum()),
+            "n_end_ruptures": int((~sac).sum()),
+            "mean_sacrificial_rupture_force": float(np.mean(ev["force"][sac]))
+            if sac.any()
+            else None,
+            "mean_end_rupture_force": float(np.mean(ev["force"][~sac])) if (~sac).any() else None,
+            "dissipated": float(np.asarray(r.dissipated)[k - 1]),  # pN·nm
+            "final_extension": float(np.asarray(r.extension)[k - 1]),  # nm
+        }
+    return {"units": {"force": "pN", "dissipated": "pN·nm", "extension": "nm"}, "per_seed": rows}
+
+
+def sweep_rows(run_dir, meta, kappa, window):
+    rows_by_value = []
+    for i, _ in enumerate(meta["values"]):
+        arrays = load_npz(pathlib.Path(run_dir) / "values" / f"{i}.npz")
+        res = simulation_result(arrays, *meta["lengths"][i])
+        rows_by_value.append(
+            [scalar_metrics(index(res, j), kappa, window) for j in range(len(meta["seeds"]))]
+        )
+    return rows_by_value
+
+
+def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window):
+    import csv
+
+    run_dir = pathlib.Path(run_dir)
+    with (run_dir / "sweep.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow([meta["param"], "seed", *SCALARS, "dynamic_onset"])
+        for v, rows in zip(meta["values"], rows_by_value, strict=True):
+            for seed, r in zip(meta["seeds"], rows, strict=True):
+                w.writerow([v, seed, *[r[k] for k in SCALARS], r["dynamic_onset"]])
+    write_json(
+        run_dir / "metrics.json",
+        {
+            "param": meta["param"],
+            "kappa": kappa,
+            "window": window,
+            "values": {
+                str(v): summarise(rows)
+                for v, rows in zip(meta["values"], rows_by_value, strict=True)
+            },
+        },
+    )
+
+
+def report(run_dir, kappa=3.0, window=1, stream=sys.stdout) -> list[pathlib.Path]:
+    """Recompute metrics and redraw the figures of a finished run directory (no re-run)."""
+    run_dir = pathlib.Path(run_dir)
+    info_path = run_dir / "run.json"
+    if not info_path.exists():
+        raise RunDirError(f"{run_dir} is not a run directory (no run.json)")
+    info = read_json(info_path)
+    if info.get("status") != "complete":
+        raise RunDirError(
+            f"{run_dir}: the run is {info.get('status')!r}; finish it with --resume first"
+        )
+    kind, seeds = info["kind"], info["seeds"]
+    if kind == "simulate":
+        res = simulation_result(load_npz(run_dir / "results.npz"), *info["lengths"])
+        metrics = metrics_of_simulation(res, seeds, kappa, window)
+        write_json(run_dir / "metrics.json", metrics)
+        pngs = draw_simulation(run_dir, res, seeds)
+        for k in (
+            "initiation_time",
+            "stable_speed",
+            "critical_length",
+            "peak_f_avg",
+            "energy_dissipated",
+        ):
+            s = metrics["summary"][k]
+            stream.write(
+                f"{k:>28}: {_fmt(s['mean'])} ± {_fmt(s['std'])} {UNITS[k]}  (n = {s['n']})\n"
+            )
+    elif kind == "pull":
+        res = pull_result(load_npz(run_dir / "results.npz"))
+        metrics = metrics_of_pull(res, seeds)
+        write_json(run_dir / "metrics.json", metrics)
+        pngs = draw_pull(run_dir, res, seeds)
+        for seed, r in metrics["per_seed"].items():
+            stream.write(
+                f"seed {seed}: peak {r['peak_force']:.4g} pN, {r['n_sacrificial_ruptures']} loop and "
+                f"{r['n_end_ruptures']} end ruptures\n"
+            )
+    elif kind == "sweep":
+        rows_by_value = sweep_rows(run_dir, info, kappa, window)
+        write_sweep_tables(run_dir, info, rows_by_value, kappa, window)
+        pngs = draw_sweep(run_dir, info["param"], info["values"], rows_by_value)
+        for v, rows in zip(info["values"], rows_by_value, strict=True):
+            s = summarise(rows)
+            stream.write(
+                f"{info['param']} = {v}: stable_speed {_fmt(s['stable_speed']['mean'])} nm/s, "
+                f"critical_length {_fmt(s['critical_length']['mean'])} nm, "
+                f"peak_f_avg {_fmt(s['peak_f_avg']['mean'])} pN/nm\n"
+            )
+    else:
+        raise RunDirError(f"{info_path}: unknown run kind {kind!r}")
+    for p in pngs:
+        stream.write(f"wrote {p}\n")
+    return pngs
+
+
+def _fmt(x):
+    return "nan" if x is None else f"{x:.4g}"
