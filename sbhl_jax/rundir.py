@@ -345,8 +345,9 @@ def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window):
     )
 
 
-def report(run_dir, kappa=3.0, window=1, stream=sys.stdout) -> list[pathlib.Path]:
+def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
     """Recompute metrics and redraw the figures of a finished run directory (no re-run)."""
+    stream = sys.stdout if stream is None else stream
     run_dir = pathlib.Path(run_dir)
     info_path = run_dir / "run.json"
     if not info_path.exists():

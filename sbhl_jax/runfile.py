@@ -79,10 +79,10 @@ PULL_SECTIONS = {
 
 
 def _smoke_chain():
-    # 8 blocks of 20 nm at D = 5/nm: 100 polymers a block, N = 2; seconds after compile
+    # 8 blocks of 20 nm at D = 2.5/nm: 50 polymers a block, N = 2; ~1 s after compile
     return ChainConfig(
         fibril=FibrilParams(n_blocks=8, length=160.0),
-        population=PopulationParams(density=5.0, n_bonds=2),
+        population=PopulationParams(density=2.5, n_bonds=2),
     )
 
 

@@ -32,3 +32,22 @@ def afm_dir():
             f"real AFM data not found at {AFM_DIR} (it lives in ../shared, beside the repo)"
         )
     return AFM_DIR
+
+
+@pytest.fixture(scope="session")
+def subprocess_env(tmp_path_factory):
+    """Environment for tests that run the package in a subprocess: this checkout on the path,
+    and one JAX compilation cache shared by those subprocesses, so each program compiles once."""
+    import os
+
+    cache = tmp_path_factory.mktemp("jax_cache")
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    env.update(
+        PYTHONPATH=str(root) + os.pathsep + env.get("PYTHONPATH", ""),
+        JAX_COMPILATION_CACHE_DIR=str(cache),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        MPLBACKEND="Agg",
+    )
+    return env

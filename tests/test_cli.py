@@ -1,0 +1,275 @@
+"""The `sbhl` command line, run files, run directories and checkpoint/resume (issue 6).
+
+Chain runs go through subprocesses that share one JAX compilation cache, so the
+smoke chain is compiled once for the uninterrupted, the killed and the resumed run.
+"""
+
+import json
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import sbhl_jax as sb
+from sbhl_jax import cli, rundir, runfile
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CHUNK = "500"  # the smoke run takes ~12 000 trial steps: ~24 checkpoints
+
+
+def run_cli(argv, env, **kw):
+    return subprocess.Popen(
+        [sys.executable, "-m", "sbhl_jax.cli", *argv],
+        env=env,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def env(subprocess_env):
+    return subprocess_env
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, env):
+    """An uninterrupted `sbhl simulate --preset smoke` run directory."""
+    out = tmp_path_factory.mktemp("runs") / "reference"
+    p = run_cli(["simulate", "--preset", "smoke", "--chunk-size", CHUNK, "--out", str(out)], env)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    return out
+
+
+def read_npz(path):
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_run_files_rebuild_every_preset_exactly(tmp_path):
+    for kind in ("simulate", "pull"):
+        for name in ("paper", "smoke"):
+            cfg = runfile.preset(kind, name)
+            cfg = cfg.resolved() if kind == "simulate" else cfg
+            f = tmp_path / f"{kind}_{name}.toml"
+            f.write_text(runfile.to_toml(cfg))
+            # from the other preset, so every field must come from the file
+            other = "smoke" if name == "paper" else "paper"
+            back = runfile.build(kind, other, files=[f])
+            back = back.resolved() if kind == "simulate" else back
+            assert jax.tree.structure(back) == jax.tree.structure(cfg)
+            assert all(
+                np.array_equal(a, b)
+                for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(cfg), strict=True)
+            )
+            assert runfile.to_toml(back) == runfile.to_toml(cfg)
+
+
+def test_overrides_map_onto_the_parameter_objects(tmp_path):
+    f = tmp_path / "run.toml"
+    f.write_text('thresholds = "stochastic"\n[population]\ndensity = 10\n[fibril]\nn_blocks = 20\n')
+    cfg = runfile.build(
+        "simulate", "paper", [f], ["population.density=12.5", "dynamic.mode=quasistatic"]
+    )
+    assert cfg.population.density == 12.5 and isinstance(cfg.population.density, float)
+    assert cfg.fibril.n_blocks == 20 and cfg.thresholds == "stochastic"
+    assert cfg.dynamic.mode == "quasistatic"
+    # a solved mineralized failure strain is re-solved when what it depends on changes
+    ratio4 = runfile.build("simulate", "paper", sets=["fibril.dissipation_ratio=4"])
+    assert (
+        ratio4.fibril.failure_strain_mineralized
+        == sb.FibrilParams(dissipation_ratio=4.0).failure_strain_mineralized
+    )
+    assert ratio4.fibril.failure_strain_mineralized < sb.FibrilParams().failure_strain_mineralized
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--preset", "huge"], "unknown preset 'huge'; valid presets: paper, smoke"),
+        (
+            ["--set", "populaton.density=5"],
+            "unknown section or key 'populaton'; valid: [fibril], [population]",
+        ),
+        (
+            ["--set", "population.densty=5"],
+            "unknown key 'densty' in [population]; valid keys: density, n_bonds",
+        ),
+        (["--set", "population.density=-5"], "PopulationParams.density must be finite and > 0"),
+        (["--set", "population.n_bonds=2.5"], "population.n_bonds must be an integer, got 2.5"),
+        (["--set", "thresholds=sometimes"], "ChainConfig.thresholds must be one of"),
+        (["--seeds", "0"], "--seeds must be >= 1"),
+    ],
+)
+def test_bad_input_is_refused_before_any_work(tmp_path, capsys, argv, message):
+    out = tmp_path / "run"
+    assert cli.main(["simulate", *argv, "--out", str(out), "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_toml_error_names_file_and_line(tmp_path, capsys):
+    f = tmp_path / "broken.toml"
+    f.write_text("[population]\ndensity = 10\nn_bonds = = 4\n")
+    assert cli.main(["simulate", "--config", str(f), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and "line 3" in err
+    f.write_text("[population]\ndensity = 10\n\n[solver]\ndt_maxx = 1e-3\n")
+    assert cli.main(["simulate", "--config", str(f), "--out", str(tmp_path / "r")]) == 2
+    assert f"{f}:5: unknown key 'dt_maxx' in [solver]" in capsys.readouterr().err
+
+
+def test_sweep_checks_every_value_first(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--preset", "smoke", "--param", "population.density=5,-1", "--out", str(out)]
+    assert cli.main(argv) == 2
+    assert "PopulationParams.density must be finite and > 0" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_help_shows_examples(capsys):
+    for command in cli.EXAMPLES:
+        with pytest.raises(SystemExit) as exc:
+            cli.main([command, "--help"])
+        assert exc.value.code == 0
+        assert f"sbhl {command}" in capsys.readouterr().out
+
+
+def test_run_directory_holds_everything(reference):
+    for name in ("config.toml", "run.json", "results.npz", "metrics.json", "simulation.png"):
+        assert (reference / name).is_file(), name
+    assert not (reference / "checkpoint").exists()  # removed once the run is complete
+    info = json.loads((reference / "run.json").read_text())
+    assert info["status"] == "complete" and info["seeds"] == [0]
+    assert info["package_version"] == sb.__version__
+    assert "commit" in info["git"] and info["timings"]["0"]["wall_s"] > 0
+    # the config on disk is the one that ran: it rebuilds the same fingerprint
+    cfg = runfile.build("simulate", "paper", files=[reference / "config.toml"]).resolved()
+    assert cfg.fibril.n_blocks == 8 and cfg.population.density == 2.5
+    toml = runfile.to_toml(cfg, "sbhl simulate: resolved config (preset smoke)")
+    assert runfile.fingerprint(toml, [0], sb.__version__) == info["fingerprint"]
+    # the results are a complete, balanced run of that config
+    res = rundir.simulation_result(read_npz(reference / "results.npz"), *info["lengths"])
+    k = int(res.n_outputs[0])
+    assert int(res.n_attached[0, k - 1]) == 0
+    work = res.energy["external_work"][0, k - 1]
+    assert abs(res.energy["balance_error"][0, k - 1]) < 1e-2 * work
+
+
+def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(reference, run)
+    before = json.loads((run / "metrics.json").read_text())
+    (run / "simulation.png").unlink()
+    (run / "metrics.json").unlink()
+
+    def no_run(*a, **k):
+        raise AssertionError("sbhl report must not simulate")
+
+    for name in ("simulate", "simulate_ensemble"):
+        monkeypatch.setattr(sys.modules["sbhl_jax.simulate"], name, no_run)
+    assert cli.main(["report", str(run)]) == 0
+    assert (run / "simulation.png").stat().st_size > 0
+    assert json.loads((run / "metrics.json").read_text()) == before
+    assert "initiation_time" in capsys.readouterr().out
+    # another κ recomputes the metrics from the stored results, still without a run
+    assert cli.main(["report", str(run), "--kappa", "1.5"]) == 0
+    assert json.loads((run / "metrics.json").read_text())["kappa"] == 1.5
+
+
+def test_killed_run_resumes_to_identical_results(reference, tmp_path, env, capsys):
+    out = tmp_path / "killed"
+    argv = ["simulate", "--preset", "smoke", "--chunk-size", CHUNK, "--out", str(out), "--quiet"]
+    p = run_cli(argv, env)
+    state = out / "checkpoint" / "seed_0" / "quasistatic.eqx"
+    deadline = time.monotonic() + 240
+    while not state.exists() and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    p.send_signal(signal.SIGKILL)
+    p.communicate()
+    assert p.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert state.exists()  # killed after at least one chunk was saved
+    assert not (out / "results.npz").exists()
+    assert json.loads((out / "run.json").read_text())["status"] == "running"
+
+    assert cli.main(argv) == 2  # without --resume: refused, nothing touched
+    assert "pass --resume to continue it" in capsys.readouterr().err
+
+    resumed = run_cli([*argv, "--resume"], env)
+    _, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    info = json.loads((out / "run.json").read_text())
+    assert info["timings"]["0"]["resumed"] is True
+    a, b = read_npz(out / "results.npz"), read_npz(reference / "results.npz")
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+def test_resume_refuses_another_config_and_says_why(reference, capsys):
+    argv = ["simulate", "--preset", "smoke", "--set", "population.density=6", "--seeds", "2"]
+    assert cli.main([*argv, "--out", str(reference), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "population.density: 2.5 -> 6.0" in err and "seeds: [0] -> [0, 1]" in err
+
+
+def test_pull_matches_the_library_call(tmp_path, env):
+    out = tmp_path / "pull"
+    p = run_cli(["pull", "--set", "pull.x_max=300", "--out", str(out), "--quiet"], env)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    arrays = read_npz(out / "results.npz")
+    k_pop, _ = jax.random.split(jax.random.PRNGKey(0))
+    pop = sb.sample_population(k_pop, 1, 4, sb.PopulationParams(n_bonds=4))
+    direct = sb.pull(pop, sb.PolymerParams(), 1e3, 300.0)
+    assert np.array_equal(arrays["force"][0], np.asarray(direct.force))
+    m = json.loads((out / "metrics.json").read_text())["per_seed"]["0"]
+    # x_max = 300 nm exceeds every contour length (<= 225 nm): the end bond must have gone
+    assert m["n_end_ruptures"] == 1 and m["n_sacrificial_ruptures"] <= 4
+    assert m["peak_force"] == pytest.approx(float(np.max(direct.force)))
+
+
+def test_figure_forwards_out_and_quick(tmp_path, monkeypatch):
+    exp = tmp_path / "experiments"
+    exp.mkdir()
+    log = tmp_path / "argv.json"
+    fake = f"import json, sys; json.dump(sys.argv[1:], open({str(log)!r}, 'w'))\n"
+    for script in {s for s, _, _ in cli.FIGURES.values()}:
+        (exp / script).write_text(fake)
+    monkeypatch.setenv("SBHL_EXPERIMENTS", str(exp))
+    assert cli.main(["figure", "9", "--quick", "--out", str(tmp_path / "res")]) == 0
+    got = json.loads(log.read_text())
+    assert got == [
+        "--fig",
+        "9",
+        "--out",
+        str(tmp_path / "res" / "fig9"),
+        "--n-blocks",
+        "20",
+        "--seeds",
+        "2",
+    ]
+    assert cli.main(["figure", "11", "--quick", "--out", str(tmp_path / "res")]) == 0
+    assert json.loads(log.read_text())[-1] == "--reduced"
+
+
+def test_figure_without_experiments_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SBHL_EXPERIMENTS", str(tmp_path / "nowhere"))
+    assert cli.main(["figure", "4"]) == 2
+    assert "experiments/ folder, not found" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(hasattr(sb, "fit_afm"), reason="fitting is merged: its own tests cover it")
+def test_fit_says_what_it_needs(capsys):
+    assert cli.main(["fit", "curve.csv"]) == 2
+    assert "sbhl fit needs sbhl_jax.afm.fit_afm, not yet merged" in capsys.readouterr().err
