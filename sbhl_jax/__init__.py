@@ -42,6 +42,7 @@ from . import metrics as metrics
 from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population
+from .checkpoint import Checkpoint as Checkpoint
 from .dynamic import DYN_RESULTS as DYN_RESULTS
 from .metrics import crack_metrics as crack_metrics
 from .quasistatic import RESULTS as QS_RESULTS  # noqa: F401  (chain outcomes; pull has RESULTS)
