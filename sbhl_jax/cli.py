@@ -192,8 +192,17 @@ def _prepare(out: pathlib.Path, args, kind: str, fingerprint: str, config_toml: 
                 f"{out} already holds a run; pass --resume to continue it, --overwrite to replace it, "
                 "or choose another --out"
             )
-        shutil.rmtree(out)
+        # only what a run writes: --out may be a folder that holds other things too
+        for name in RUN_FILES:
+            for path in out.glob(name):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
     return None
+
+
+RUN_FILES = (
+    *("run.json", "config.toml", "results.npz", "metrics.json", "sweep.csv", "*.png"),
+    *("checkpoint", "values"),
+)
 
 
 def _version():

@@ -273,3 +273,17 @@ def test_figure_without_experiments_folder(tmp_path, monkeypatch, capsys):
 def test_fit_says_what_it_needs(capsys):
     assert cli.main(["fit", "curve.csv"]) == 2
     assert "sbhl fit needs sbhl_jax.afm.fit_afm, not yet merged" in capsys.readouterr().err
+
+
+def test_overwrite_removes_only_what_a_run_wrote(tmp_path):
+    import argparse
+
+    for name in ("run.json", "config.toml", "results.npz", "simulation.png", "notes.txt"):
+        (tmp_path / name).write_text("x")
+    (tmp_path / "checkpoint").mkdir()
+    args = argparse.Namespace(resume=False, overwrite=False)
+    with pytest.raises(cli.CLIError, match="already holds a run"):
+        cli._prepare(tmp_path, args, "simulate", "f", "", {})
+    args.overwrite = True
+    cli._prepare(tmp_path, args, "simulate", "f", "", {})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
