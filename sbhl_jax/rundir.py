@@ -243,6 +243,7 @@ def draw_simulation(out, res: SimulationResult, seeds) -> list[pathlib.Path]:
     ax_f.set_ylabel("f_avg (pN/nm)")
     ax_e.set_xlabel("time (s)")
     ax_e.set_ylabel("energy (pN·nm): work —, dissipated --")
+    fig.tight_layout()
     return [plotting.save(fig, pathlib.Path(out) / "simulation.png")]
 
 
@@ -273,6 +274,7 @@ def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
         ax.set_xlabel(param)
         ax.set_ylabel(f"{key} ({UNITS[key]})")
     fig.suptitle(f"mean ± std over {len(rows_by_value[0])} seeds")
+    fig.tight_layout()
     return [plotting.save(fig, pathlib.Path(out) / "sweep.png")]
 
 

@@ -1,0 +1,77 @@
+"""Checkpoints (checkpoint.py): a run stopped after any chunk and continued from its
+checkpoint ends with arrays identical to an uninterrupted run, in either phase.
+
+The quasistatic phase is killed for real (SIGKILL) in tests/test_cli.py; here the
+dynamic phase is stopped in-process by a checkpoint that raises after a save.
+"""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import sbhl_jax as sb
+from sbhl_jax import rundir
+from sbhl_jax.checkpoint import Checkpoint, CheckpointMismatch
+
+
+class Stopped(Exception):
+    pass
+
+
+class StopsAfter(Checkpoint):
+    """Saves like a Checkpoint, then stops the run after `n` saves of `phase`."""
+
+    def __init__(self, directory, phase, n):
+        super().__init__(directory)
+        self.stop_phase, self.n = phase, n
+
+    def saver(self, phase):
+        save = super().saver(phase)
+
+        def stop_after(state):
+            save(state)
+            if phase == self.stop_phase and self.chunks[phase] == self.n:
+                raise Stopped
+
+        return stop_after
+
+
+def dynamic_chain():
+    # inertia from t = 0, pulled fast through polymer ruptures (as in test_dynamic.py), 1 ms
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
+        population=sb.PopulationParams(density=1.5, n_bonds=2),
+        loading=sb.LoadingParams(speed=1e5, duration=1e-3),
+        dynamic=sb.DynamicParams(
+            mode="dynamic", max_duration=1e-3, output_interval=2e-5, output_rows=100
+        ),
+    )
+
+
+def test_dynamic_phase_resumes_to_identical_arrays(tmp_path):
+    cfg, key = dynamic_chain(), jax.random.PRNGKey(1)
+    reference = sb.simulate(cfg, key, chunk_size=200)
+    assert int(reference.stats["dynamic_trial_steps"]) > 600  # several chunks to stop between
+    with pytest.raises(Stopped):
+        sb.simulate(cfg, key, chunk_size=200, checkpoint=StopsAfter(tmp_path, "dynamic", 2))
+    ckpt = Checkpoint(tmp_path)
+    resumed = sb.simulate(cfg, key, chunk_size=200, checkpoint=ckpt)
+    assert ckpt.resumed["dynamic"] and ckpt.chunks["dynamic"] > 2
+    a, b = rundir.result_arrays(reference), rundir.result_arrays(resumed)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path):
+    cfg, key = dynamic_chain().resolved(), jax.random.PRNGKey(1)
+    Checkpoint(tmp_path).open(cfg, key)
+    other = dataclasses.replace(cfg, loading=sb.LoadingParams(speed=2e5, duration=1e-3))
+    with pytest.raises(CheckpointMismatch, match=r"loading.speed: 100000.0 -> 200000.0"):
+        Checkpoint(tmp_path).open(other, key)
+    with pytest.raises(CheckpointMismatch, match="another seed"):
+        Checkpoint(tmp_path).open(cfg, jax.random.PRNGKey(2))
+    Checkpoint(tmp_path, fresh=True).open(other, key)  # fresh: the old one is discarded
+    Checkpoint(tmp_path).open(other, key)
