@@ -8,6 +8,7 @@ killed run with `--resume` (`checkpoint.py`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pathlib
 import shutil
@@ -383,6 +384,11 @@ def cmd_sweep(args, argv):
         ).resolved()
         for v in values
     ]
+    if base.max_polymers_per_block is None:
+        # one padded width for every value (a sweep over D): one compiled program, not one per
+        # value; padded slots carry no polymer and the first polymers of a block stay the same
+        width = max(c.slots_per_block for c in configs)
+        configs = [dataclasses.replace(c, max_polymers_per_block=width) for c in configs]
     config_toml = runfile.to_toml(
         base.resolved(), f"sbhl sweep: base config (preset {args.preset})"
     )
