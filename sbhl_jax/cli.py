@@ -523,6 +523,9 @@ def main(argv=None) -> int:
     except (CLIError, ConfigError, CheckpointMismatch, RunDirError) as err:
         sys.stderr.write(f"sbhl {args.command}: error: {err}\n")
         return 2
+    except BrokenPipeError:  # `sbhl report DIR | head`: the reader left, nothing is wrong
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python docs' recipe
+        return 0
 
 
 if __name__ == "__main__":
