@@ -1,0 +1,458 @@
+"""Global fit of the polymer model to many AFM sawtooth curves (`sb.fit_afm`, SPEC 11).
+
+Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e), fitted in log space within
+bounds; per-curve nuisance parameters L_k (the available length of each
+segment, i.e. the contour length between ruptures), one per peak. The loss is
+the negative log-likelihood of the data:
+  Σ_curves [ force-curve loss (Gaussian noise σ_c, ruptures at the observed
+  extensions; `losses.force_curve_loss`) + rupture NLL (Bell first passage
+  along the curve's own loading history; `losses.rupture_nll`) ],
+vmapped over padded curves and minimised by L-BFGS (optax). Uncertainties:
+the inverse Hessian of that loss, the nuisance L_k eliminated by a Schur
+complement curve by curve, so only (5 + K) x (5 + K) blocks are ever built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optax.tree_utils as otu
+
+from .._validation import require_x64
+from ..params import PolymerParams
+from ..wlc import wlc_extension
+from .curves import AFMCurve
+from .losses import force_curve_loss, rupture_nll
+
+#: The fitted global parameters, in the order of the log-space vector.
+GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
+
+#: Default bounds (nm, 1/s): wide, physical ranges; a fit that ends on one says so.
+DEFAULT_BOUNDS = {
+    "persistence_length": (0.01, 10.0),
+    "alpha0": (1e-10, 1e4),
+    "dx_break": (0.01, 5.0),
+    "alpha_end": (1e-10, 1e4),
+    "dx_end": (0.01, 5.0),
+}
+
+
+class CurveBatch(eqx.Module):
+    """Curves padded to common shapes, ready to vmap: C curves, T points, K peaks."""
+
+    extension: jax.Array  # [C, T] nm
+    force: jax.Array  # [C, T] pN
+    point_mask: jax.Array  # [C, T] bool: points in the force-curve loss
+    rupture_extension: jax.Array  # [C, K] nm, increasing; the last valid one detaches
+    peak_mask: jax.Array  # [C, K] bool, valid peaks first
+    noise: jax.Array  # [C] pN, σ of the force noise
+    speed: jax.Array  # [C] nm/s
+    spring_constant: jax.Array  # [C] pN/nm (inf: no cantilever in series)
+
+
+@dataclasses.dataclass(frozen=True)
+class AFMFitResult:
+    """What `fit_afm` returns.
+
+    params: the fitted PolymerParams (formation off); uncertainty: per global
+    parameter, the standard deviation of its natural log (≈ relative error) and
+    the ± in its own unit; report: numbers for the fit report (see
+    `sbhl_jax.afm.report`); available_lengths / rupture_extensions: per fitted
+    curve, L_k and x_k (nm); names: the fitted curves; covariance: 5x5 of the log
+    global parameters.
+    """
+
+    params: PolymerParams
+    uncertainty: dict
+    report: dict
+    available_lengths: list
+    rupture_extensions: list
+    names: list
+    covariance: np.ndarray
+    batch: CurveBatch = dataclasses.field(repr=False)
+
+    def model_force(self, i: int, extension=None):
+        """Model force (pN) of fitted curve i at `extension` (nm; default: its data points)."""
+        from .losses import model_force
+
+        b = self.batch
+        x = b.extension[i] if extension is None else jnp.asarray(extension, dtype=float)
+        la = jnp.asarray(self.available_lengths[i])
+        xr = jnp.asarray(self.rupture_extensions[i])
+        return np.asarray(model_force(x, la, xr, jnp.ones(la.shape, bool), self.params))
+
+
+def _params_from_log(log_g, kT):
+    v = jnp.exp(log_g)
+    return PolymerParams(
+        kT=kT,
+        persistence_length=v[0],
+        alpha0=v[1],
+        dx_break=v[2],
+        alpha_end=v[3],
+        dx_end=v[4],
+        formation=False,
+    )
+
+
+def curve_loss(log_g, log_la, batch_c: CurveBatch, kT, nll_weight=1.0):
+    """Loss of one curve (the fields of `batch_c` without the leading C axis).
+
+    nll_weight = 0: the force-curve loss alone (stage 1 of the fit: b and L_k);
+    a traced weight, not a Python branch, so that every stage shares one compilation.
+    """
+    params = _params_from_log(log_g, kT)
+    la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
+    fl = force_curve_loss(
+        params,
+        la,
+        batch_c.rupture_extension,
+        batch_c.peak_mask,
+        batch_c.extension,
+        batch_c.force,
+        batch_c.point_mask,
+        batch_c.noise,
+    )
+    nll = rupture_nll(
+        params,
+        la,
+        batch_c.rupture_extension,
+        batch_c.peak_mask,
+        batch_c.speed,
+        batch_c.spring_constant,
+    )
+    return fl + nll_weight * nll
+
+
+def total_loss(log_g, log_la, batch: CurveBatch, kT, nll_weight=1.0):
+    """Σ over curves of `curve_loss` (vmapped)."""
+    per = jax.vmap(curve_loss, in_axes=(None, 0, 0, None, None))(
+        log_g, log_la, batch, kT, nll_weight
+    )
+    return jnp.sum(per)
+
+
+def _noise_estimate(force):
+    """σ (pN) from first differences, robust to the few rupture drops (MAD)."""
+    d = np.diff(force)
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
+
+
+def _check_peaks(curve: AFMCurve, peaks, index):
+    p = np.asarray(peaks, dtype=float).ravel()
+    if p.size == 0:
+        return p
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"fit_afm: peaks[{index}] ({curve.name!r}) has non-finite extensions")
+    if np.any(p <= 0) or np.any(np.diff(p) <= 0):
+        raise ValueError(
+            f"fit_afm: peaks[{index}] ({curve.name!r}) must be positive and strictly "
+            f"increasing rupture extensions (nm), got {p.tolist()}"
+        )
+    if p[-1] > np.max(curve.extension):
+        raise ValueError(
+            f"fit_afm: peaks[{index}] ({curve.name!r}): rupture at {p[-1]:.4g} nm lies beyond "
+            f"the curve's last extension {np.max(curve.extension):.4g} nm"
+        )
+    return p
+
+
+def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series):
+    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax)."""
+    n_t = max(len(c) for c in curves)
+    n_k = max(len(p) for p in peaks)
+    C = len(curves)
+    x = np.zeros((C, n_t))
+    f = np.zeros((C, n_t))
+    pm = np.zeros((C, n_t), bool)
+    xr = np.zeros((C, n_k))
+    km = np.zeros((C, n_k), bool)
+    sig = np.zeros(C)
+    v = np.zeros(C)
+    kc = np.full(C, np.inf)
+    for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
+        t = len(c)
+        x[i, :t], f[i, :t] = c.extension, c.force
+        pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        xr[i, : len(p)] = p
+        xr[i, len(p) :] = p[-1] + 1.0 + np.arange(n_k - len(p))  # padding: finite, increasing
+        km[i, : len(p)] = True
+        sig[i] = _noise_estimate(c.force[pm[i, :t]]) if noise is None else noise
+        v[i] = c.speed if c.speed is not None else speed
+        if spring_in_series and c.spring_constant is not None:
+            kc[i] = c.spring_constant
+    if np.any(~(sig > 0)):
+        i = int(np.argmax(~(sig > 0)))
+        raise ValueError(f"fit_afm: noise of curve {curves[i].name!r} is {sig[i]!r}; pass noise=")
+    return CurveBatch(
+        extension=jnp.asarray(x),
+        force=jnp.asarray(f),
+        point_mask=jnp.asarray(pm),
+        rupture_extension=jnp.asarray(xr),
+        peak_mask=jnp.asarray(km),
+        noise=jnp.asarray(sig),
+        speed=jnp.asarray(v),
+        spring_constant=jnp.asarray(kc),
+    )
+
+
+def initial_available_lengths(batch: CurveBatch, params: PolymerParams, window=3.0):
+    """L_k by inverting Eq. (1) at the mean force of the last `window` nm before each rupture."""
+    x = np.asarray(batch.extension)
+    f = np.asarray(batch.force)
+    xr = np.asarray(batch.rupture_extension)
+    la = np.zeros_like(xr)
+    for i in range(xr.shape[0]):
+        for k in range(xr.shape[1]):
+            sel = (x[i] > xr[i, k] - window) & (x[i] <= xr[i, k])
+            if not np.any(sel):
+                sel = np.abs(x[i] - xr[i, k]) == np.min(np.abs(x[i] - xr[i, k]))
+            f_k = max(float(np.mean(f[i, sel])), 5.0)
+            z = float(wlc_extension(f_k, 1.0, params))
+            la[i, k] = np.mean(x[i, sel]) / z
+            la[i, k] = max(la[i, k], 1.02 * xr[i, k])
+    return la
+
+
+def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
+    """Per curve, the Hessian of its loss in (log θ_g, log L_k): [C, 5 + K, 5 + K]."""
+    n_g = log_g.shape[0]
+
+    def per_curve(log_la_c, batch_c):
+        def f(theta):
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight)
+
+        return jax.hessian(f)(jnp.concatenate([log_g, log_la_c]))
+
+    return jax.vmap(per_curve)(log_la, batch)
+
+
+@eqx.filter_jit
+def _minimise(log_g0, log_la0, lo, hi, batch, kT, max_iter, gtol, nll_weight, la_free):
+    """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
+
+    The variables are scaled by sqrt|diag H| at the start, so that a unit step
+    is about one standard error for every parameter: the L_k (hundreds of points
+    each) and the Bell parameters (a few events each) differ in curvature by
+    ~1e4, which plain L-BFGS crosses slowly. gtol applies to the scaled gradient.
+    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them.
+    """
+    n_g = log_g0.shape[0]
+    h = _curve_hessians(log_g0, log_la0, batch, kT, nll_weight)
+    diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
+    d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :n_g], axis=0), 1.0))
+    d_l = jnp.sqrt(jnp.maximum(diag[:, n_g:], 1.0))
+
+    def loss(u):
+        u_g, u_l = u
+        u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
+        return total_loss(jnp.clip(u_g / d_g, lo, hi), u_l / d_l, batch, kT, nll_weight)
+
+    opt = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss)
+    u0 = (log_g0 * d_g, log_la0 * d_l)
+
+    def step(carry):
+        u, state = carry
+        value, grad = value_and_grad(u, state=state)
+        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(u, updates), state
+
+    def cond(carry):
+        _, state = carry
+        n = otu.tree_get(state, "count")
+        g = otu.tree_get(state, "grad")
+        return (n == 0) | ((n < max_iter) & (otu.tree_l2_norm(g) > gtol))
+
+    u, state = jax.lax.while_loop(cond, step, (u0, opt.init(u0)))
+    u_g, u_l = u
+    return (
+        jnp.clip(u_g / d_g, lo, hi),
+        u_l / d_l,
+        otu.tree_get(state, "value"),
+        otu.tree_get(state, "count"),
+    )
+
+
+@eqx.filter_jit
+def _global_covariance(log_g, log_la, batch, kT):
+    """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
+    n_g = log_g.shape[0]
+    h = _curve_hessians(log_g, log_la, batch, kT)
+
+    def schur(h_c, peak_mask):
+        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:], h_c[n_g:, n_g:]
+        pad = ~peak_mask
+        h_ll = jnp.where(pad[:, None] | pad[None, :], 0.0, h_ll) + jnp.diag(pad.astype(float))
+        h_gl = jnp.where(pad[None, :], 0.0, h_gl)
+        return h_gg - h_gl @ jnp.linalg.solve(h_ll, h_gl.T)
+
+    total = jnp.sum(jax.vmap(schur)(h, batch.peak_mask), axis=0)
+    return jnp.linalg.inv(total), total
+
+
+def fit_afm(
+    curves,
+    peaks=None,
+    *,
+    start: PolymerParams | None = None,
+    speed: float = 500.0,
+    noise: float | None = None,
+    bounds: dict | None = None,
+    fit_from: float = 0.0,
+    tail: float = 20.0,
+    spring_in_series: bool = False,
+    max_iter: int = 500,
+    gtol: float = 1e-3,
+) -> AFMFitResult:
+    """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
+
+    curves: list of `AFMCurve` (extension nm from the contact point, force pN);
+    peaks: per curve, the rupture extensions (nm, increasing; the last is the
+    detachment), e.g. from `sbhl_jax.afm.preprocess`; a curve with none is
+    skipped with a warning and counted in the report. start: the initial
+    parameters (default: the paper's). speed: nm/s where a curve does not say
+    (the rates scale with it: only α/v is identifiable). noise: σ in pN, or None
+    to estimate it per curve. fit_from: nm, points at smaller extension (the
+    contact region) are left out; tail: nm past the last rupture kept in the
+    loss. spring_in_series: include each curve's cantilever in the loading rate.
+    """
+    require_x64()
+    t_start = time.perf_counter()
+    curves = list(curves)
+    if not curves:
+        raise ValueError("fit_afm: no curves given")
+    for i, c in enumerate(curves):
+        if not isinstance(c, AFMCurve):
+            raise TypeError(f"fit_afm: curves[{i}] is a {type(c).__name__}, not an AFMCurve")
+    if peaks is None:
+        peaks = _detect_peaks(curves)
+    if len(peaks) != len(curves):
+        raise ValueError(f"fit_afm: {len(peaks)} peak lists for {len(curves)} curves")
+    if not speed > 0:
+        raise ValueError(f"fit_afm: speed must be > 0 nm/s, got {speed!r}")
+    if noise is not None and not noise > 0:
+        raise ValueError(f"fit_afm: noise must be > 0 pN or None, got {noise!r}")
+    bounds = {**DEFAULT_BOUNDS, **(bounds or {})}
+    unknown = set(bounds) - set(GLOBAL_NAMES)
+    if unknown:
+        raise ValueError(f"fit_afm: bounds for unknown parameters {sorted(unknown)}")
+    start = PolymerParams(formation=False) if start is None else start
+    kT = float(start.kT)
+
+    kept, kept_peaks, skipped = [], [], []
+    for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
+        p = _check_peaks(c, p, i)
+        if p.size == 0:
+            warnings.warn(f"fit_afm: curve {c.name!r} has no peaks; skipped", stacklevel=2)
+            skipped.append(c.name)
+        else:
+            kept.append(c)
+            kept_peaks.append(p)
+    if not kept:
+        raise ValueError(f"fit_afm: none of the {len(curves)} curves has peaks")
+
+    batch = pack_curves(
+        kept,
+        kept_peaks,
+        speed=speed,
+        noise=noise,
+        fit_from=fit_from,
+        tail=tail,
+        spring_in_series=spring_in_series,
+    )
+    lo = jnp.log(jnp.array([bounds[n][0] for n in GLOBAL_NAMES]))
+    hi = jnp.log(jnp.array([bounds[n][1] for n in GLOBAL_NAMES]))
+    log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in GLOBAL_NAMES]))
+    if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
+        raise ValueError("fit_afm: the start parameters lie outside the bounds")
+    log_la0 = jnp.log(jnp.asarray(initial_available_lengths(batch, start)))
+
+    # stage 1: b and the L_k from the force curves alone. From a start far off,
+    # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
+    # factors overflow (e^700) and the line search stalls; the shapes fix that first.
+    def run(log_g, log_la, nll_weight, la_free):
+        return _minimise(
+            log_g,
+            log_la,
+            lo,
+            hi,
+            batch,
+            kT,
+            max_iter,
+            gtol,
+            jnp.asarray(nll_weight),
+            jnp.asarray(la_free),
+        )
+
+    log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
+    log_g1 = log_g0.at[0].set(log_g1[0])
+    # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
+    # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
+    # onto the bounds); stage 3: everything, from there (the optimum the
+    # Hessian needs).
+    log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
+    log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
+    n_iter1 = n_iter1 + n_iter2
+    t_fit = time.perf_counter() - t_start
+    cov, _ = _global_covariance(log_g, log_la, batch, kT)
+    cov = np.asarray(cov)
+    params = _params_from_log(log_g, kT)
+    params = jax.tree_util.tree_map(lambda a: float(a) if isinstance(a, jax.Array) else a, params)
+    std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    values = np.exp(np.asarray(log_g))
+    at_bound = (np.asarray(log_g) <= np.asarray(lo) + 1e-9) | (
+        np.asarray(log_g) >= np.asarray(hi) - 1e-9
+    )
+    uncertainty = {
+        n: {"std_log": float(s), "plus_minus": float(v * s), "at_bound": bool(b)}
+        for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
+    }
+    la = np.exp(np.asarray(log_la))
+    km = np.asarray(batch.peak_mask)
+    xr = np.asarray(batch.rupture_extension)
+    available_lengths = [la[i, km[i]] for i in range(len(kept))]
+    rupture_extensions = [xr[i, km[i]] for i in range(len(kept))]
+
+    from .report import fit_report
+
+    result = AFMFitResult(
+        params=params,
+        uncertainty=uncertainty,
+        report={},
+        available_lengths=available_lengths,
+        rupture_extensions=rupture_extensions,
+        names=[c.name for c in kept],
+        covariance=cov,
+        batch=batch,
+    )
+    report = fit_report(
+        result,
+        n_iter=int(n_iter),
+        n_iter_stage1=int(n_iter1),
+        loss=float(loss),
+        seconds=time.perf_counter() - t_start,
+        seconds_fit=t_fit,
+        skipped=skipped,
+        start=start,
+        max_iter=max_iter,
+    )
+    return dataclasses.replace(result, report=report)
+
+
+def _detect_peaks(curves):
+    try:
+        from . import preprocess
+    except ImportError as err:
+        raise ValueError(
+            "fit_afm: no peaks given and sbhl_jax.afm.preprocess is not available; "
+            "pass peaks= (rupture extensions per curve, nm)"
+        ) from err
+    return [preprocess.rupture_extensions(c) for c in curves]

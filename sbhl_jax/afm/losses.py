@@ -1,0 +1,234 @@
+"""Differentiable losses of one AFM sawtooth curve under the polymer model (paper Eq. 1, A1).
+
+One curve is one molecule pulled at speed v. Between ruptures k-1 and k it is a
+worm-like chain (Eq. 1) of available length L_k; rupture k < K opens a hidden
+loop (sacrificial bond, Eq. A1.1, hazard N_b k_break with N_b = K - k bonds
+still intact), rupture K is the end bond (Eq. A1.3), whose integral runs over
+the whole curve (Eq. A1.8). Formation (β0) is off: its term makes the
+integrand of Eq. (A1.7) negative at low force, so that it is no hazard and no
+likelihood exists; see MODEL.md, "AFM fitting".
+
+Rate integrals are done in force, not extension: dt = dF (1/k_p + 1/k_c)/v
+with k_p = dF/dx of Eq. (1) and k_c the cantilever in series (inf: none), and
+the Bell factor is absorbed by the substitution ω = exp(a (F - F_b)),
+a = Δx/kT, so that the Gauss-Legendre nodes see only the smooth 1/k_p:
+  H = ∫ r0 e^{aF} g(F) dF = (r0/a) e^{a F_b} ∫_{ω_a}^1 g(F_b + ln(ω)/a) dω.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..kinetics import MAX_BELL_EXPONENT
+from ..params import PolymerParams
+from ..wlc import wlc_extension, wlc_force, wlc_tangent
+
+#: Gauss-Legendre nodes on [0, 1] for the rate integrals (64: relative error
+#: below 1e-6 on the curves of the tests, against scipy.integrate.quad).
+_T, _W = np.polynomial.legendre.leggauss(64)
+GL_NODES = 0.5 * (_T + 1.0)
+GL_WEIGHTS = 0.5 * _W
+
+
+def _log_bell(rate0, force, distance, params: PolymerParams):
+    return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT)
+
+
+def hazard_integral(f_start, f_end, rate0, distance, available_length, params, speed, k_c):
+    """∫ r0 exp(F Δx/kT) dt (dimensionless) while F rises from f_start to f_end (pN).
+
+    Along one worm-like-chain segment of available length La (nm) pulled at
+    `speed` (nm/s) through a cantilever of stiffness k_c (pN/nm; inf: none):
+    the cumulative hazard of Eqs. (A1.7-A1.8) with formation off.
+    """
+    a = jnp.asarray(distance / params.kT)
+    span = jnp.maximum(f_end - f_start, 0.0)
+    w_a = jnp.exp(-a * span)
+    omega = w_a[..., None] + (1.0 - w_a)[..., None] * GL_NODES
+    force = f_end[..., None] + jnp.log(omega) / a[..., None]
+    la = available_length[..., None]
+    k_p = wlc_tangent(wlc_extension(force, la, params), la, params)
+    k_c = jnp.asarray(k_c, dtype=float)[..., None]
+    g = (1.0 / k_p + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[..., None]
+    inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)
+    log_h = _log_bell(rate0, f_end, distance, params) - jnp.log(a)
+    return jnp.exp(jnp.minimum(log_h, MAX_BELL_EXPONENT)) * inner
+
+
+def _segment_forces(rupture_extension, available_length, params):
+    """Force (pN) at the start and the end of each segment; segment 1 starts at x = 0."""
+    x_start = jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
+    f_a = wlc_force(x_start, available_length, params)
+    f_b = wlc_force(rupture_extension, available_length, params)
+    return f_a, f_b
+
+
+def rupture_nll(
+    params: PolymerParams,
+    available_length,
+    rupture_extension,
+    peak_mask,
+    speed,
+    spring_constant=jnp.inf,
+):
+    """Negative log-likelihood of one curve's rupture extensions under Bell kinetics (A1).
+
+    available_length [K] nm: L_k of each segment; rupture_extension [K] nm: where
+    the k-th peak breaks (the last valid one is the end bond); peak_mask [K]:
+    valid peaks first. Each rupture is a first passage of the non-homogeneous
+    Poisson process with the curve's own loading history (stochastic thresholds
+    θ ~ Exp(1)): -log p = Σ_k H_k - log h(F_k*) - log(dt/dx) at each rupture, plus the end
+    bond's survival over the whole curve.
+    """
+    speed = jnp.asarray(speed, dtype=float)
+    k_c = jnp.asarray(spring_constant, dtype=float)
+    n = jnp.sum(peak_mask)
+    k = jnp.arange(rupture_extension.shape[0])
+    n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)  # N_b during segment k
+    f_a, f_b = _segment_forces(rupture_extension, available_length, params)
+    la = available_length
+    h_s = hazard_integral(f_a, f_b, params.alpha0, params.dx_break, la, params, speed, k_c)
+    h_e = hazard_integral(f_a, f_b, params.alpha_end, params.dx_end, la, params, speed, k_c)
+    survival = jnp.sum(jnp.where(peak_mask, n_intact * h_s + h_e, 0.0))
+    k_p = wlc_tangent(rupture_extension, available_length, params)
+    log_dtdx = jnp.log1p(k_p / k_c) - jnp.log(speed)
+    is_end = peak_mask & (k == n - 1)
+    is_loop = peak_mask & (k < n - 1)
+    log_rate_s = jnp.log(jnp.maximum(n_intact, 1.0)) + _log_bell(
+        params.alpha0, f_b, params.dx_break, params
+    )
+    log_rate_e = _log_bell(params.alpha_end, f_b, params.dx_end, params)
+    log_density = jnp.where(is_loop, log_rate_s, 0.0) + jnp.where(is_end, log_rate_e, 0.0)
+    log_density = log_density + jnp.where(peak_mask, log_dtdx, 0.0)
+    return survival - jnp.sum(log_density)
+
+
+def segment_index(extension, rupture_extension, peak_mask):
+    """Which segment (0-based) each point lies in; n_peaks: past the last rupture (detached)."""
+    past = (extension[..., None] > rupture_extension) & peak_mask
+    return jnp.sum(past, axis=-1)
+
+
+def model_force(extension, available_length, rupture_extension, peak_mask, params):
+    """Model force (pN) at `extension` (nm) with ruptures at the given extensions."""
+    j = segment_index(extension, rupture_extension, peak_mask)
+    n = jnp.sum(peak_mask)
+    la = jnp.take(available_length, jnp.minimum(j, available_length.shape[0] - 1))
+    f = wlc_force(extension, la, params)
+    return jnp.where(j < n, f, 0.0)
+
+
+def force_curve_loss(
+    params: PolymerParams,
+    available_length,
+    rupture_extension,
+    peak_mask,
+    extension,
+    force,
+    point_mask,
+    noise,
+):
+    """½ Σ_j ((F_model(x_j) - F_j)/σ)², ruptures at the observed extensions (dimensionless).
+
+    Differentiable in b and the L_k; the Bell parameters enter through `rupture_nll`.
+    """
+    f = model_force(extension, available_length, rupture_extension, peak_mask, params)
+    r = jnp.where(point_mask, (f - force) / noise, 0.0)
+    return 0.5 * jnp.sum(r**2)
+
+
+# --- ruptures predicted by the threshold condition (item 3a) ------------------------------
+
+
+def _bisect(fn, lo, hi, n_iter=96):
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        up = fn(mid) < 0.0
+        return jnp.where(up, mid, lo), jnp.where(up, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, n_iter, body, (lo, hi))
+    return 0.5 * (lo + hi)
+
+
+def predicted_ruptures(
+    params: PolymerParams,
+    available_length,
+    theta_s,
+    theta_e,
+    speed,
+    spring_constant=jnp.inf,
+    f_max=5000.0,
+):
+    """Rupture forces (pN) and extensions (nm) where the threshold condition is met.
+
+    Segment k < K ends where N_b ∫ k_break dt = θ_s[k] (Eq. A1.7, N_b = K - k),
+    the last where ∫_0 k_end dt = θ_e (Eq. A1.8). Each root F* is found by
+    bisection and differentiated implicitly (`jax.lax.custom_root`):
+    dF*/dθ = -(∂G/∂θ)/(∂G/∂F*), G = hazard - threshold.
+    """
+    speed = jnp.asarray(speed, dtype=float)
+    k_c = jnp.asarray(spring_constant, dtype=float)
+    n = available_length.shape[0]
+
+    def seg(carry, inp):
+        x_start, h_e_before = carry
+        k, la, th = inp
+        f_a = wlc_force(x_start, la, params)
+        n_b = (n - 1 - k).astype(float)
+        last = k == n - 1
+
+        def hazards(f):
+            h_s = hazard_integral(f_a, f, params.alpha0, params.dx_break, la, params, speed, k_c)
+            h_e = hazard_integral(f_a, f, params.alpha_end, params.dx_end, la, params, speed, k_c)
+            return h_s, h_e
+
+        def g(f):
+            h_s, h_e = hazards(f)
+            return jnp.where(last, h_e_before + h_e - theta_e, n_b * h_s - th)
+
+        def solve(g, guess):
+            return _bisect(g, f_a, f_a + f_max)
+
+        f_star = jax.lax.custom_root(g, f_a, solve, lambda g, y: y / g(1.0))
+        x_star = wlc_extension(f_star, la, params)
+        _, h_e = hazards(f_star)
+        return (x_star, h_e_before + h_e), (f_star, x_star)
+
+    th = jnp.concatenate([jnp.asarray(theta_s, dtype=float), jnp.zeros((1,))])[:n]
+    init = (jnp.zeros(()), jnp.zeros(()))
+    _, (f_star, x_star) = jax.lax.scan(seg, init, (jnp.arange(n), available_length, th))
+    return f_star, x_star
+
+
+def predicted_force_curve_loss(
+    params: PolymerParams,
+    available_length,
+    theta_s,
+    theta_e,
+    speed,
+    extension,
+    force,
+    noise,
+    temperature=0.5,
+    spring_constant=jnp.inf,
+):
+    """½ Σ ((F_model - F)/σ)² with the ruptures the model predicts (item 3a).
+
+    Ruptures from `predicted_ruptures` (implicit differentiation); on a sampled
+    grid the loss is piecewise constant in a rupture extension, so each point
+    belongs to segment k with the smooth weight σ((x - x*_{k-1})/τ) - σ((x - x*_k)/τ),
+    τ = `temperature` (nm), of the order of the grid spacing.
+    """
+    _, x_star = predicted_ruptures(
+        params, available_length, theta_s, theta_e, speed, spring_constant
+    )
+    lo = jnp.concatenate([jnp.full((1,), -jnp.inf), x_star[:-1]])
+    w = jax.nn.sigmoid((extension[:, None] - lo) / temperature) - jax.nn.sigmoid(
+        (extension[:, None] - x_star) / temperature
+    )
+    f_seg = wlc_force(extension[:, None], available_length, params)
+    f = jnp.sum(w * f_seg, axis=-1)
+    return 0.5 * jnp.sum(((f - force) / noise) ** 2)
