@@ -234,28 +234,23 @@ def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
     return jax.vmap(per_curve)(log_la, batch)
 
 
-@eqx.filter_jit
-def _minimise(log_g0, log_la0, lo, hi, batch, kT, max_iter, gtol, nll_weight, la_free):
+@jax.jit
+def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_weight, la_free):
     """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
 
-    The variables are scaled by sqrt|diag H| at the start, so that a unit step
+    The variables are scaled by d = sqrt|diag H| at the start (d_g, d_l), so that a unit step
     is about one standard error for every parameter: the L_k (hundreds of points
     each) and the Bell parameters (a few events each) differ in curvature by
     ~1e4, which plain L-BFGS crosses slowly. gtol applies to the scaled gradient.
     la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them.
     """
-    n_g = log_g0.shape[0]
-    h = _curve_hessians(log_g0, log_la0, batch, kT, nll_weight)
-    diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
-    d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :n_g], axis=0), 1.0))
-    d_l = jnp.sqrt(jnp.maximum(diag[:, n_g:], 1.0))
 
     def loss(u):
         u_g, u_l = u
         u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
         return total_loss(jnp.clip(u_g / d_g, lo, hi), u_l / d_l, batch, kT, nll_weight)
 
-    opt = optax.lbfgs()
+    opt = optax.lbfgs()  # zoom line search: a backtracking one stalled in stage 3
     value_and_grad = optax.value_and_grad_from_state(loss)
     u0 = (log_g0 * d_g, log_la0 * d_l)
 
@@ -281,11 +276,10 @@ def _minimise(log_g0, log_la0, lo, hi, batch, kT, max_iter, gtol, nll_weight, la
     )
 
 
-@eqx.filter_jit
 def _global_covariance(log_g, log_la, batch, kT):
     """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
     n_g = log_g.shape[0]
-    h = _curve_hessians(log_g, log_la, batch, kT)
+    h = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
 
     def schur(h_c, peak_mask):
         h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:], h_c[n_g:, n_g:]
@@ -296,6 +290,9 @@ def _global_covariance(log_g, log_la, batch, kT):
 
     total = jnp.sum(jax.vmap(schur)(h, batch.peak_mask), axis=0)
     return jnp.linalg.inv(total), total
+
+
+_hessians_jit = jax.jit(_curve_hessians)
 
 
 def fit_afm(
@@ -379,16 +376,23 @@ def fit_afm(
     # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
     # factors overflow (e^700) and the line search stalls; the shapes fix that first.
     def run(log_g, log_la, nll_weight, la_free):
+        w = jnp.asarray(nll_weight)
+        h = _hessians_jit(log_g, log_la, batch, kT, w)
+        diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
+        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
+        d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
         return _minimise(
             log_g,
             log_la,
+            d_g,
+            d_l,
             lo,
             hi,
             batch,
             kT,
-            max_iter,
-            gtol,
-            jnp.asarray(nll_weight),
+            jnp.asarray(max_iter),
+            jnp.asarray(gtol),
+            w,
             jnp.asarray(la_free),
         )
 

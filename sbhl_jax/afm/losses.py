@@ -32,6 +32,32 @@ GL_NODES = 0.5 * (_T + 1.0)
 GL_WEIGHTS = 0.5 * _W
 
 
+def _z_of_force(force, params: PolymerParams, n_newton=8):
+    """z = x/La with F(z) = force (pN >= 0), Eq. (1) inverted by Newton's method.
+
+    f(z) = F b/kT is convex and increasing on [0, 1), and z0 = 1 - 1/(2 sqrt(f + 3/4))
+    has f(z0) = f + 1/2 + z0 > f, so Newton from z0 falls monotonically onto the
+    root: 6 steps reach rounding for f up to 1e5, where the 64 halvings of
+    `wlc_extension` cost six times as much inside the fit's loss. Past z_reg
+    the tangent continuation of Eq. (1) is inverted exactly.
+    """
+    f = force * params.persistence_length / params.kT
+    zr = params.z_reg
+    f_reg = 0.25 / (1.0 - zr) ** 2 - 0.25 + zr
+    k_reg = 0.5 / (1.0 - zr) ** 3 + 1.0
+    f_in = jnp.where(
+        f < 0.0, 0.0, jnp.where(f > f_reg, f_reg, f)
+    )  # where, not clip: slope 1 at f = 0
+    z = 1.0 - 0.5 / jnp.sqrt(f_in + 0.75)
+
+    def newton(_, z):
+        g = 0.25 / (1.0 - z) ** 2 - 0.25 + z - f_in
+        return z - g / (0.5 / (1.0 - z) ** 3 + 1.0)
+
+    z = jax.lax.fori_loop(0, n_newton, newton, z)  # a loop, not unrolled: compile time
+    return jnp.where(f > f_reg, zr + (f - f_reg) / k_reg, z)
+
+
 def _log_bell(rate0, force, distance, params: PolymerParams):
     return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT)
 
@@ -49,7 +75,7 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     omega = w_a[..., None] + (1.0 - w_a)[..., None] * GL_NODES
     force = f_end[..., None] + jnp.log(omega) / a[..., None]
     la = available_length[..., None]
-    k_p = wlc_tangent(wlc_extension(force, la, params), la, params)
+    k_p = wlc_tangent(_z_of_force(force, params) * la, la, params)
     k_c = jnp.asarray(k_c, dtype=float)[..., None]
     g = (1.0 / k_p + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[..., None]
     inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)
