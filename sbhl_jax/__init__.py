@@ -42,6 +42,8 @@ from . import afm as afm
 from . import metrics as metrics
 from .afm import AFMCurve as AFMCurve
 from .afm import load_afm as load_afm
+from .afm.fit import AFMFitResult as AFMFitResult
+from .afm.fit import fit_afm as fit_afm
 from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population

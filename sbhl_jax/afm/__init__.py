@@ -1,11 +1,19 @@
 """AFM single-molecule force spectroscopy: loading, preprocessing and fitting curves."""
 
+from .bundle import bundle_mean_force as bundle_mean_force
+from .bundle import bundle_mean_loss as bundle_mean_loss
 from .curves import AFMCurve as AFMCurve
+from .fit import AFMFitResult as AFMFitResult
+from .fit import fit_afm as fit_afm
 from .io import load_afm as load_afm
 from .io import load_csv as load_csv
 from .io import load_fodis as load_fodis
 from .io import load_jpk as load_jpk
 from .io import save_csv as save_csv
+from .losses import force_curve_loss as force_curve_loss
+from .losses import predicted_force_curve_loss as predicted_force_curve_loss
+from .losses import predicted_ruptures as predicted_ruptures
+from .losses import rupture_nll as rupture_nll
 from .preprocess import Peaks as Peaks
 from .preprocess import PreparedCurve as PreparedCurve
 from .preprocess import PreparedSet as PreparedSet
@@ -15,6 +23,11 @@ from .preprocess import fit_baseline as fit_baseline
 from .preprocess import prepare_curve as prepare_curve
 from .preprocess import prepare_curves as prepare_curves
 from .preprocess import rupture_extensions as rupture_extensions
+from .report import plot_overlay as plot_overlay
+from .report import report_markdown as report_markdown
+from .report import rupture_statistics as rupture_statistics
+from .report import save_report as save_report
+from .synthetic import synthetic_curves as synthetic_curves
 from .wlc_fit import BranchFit as BranchFit
 from .wlc_fit import PerPeakWLCFit as PerPeakWLCFit
 from .wlc_fit import fit_branch as fit_branch

@@ -184,7 +184,10 @@ def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series
         xr[i, : len(p)] = p
         xr[i, len(p) :] = p[-1] + 1.0 + np.arange(n_k - len(p))  # padding: finite, increasing
         km[i, : len(p)] = True
-        sig[i] = _noise_estimate(c.force[pm[i, :t]]) if noise is None else noise
+        if noise is None:
+            sig[i] = _noise_estimate(c.force[pm[i, :t]])
+        else:
+            sig[i] = noise[i] if np.ndim(noise) else noise
         v[i] = c.speed if c.speed is not None else speed
         if spring_in_series and c.spring_constant is not None:
             kc[i] = c.spring_constant
@@ -311,10 +314,11 @@ def fit_afm(
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
-    curves: list of `AFMCurve` (extension nm from the contact point, force pN);
-    peaks: per curve, the rupture extensions (nm, increasing; the last is the
-    detachment), e.g. from `sbhl_jax.afm.preprocess`; a curve with none is
-    skipped with a warning and counted in the report. start: the initial
+    curves: list of `AFMCurve` (extension nm from the contact point, force pN)
+    with `peaks`: per curve, the rupture extensions (nm, increasing; the last is
+    the detachment); or, with peaks=None, raw curves or `PreparedCurve`s, which
+    `sbhl_jax.afm.preprocess` prepares (contact, baseline, peaks, noise σ). A
+    curve with no peaks is skipped with a warning and counted in the report. start: the initial
     parameters (default: the paper's). speed: nm/s where a curve does not say
     (the rates scale with it: only α/v is identifiable). noise: σ in pN, or None
     to estimate it per curve. fit_from: nm, points at smaller extension (the
@@ -326,11 +330,20 @@ def fit_afm(
     curves = list(curves)
     if not curves:
         raise ValueError("fit_afm: no curves given")
+    from .preprocess import PreparedCurve, prepare_curve
+
+    curve_noise = None
+    if peaks is None:
+        # preprocessing (sbhl_jax.afm.preprocess): contact point, baseline, peaks
+        prepared = [c if isinstance(c, PreparedCurve) else prepare_curve(c) for c in curves]
+        curves = [pc.curve for pc in prepared]
+        peaks = [pc.peaks.extension for pc in prepared]
+        curve_noise = [pc.noise for pc in prepared]
     for i, c in enumerate(curves):
         if not isinstance(c, AFMCurve):
-            raise TypeError(f"fit_afm: curves[{i}] is a {type(c).__name__}, not an AFMCurve")
-    if peaks is None:
-        peaks = _detect_peaks(curves)
+            raise TypeError(
+                f"fit_afm: curves[{i}] is a {type(c).__name__}, not an AFMCurve or PreparedCurve"
+            )
     if len(peaks) != len(curves):
         raise ValueError(f"fit_afm: {len(peaks)} peak lists for {len(curves)} curves")
     if not speed > 0:
@@ -344,7 +357,7 @@ def fit_afm(
     start = PolymerParams(formation=False) if start is None else start
     kT = float(start.kT)
 
-    kept, kept_peaks, skipped = [], [], []
+    kept, kept_peaks, kept_noise, skipped = [], [], [], []
     for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
         p = _check_peaks(c, p, i)
         if p.size == 0:
@@ -353,6 +366,8 @@ def fit_afm(
         else:
             kept.append(c)
             kept_peaks.append(p)
+            if curve_noise is not None and noise is None:
+                kept_noise.append(curve_noise[i])
     if not kept:
         raise ValueError(f"fit_afm: none of the {len(curves)} curves has peaks")
 
@@ -360,7 +375,7 @@ def fit_afm(
         kept,
         kept_peaks,
         speed=speed,
-        noise=noise,
+        noise=kept_noise if kept_noise else noise,
         fit_from=fit_from,
         tail=tail,
         spring_in_series=spring_in_series,
@@ -449,14 +464,3 @@ def fit_afm(
         max_iter=max_iter,
     )
     return dataclasses.replace(result, report=report)
-
-
-def _detect_peaks(curves):
-    try:
-        from . import preprocess
-    except ImportError as err:
-        raise ValueError(
-            "fit_afm: no peaks given and sbhl_jax.afm.preprocess is not available; "
-            "pass peaks= (rupture extensions per curve, nm)"
-        ) from err
-    return [preprocess.rupture_extensions(c) for c in curves]
