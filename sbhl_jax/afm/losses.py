@@ -25,9 +25,13 @@ from ..kinetics import MAX_BELL_EXPONENT
 from ..params import PolymerParams
 from ..wlc import wlc_extension, wlc_force, wlc_tangent
 
-#: Gauss-Legendre nodes on [0, 1] for the rate integrals (64: relative error
-#: below 1e-6 on the curves of the tests, against scipy.integrate.quad).
-_T, _W = np.polynomial.legendre.leggauss(64)
+#: The force range of a segment is cut into _PIECES equal parts, each with
+#: _NODES Gauss-Legendre nodes in ω: the ω map squeezes the low-force end of a
+#: long segment, where 1/k_p is largest, into a sliver of width e^{-a ΔF};
+#: pieces resolve it (relative error < 1e-6 against scipy.quad in the tests,
+#: 2e-4 with one 64-node piece).
+_PIECES = 4
+_T, _W = np.polynomial.legendre.leggauss(16)
 GL_NODES = 0.5 * (_T + 1.0)
 GL_WEIGHTS = 0.5 * _W
 
@@ -69,18 +73,20 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     `speed` (nm/s) through a cantilever of stiffness k_c (pN/nm; inf: none):
     the cumulative hazard of Eqs. (A1.7-A1.8) with formation off.
     """
-    a = jnp.asarray(distance / params.kT)
-    span = jnp.maximum(f_end - f_start, 0.0)
-    w_a = jnp.exp(-a * span)
+    a = jnp.asarray(distance / params.kT)[..., None]
+    span = jnp.maximum(f_end - f_start, 0.0)[..., None]
+    # piece p covers [f_end - (P - p) ΔF/P, f_end - (P - p - 1) ΔF/P]
+    top = f_end[..., None] - span * (_PIECES - 1 - jnp.arange(_PIECES)) / _PIECES
+    w_a = jnp.exp(-a * span / _PIECES)
     omega = w_a[..., None] + (1.0 - w_a)[..., None] * GL_NODES
-    force = f_end[..., None] + jnp.log(omega) / a[..., None]
-    la = available_length[..., None]
+    force = top[..., None] + jnp.log(omega) / a[..., None]
+    la = jnp.asarray(available_length)[..., None, None]
     k_p = wlc_tangent(_z_of_force(force, params) * la, la, params)
-    k_c = jnp.asarray(k_c, dtype=float)[..., None]
-    g = (1.0 / k_p + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[..., None]
-    inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)
-    log_h = _log_bell(rate0, f_end, distance, params) - jnp.log(a)
-    return jnp.exp(jnp.minimum(log_h, MAX_BELL_EXPONENT)) * inner
+    k_c = jnp.asarray(k_c, dtype=float)[..., None, None]
+    g = (1.0 / k_p + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[..., None, None]
+    inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)  # [..., pieces]
+    log_h = _log_bell(rate0, top, distance, params) - jnp.log(a)
+    return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_BELL_EXPONENT)) * inner, axis=-1)
 
 
 def _segment_forces(rupture_extension, available_length, params):
