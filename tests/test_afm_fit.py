@@ -21,7 +21,8 @@ def _with_log(params, log_values):
 
 def _fd_check(fn, x0, rel=1e-2, h=1e-5):
     """Central finite differences against jax.grad, entry by entry, within `rel`."""
-    g = np.asarray(jax.grad(fn)(x0))
+    fn = jax.jit(fn)
+    g = np.asarray(jax.jit(jax.grad(fn))(x0))
     for i in range(x0.shape[0]):
         e = jnp.zeros_like(x0).at[i].set(h)
         fd = (float(fn(x0 + e)) - float(fn(x0 - e))) / (2 * h)
@@ -122,9 +123,9 @@ def test_rupture_nll_is_the_first_passage_density():
     """One end bond, nothing else: exp(-NLL) integrates to 1 over the rupture extension."""
     la = jnp.array([100.0])
     xs = np.linspace(0.5, 99.0, 4000)
-    nll = jax.vmap(lambda x: losses.rupture_nll(TRUE, la, x[None], jnp.ones(1, bool), 1000.0))(
-        jnp.asarray(xs)
-    )
+    nll = jax.jit(
+        jax.vmap(lambda x: losses.rupture_nll(TRUE, la, x[None], jnp.ones(1, bool), 1000.0))
+    )(jnp.asarray(xs))
     dens = np.exp(-np.asarray(nll))
     total = np.trapezoid(dens, xs)
     assert total == pytest.approx(1.0, abs=2e-3)
@@ -149,8 +150,10 @@ def test_bundle_master_equation_matches_stochastic_pull():
 
 
 def test_synthetic_recovery_reduced():
-    """Item 5 at reduced size: 10 curves at 3 speeds, start 2x off; errors within 3σ, b within 5 %."""
+    """Item 5 at reduced size: 10 curves at 3 speeds, start 2x off: each error within 3σ of
+    the Hessian's, b within 5 %; a curve without peaks is skipped with a warning and counted."""
     curves, peaks, info = sb.afm.synthetic_curves(jax.random.PRNGKey(0), 10, TRUE)
+    flat = sb.afm.AFMCurve(extension=np.linspace(1, 100, 200), force=np.zeros(200), name="flat")
     start = sb.PolymerParams(
         formation=False,
         persistence_length=0.2,
@@ -159,21 +162,15 @@ def test_synthetic_recovery_reduced():
         alpha_end=0.2,
         dx_end=0.075,
     )
-    res = sb.fit_afm(curves, peaks, start=start, noise=10.0)
+    with pytest.warns(UserWarning, match="flat"):
+        res = sb.fit_afm(curves + [flat], peaks + [np.array([])], start=start, noise=10.0)
+    assert res.report["n_skipped"] == 1 and res.report["n_fitted"] == 10
     assert res.report["converged"]
     for n in NAMES:
         err = np.log(float(getattr(res.params, n)) / float(getattr(TRUE, n)))
         assert abs(err) < 3.0 * res.uncertainty[n]["std_log"], (n, err, res.uncertainty[n])
     assert float(res.params.persistence_length) == pytest.approx(0.1, rel=0.05)
     assert res.report["residual_rms_pN"] == pytest.approx(10.0, rel=0.1)
-
-
-def test_curve_without_peaks_is_skipped_and_counted():
-    curves, peaks, _ = sb.afm.synthetic_curves(jax.random.PRNGKey(2), 3, TRUE, speeds=(1e3,))
-    flat = sb.afm.AFMCurve(extension=np.linspace(1, 100, 200), force=np.zeros(200), name="flat")
-    with pytest.warns(UserWarning, match="flat"):
-        res = sb.fit_afm(curves + [flat], peaks + [np.array([])], noise=10.0, max_iter=30)
-    assert res.report["n_skipped"] == 1 and res.report["n_fitted"] == 3
 
 
 def test_bad_peaks_are_refused_before_work():

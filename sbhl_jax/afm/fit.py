@@ -267,7 +267,7 @@ def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_
         _, state = carry
         n = otu.tree_get(state, "count")
         g = otu.tree_get(state, "grad")
-        return (n == 0) | ((n < max_iter) & (otu.tree_l2_norm(g) > gtol))
+        return (n == 0) | ((n < max_iter) & (otu.tree_norm(g) > gtol))
 
     u, state = jax.lax.while_loop(cond, step, (u0, opt.init(u0)))
     u_g, u_l = u
@@ -337,7 +337,8 @@ def fit_afm(
         # preprocessing (sbhl_jax.afm.preprocess): contact point, baseline, peaks
         prepared = [c if isinstance(c, PreparedCurve) else prepare_curve(c) for c in curves]
         curves = [pc.curve for pc in prepared]
-        peaks = [pc.peaks.extension for pc in prepared]
+        # the raw maximum of each rising branch: the last sample before the drop
+        peaks = [pc.curve.extension[pc.peaks.branch_end] for pc in prepared]
         curve_noise = [pc.noise for pc in prepared]
     for i, c in enumerate(curves):
         if not isinstance(c, AFMCurve):

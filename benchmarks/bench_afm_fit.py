@@ -1,0 +1,35 @@
+"""Benchmark: the global fit of all 104 CNGA1 curves (target: at most 2 minutes on 2 cores).
+
+Prints the seconds of preprocessing, of the first fit (compilation included) and
+of a second fit of the same curves (compiled).
+"""
+
+import pathlib
+import time
+import warnings
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import sbhl_jax as sb  # noqa: E402
+
+DATA = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "afm" / "fodis"
+
+t0 = time.perf_counter()
+curves = sb.load_afm(DATA / "CNGA1_104_selected.txt")
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    prepared = sb.afm.prepare_curves(curves)
+t1 = time.perf_counter()
+start = sb.PolymerParams(formation=False, persistence_length=0.4)
+res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
+t2 = time.perf_counter()
+res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
+t3 = time.perf_counter()
+print(f"load + preprocess {len(curves)} curves: {t1 - t0:.1f} s")
+print(
+    f"fit (first call, with compilation): {t2 - t1:.1f} s; iterations "
+    f"{res.report['iterations_stage1']} + {res.report['iterations']}"
+)
+print(f"fit (second call, compiled): {t3 - t2:.1f} s")
+print(f"target 120 s: {'met' if t2 - t1 <= 120 else 'MISSED'} (first call)")
