@@ -412,14 +412,24 @@ def fit_afm(
             jnp.asarray(la_free),
         )
 
+    def check(stage, log_g, log_la):
+        if not (np.all(np.isfinite(np.asarray(log_g))) and np.all(np.isfinite(np.asarray(log_la)))):
+            raise FloatingPointError(
+                f"fit_afm: stage {stage} of the fit ended with non-finite parameters "
+                f"(log θ_g = {np.asarray(log_g).tolist()}); check the peaks and the start values"
+            )
+
     log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
+    check(1, log_g1, log_la)
     log_g1 = log_g0.at[0].set(log_g1[0])
     # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
     # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
     # onto the bounds); stage 3: everything, from there (the optimum the
     # Hessian needs).
     log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
+    check(2, log_g2, log_la)
     log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
+    check(3, log_g, log_la)
     n_iter1 = n_iter1 + n_iter2
     t_fit = time.perf_counter() - t_start
     cov, _ = _global_covariance(log_g, log_la, batch, kT)
