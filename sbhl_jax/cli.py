@@ -146,8 +146,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="reduced sizes where the script has them")
 
     p = add("fit", "fit polymer parameters to AFM force curves")
-    p.add_argument("files", nargs="+", help="AFM curve files")
+    p.add_argument("files", nargs="+", help="AFM curve files or folders (sb.load_afm)")
     p.add_argument("--out", default=None, help="run directory (default: runs/fit-<time>)")
+    p.add_argument(
+        "--speed", type=float, default=500.0, help="nm/s where a file does not say (default 500)"
+    )
+    p.add_argument("--max-curves", type=int, default=None, help="fit the first N curves only")
+    p.add_argument("--max-iter", type=int, default=500, help="L-BFGS iterations per stage")
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")
@@ -478,15 +483,22 @@ def cmd_fit(args, argv):
     missing = [f for f in args.files if not pathlib.Path(f).exists()]
     if missing:
         raise CLIError(f"no such AFM file: {', '.join(missing)}")
+    if args.max_curves is not None and args.max_curves < 1:
+        raise CLIError(f"--max-curves must be >= 1, got {args.max_curves}")
     curves = [c for f in args.files for c in sb.load_afm(f)]
-    fit = sb.fit_afm(curves)
+    if args.max_curves is not None:
+        curves = curves[: args.max_curves]
+    from .afm import report as afm_report
+
+    fit = sb.fit_afm(curves, speed=args.speed, max_iter=args.max_iter)
     out = _out_dir(args, "fit")
     out.mkdir(parents=True, exist_ok=True)
-    rundir.write_atomic(out / "report.txt", str(fit.report))
+    afm_report.save_report(fit.report, out)
+    afm_report.plot_overlay(fit, path=out / "overlay.png")
     rundir.write_json(
         out / "run.json", {"kind": "fit", "files": args.files, **rundir.provenance(argv)}
     )
-    print(fit.report)
+    print(afm_report.report_markdown(fit.report))
     return 0
 
 
