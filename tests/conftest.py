@@ -1,5 +1,6 @@
 """Shared fixtures. Tests run in float64, as every entry point of the package does."""
 
+import os
 import pathlib
 
 import jax
@@ -51,3 +52,13 @@ def subprocess_env(tmp_path_factory):
         MPLBACKEND="Agg",
     )
     return env
+
+
+def pytest_collection_modifyitems(config, items):
+    """`slow` tests run only with SBHL_SLOW_TESTS=1: CI has 15 minutes on 2 cores."""
+    if os.environ.get("SBHL_SLOW_TESTS") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow (minutes on 2 cores): set SBHL_SLOW_TESTS=1 to run it")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

@@ -131,6 +131,7 @@ def test_rupture_nll_is_the_first_passage_density():
     assert total == pytest.approx(1.0, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_bundle_master_equation_matches_stochastic_pull():
     """Item 3c: diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers."""
     base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
@@ -149,6 +150,7 @@ def test_bundle_master_equation_matches_stochastic_pull():
     assert mean.max() > 1e4  # a real signal: several hundred polymers at ~100 pN
 
 
+@pytest.mark.slow
 def test_synthetic_recovery_reduced():
     """Item 5 at reduced size: 10 curves at 3 speeds, start 2x off: each error within 3σ of
     the Hessian's, b within 5 %; a curve without peaks is skipped with a warning and counted."""

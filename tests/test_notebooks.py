@@ -26,8 +26,7 @@ def execute(path):
             exec(code, namespace)
 
 
-@pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation"])
-def test_notebook_runs_small(name, subprocess_env):
+def _run_small(name, subprocess_env):
     path = NOTEBOOKS / f"{name}.ipynb"
     env = dict(subprocess_env, SBHL_NOTEBOOK_SMALL="1")
     p = subprocess.run(
@@ -37,6 +36,16 @@ def test_notebook_runs_small(name, subprocess_env):
 
 
 @pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation"])
+def test_notebook_runs_small(name, subprocess_env):
+    _run_small(name, subprocess_env)
+
+
+@pytest.mark.slow  # ~100 s on 2 cores (8 curves; most of it compiling the fit)
+def test_fit_notebook_runs_small(subprocess_env):
+    _run_small("03_fit_afm", subprocess_env)
+
+
+@pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm"])
 def test_notebook_committed_without_outputs(name):
     cells = json.loads((NOTEBOOKS / f"{name}.ipynb").read_text())["cells"]
     code = [c for c in cells if c["cell_type"] == "code"]
