@@ -14,7 +14,9 @@ The chain: 10 blocks of 20 nm (L_f = 200 nm), side 20 nm (yield force 0.12 µN a
 crossover at D ≈ 10-13/nm, where a run has 2000-4000 polymers; at the paper's
 geometry (side ≈ 100 nm, 2 µm) the same crossover sits at D ≈ 21-29/nm (SPEC 9: peak
 interface force 3.5 µN at D = 25 against yield forces of 3.0 and 4.0 µN).
-Writes failure_map.png, failure_map.csv and failure_map.json to --out.
+A run that switched to the dynamic solver near yield stops when a spring fails or
+when the first block loses its last polymer (`stop_at_detachment`): either decides
+the mode. Writes failure_map.png, failure_map.csv and failure_map.json to --out.
 """
 
 import argparse
@@ -42,16 +44,23 @@ def config(density, mineralization):
         ),
         population=sb.PopulationParams(density=float(density), n_bonds=2),
         dynamic=sb.DynamicParams(
-            settle_time=2e-10, max_duration=5e-3, output_interval=1e-10, output_rows=2000
+            settle_time=1e-9,
+            max_duration=5e-3,
+            output_interval=1e-9,
+            output_rows=2000,
+            stop_at_detachment=True,
         ),
     )
 
 
 def classify(res, i):
-    """Failure mode of run i of a batched result, and the numbers behind it."""
+    """Failure mode of run i of a batched result, and the numbers behind it: fibril
+    rupture when a spring failed, interface sliding when a block lost its last polymer
+    first (a dynamic phase stops there: the interface force has peaked, SPEC 9, so no
+    spring reaches yield later)."""
     k = int(res.n_outputs[i])
     broke = bool(np.isfinite(float(res.break_time[i])))
-    detached = int(res.n_attached[i, k - 1]) == 0
+    detached = bool(np.any(np.isfinite(np.asarray(res.block_detach_time[i]))))
     mode = MODES[1] if broke else (MODES[0] if detached else MODES[2])
     return mode, {
         "dissipated_pNnm": float(res.energy["dissipated"][i, k - 1]),

@@ -381,6 +381,10 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     broke_now = accept & jnp.any(history.broken & ~state.history.broken) & jnp.isnan(state.t_break)
     t_break = jnp.where(broke_now, t1, state.t_break)
     t_end = jnp.where(broke_now, jnp.minimum(state.t_end, t1 + p.settle_time), state.t_end)
+    if p.stop_at_detachment:
+        # the interface has started to fail: the failure mode is decided (failure maps)
+        detached_now = accept & jnp.any((att_block == 0) & jnp.isnan(state.block_detach_time))
+        t_end = jnp.where(detached_now, jnp.minimum(t_end, t1), t_end)
 
     # one row per output_interval at most, and one per step where steps are longer
     t_next = state.t_out + p.output_interval

@@ -169,7 +169,9 @@ class DynamicParams(eqx.Module):
     the jumps so far, after `runaway_min_jumps` of them), and follow the crack
     dynamically to full detachment (`max_duration` does not apply to that phase).
     Off by default: the crack runs at mm/s against elastic waves at km/s, so the
-    quasistatic answer stands (MODEL.md).
+    quasistatic answer stands (MODEL.md). `stop_at_detachment`: the dynamic phase
+    also ends when a block loses its last polymer (the interface has begun to fail:
+    enough to tell the failure mode, `experiments/failure_map.py`).
     """
 
     mode: str = eqx.field(default="auto", static=True)
@@ -193,6 +195,7 @@ class DynamicParams(eqx.Module):
     settle_time: float = 1e-9  # s simulated after the first spring failure
     max_duration: float = 1e-3  # s, longest dynamic phase
     follow_runaway: bool = eqx.field(default=False, static=True)
+    stop_at_detachment: bool = eqx.field(default=False, static=True)  # end at the first block lost
     runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)
     runaway_window: int = eqx.field(default=3, static=True)  # jumps in the running speed
     runaway_min_jumps: int = eqx.field(default=3, static=True)  # before a speed is fitted
