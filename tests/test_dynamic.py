@@ -1,6 +1,7 @@
 """Dynamic Newmark-beta solver (issue 4): closed forms, convergence order, energy,
 switching from the quasistatic solver, and agreement of the two solvers (T7)."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -112,6 +113,24 @@ def test_dynamic_run_energy_balance_with_events():
     err = float(res.energy["balance_error"][k - 1])
     assert w > 0 and abs(err) <= 1e-3 * w, (err, w)
     assert float(res.energy["dissipated_polymers"][k - 1]) > 0.5 * w
+    # the same run told to stop at the first block lost ends exactly there
+    stop = sb.simulate(
+        eqx.tree_at(
+            lambda c: c.dynamic, cfg, DynamicParams(**{**_dyn_kw(cfg), "stop_at_detachment": True})
+        ),
+        jax.random.PRNGKey(1),
+    )
+    first = float(np.nanmin(np.asarray(res.block_detach_time)))
+    ks = int(stop.n_outputs)
+    assert float(stop.time[ks - 1]) == pytest.approx(first, rel=1e-12)
+    assert int(np.sum(np.isfinite(np.asarray(stop.block_detach_time)))) >= 1
+    assert int(stop.n_attached[ks - 1]) > 0
+
+
+def _dyn_kw(cfg):
+    import dataclasses
+
+    return {f.name: getattr(cfg.dynamic, f.name) for f in dataclasses.fields(cfg.dynamic)}
 
 
 def test_quasistatic_and_dynamic_agree_in_stable_regime():
