@@ -272,8 +272,9 @@ def _dyn_progress(state, config, started, stream):
     stream.flush()
 
 
-def _run(state, tables, config, qs_chunk, dyn_chunk, progress, batched, ckpt=None):
-    """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7).
+def _run(state, tables, config, qs_chunk, dyn_chunk, progress, dyn_init, ckpt=None):
+    """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7);
+    `dyn_init(state, tables)` starts the dynamic phase from the quasistatic state.
 
     With a `Checkpoint`, each phase starts from its saved state, if any, and saves after
     every chunk; the dynamic phase's start is recomputed from the final quasistatic state."""
@@ -284,8 +285,7 @@ def _run(state, tables, config, qs_chunk, dyn_chunk, progress, batched, ckpt=Non
         state = _drive(state, tables, config, qs_chunk, progress, save=save.get("quasistatic"))
     if not _wants_dynamic(state, config):
         return state, None
-    init = jax.jit(jax.vmap(lambda s, t: _dyn_init(s, t, config))) if batched else None
-    dyn = init(state, tables) if batched else _dyn_init_jit(state, tables, config)
+    dyn = dyn_init(state, tables)
     if ckpt is not None:
         dyn = ckpt.restore("dynamic", dyn)
     dyn = _drive(
@@ -367,7 +367,7 @@ def simulate(
         lambda s, t: _chunk_jit(s, t, config, n_trials=chunk_size),
         lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
         progress,
-        batched=False,
+        lambda s, t: _dyn_init_jit(s, t, config),
         ckpt=ckpt,
     )
     res = _to_result(state, config, dyn)
@@ -405,7 +405,8 @@ def simulate_ensemble(
         tables, state = jax.device_put((tables, state), spec)
     chunk = jax.jit(jax.vmap(lambda s, t: run_chunk(s, t, config, chunk_size)))
     dyn_chunk = jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, chunk_size)))
-    state, dyn = _run(state, tables, config, chunk, dyn_chunk, progress, batched=True)
+    init = jax.jit(jax.vmap(lambda s, t: _dyn_init(s, t, config)))
+    state, dyn = _run(state, tables, config, chunk, dyn_chunk, progress, init)
     res = _to_result(state, config, dyn)
     if throw:
         _raise_on_failure(res, state, dyn)
@@ -488,21 +489,16 @@ def simulate_batch(
     tables, state = jax.jit(jax.vmap(lambda k, c: _setup(k, c)))(keys, batch)
     qs_chunk = jax.jit(jax.vmap(lambda s, t, c: run_chunk(s, t, c, chunk_size)))
     dyn_chunk = jax.jit(jax.vmap(lambda s, t, c: dynamic.run_chunk(s, t, c, chunk_size)))
-    mode = batch.dynamic.mode
-    if mode != "dynamic":
-        state = _drive(state, tables, batch, lambda s, t: qs_chunk(s, t, batch), progress)
-    dyn = None
-    if _wants_dynamic(state, batch):
-        dyn = jax.jit(jax.vmap(_dyn_init))(state, tables, batch)
-        dyn = _drive(
-            dyn,
-            tables,
-            batch,
-            lambda s, t: dyn_chunk(s, t, batch),
-            progress,
-            done=_dyn_done,
-            show=_dyn_progress,
-        )
+    init = jax.jit(jax.vmap(_dyn_init))
+    state, dyn = _run(
+        state,
+        tables,
+        batch,
+        lambda s, t: qs_chunk(s, t, batch),
+        lambda s, t: dyn_chunk(s, t, batch),
+        progress,
+        lambda s, t: init(s, t, batch),
+    )
     res = _to_result(state, batch, dyn)
     if throw:
         _raise_on_failure(res, state, dyn)
