@@ -5,7 +5,7 @@ scipy curve_fit, 2 parameters per peak) on the same samples (the rising
 branches), and the predicted rupture-force distribution with the observed one
 (KS). Writes results/afm_fit/{cnga1,jpk}/report.{json,md}, overlay PNGs, and
 docs/figures/afm_fit.png. Speed: CNGA1 files do not say; 500 nm/s is assumed
-(the rates scale with it). `python experiments/afm_fit_cnga1.py [n_curves]`.
+(the rates scale with it). `python experiments/afm_fit_real.py [n_curves]`.
 """
 
 import json
