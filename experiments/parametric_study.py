@@ -38,16 +38,9 @@ STUDIES = {
     9: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     10: dict(param="mineralization", values=[0.0, 0.25, 0.5, 0.75, 1.0], density=10.0, n_bonds=8),
 }
-SCALARS = (
-    "initiation_time",
-    "stable_speed",
-    "critical_length",
-    "peak_f_avg",
-    "edge_displacement_at_peak",
-    "edge_displacement_at_failure",
-    "energy_dissipated",
-    "energy_dissipated_critical",
-    "initiation_toughness",
+# the scalars of crack_metrics, less the times a study does not tabulate
+SCALARS = tuple(
+    k for k in sb.metrics.SCALAR_METRICS if k not in ("critical_time", "instability_time")
 )
 
 

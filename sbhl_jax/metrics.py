@@ -13,6 +13,21 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The scalar entries of `crack_metrics` that run directories and studies tabulate.
+SCALAR_METRICS = (
+    "initiation_time",
+    "stable_speed",
+    "critical_length",
+    "critical_time",
+    "peak_f_avg",
+    "edge_displacement_at_peak",
+    "edge_displacement_at_failure",
+    "energy_dissipated",
+    "energy_dissipated_critical",
+    "initiation_toughness",
+    "instability_time",
+)
+
 
 def _valid(result, name):
     k = int(np.asarray(result.n_outputs))

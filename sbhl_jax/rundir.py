@@ -25,23 +25,11 @@ import time
 import numpy as np
 
 from . import plotting
+from .metrics import SCALAR_METRICS as SCALARS
 from .metrics import crack_metrics, exact_crack_jumps
 from .pull import EventLog, PullResult
 from .simulate import SimulationResult
 
-SCALARS = (
-    "initiation_time",
-    "stable_speed",
-    "critical_length",
-    "critical_time",
-    "peak_f_avg",
-    "edge_displacement_at_peak",
-    "edge_displacement_at_failure",
-    "energy_dissipated",
-    "energy_dissipated_critical",
-    "initiation_toughness",
-    "instability_time",
-)
 UNITS = {
     "initiation_time": "s",
     "stable_speed": "nm/s",

@@ -124,6 +124,12 @@ def _header_value(text):
         return text
 
 
+def _comment_entry(stripped: str):
+    """(key, value) of a `# key: value` header line (value parsed), None for other comments."""
+    key, sep, value = stripped[1:].partition(":")
+    return (key.strip(), _header_value(value)) if sep else None
+
+
 def load_jpk(path) -> AFMCurve:
     """The retract segment of a JPK text export, tension positive, nm and pN.
 
@@ -139,14 +145,14 @@ def load_jpk(path) -> AFMCurve:
         if not stripped:
             continue
         if stripped.startswith("#"):
-            key, sep, value = stripped[1:].partition(":")
-            if not sep:
+            entry = _comment_entry(stripped)
+            if entry is None:
                 continue
-            key = key.strip()
+            key, value = entry
             if key == "segmentIndex":
                 segments.append({"header": {}, "rows": [], "linenos": [], "line": lineno})
             target = segments[-1]["header"] if segments else header
-            target[key] = _header_value(value)
+            target[key] = value
             continue
         if not segments:
             raise ValueError(f"{path}:{lineno}: data before any '# segmentIndex:' line")
@@ -247,9 +253,9 @@ def load_csv(path) -> AFMCurve:
         if not stripped:
             continue
         if stripped.startswith("#"):
-            key, sep, value = stripped[1:].partition(":")
-            if sep:
-                meta[key.strip()] = _header_value(value)
+            entry = _comment_entry(stripped)
+            if entry is not None:
+                meta[entry[0]] = entry[1]
             continue
         tokens = [t.strip() for t in stripped.split(",")]
         if header is None:
