@@ -36,7 +36,17 @@ def main(argv=None):
     ap.add_argument("--density", type=float, default=25.0)
     ap.add_argument("--settle", type=float, default=5e-9, help="s simulated after the failure")
     ap.add_argument("--max-steps", type=int, default=1_000_000, help="dynamic trial steps at most")
+    ap.add_argument(
+        "--output-rows",
+        type=int,
+        default=12000,
+        help="DynamicParams.output_rows (one per long step)",
+    )
     ap.add_argument("--dt-max", type=float, default=None, help="DynamicParams.dt_max (s)")
+    ap.add_argument("--strain-step", type=float, default=None, help="DynamicParams.strain_step")
+    ap.add_argument(
+        "--displacement-step", type=float, default=None, help="DynamicParams.displacement_step (nm)"
+    )
     args = ap.parse_args(argv)
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(
@@ -46,9 +56,17 @@ def main(argv=None):
         dynamic=sb.DynamicParams(
             settle_time=args.settle,
             max_duration=5e-3,
-            output_rows=4000,
+            output_rows=args.output_rows,
             max_steps=args.max_steps,
-            **({} if args.dt_max is None else {"dt_max": args.dt_max}),
+            **{
+                k: v
+                for k, v in (
+                    ("dt_max", args.dt_max),
+                    ("strain_step", args.strain_step),
+                    ("displacement_step", args.displacement_step),
+                )
+                if v is not None
+            },
         ),
     ).resolved()
     key = jax.random.PRNGKey(0)
@@ -96,6 +114,11 @@ def main(argv=None):
         f"({(float(res.break_time) - float(res.switch_time)) * 1e3:.3f} ms later)"
     )
     k = int(res.n_outputs)
+    dropped = int(res.stats["dynamic_outputs_dropped"])
+    if dropped:
+        print(
+            f"WARNING: {dropped} dynamic outputs dropped (raise --output-rows): figures below are partial"
+        )
     s = np.asarray(res.spring_force[:k])
     print(f"detached blocks: {int(np.sum(np.isfinite(np.asarray(res.block_detach_time))))}")
     print(

@@ -72,6 +72,10 @@ def classify(res, i):
         "break_time_s": float(res.break_time[i]),
         "end_time_s": float(res.time[i, k - 1]),
         "blocks_detached": int(np.sum(np.isfinite(np.asarray(res.block_detach_time[i])))),
+        "quasistatic_trial_steps": int(res.stats["trial_steps"][i]),
+        "dynamic_trial_steps": int(res.stats["dynamic_trial_steps"][i])
+        if "dynamic_trial_steps" in res.stats
+        else 0,
         "balance_error_rel": float(
             abs(res.energy["balance_error"][i, k - 1]) / res.energy["external_work"][i, k - 1]
         ),
@@ -165,7 +169,8 @@ def main(argv=None):
             f"D = {r['density_per_nm']:5.1f}  φ = {r['mineralization']:4.2f}  {r['mode']:<20s}  "
             f"peak spring {r['peak_spring_force_pN'] * 1e-3:7.1f} kN / yield {r['yield_force_pN'] * 1e-3:6.1f} kN  "
             f"dissipated {r['dissipated_pNnm']:.4g} pN·nm (fibril {r['dissipated_fibril_pNnm']:.3g})  "
-            f"balance {r['balance_error_rel']:.1e}"
+            f"balance {r['balance_error_rel']:.1e}  steps {r['quasistatic_trial_steps']} + "
+            f"{r['dynamic_trial_steps']}"
         )
     print(f"{len(grid)} runs in one batch: {wall:.1f} s wall; stats (max over runs): {stats}")
 

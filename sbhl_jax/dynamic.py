@@ -18,11 +18,14 @@ step. Newton is the default: the approach to yield after a switch spans
 cross in 1e-11 s steps.
 
 Step control: as in the quasistatic solver (events, double events, deferred
-events, rate-integral error), plus the motion itself: no spring strain may
-change by more than `strain_step` and no free block move by more than
+events, rate-integral error), plus the motion itself: no spring whose step
+touches |ε| >= (1 - δ) ε_y (yield, the teeth, buckling) may change its strain
+by more than `strain_step`, and no free block move by more than
 `displacement_step` in one step. This resolves the fast motions (a yielding
 spring's recoil, a fibril breaking: Δt ≈ 1e-12 s) and lets the step grow to
-`dt_max` while the motion is slow. The Zienkiewicz-Xie local error estimate,
+`dt_max` while the motion is slow. The next step is sized from the largest
+fraction of an allowance the last one used (motion, and the rate integrals'
+trapezoid correction, which grows as Δt²). The Zienkiewicz-Xie local error estimate,
 e = |β - 1/6| Δt² |a_{t+Δt} - a_t|, is available (`local_error_tol`) but off by
 default: the model has no damping, every bond rupture sets the chain ringing
 at ω ≈ 2 sqrt(k/m) with amplitudes of 1e-5 nm, and the estimate would then
@@ -350,21 +353,28 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
     )
     trial, bad_event, coarse_integral = kt.trial, kt.bad_event, kt.coarse_integral
-    # the strain of a spring near or past yield is resolved to `strain_step` (its
-    # saw-tooth law has teeth of 0.02); elastic springs are resolved through the
-    # block motion, and a broken one carries nothing
+    # a step that touches the non-smooth part of a spring's law, |ε| >= (1 - δ) ε_y
+    # (yield, the saw-tooth with teeth of 0.02 above it, the reloading point ε_max
+    # of a yielded spring, buckling at -ε_y), moves that spring's strain by at most
+    # `strain_step`; below it the law is smooth (the elastic line) and the spring is
+    # resolved through the block motion; a broken spring carries nothing
     eps0, eps1 = strains(state.u, fib), strains(u1, fib)
-    plastic = (
-        jnp.maximum(jnp.maximum(eps0, eps1), state.history.max_strain)
-        >= (1.0 - p.switch_margin) * fib.yield_strain
+    eps_near = (1.0 - p.switch_margin) * fib.yield_strain
+    near_yield = (jnp.maximum(eps0, eps1) >= eps_near) | (
+        (jnp.minimum(eps0, eps1) <= -eps_near) & ~state.history.buckled
     )
-    d_eps = jnp.max(jnp.where(plastic & ~state.history.broken, jnp.abs(eps1 - eps0), 0.0))
+    d_eps = jnp.max(jnp.where(near_yield & ~state.history.broken, jnp.abs(eps1 - eps0), 0.0))
     d_u = jnp.max(jnp.abs(uf - state.u[1:]))
     # how much of its motion allowance the step used (> 1: too coarse); motion
     # scales with Δt, so the next step is sized from it rather than by halving
     used = jnp.maximum(d_eps / p.strain_step, d_u / p.displacement_step)
     used = jnp.maximum(
         used, jnp.max(local_error(state.acceleration[1:], af, dt, p)) / p.local_error_tol
+    )
+    # the rate integrals' trapezoid correction grows as Δt²: sized like the motion, the
+    # next step lands near `integration_tol` instead of cycling through halvings
+    used = jnp.maximum(
+        used, jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol)
     )
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
     coarse_motion = used > 1.0

@@ -187,8 +187,8 @@ class DynamicParams(eqx.Module):
     newton_rtol: float = 1e-10  # Newton: |residual| <= rtol · force scale, or
     newton_utol: float = 1e-9  # nm: the last update moved no block by more than this
     newton_max_iter: int = eqx.field(default=25, static=True)
-    strain_step: float = 1e-3  # most |Δε| in one step of a spring near or past yield
-    displacement_step: float = 0.2  # nm, most |Δu| of any free block in one step
+    strain_step: float = 1e-3  # most |Δε| in one step of a spring at |ε| >= (1 - δ) ε_y
+    displacement_step: float = 0.1  # nm, most |Δu| of any free block in one step
     local_error_tol: float = float("inf")  # nm, Zienkiewicz-Xie estimate per step (off)
     unload_hysteresis: float = 0.01  # nm a block must retreat before its polymers unload
     switch_margin: float = 0.02  # δ: switch at (1 - δ) ε_y
