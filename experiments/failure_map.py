@@ -16,7 +16,11 @@ geometry (side ≈ 100 nm, 2 µm) the same crossover sits at D ≈ 21-29/nm (SPE
 interface force 3.5 µN at D = 25 against yield forces of 3.0 and 4.0 µN).
 A run that switched to the dynamic solver near yield stops when a spring fails or
 when the first block loses its last polymer (`stop_at_detachment`): either decides
-the mode. Writes failure_map.png, failure_map.csv and failure_map.json to --out.
+the mode. A run in which neither happens within WINDOW (20 nm of edge travel after
+the switch) is a third mode: the fibril yields and flows plastically while the
+interface holds. The dynamic phase uses Newmark γ = 0.6 (numerical damping; see
+config()), and the dt_max of 1e-5 s moves the paper-scale failure time by 0.2 %
+(MODEL.md). Writes failure_map.png, failure_map.csv and failure_map.json to --out.
 """
 
 import argparse
@@ -34,7 +38,9 @@ import numpy as np  # noqa: E402
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax import plotting  # noqa: E402
 
-MODES = ("interface sliding", "fibril rupture", "neither (duration reached)")
+MODES = ("interface sliding", "fibril rupture", "fibril yielding (neither within the window)")
+WINDOW = 2e-2  # s of dynamic phase after the switch (20 nm of edge travel at 1000 nm/s)
+GAMMA = 0.6
 
 
 def config(density, mineralization):
@@ -45,9 +51,17 @@ def config(density, mineralization):
         population=sb.PopulationParams(density=float(density), n_bonds=2),
         dynamic=sb.DynamicParams(
             settle_time=1e-9,
-            max_duration=5e-3,
-            output_interval=1e-9,
-            output_rows=2000,
+            max_duration=WINDOW,
+            dt_max=1e-5,
+            # numerical damping (Newmark γ = 0.6, β = (γ + 1/2)²/4): every tooth drop of a
+            # yielding spring sets the undamped chain ringing at ω ≈ 1e11/s for good,
+            # which held the average-acceleration steps near 1e-12 s through a plastic
+            # phase of milliseconds; the damped scheme removes the ringing and leaves the
+            # slow motion (ω Δt << 1) nearly untouched. Its dissipation is the balance error.
+            gamma=GAMMA,
+            beta=(GAMMA + 0.5) ** 2 / 4,
+            output_interval=1e-5,
+            output_rows=4000,
             stop_at_detachment=True,
         ),
     )
