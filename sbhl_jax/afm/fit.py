@@ -7,9 +7,11 @@ the negative log-likelihood of the data:
   Σ_curves [ force-curve loss (Gaussian noise σ_c, ruptures at the observed
   extensions; `losses.force_curve_loss`) + rupture NLL (Bell first passage
   along the curve's own loading history; `losses.rupture_nll`) ],
-vmapped over padded curves and minimised by L-BFGS (optax). Uncertainties:
-the inverse Hessian of that loss, the nuisance L_k eliminated by a Schur
-complement curve by curve, so only (5 + K) x (5 + K) blocks are ever built.
+vmapped over padded curves and minimised by damped Newton steps on the
+block-arrow Hessian (`newton.arrow_newton`: exact per-curve (5 + K)² Hessians,
+the L_k eliminated by a Schur complement per curve), or by L-BFGS (optax,
+`method="lbfgs"`). Uncertainties: the inverse of that Hessian at the optimum,
+reduced to the five globals by the same Schur complements.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from ..params import PolymerParams
 from ..wlc import wlc_extension
 from .curves import AFMCurve
 from .losses import force_curve_loss, rupture_nll
+from .newton import RESULTS, arrow_newton
 
 #: The fitted global parameters, in the order of the log-space vector.
 GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
@@ -42,6 +45,14 @@ DEFAULT_BOUNDS = {
     "alpha_end": (1e-10, 1e4),
     "dx_end": (0.01, 5.0),
 }
+
+#: Each L_k is held to x_k/L_k = z_k in [Z_RUPTURE_MIN, z_reg] at its own rupture x_k. Below
+#: Z_RUPTURE_MIN the chain would break at < 1 pN (any b >= 0.05 nm), no detectable peak;
+#: without the bound a segment whose data carry no WLC rise (an adhesion spike at the
+#: contact, a flat stretch) sends L_k to infinity, where the loss is flat and 1/k_p ∝ L_k
+#: overflows its Hessian (the JPK fit's NaN). Above z_reg the chain is on the tangent
+#: continuation of Eq. (1), not on the physics.
+Z_RUPTURE_MIN = 0.02
 
 
 class CurveBatch(eqx.Module):
@@ -211,17 +222,18 @@ def initial_available_lengths(batch: CurveBatch, params: PolymerParams, window=3
     x = np.asarray(batch.extension)
     f = np.asarray(batch.force)
     xr = np.asarray(batch.rupture_extension)
-    la = np.zeros_like(xr)
+    f_k = np.zeros_like(xr)
+    x_k = np.zeros_like(xr)
     for i in range(xr.shape[0]):
         for k in range(xr.shape[1]):
             sel = (x[i] > xr[i, k] - window) & (x[i] <= xr[i, k])
             if not np.any(sel):
                 sel = np.abs(x[i] - xr[i, k]) == np.min(np.abs(x[i] - xr[i, k]))
-            f_k = max(float(np.mean(f[i, sel])), 5.0)
-            z = float(wlc_extension(f_k, 1.0, params))
-            la[i, k] = np.mean(x[i, sel]) / z
-            la[i, k] = max(la[i, k], 1.02 * xr[i, k])
-    return la
+            f_k[i, k] = max(float(np.mean(f[i, sel])), 5.0)
+            x_k[i, k] = np.mean(x[i, sel])
+    # one call for all peaks: an eager call per peak cost 0.15 s each (900 for CNGA1)
+    z = np.asarray(wlc_extension(jnp.asarray(f_k), 1.0, params))
+    return np.maximum(x_k / z, 1.02 * xr)
 
 
 def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
@@ -237,21 +249,68 @@ def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
     return jax.vmap(per_curve)(log_la, batch)
 
 
+def _curve_derivatives(log_g, log_la, batch, kT, nll_weight=1.0):
+    """Per curve: loss [C], gradient [C, 5 + K] and Hessian [C, 5 + K, 5 + K] in (log θ_g, log L_k).
+
+    One forward-over-reverse pass (jacfwd of value_and_grad) gives all three.
+    """
+    n_g = log_g.shape[0]
+
+    def per_curve(log_la_c, batch_c):
+        def f(theta):
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight)
+
+        def grad_with_value(theta):
+            v, g = jax.value_and_grad(f)(theta)
+            return g, (v, g)
+
+        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(jnp.concatenate([log_g, log_la_c]))
+        return v, g, hess
+
+    return jax.vmap(per_curve)(log_la, batch)
+
+
 @jax.jit
-def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_weight, la_free):
+def _newton_stage(
+    log_g0, log_la0, lo, hi, lo_l, hi_l, free_g, free_l, batch, kT, nll_weight, max_iter, gtol
+):
+    """One stage of the fit by `arrow_newton`; every stage shares this one compilation."""
+    return arrow_newton(
+        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight),
+        lambda g, la: total_loss(g, la, batch, kT, nll_weight),
+        log_g0,
+        log_la0,
+        lo_g=lo,
+        hi_g=hi,
+        lo_l=lo_l,
+        hi_l=hi_l,
+        free_g=free_g,
+        free_l=free_l,
+        max_iter=max_iter,
+        gtol=gtol,
+    )
+
+
+@jax.jit
+def _minimise(
+    log_g0, log_la0, d_g, d_l, lo, hi, lo_l, hi_l, batch, kT, max_iter, gtol, nll_weight, la_free
+):
     """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
 
     The variables are scaled by d = sqrt|diag H| at the start (d_g, d_l), so that a unit step
     is about one standard error for every parameter: the L_k (hundreds of points
     each) and the Bell parameters (a few events each) differ in curvature by
     ~1e4, which plain L-BFGS crosses slowly. gtol applies to the scaled gradient.
-    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them.
+    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them; log L_k clipped to
+    [lo_l, hi_l].
     """
 
     def loss(u):
         u_g, u_l = u
         u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
-        return total_loss(jnp.clip(u_g / d_g, lo, hi), u_l / d_l, batch, kT, nll_weight)
+        return total_loss(
+            jnp.clip(u_g / d_g, lo, hi), jnp.clip(u_l / d_l, lo_l, hi_l), batch, kT, nll_weight
+        )
 
     opt = optax.lbfgs()  # zoom line search: a backtracking one stalled in stage 3
     value_and_grad = optax.value_and_grad_from_state(loss)
@@ -273,26 +332,31 @@ def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_
     u_g, u_l = u
     return (
         jnp.clip(u_g / d_g, lo, hi),
-        u_l / d_l,
+        jnp.clip(u_l / d_l, lo_l, hi_l),
         otu.tree_get(state, "value"),
         otu.tree_get(state, "count"),
     )
 
 
-def _global_covariance(log_g, log_la, batch, kT):
+def _covariance_from_hessians(h, free_l, n_g=5):
+    """Cov of log θ_g from per-curve Hessians h [C, n_g + K, n_g + K].
+
+    The free L_k (free_l [C, K]: valid peaks not held at a bound) are eliminated by a
+    Schur complement per curve; the others are held fixed. Returns (cov, information).
+    """
+    h = np.asarray(h)
+    total = np.zeros((n_g, n_g))
+    for h_c, free in zip(h, np.asarray(free_l), strict=True):
+        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:][:, free], h_c[n_g:, n_g:][free][:, free]
+        total += h_gg - h_gl @ np.linalg.solve(h_ll, h_gl.T) if free.any() else h_gg
+    return np.linalg.inv(total), total
+
+
+def _global_covariance(log_g, log_la, batch, kT, free_l=None):
     """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
-    n_g = log_g.shape[0]
     h = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
-
-    def schur(h_c, peak_mask):
-        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:], h_c[n_g:, n_g:]
-        pad = ~peak_mask
-        h_ll = jnp.where(pad[:, None] | pad[None, :], 0.0, h_ll) + jnp.diag(pad.astype(float))
-        h_gl = jnp.where(pad[None, :], 0.0, h_gl)
-        return h_gg - h_gl @ jnp.linalg.solve(h_ll, h_gl.T)
-
-    total = jnp.sum(jax.vmap(schur)(h, batch.peak_mask), axis=0)
-    return jnp.linalg.inv(total), total
+    free_l = batch.peak_mask if free_l is None else free_l
+    return _covariance_from_hessians(h, free_l, log_g.shape[0])
 
 
 _hessians_jit = jax.jit(_curve_hessians)
@@ -311,6 +375,7 @@ def fit_afm(
     spring_in_series: bool = False,
     max_iter: int = 500,
     gtol: float = 1e-3,
+    method: str = "newton",
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
@@ -324,8 +389,13 @@ def fit_afm(
     to estimate it per curve. fit_from: nm, points at smaller extension (the
     contact region) are left out; tail: nm past the last rupture kept in the
     loss. spring_in_series: include each curve's cantilever in the loading rate.
+    method: "newton" (damped Newton on the exact block-arrow Hessian, `newton.arrow_newton`;
+    max_iter trial steps per stage) or "lbfgs" (optax L-BFGS, max_iter per stage);
+    both stop at a scaled gradient below gtol.
     """
     require_x64()
+    if method not in ("newton", "lbfgs"):
+        raise ValueError(f"fit_afm: method must be 'newton' or 'lbfgs', got {method!r}")
     t_start = time.perf_counter()
     curves = list(curves)
     if not curves:
@@ -386,31 +456,10 @@ def fit_afm(
     log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in GLOBAL_NAMES]))
     if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
         raise ValueError("fit_afm: the start parameters lie outside the bounds")
-    log_la0 = jnp.log(jnp.asarray(initial_available_lengths(batch, start)))
-
-    # stage 1: b and the L_k from the force curves alone. From a start far off,
-    # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
-    # factors overflow (e^700) and the line search stalls; the shapes fix that first.
-    def run(log_g, log_la, nll_weight, la_free):
-        w = jnp.asarray(nll_weight)
-        h = _hessians_jit(log_g, log_la, batch, kT, w)
-        diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
-        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
-        d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
-        return _minimise(
-            log_g,
-            log_la,
-            d_g,
-            d_l,
-            lo,
-            hi,
-            batch,
-            kT,
-            jnp.asarray(max_iter),
-            jnp.asarray(gtol),
-            w,
-            jnp.asarray(la_free),
-        )
+    xr = np.asarray(batch.rupture_extension)
+    lo_l = jnp.asarray(np.log(xr / float(start.z_reg)))
+    hi_l = jnp.asarray(np.log(xr / Z_RUPTURE_MIN))
+    log_la0 = jnp.clip(jnp.log(jnp.asarray(initial_available_lengths(batch, start))), lo_l, hi_l)
 
     def check(stage, log_g, log_la):
         if not (np.all(np.isfinite(np.asarray(log_g))) and np.all(np.isfinite(np.asarray(log_la)))):
@@ -419,21 +468,98 @@ def fit_afm(
                 f"(log θ_g = {np.asarray(log_g).tolist()}); check the peaks and the start values"
             )
 
-    log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
-    check(1, log_g1, log_la)
-    log_g1 = log_g0.at[0].set(log_g1[0])
-    # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
-    # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
-    # onto the bounds); stage 3: everything, from there (the optimum the
-    # Hessian needs).
-    log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
-    check(2, log_g2, log_la)
-    log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
-    check(3, log_g, log_la)
-    n_iter1 = n_iter1 + n_iter2
+    # stage 1: b and the L_k from the force curves alone. From a start far off,
+    # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
+    # factors overflow (e^700); the shapes fix that first.
+    t_stage = []
+    if method == "newton":
+
+        def run(log_g, log_la, nll_weight, free_g):
+            st = _newton_stage(
+                log_g,
+                log_la,
+                lo,
+                hi,
+                lo_l,
+                hi_l,
+                jnp.asarray(free_g),
+                batch.peak_mask,
+                batch,
+                kT,
+                jnp.asarray(nll_weight),
+                jnp.asarray(max_iter),
+                jnp.asarray(gtol),
+            )
+            t_stage.append(time.perf_counter())
+            return st
+
+        s1 = run(log_g0, log_la0, 0.0, [True, False, False, False, False])
+        check(1, s1.theta_g, s1.theta_l)
+        # stage 2: everything from there: Newton steps on the exact Hessian need no
+        # separate stage for the Bell parameters (L-BFGS did, see below)
+        s3 = run(s1.theta_g, s1.theta_l, 1.0, [True] * len(GLOBAL_NAMES))
+        check(2, s3.theta_g, s3.theta_l)
+        log_g, log_la = s3.theta_g, s3.theta_l
+        loss = float(jnp.sum(s3.value))
+        n_iter, n_iter1 = int(s3.n_iter), int(s1.n_iter)
+        outcome = RESULTS(int(s3.result))
+        converged = outcome == RESULTS.successful
+        hess = s3.hess
+        optimiser = {
+            "method": "newton",
+            "hessian_evaluations": int(s1.n_accepted) + int(s3.n_accepted) + 2,
+            "result": outcome.message,
+            "grad_norm": float(s3.grad_norm),
+            "seconds_stage": [t_stage[0] - t_start, t_stage[1] - t_stage[0]],
+        }
+    else:
+
+        def run(log_g, log_la, nll_weight, la_free):
+            w = jnp.asarray(nll_weight)
+            h = _hessians_jit(log_g, log_la, batch, kT, w)
+            diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
+            d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
+            d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
+            return _minimise(
+                log_g,
+                log_la,
+                d_g,
+                d_l,
+                lo,
+                hi,
+                lo_l,
+                hi_l,
+                batch,
+                kT,
+                jnp.asarray(max_iter),
+                jnp.asarray(gtol),
+                w,
+                jnp.asarray(la_free),
+            )
+
+        log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
+        check(1, log_g1, log_la)
+        log_g1 = log_g0.at[0].set(log_g1[0])
+        # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
+        # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
+        # onto the bounds); stage 3: everything, from there (the optimum the
+        # Hessian needs).
+        log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
+        check(2, log_g2, log_la)
+        log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
+        check(3, log_g, log_la)
+        n_iter1, n_iter, loss = int(n_iter1 + n_iter2), int(n_iter), float(loss)
+        converged = n_iter < max_iter
+        hess = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+        optimiser = {"method": "lbfgs"}
     t_fit = time.perf_counter() - t_start
-    cov, _ = _global_covariance(log_g, log_la, batch, kT)
-    cov = np.asarray(cov)
+    la_at_bound = np.asarray(batch.peak_mask) & (
+        (np.asarray(log_la) <= np.asarray(lo_l) + 1e-9)
+        | (np.asarray(log_la) >= np.asarray(hi_l) - 1e-9)
+    )
+    cov, _ = _covariance_from_hessians(
+        hess, np.asarray(batch.peak_mask) & ~la_at_bound, len(GLOBAL_NAMES)
+    )
     params = _params_from_log(log_g, kT)
     params = jax.tree_util.tree_map(lambda a: float(a) if isinstance(a, jax.Array) else a, params)
     std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -447,7 +573,6 @@ def fit_afm(
     }
     la = np.exp(np.asarray(log_la))
     km = np.asarray(batch.peak_mask)
-    xr = np.asarray(batch.rupture_extension)
     available_lengths = [la[i, km[i]] for i in range(len(kept))]
     rupture_extensions = [xr[i, km[i]] for i in range(len(kept))]
 
@@ -465,13 +590,21 @@ def fit_afm(
     )
     report = fit_report(
         result,
-        n_iter=int(n_iter),
-        n_iter_stage1=int(n_iter1),
-        loss=float(loss),
+        n_iter=n_iter,
+        n_iter_stage1=n_iter1,
+        loss=loss,
         seconds=time.perf_counter() - t_start,
         seconds_fit=t_fit,
         skipped=skipped,
         start=start,
         max_iter=max_iter,
+        converged=bool(converged),
+        optimiser={
+            **optimiser,
+            "n_available_lengths_at_bound": int(la_at_bound.sum()),
+            "available_lengths_at_bound": [
+                [kept[i].name, int(k)] for i, k in zip(*np.nonzero(la_at_bound), strict=True)
+            ],
+        },
     )
     return dataclasses.replace(result, report=report)

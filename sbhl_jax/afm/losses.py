@@ -36,14 +36,41 @@ GL_NODES = 0.5 * (_T + 1.0)
 GL_WEIGHTS = 0.5 * _W
 
 
-def _z_of_force(force, params: PolymerParams, n_newton=8):
-    """z = x/La with F(z) = force (pN >= 0), Eq. (1) inverted by Newton's method.
+#: Newton steps of `_z_of_reduced_force`: 6 reach rounding for f up to 1e5.
+_N_NEWTON = 8
 
-    f(z) = F b/kT is convex and increasing on [0, 1), and z0 = 1 - 1/(2 sqrt(f + 3/4))
-    has f(z0) = f + 1/2 + z0 > f, so Newton from z0 falls monotonically onto the
-    root: 6 steps reach rounding for f up to 1e5, where the 64 halvings of
-    `wlc_extension` cost six times as much inside the fit's loss. Past z_reg
-    the tangent continuation of Eq. (1) is inverted exactly.
+
+@jax.custom_jvp
+def _z_of_reduced_force(f):
+    """z in [0, z_reg] with F(z) b/kT = f, f in [0, f(z_reg)], by Newton's method.
+
+    f(z) is convex and increasing on [0, 1), and z0 = 1 - 1/(2 sqrt(f + 3/4)) has
+    f(z0) = f + 1/2 + z0 > f, so Newton from z0 falls monotonically onto the root.
+    Differentiated implicitly (dz = df / f'(z), the custom JVP): derivatives never
+    pass through the loop, which made the fit's per-curve Hessians 25x slower and
+    their compilation 10x longer.
+    """
+    z = 1.0 - 0.5 / jnp.sqrt(f + 0.75)
+
+    def newton(_, z):
+        g = 0.25 / (1.0 - z) ** 2 - 0.25 + z - f
+        return z - g / (0.5 / (1.0 - z) ** 3 + 1.0)
+
+    return jax.lax.fori_loop(0, _N_NEWTON, newton, z)  # a loop, not unrolled: compile time
+
+
+@_z_of_reduced_force.defjvp
+def _z_of_reduced_force_jvp(primals, tangents):
+    (f,), (df,) = primals, tangents
+    z = _z_of_reduced_force(f)
+    return z, df / (0.5 / (1.0 - z) ** 3 + 1.0)
+
+
+def _z_of_force(force, params: PolymerParams):
+    """z = x/La with F(z) = force (pN >= 0), Eq. (1) inverted (`_z_of_reduced_force`).
+
+    Newton's 8 steps cost a sixth of the 64 halvings of `wlc_extension` inside the
+    fit's loss. Past z_reg the tangent continuation of Eq. (1) is inverted exactly.
     """
     f = force * params.persistence_length / params.kT
     zr = params.z_reg
@@ -52,18 +79,39 @@ def _z_of_force(force, params: PolymerParams, n_newton=8):
     f_in = jnp.where(
         f < 0.0, 0.0, jnp.where(f > f_reg, f_reg, f)
     )  # where, not clip: slope 1 at f = 0
-    z = 1.0 - 0.5 / jnp.sqrt(f_in + 0.75)
-
-    def newton(_, z):
-        g = 0.25 / (1.0 - z) ** 2 - 0.25 + z - f_in
-        return z - g / (0.5 / (1.0 - z) ** 3 + 1.0)
-
-    z = jax.lax.fori_loop(0, n_newton, newton, z)  # a loop, not unrolled: compile time
+    z = _z_of_reduced_force(f_in)
     return jnp.where(f > f_reg, zr + (f - f_reg) / k_reg, z)
 
 
 def _log_bell(rate0, force, distance, params: PolymerParams):
     return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT)
+
+
+def _compliance(force, available_length, params: PolymerParams):
+    """1/k_p (nm/pN) of Eq. (1) at tension `force` >= 0: `wlc_tangent` at z(F), in fewer operations.
+
+    The integrand of every hazard integral; its second derivatives are most of the
+    fit's compiled graph.
+    """
+    zr = params.z_reg
+    z = _z_of_force(force, params)
+    k_reduced = jnp.where(
+        z > zr, 0.5 / (1.0 - zr) ** 3 + 1.0, 0.5 / (1.0 - jnp.minimum(z, zr)) ** 3 + 1.0
+    )
+    return params.persistence_length * available_length / (params.kT * k_reduced)
+
+
+def bond_hazards(f_start, f_end, available_length, params: PolymerParams, speed, k_c):
+    """(sacrificial bond, end bond) `hazard_integral`s over the same force ranges.
+
+    One integral vmapped over the two (rate, distance) pairs: half the graph of two calls.
+    """
+    rates = jnp.stack([jnp.asarray(params.alpha0), jnp.asarray(params.alpha_end)])
+    distances = jnp.stack([jnp.asarray(params.dx_break), jnp.asarray(params.dx_end)])
+    h = jax.vmap(
+        lambda r, d: hazard_integral(f_start, f_end, r, d, available_length, params, speed, k_c)
+    )(rates, distances)
+    return h[0], h[1]
 
 
 def hazard_integral(f_start, f_end, rate0, distance, available_length, params, speed, k_c):
@@ -81,9 +129,10 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     omega = w_a[..., None] + (1.0 - w_a)[..., None] * GL_NODES
     force = top[..., None] + jnp.log(omega) / a[..., None]
     la = jnp.asarray(available_length)[..., None, None]
-    k_p = wlc_tangent(_z_of_force(force, params) * la, la, params)
     k_c = jnp.asarray(k_c, dtype=float)[..., None, None]
-    g = (1.0 / k_p + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[..., None, None]
+    g = (_compliance(force, la, params) + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[
+        ..., None, None
+    ]
     inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)  # [..., pieces]
     log_h = _log_bell(rate0, top, distance, params) - jnp.log(a)
     return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_BELL_EXPONENT)) * inner, axis=-1)
@@ -121,8 +170,7 @@ def rupture_nll(
     n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)  # N_b during segment k
     f_a, f_b = _segment_forces(rupture_extension, available_length, params)
     la = available_length
-    h_s = hazard_integral(f_a, f_b, params.alpha0, params.dx_break, la, params, speed, k_c)
-    h_e = hazard_integral(f_a, f_b, params.alpha_end, params.dx_end, la, params, speed, k_c)
+    h_s, h_e = bond_hazards(f_a, f_b, la, params, speed, k_c)
     survival = jnp.sum(jnp.where(peak_mask, n_intact * h_s + h_e, 0.0))
     k_p = wlc_tangent(rupture_extension, available_length, params)
     log_dtdx = jnp.log1p(k_p / k_c) - jnp.log(speed)
@@ -213,9 +261,7 @@ def predicted_ruptures(
         last = k == n - 1
 
         def hazards(f):
-            h_s = hazard_integral(f_a, f, params.alpha0, params.dx_break, la, params, speed, k_c)
-            h_e = hazard_integral(f_a, f, params.alpha_end, params.dx_end, la, params, speed, k_c)
-            return h_s, h_e
+            return bond_hazards(f_a, f, la, params, speed, k_c)
 
         def g(f):
             h_s, h_e = hazards(f)

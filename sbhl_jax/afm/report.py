@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .losses import _segment_forces, hazard_integral
+from .losses import _segment_forces, bond_hazards
 
 #: Force grid (pN above the segment's start force) on which rupture forces are drawn.
 _DRAW_SPAN = 800.0
@@ -35,8 +35,7 @@ def _event_hazards(params, la, xr, mask, speed, k_c):
     grid = f_a[:, None] + jnp.linspace(0.0, _DRAW_SPAN, _DRAW_POINTS)[None, :]
 
     def cum(f_lo, f_hi, la_k, nb_k, end_k):
-        h_s = hazard_integral(f_lo, f_hi, params.alpha0, params.dx_break, la_k, params, speed, k_c)
-        h_e = hazard_integral(f_lo, f_hi, params.alpha_end, params.dx_end, la_k, params, speed, k_c)
+        h_s, h_e = bond_hazards(f_lo, f_hi, la_k, params, speed, k_c)
         return jnp.where(end_k, h_e, nb_k * h_s)
 
     h_obs = cum(f_a, f_b, la, n_b, is_end)
@@ -46,20 +45,23 @@ def _event_hazards(params, la, xr, mask, speed, k_c):
     return f_b, h_obs, grid, h_grid
 
 
+#: Compiled once per shape (not per call: a second fit of the same curves reuses it).
+_event_hazards_batch = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0)))
+
+
 def rupture_statistics(result, key=None, draws_per_event=20):
     """Observed rupture forces, their PIT values and model draws (numpy), pooled over curves."""
     from scipy import stats
 
     b = result.batch
     key = jax.random.PRNGKey(0) if key is None else key
-    fn = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0)))
     la = jnp.stack(
         [
             jnp.concatenate([jnp.asarray(a), 2.0 + 2.0 * b.rupture_extension[i, len(a) :]])
             for i, a in enumerate(result.available_lengths)
         ]
     )
-    f_b, h_obs, grid, h_grid = fn(
+    f_b, h_obs, grid, h_grid = _event_hazards_batch(
         result.params, la, b.rupture_extension, b.peak_mask, b.speed, b.spring_constant
     )
     mask = np.asarray(b.peak_mask)
@@ -97,9 +99,20 @@ def residual_rms(result):
 
 
 def fit_report(
-    result, *, n_iter, n_iter_stage1, loss, seconds, seconds_fit, skipped, start, max_iter
+    result,
+    *,
+    n_iter,
+    n_iter_stage1,
+    loss,
+    seconds,
+    seconds_fit,
+    skipped,
+    start,
+    max_iter,
+    converged=None,
+    optimiser=None,
 ):
-    """The report dict of a fit (JSON-serialisable)."""
+    """The report dict of a fit (JSON-serialisable); `optimiser`: its own numbers, merged in."""
     from .fit import GLOBAL_NAMES
 
     st = rupture_statistics(result)
@@ -130,7 +143,7 @@ def fit_report(
         "loss": loss,
         "iterations": n_iter,
         "iterations_stage1": n_iter_stage1,
-        "converged": n_iter < max_iter,
+        "converged": n_iter < max_iter if converged is None else converged,
         "seconds": seconds,
         "seconds_fit": seconds_fit,
         "ks_pit": st["ks_pit"],
@@ -138,6 +151,7 @@ def fit_report(
         "mean_rupture_force_observed_pN": float(np.mean(st["observed_force"])),
         "mean_rupture_force_predicted_pN": float(np.mean(st["predicted_force"])),
         "speed_nm_per_s": sorted({float(v) for v in np.asarray(result.batch.speed)}),
+        **(optimiser or {}),
     }
 
 
@@ -171,7 +185,9 @@ def report_markdown(report: dict) -> str:
         f"- rupture statistics: KS(PIT vs uniform) D = {report['ks_pit'][0]:.3f} "
         f"(p = {report['ks_pit'][1]:.3g}); KS(observed vs predicted forces) D = "
         f"{report['ks_rupture_force'][0]:.3f} (p = {report['ks_rupture_force'][1]:.3g})",
-        f"- {report['iterations_stage1']} + {report['iterations']} L-BFGS iterations, {report['seconds']:.1f} s",
+        f"- {report['iterations_stage1']} + {report['iterations']} "
+        f"{'L-BFGS' if report.get('method') == 'lbfgs' else 'Newton'} iterations, "
+        f"{report['seconds']:.1f} s",
     ]
     return "\n".join(lines)
 
