@@ -1,9 +1,18 @@
 """Item 6: the global fit of the polymer model to the 104 CNGA1 curves and the 5 JPK curves.
 
-Compares with the standard per-peak Marko-Siggia fit (`sb.afm.fit_per_peak`,
-scipy curve_fit, 2 parameters per peak) on the same samples (the rising
-branches), and the predicted rupture-force distribution with the observed one
-(KS). Writes results/afm_fit/{cnga1,jpk}/report.{json,md}, overlay PNGs, and
+For each data set: the fitted b, α0, Δx_f, α_e, Δx_e with ± from the Hessian;
+the residual RMS of the global fit and of the standard per-peak Marko-Siggia fit
+(`sb.afm.fit_per_peak`, scipy curve_fit, 2 parameters per peak) on exactly the
+same samples (the rising branches with x > 0, branches of >= 5 samples) and
+the parameter count of each; the KS statistic and p of the observed rupture
+forces against those the fitted model predicts. The global model is fitted
+twice: on the branch samples (points="branches", the per-peak fit's data) and
+on the whole curve (the default: contact region, plateaus and tail included).
+A third RMS separates the cost of a shared b from that of the rupture
+likelihood: each branch refitted by curve_fit with p fixed at the global b
+(L free, 1 parameter per peak, no rupture term).
+
+Writes results/afm_fit/{cnga1,jpk}/report.{json,md}, overlay PNGs and
 docs/figures/afm_fit.png. Speed: CNGA1 files do not say; 500 nm/s is assumed
 (the rates scale with it). `python experiments/afm_fit_real.py [n_curves]`.
 """
@@ -26,22 +35,57 @@ DATA = ROOT / ".." / "shared" / "data" / "afm" / "fodis"
 OUT = ROOT / "results" / "afm_fit"
 N = int(sys.argv[1]) if len(sys.argv) > 1 else None
 START = sb.PolymerParams(formation=False, persistence_length=0.4)
+MIN_POINTS = 5  # fit_per_peak's default: shorter branches are not fitted, not counted
+UNITS = {
+    "persistence_length": "nm",
+    "alpha0": "1/s",
+    "dx_break": "nm",
+    "alpha_end": "1/s",
+    "dx_end": "nm",
+}
 
 
-def branch_rms(res, prepared):
-    """RMS (pN) of data minus the global model on the per-peak fit's branch samples."""
-    by_name = {n: i for i, n in enumerate(res.names)}
-    sq, n = 0.0, 0
+def branch_samples(prepared):
+    """Per curve and branch, the (x, F) samples the per-peak fit uses."""
+    out = []
     for pc in prepared:
-        i = by_name[pc.name]
         for j in range(len(pc.peaks)):
             x, f = pc.branch(j)
             keep = x > 0.0
-            if keep.sum() < 5:
-                continue
-            m = res.model_force(i, x[keep])
-            sq += float(np.sum((m - f[keep]) ** 2))
-            n += int(keep.sum())
+            if keep.sum() >= MIN_POINTS:
+                out.append((pc.name, x[keep], f[keep]))
+    return out
+
+
+def branch_rms(res, samples):
+    """RMS (pN) of data minus the global model on the per-peak fit's samples."""
+    by_name = {n: i for i, n in enumerate(res.names)}
+    sq, n = 0.0, 0
+    for name, x, f in samples:
+        m = res.model_force(by_name[name], x)
+        sq += float(np.sum((m - f) ** 2))
+        n += x.size
+    return float(np.sqrt(sq / n)), n
+
+
+def fixed_b_rms(samples, b, kT):
+    """RMS (pN) of per-branch Marko-Siggia fits with p fixed at b (L free: 1 parameter each)."""
+    from scipy.optimize import curve_fit
+
+    sq, n = 0.0, 0
+    for _, x, f in samples:
+        l_lo = x.max() * (1.0 + 1e-6)
+        l0 = min(max(1.2 * x.max(), 1.001 * l_lo), 99.0 * x.max())
+        (length,), _ = curve_fit(
+            lambda x, length: sb.afm.marko_siggia(x, b, length, kT),
+            x,
+            f,
+            p0=(l0,),
+            bounds=((l_lo,), (100.0 * x.max(),)),
+            method="trf",
+        )
+        sq += float(np.sum((f - sb.afm.marko_siggia(x, b, length, kT)) ** 2))
+        n += x.size
     return float(np.sqrt(sq / n))
 
 
@@ -50,24 +94,43 @@ def run(name, curves, speed):
         warnings.simplefilter("always")
         prepared = sb.afm.prepare_curves(curves)
     print(
-        f"{name}: {len(curves)} curves, {prepared.n_skipped} without peaks ({len(caught)} warnings)"
+        f"\n## {name}: {len(curves)} curves, {prepared.n_skipped} without peaks "
+        f"({len(caught)} warnings)\n"
     )
-    t0 = time.perf_counter()
-    res = sb.fit_afm(prepared.curves, start=START, speed=speed)
-    t_fit = time.perf_counter() - t0
-    per_peak = sb.afm.fit_per_peak(prepared.curves)
-    rms_global = branch_rms(res, prepared.curves)
+    fits = {}
+    for points in ("branches", "curve"):
+        t0 = time.perf_counter()
+        res = sb.fit_afm(prepared.curves, start=START, speed=speed, points=points)
+        fits[points] = (res, time.perf_counter() - t0)
+    per_peak = sb.afm.fit_per_peak(prepared.curves, min_points=MIN_POINTS)
+    samples = branch_samples(prepared.curves)
+    assert sum(x.size for _, x, _ in samples) == int(per_peak.n_points.sum())
+    res, t_fit = fits["branches"]
+    rms = {p: branch_rms(r, samples)[0] for p, (r, _) in fits.items()}
+    # the per-peak fit's own RMS, recomputed on the same samples as a check
+    assert np.isclose(
+        np.sqrt(np.sum(per_peak.rms**2 * per_peak.n_points) / per_peak.n_points.sum()),
+        per_peak.rms_total,
+    )
+    rms_fixed_b = fixed_b_rms(samples, float(res.params.persistence_length), float(START.kT))
     report = dict(res.report)
     report.update(
         n_curves=len(curves),
         n_skipped=prepared.n_skipped + res.report["n_skipped"],
         skipped=prepared.skipped + res.report["skipped"],
         seconds_total=t_fit,
-        branch_rms_global_pN=rms_global,
+        branch_samples=int(per_peak.n_points.sum()),
+        branch_rms_global_pN=rms["branches"],
+        branch_rms_global_whole_curve_fit_pN=rms["curve"],
         branch_rms_per_peak_pN=per_peak.rms_total,
-        rms_ratio=rms_global / per_peak.rms_total,
+        branch_rms_fixed_b_pN=rms_fixed_b,
+        rms_ratio=rms["branches"] / per_peak.rms_total,
+        rms_ratio_whole_curve_fit=rms["curve"] / per_peak.rms_total,
         per_peak_n_params=per_peak.n_params,
         per_peak_persistence_length_median_nm=float(np.median(per_peak.persistence_length)),
+        per_peak_persistence_length_quartiles_nm=[
+            float(q) for q in np.percentile(per_peak.persistence_length, [25, 75])
+        ],
     )
     d = OUT / name
     sb.afm.save_report(report, d)
@@ -75,13 +138,43 @@ def run(name, curves, speed):
     sb.afm.plot_overlay(
         res, indices=range(min(4, len(res.names))), path=d / "overlay.png", stats=stats
     )
-    print(sb.afm.report_markdown(report))
+    print("| parameter | value ± 1σ (Hessian) | unit |\n|---|---|---|")
+    for row in report["table"]:
+        flag = " (at bound)" if row["at_bound"] else ""
+        print(
+            f"| {row['parameter']} | {row['value']:.4g} ± {row['plus_minus']:.2g}{flag} | "
+            f"{UNITS[row['parameter']]} |"
+        )
+    n_global = report["n_parameters"]
     print(
-        f"- branch RMS: global {rms_global:.2f} pN with {report['n_parameters']} parameters; "
-        f"per-peak Marko-Siggia {per_peak.rms_total:.2f} pN with {per_peak.n_params}: "
-        f"ratio {report['rms_ratio']:.3f} (target <= 1.2)"
+        f"\n| fit | parameters | RMS on the {report['branch_samples']} branch samples (pN) |\n"
+        "|---|---|---|\n"
+        f"| global, fitted on the branch samples | {n_global} | {rms['branches']:.2f} |\n"
+        f"| global, fitted on the whole curve | {n_global} | {rms['curve']:.2f} |\n"
+        f"| per branch, p fixed at the global b, L free | {len(samples) + 1} | "
+        f"{rms_fixed_b:.2f} |\n"
+        f"| per-peak Marko-Siggia, free (p, L) | {per_peak.n_params} | "
+        f"{per_peak.rms_total:.2f} |\n"
     )
-    print(f"- wall time {t_fit:.1f} s")
+    print(
+        f"- RMS ratio global / per-peak: {report['rms_ratio']:.3f} (fitted on the branches), "
+        f"{report['rms_ratio_whole_curve_fit']:.3f} (fitted on the whole curve); target <= 1.2"
+    )
+    print(
+        f"- per-peak p: median {report['per_peak_persistence_length_median_nm']:.3g} nm, "
+        f"quartiles {report['per_peak_persistence_length_quartiles_nm'][0]:.3g}-"
+        f"{report['per_peak_persistence_length_quartiles_nm'][1]:.3g} nm"
+    )
+    print(
+        f"- rupture forces, observed vs predicted: KS D = {report['ks_rupture_force'][0]:.3f}, "
+        f"p = {report['ks_rupture_force'][1]:.3g}; PIT vs uniform: D = {report['ks_pit'][0]:.3f}, "
+        f"p = {report['ks_pit'][1]:.3g}; {report['n_peaks']} ruptures"
+    )
+    print(
+        f"- {report['iterations_stage1']} + {report['iterations']} Newton iterations "
+        f"({report['result']}); {report['n_available_lengths_at_bound']} L_k at a bound; "
+        f"wall time {t_fit:.1f} s (branches fit), {fits['curve'][1]:.1f} s (whole-curve fit)"
+    )
     return report
 
 

@@ -181,3 +181,194 @@ def test_bad_peaks_are_refused_before_work():
         sb.fit_afm([c], [np.array([50.0, 40.0])])
     with pytest.raises(ValueError, match="beyond"):
         sb.fit_afm([c], [np.array([150.0])])
+
+
+def test_arrow_solve_matches_the_dense_solve():
+    """The Schur-complement solve of the block-arrow system = a dense solve of (H + λD)δ = -g,
+    held variables (masks, padding) fixed at δ = 0."""
+    from sbhl_jax.afm.newton import arrow_solve
+
+    rng = np.random.default_rng(0)
+    n_g, c, k = 3, 4, 5
+    n = n_g + c * k
+    m = rng.standard_normal((n, n + 4))
+    dense = m @ m.T  # SPD, then cut to the arrow pattern (still SPD: add the diagonal)
+    pattern = np.zeros((n, n), bool)
+    pattern[:n_g, :] = pattern[:, :n_g] = True
+    for i in range(c):
+        s = slice(n_g + i * k, n_g + (i + 1) * k)
+        pattern[s, s] = True
+    dense = np.where(pattern, dense, 0.0) + n * np.eye(n)
+    grad = rng.standard_normal(n)
+    free_g = np.array([True, False, True])
+    free_l = rng.random((c, k)) > 0.3
+    lam = 0.7
+    h_gl = np.stack([dense[:n_g, n_g + i * k : n_g + (i + 1) * k] for i in range(c)])
+    h_ll = np.stack(
+        [dense[n_g + i * k : n_g + (i + 1) * k, n_g + i * k : n_g + (i + 1) * k] for i in range(c)]
+    )
+    d_g, d_l = jnp.asarray(grad[:n_g]), jnp.asarray(grad[n_g:].reshape(c, k))
+    step_g, step_l = arrow_solve(
+        d_g, d_l, jnp.asarray(dense[:n_g, :n_g]), jnp.asarray(h_gl), jnp.asarray(h_ll),
+        jnp.asarray(free_g), jnp.asarray(free_l), lam,
+    )  # fmt: skip
+    free = np.concatenate([free_g, free_l.ravel()])
+    damped = dense + lam * np.diag(np.maximum(np.abs(np.diag(dense)), 1.0))
+    ref = np.zeros(n)
+    ref[free] = np.linalg.solve(damped[np.ix_(free, free)], -grad[free])
+    np.testing.assert_allclose(
+        np.concatenate([step_g, np.ravel(step_l)]), ref, rtol=1e-10, atol=1e-12
+    )
+
+
+def _padded_log_lengths(res):
+    """log L_k of a fit result, padded as its batch is (padding: any finite value)."""
+    k = res.batch.peak_mask.shape[1]
+    return jnp.asarray(
+        np.stack(
+            [np.log(np.pad(a, (0, k - len(a)), constant_values=1.0)) for a in res.available_lengths]
+        )
+    )
+
+
+#: The extension grid of `four_curves` (nm): shared, so that fits of those curves share a compilation.
+GRID = 0.25 * np.arange(1, 601)
+
+
+@pytest.fixture(scope="module")
+def four_curves():
+    """4 model curves (4 loops each, θ ~ Exp(1)) at 1e2, 1e3, 1e4, 1e3 nm/s, 10 pN noise."""
+    la = jnp.array(
+        [
+            [45.0, 60, 75, 95, 115],
+            [50, 65, 80, 100, 120],
+            [40, 58, 76, 96, 112],
+            [48, 62, 82, 98, 118],
+        ]
+    )
+    theta = jax.random.exponential(jax.random.PRNGKey(8), (4, 5))
+    speeds = jnp.array([1e2, 1e3, 1e4, 1e3])
+
+    def one(la_c, th, v):
+        _, x_star = losses.predicted_ruptures(TRUE, la_c, th[:4], th[4], v)
+        return x_star, losses.model_force(jnp.asarray(GRID), la_c, x_star, jnp.ones(5, bool), TRUE)
+
+    x_star, f = jax.jit(jax.vmap(one))(la, theta, speeds)
+    f = np.asarray(f) + 10.0 * np.random.default_rng(3).standard_normal(f.shape)
+    curves = [
+        sb.afm.AFMCurve(extension=GRID, force=f[i], name=f"model-{i}", speed=float(speeds[i]))
+        for i in range(4)
+    ]
+    return curves, [np.asarray(x) for x in x_star]
+
+
+def test_newton_fit_reaches_the_optimum(four_curves):
+    """Start 2x off: Newton converges in tens of iterations to a point where an independent
+    gradient (jax.grad of the total loss) vanishes in standard-error units, the reduced
+    Hessian is positive definite (a minimum), and scipy's L-BFGS-B from the truth ends at
+    the same parameters and no lower."""
+    from scipy.optimize import minimize
+
+    from sbhl_jax.afm import fit as afm_fit
+
+    curves, peaks = four_curves
+    start = sb.PolymerParams(
+        formation=False, persistence_length=0.2, alpha0=0.15, dx_break=0.5, alpha_end=0.2, dx_end=0.075
+    )  # fmt: skip
+    res = sb.fit_afm(curves, peaks, start=start, noise=10.0)
+    rep = res.report
+    assert rep["converged"] and rep["method"] == "newton"
+    assert rep["iterations"] + rep["iterations_stage1"] < 100
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0.0)
+
+    mask = np.asarray(res.batch.peak_mask)
+    kT = float(TRUE.kT)
+
+    def unpack(u):
+        return u[:5], jnp.zeros(mask.shape).at[mask].set(u[5:])
+
+    vg = jax.jit(jax.value_and_grad(lambda u: afm_fit.total_loss(*unpack(u), res.batch, kT)))
+    u_fit = np.concatenate(
+        [np.log([float(getattr(res.params, n)) for n in NAMES]), np.asarray(_padded_log_lengths(res))[mask]]
+    )  # fmt: skip
+    value, grad = vg(jnp.asarray(u_fit))
+    assert float(value) == pytest.approx(rep["loss"], rel=1e-10)
+    diag = np.abs(np.diagonal(res.hessians, axis1=-2, axis2=-1))
+    d = np.sqrt(np.maximum(np.concatenate([diag[:, :5].sum(0), diag[:, 5:][mask]]), 1.0))
+    assert np.linalg.norm(np.asarray(grad) / d) < 1e-3
+
+    # an independent optimiser from another start: the truth (L_k from the initial guess),
+    # variables scaled by sqrt|diag H|
+    x0 = np.concatenate(
+        [np.log([float(getattr(TRUE, n)) for n in NAMES]),
+         np.log(afm_fit.initial_available_lengths(res.batch, TRUE))[mask]]
+    )  # fmt: skip
+
+    def fun(u):
+        v, g = vg(jnp.asarray(u / d))
+        return float(v), np.asarray(g) / d
+
+    ref = minimize(fun, x0 * d, jac=True, method="L-BFGS-B", options={"ftol": 0.0, "gtol": 1e-8})
+    assert rep["loss"] <= ref.fun + 1e-8 * abs(ref.fun)
+    std = np.sqrt(np.diag(res.covariance))
+    np.testing.assert_array_less(np.abs(ref.x[:5] / d[:5] - u_fit[:5]), 0.05 * std)
+
+
+def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
+    """The JPK NaN: a first segment that is an adhesion spike at the contact (a dip to -30 pN,
+    a spike to +45 pN within 7.5 nm), not a WLC rise. Its force loss is flat as L_1 -> inf
+    (the model force -> 0): L-BFGS, with no bound on the L_k, walked out to L_1 = 2e155 nm,
+    where the Hessian of the rupture NLL overflowed (its integrand formed k_p from z L / L).
+    Now the Hessian is finite there, the L_k are held to z_k in [Z_RUPTURE_MIN, z_reg], and
+    the fit, even started far out on the plateau, ends finite inside that box."""
+    from sbhl_jax.afm import fit as afm_fit
+
+    rng = np.random.default_rng(1)
+    xr = np.array([7.5, 60.0, 120.0])
+    la = np.array([40.0, 75.0, 140.0])
+    seg = np.minimum(np.searchsorted(xr, GRID), 2)
+    f = np.where(GRID <= xr[-1], np.asarray(sb.wlc_force(GRID, la[seg], TRUE)), 0.0)
+    f[GRID <= xr[0]] = 0.0
+    f[(GRID > 3.0) & (GRID < 5.5)] = -30.0
+    f[(GRID > 6.5) & (GRID <= xr[0])] = 45.0
+    f = f + 5.0 * rng.standard_normal(GRID.shape)
+    curve = sb.afm.AFMCurve(extension=GRID, force=f, name="adhesion-spike", speed=1000.0)
+    # with three model curves beside it, so that the Bell parameters are identifiable
+    others, other_peaks = four_curves
+    curves, peaks = [curve, *others[1:]], [xr, *other_peaks[1:]]
+    batch = afm_fit.pack_curves(
+        curves, peaks, speed=500.0, noise=5.0, fit_from=0.0, tail=20.0, spring_in_series=False
+    )
+    log_g = jnp.log(jnp.array([float(getattr(TRUE, n)) for n in NAMES]))
+    kT = float(TRUE.kT)
+    log_la = jnp.log(jnp.asarray(afm_fit.initial_available_lengths(batch, TRUE)))
+
+    def at(l1):
+        return log_la.at[0, :3].set(jnp.log(jnp.array([l1, *la[1:]])))
+
+    fl = [float(afm_fit.total_loss(log_g, at(l1), batch, kT, 0.0)) for l1 in (1e4, 1e8, 1e150)]
+    assert abs(fl[0] - fl[2]) < 0.1 and abs(fl[1] - fl[2]) < 1e-5  # a plateau to infinity
+    for l1 in (xr[0] / float(TRUE.z_reg), xr[0] / afm_fit.Z_RUPTURE_MIN, 2.3e155):
+        h = afm_fit._hessians_jit(log_g, at(l1), batch, kT, jnp.asarray(1.0))
+        assert np.all(np.isfinite(np.asarray(h))), l1
+
+    res = sb.fit_afm(curves, peaks, start=TRUE, noise=5.0)
+    assert all(np.isfinite(float(getattr(res.params, n))) for n in NAMES)
+    assert np.all(np.isfinite(res.covariance))
+    z = np.concatenate(
+        [p / a for p, a in zip(res.rupture_extensions, res.available_lengths, strict=True)]
+    )
+    assert np.all((z >= afm_fit.Z_RUPTURE_MIN * (1 - 1e-9)) & (z <= float(TRUE.z_reg) * (1 + 1e-9)))
+
+    # the optimiser itself, started out on the plateau (L_1 = 2.3e155 nm): back inside the box
+    xk = np.asarray(batch.rupture_extension)
+    lo_l = jnp.asarray(np.log(xk / float(TRUE.z_reg)))
+    hi_l = jnp.asarray(np.log(xk / afm_fit.Z_RUPTURE_MIN))
+    lo = jnp.log(jnp.array([afm_fit.DEFAULT_BOUNDS[n][0] for n in NAMES]))
+    hi = jnp.log(jnp.array([afm_fit.DEFAULT_BOUNDS[n][1] for n in NAMES]))
+    st = afm_fit._newton_stage(
+        log_g, at(2.3e155), lo, hi, lo_l, hi_l, jnp.asarray([True, False, False, False, False]),
+        batch.peak_mask, batch, kT, jnp.asarray(0.0), jnp.asarray(500), jnp.asarray(1e-3),
+    )  # fmt: skip
+    assert np.all(np.isfinite(np.asarray(st.theta_l))) and np.isfinite(float(st.theta_g[0]))
+    assert np.all(np.asarray(st.theta_l) <= np.asarray(hi_l) + 1e-12)

@@ -77,7 +77,8 @@ class AFMFitResult:
     the ± in its own unit; report: numbers for the fit report (see
     `sbhl_jax.afm.report`); available_lengths / rupture_extensions: per fitted
     curve, L_k and x_k (nm); names: the fitted curves; covariance: 5x5 of the log
-    global parameters.
+    global parameters; hessians: per fitted curve, the Hessian of its loss at the
+    optimum in (log θ_g, log L_k), [C, 5 + K, 5 + K] (padded peaks: zero rows).
     """
 
     params: PolymerParams
@@ -88,6 +89,7 @@ class AFMFitResult:
     names: list
     covariance: np.ndarray
     batch: CurveBatch = dataclasses.field(repr=False)
+    hessians: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
     def model_force(self, i: int, extension=None):
         """Model force (pN) of fitted curve i at `extension` (nm; default: its data points)."""
@@ -156,6 +158,15 @@ def _noise_estimate(force):
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
 
 
+def _branch_points(prepared):
+    """bool [T]: the samples of the rising branches with x > 0 (what `fit_per_peak` fits)."""
+    x = prepared.curve.extension
+    mask = np.zeros(x.shape, bool)
+    for s, e in zip(prepared.peaks.branch_start, prepared.peaks.branch_end, strict=True):
+        mask[int(s) : int(e) + 1] = True
+    return mask & (x > 0.0)
+
+
 def _check_peaks(curve: AFMCurve, peaks, index):
     p = np.asarray(peaks, dtype=float).ravel()
     if p.size == 0:
@@ -175,8 +186,12 @@ def _check_peaks(curve: AFMCurve, peaks, index):
     return p
 
 
-def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series):
-    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax)."""
+def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series, point_masks=None):
+    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax).
+
+    point_masks: per curve, the samples of the force-curve loss (bool [T]), in place
+    of fit_from < x <= last rupture + tail.
+    """
     n_t = max(len(c) for c in curves)
     n_k = max(len(p) for p in peaks)
     C = len(curves)
@@ -191,7 +206,10 @@ def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series
     for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
         t = len(c)
         x[i, :t], f[i, :t] = c.extension, c.force
-        pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        if point_masks is None:
+            pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        else:
+            pm[i, :t] = point_masks[i]
         xr[i, : len(p)] = p
         xr[i, len(p) :] = p[-1] + 1.0 + np.arange(n_k - len(p))  # padding: finite, increasing
         km[i, : len(p)] = True
@@ -376,6 +394,7 @@ def fit_afm(
     max_iter: int = 500,
     gtol: float = 1e-3,
     method: str = "newton",
+    points: str = "curve",
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
@@ -391,7 +410,10 @@ def fit_afm(
     loss. spring_in_series: include each curve's cantilever in the loading rate.
     method: "newton" (damped Newton on the exact block-arrow Hessian, `newton.arrow_newton`;
     max_iter trial steps per stage) or "lbfgs" (optax L-BFGS, max_iter per stage);
-    both stop at a scaled gradient below gtol.
+    both stop at a scaled gradient below gtol. points: the samples of the force-curve
+    loss: "curve", every sample with fit_from < x <= last rupture + tail (contact region,
+    plateaus and tail included); "branches" (prepared curves only), the rising branches
+    with x > 0, the samples `fit_per_peak` fits.
     """
     require_x64()
     if method not in ("newton", "lbfgs"):
@@ -402,7 +424,12 @@ def fit_afm(
         raise ValueError("fit_afm: no curves given")
     from .preprocess import PreparedCurve, prepare_curve
 
+    if points not in ("curve", "branches"):
+        raise ValueError(f"fit_afm: points must be 'curve' or 'branches', got {points!r}")
+    if points == "branches" and peaks is not None:
+        raise ValueError("fit_afm: points='branches' needs peaks=None (prepared curves)")
     curve_noise = None
+    curve_points = None
     if peaks is None:
         # preprocessing (sbhl_jax.afm.preprocess): contact point, baseline, peaks
         prepared = [c if isinstance(c, PreparedCurve) else prepare_curve(c) for c in curves]
@@ -410,6 +437,8 @@ def fit_afm(
         # the raw maximum of each rising branch: the last sample before the drop
         peaks = [pc.curve.extension[pc.peaks.branch_end] for pc in prepared]
         curve_noise = [pc.noise for pc in prepared]
+        if points == "branches":
+            curve_points = [_branch_points(pc) for pc in prepared]
     for i, c in enumerate(curves):
         if not isinstance(c, AFMCurve):
             raise TypeError(
@@ -428,7 +457,7 @@ def fit_afm(
     start = PolymerParams(formation=False) if start is None else start
     kT = float(start.kT)
 
-    kept, kept_peaks, kept_noise, skipped = [], [], [], []
+    kept, kept_peaks, kept_noise, kept_points, skipped = [], [], [], [], []
     for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
         p = _check_peaks(c, p, i)
         if p.size == 0:
@@ -439,6 +468,8 @@ def fit_afm(
             kept_peaks.append(p)
             if curve_noise is not None and noise is None:
                 kept_noise.append(curve_noise[i])
+            if curve_points is not None:
+                kept_points.append(curve_points[i])
     if not kept:
         raise ValueError(f"fit_afm: none of the {len(curves)} curves has peaks")
 
@@ -450,6 +481,7 @@ def fit_afm(
         fit_from=fit_from,
         tail=tail,
         spring_in_series=spring_in_series,
+        point_masks=kept_points if curve_points is not None else None,
     )
     lo = jnp.log(jnp.array([bounds[n][0] for n in GLOBAL_NAMES]))
     hi = jnp.log(jnp.array([bounds[n][1] for n in GLOBAL_NAMES]))
@@ -587,6 +619,7 @@ def fit_afm(
         names=[c.name for c in kept],
         covariance=cov,
         batch=batch,
+        hessians=np.asarray(hess),
     )
     report = fit_report(
         result,
@@ -601,6 +634,7 @@ def fit_afm(
         converged=bool(converged),
         optimiser={
             **optimiser,
+            "points": points,
             "n_available_lengths_at_bound": int(la_at_bound.sum()),
             "available_lengths_at_bound": [
                 [kept[i].name, int(k)] for i, k in zip(*np.nonzero(la_at_bound), strict=True)

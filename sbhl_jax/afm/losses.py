@@ -21,9 +21,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..kinetics import MAX_BELL_EXPONENT
 from ..params import PolymerParams
 from ..wlc import wlc_extension, wlc_force, wlc_tangent
+
+#: Cap of the Bell exponent F Δx/kT (and of log H) in the losses: e^200 = 7e86. The
+#: simulator's cap (kinetics.MAX_BELL_EXPONENT = 700) keeps a rate finite, but not its
+#: second derivatives, e^E E² (d ln F)², which overflowed the fit's Hessians wherever a
+#: segment was stretched near its pole (z -> z_reg); a rupture at E = 200 has likelihood
+#: e^(-1e86), and real ones lie below E ~ 30 (400 pN at 0.3 nm).
+MAX_LOSS_EXPONENT = 200.0
 
 #: The force range of a segment is cut into _PIECES equal parts, each with
 #: _NODES Gauss-Legendre nodes in ω: the ω map squeezes the low-force end of a
@@ -84,7 +90,7 @@ def _z_of_force(force, params: PolymerParams):
 
 
 def _log_bell(rate0, force, distance, params: PolymerParams):
-    return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT)
+    return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_LOSS_EXPONENT)
 
 
 def _compliance(force, available_length, params: PolymerParams):
@@ -135,7 +141,7 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     ]
     inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)  # [..., pieces]
     log_h = _log_bell(rate0, top, distance, params) - jnp.log(a)
-    return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_BELL_EXPONENT)) * inner, axis=-1)
+    return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_LOSS_EXPONENT)) * inner, axis=-1)
 
 
 def _segment_forces(rupture_extension, available_length, params):
