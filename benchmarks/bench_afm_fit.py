@@ -1,7 +1,9 @@
 """Benchmark: the global fit of all 104 CNGA1 curves (target: at most 2 minutes on 2 cores).
 
 Prints the seconds of preprocessing, of the first fit (compilation included) and
-of a second fit of the same curves (compiled).
+of a second fit of the same curves (compiled), each split into its two optimiser
+stages and the report (covariance, rupture statistics); compilation is estimated as
+first minus second call.
 """
 
 import pathlib
@@ -24,12 +26,25 @@ t1 = time.perf_counter()
 start = sb.PolymerParams(formation=False, persistence_length=0.4)
 res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
 t2 = time.perf_counter()
+first = res.report
 res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
 t3 = time.perf_counter()
+
+
+def split(rep, total):
+    s1, s2 = rep.get("seconds_stage", [float("nan")] * 2)
+    return (
+        f"stage 1 (setup + b, L_k) {s1:.1f} s, stage 2 (all) {s2:.1f} s, "
+        f"report {total - rep['seconds_fit']:.1f} s"
+    )
+
+
 print(f"load + preprocess {len(curves)} curves: {t1 - t0:.1f} s")
 print(
     f"fit (first call, with compilation): {t2 - t1:.1f} s; iterations "
-    f"{res.report['iterations_stage1']} + {res.report['iterations']}"
+    f"{res.report['iterations_stage1']} + {res.report['iterations']}, "
+    f"{res.report.get('hessian_evaluations')} Hessian evaluations; {split(first, t2 - t1)}"
 )
-print(f"fit (second call, compiled): {t3 - t2:.1f} s")
+print(f"fit (second call, compiled): {t3 - t2:.1f} s; {split(res.report, t3 - t2)}")
+print(f"compilation (first minus second call): {t2 - t1 - (t3 - t2):.1f} s")
 print(f"target 120 s: {'met' if t2 - t1 <= 120 else 'MISSED'} (first call)")

@@ -10,7 +10,8 @@ twice: on the branch samples (points="branches", the per-peak fit's data) and
 on the whole curve (the default: contact region, plateaus and tail included).
 A third RMS separates the cost of a shared b from that of the rupture
 likelihood: each branch refitted by curve_fit with p fixed at the global b
-(L free, 1 parameter per peak, no rupture term).
+(L free, 1 parameter per peak, no rupture term); a fourth, one p per curve and L
+free per branch, how much of the per-peak fit's advantage is per-molecule variation of p.
 
 Writes results/afm_fit/{cnga1,jpk}/report.{json,md}, overlay PNGs and
 docs/figures/afm_fit.png. Speed: CNGA1 files do not say; 500 nm/s is assumed
@@ -89,6 +90,36 @@ def fixed_b_rms(samples, b, kT):
     return float(np.sqrt(sq / n))
 
 
+def per_curve_b_rms(samples, kT):
+    """RMS (pN) of Marko-Siggia fits with one p per curve (molecule) and L free per branch.
+
+    L_j = x_max,j (1 + e^v_j) keeps every branch off the pole. Returns (rms, parameters).
+    """
+    from scipy.optimize import least_squares
+
+    by_curve = {}
+    for name, x, f in samples:
+        by_curve.setdefault(name, []).append((x, f))
+    sq, n, n_par = 0.0, 0, 0
+    for branches in by_curve.values():
+
+        def residuals(u, branches=branches):
+            p = np.exp(u[0])
+            return np.concatenate(
+                [
+                    f - sb.afm.marko_siggia(x, p, x.max() * (1.0 + np.exp(v)), kT)
+                    for (x, f), v in zip(branches, u[1:], strict=True)
+                ]
+            )
+
+        u0 = np.concatenate([[np.log(0.4)], np.full(len(branches), np.log(0.2))])
+        r = least_squares(residuals, u0, method="trf").fun
+        sq += float(np.sum(r**2))
+        n += r.size
+        n_par += 1 + len(branches)
+    return float(np.sqrt(sq / n)), n_par
+
+
 def run(name, curves, speed):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -113,6 +144,7 @@ def run(name, curves, speed):
         per_peak.rms_total,
     )
     rms_fixed_b = fixed_b_rms(samples, float(res.params.persistence_length), float(START.kT))
+    rms_curve_b, n_curve_b = per_curve_b_rms(samples, float(START.kT))
     report = dict(res.report)
     report.update(
         n_curves=len(curves),
@@ -124,6 +156,7 @@ def run(name, curves, speed):
         branch_rms_global_whole_curve_fit_pN=rms["curve"],
         branch_rms_per_peak_pN=per_peak.rms_total,
         branch_rms_fixed_b_pN=rms_fixed_b,
+        branch_rms_per_curve_b_pN=rms_curve_b,
         rms_ratio=rms["branches"] / per_peak.rms_total,
         rms_ratio_whole_curve_fit=rms["curve"] / per_peak.rms_total,
         per_peak_n_params=per_peak.n_params,
@@ -138,13 +171,19 @@ def run(name, curves, speed):
     sb.afm.plot_overlay(
         res, indices=range(min(4, len(res.names))), path=d / "overlay.png", stats=stats
     )
-    print("| parameter | value ± 1σ (Hessian) | unit |\n|---|---|---|")
-    for row in report["table"]:
-        flag = " (at bound)" if row["at_bound"] else ""
-        print(
-            f"| {row['parameter']} | {row['value']:.4g} ± {row['plus_minus']:.2g}{flag} | "
-            f"{UNITS[row['parameter']]} |"
-        )
+    print(
+        "| parameter | fitted on the branch samples, ± 1σ (Hessian) | "
+        "fitted on the whole curve | unit |\n|---|---|---|---|"
+    )
+    whole = fits["curve"][0].report
+    for row, row_w in zip(report["table"], whole["table"], strict=True):
+
+        def cell(r):
+            return f"{r['value']:.4g} ± {r['plus_minus']:.2g}" + (
+                " (at bound)" if r["at_bound"] else ""
+            )
+
+        print(f"| {row['parameter']} | {cell(row)} | {cell(row_w)} | {UNITS[row['parameter']]} |")
     n_global = report["n_parameters"]
     print(
         f"\n| fit | parameters | RMS on the {report['branch_samples']} branch samples (pN) |\n"
@@ -153,6 +192,7 @@ def run(name, curves, speed):
         f"| global, fitted on the whole curve | {n_global} | {rms['curve']:.2f} |\n"
         f"| per branch, p fixed at the global b, L free | {len(samples) + 1} | "
         f"{rms_fixed_b:.2f} |\n"
+        f"| one p per curve (molecule), L free per branch | {n_curve_b} | {rms_curve_b:.2f} |\n"
         f"| per-peak Marko-Siggia, free (p, L) | {per_peak.n_params} | "
         f"{per_peak.rms_total:.2f} |\n"
     )
@@ -165,11 +205,12 @@ def run(name, curves, speed):
         f"quartiles {report['per_peak_persistence_length_quartiles_nm'][0]:.3g}-"
         f"{report['per_peak_persistence_length_quartiles_nm'][1]:.3g} nm"
     )
-    print(
-        f"- rupture forces, observed vs predicted: KS D = {report['ks_rupture_force'][0]:.3f}, "
-        f"p = {report['ks_rupture_force'][1]:.3g}; PIT vs uniform: D = {report['ks_pit'][0]:.3f}, "
-        f"p = {report['ks_pit'][1]:.3g}; {report['n_peaks']} ruptures"
-    )
+    for label, rep in (("branch", report), ("whole-curve", whole)):
+        print(
+            f"- rupture forces ({label} fit), observed vs predicted: KS D = "
+            f"{rep['ks_rupture_force'][0]:.3f}, p = {rep['ks_rupture_force'][1]:.3g}; PIT vs "
+            f"uniform: D = {rep['ks_pit'][0]:.3f}, p = {rep['ks_pit'][1]:.3g}; {rep['n_peaks']} ruptures"
+        )
     print(
         f"- {report['iterations_stage1']} + {report['iterations']} Newton iterations "
         f"({report['result']}); {report['n_available_lengths_at_bound']} L_k at a bound; "

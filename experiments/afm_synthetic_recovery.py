@@ -3,7 +3,7 @@
 Curves: one polymer each (N = 4 loops, Lc ~ U(75, 225) nm), stochastic
 thresholds, formation off, pulled at 10², 10³, 10⁴ nm/s in turn, 10 pN noise on
 a 0.5 nm grid. Targets: b within 5 %, each Δx within 10 %, log10 of each rate
-within 0.3. Prints the errors; about 3-5 minutes on 2 busy cores (mostly compiling).
+within 0.3. Prints the errors; about 1 minute on 2 busy cores (38 s drawing the curves, 27 s fitting).
 """
 
 import sys

@@ -152,7 +152,12 @@ def parser() -> argparse.ArgumentParser:
         "--speed", type=float, default=500.0, help="nm/s where a file does not say (default 500)"
     )
     p.add_argument("--max-curves", type=int, default=None, help="fit the first N curves only")
-    p.add_argument("--max-iter", type=int, default=500, help="L-BFGS iterations per stage")
+    p.add_argument(
+        "--max-iter",
+        type=int,
+        default=500,
+        help="optimiser iterations per stage (Newton trial steps)",
+    )
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")

@@ -522,6 +522,7 @@ def fit_afm(
                 jnp.asarray(max_iter),
                 jnp.asarray(gtol),
             )
+            jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
             t_stage.append(time.perf_counter())
             return st
 
