@@ -502,7 +502,7 @@ def fit_afm(
 
     # stage 1: b and the L_k from the force curves alone. From a start far off,
     # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
-    # factors overflow (e^700); the shapes fix that first.
+    # factors are astronomical (capped at e^200); the shapes fix that first.
     t_stage = []
     if method == "newton":
 
@@ -530,19 +530,25 @@ def fit_afm(
         check(1, s1.theta_g, s1.theta_l)
         # stage 2: everything from there: Newton steps on the exact Hessian need no
         # separate stage for the Bell parameters (L-BFGS did, see below)
-        s3 = run(s1.theta_g, s1.theta_l, 1.0, [True] * len(GLOBAL_NAMES))
-        check(2, s3.theta_g, s3.theta_l)
-        log_g, log_la = s3.theta_g, s3.theta_l
-        loss = float(jnp.sum(s3.value))
-        n_iter, n_iter1 = int(s3.n_iter), int(s1.n_iter)
-        outcome = RESULTS(int(s3.result))
+        s2 = run(s1.theta_g, s1.theta_l, 1.0, [True] * len(GLOBAL_NAMES))
+        check(2, s2.theta_g, s2.theta_l)
+        log_g, log_la = s2.theta_g, s2.theta_l
+        loss = float(jnp.sum(s2.value))
+        n_iter, n_iter1 = int(s2.n_iter), int(s1.n_iter)
+        outcome = RESULTS(int(s2.result))
         converged = outcome == RESULTS.successful
-        hess = s3.hess
+        if not converged:
+            warnings.warn(
+                f"fit_afm: {outcome.message} (|scaled gradient| = {float(s2.grad_norm):.3g}, "
+                f"gtol = {gtol})",
+                stacklevel=2,
+            )
+        hess = s2.hess
         optimiser = {
             "method": "newton",
-            "hessian_evaluations": int(s1.n_accepted) + int(s3.n_accepted) + 2,
+            "hessian_evaluations": int(s1.n_accepted) + int(s2.n_accepted) + 2,
             "result": outcome.message,
-            "grad_norm": float(s3.grad_norm),
+            "grad_norm": float(s2.grad_norm),
             "seconds_stage": [t_stage[0] - t_start, t_stage[1] - t_stage[0]],
         }
     else:

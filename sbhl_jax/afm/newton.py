@@ -11,11 +11,12 @@ Hessian is block-arrow shaped,
 
 so a Newton step costs C Cholesky factorisations of K x K blocks and one of
 the n_g x n_g Schur complement S = Σ_c (H_gg,c - B_c A_c^{-1} B_c^T), then a
-back-substitution per block (Nocedal & Wright, Numerical Optimization, 2nd ed.,
-§16.2; the bundle adjustment's "reduced camera system"). Damping: the system
-H + λ D with D = max(|diag H|, 1) (Marquardt's scaling), λ adapted by the
-gain ratio ρ = actual / predicted decrease (Nielsen 1999: λ ← λ max(1/3,
-1 - (2ρ - 1)^3) on success, λ ← νλ, ν ← 2ν on failure). A step is accepted
+back-substitution per block (the "reduced camera system" of bundle adjustment:
+Triggs, McLauchlan, Hartley & Fitzgibbon 2000, Bundle adjustment - a modern
+synthesis, §6.1). Damping: the system H + λ D with D = max(|diag H|, 1)
+(Marquardt's scaling), λ adapted by the gain ratio ρ = actual / predicted
+decrease (Nielsen 1999, Damping parameter in Marquardt's method, IMM-REP-1999-05:
+λ ← λ max(1/3, 1 - (2ρ - 1)^3) on success, λ ← νλ, ν ← 2ν on failure). A step is accepted
 only where the loss is finite and lower, so the iterates never leave the region
 where the loss is finite. Bounds: the step is projected onto the box, and
 variables at a bound whose gradient points out of the box are held (an active set).
