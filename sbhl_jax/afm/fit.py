@@ -7,9 +7,11 @@ the negative log-likelihood of the data:
   Σ_curves [ force-curve loss (Gaussian noise σ_c, ruptures at the observed
   extensions; `losses.force_curve_loss`) + rupture NLL (Bell first passage
   along the curve's own loading history; `losses.rupture_nll`) ],
-vmapped over padded curves and minimised by L-BFGS (optax). Uncertainties:
-the inverse Hessian of that loss, the nuisance L_k eliminated by a Schur
-complement curve by curve, so only (5 + K) x (5 + K) blocks are ever built.
+vmapped over padded curves and minimised by damped Newton steps on the
+block-arrow Hessian (`newton.arrow_newton`: exact per-curve (5 + K)² Hessians,
+the L_k eliminated by a Schur complement per curve), or by L-BFGS (optax,
+`method="lbfgs"`). Uncertainties: the inverse of that Hessian at the optimum,
+reduced to the five globals by the same Schur complements.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from ..params import PolymerParams
 from ..wlc import wlc_extension
 from .curves import AFMCurve
 from .losses import force_curve_loss, rupture_nll
+from .newton import RESULTS, arrow_newton
 
 #: The fitted global parameters, in the order of the log-space vector.
 GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
@@ -42,6 +45,14 @@ DEFAULT_BOUNDS = {
     "alpha_end": (1e-10, 1e4),
     "dx_end": (0.01, 5.0),
 }
+
+#: Each L_k is held to x_k/L_k = z_k in [Z_RUPTURE_MIN, z_reg] at its own rupture x_k. Below
+#: Z_RUPTURE_MIN the chain would break at < 1 pN (any b >= 0.05 nm), no detectable peak;
+#: without the bound a segment whose data carry no WLC rise (an adhesion spike at the
+#: contact, a flat stretch) sends L_k to infinity, where the loss is flat and 1/k_p ∝ L_k
+#: overflows its Hessian (the JPK fit's NaN). Above z_reg the chain is on the tangent
+#: continuation of Eq. (1), not on the physics.
+Z_RUPTURE_MIN = 0.02
 
 
 class CurveBatch(eqx.Module):
@@ -66,7 +77,8 @@ class AFMFitResult:
     the ± in its own unit; report: numbers for the fit report (see
     `sbhl_jax.afm.report`); available_lengths / rupture_extensions: per fitted
     curve, L_k and x_k (nm); names: the fitted curves; covariance: 5x5 of the log
-    global parameters.
+    global parameters; hessians: per fitted curve, the Hessian of its loss at the
+    optimum in (log θ_g, log L_k), [C, 5 + K, 5 + K] (padded peaks: zero rows).
     """
 
     params: PolymerParams
@@ -77,6 +89,7 @@ class AFMFitResult:
     names: list
     covariance: np.ndarray
     batch: CurveBatch = dataclasses.field(repr=False)
+    hessians: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
     def model_force(self, i: int, extension=None):
         """Model force (pN) of fitted curve i at `extension` (nm; default: its data points)."""
@@ -145,6 +158,15 @@ def _noise_estimate(force):
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
 
 
+def _branch_points(prepared):
+    """bool [T]: the samples of the rising branches with x > 0 (what `fit_per_peak` fits)."""
+    x = prepared.curve.extension
+    mask = np.zeros(x.shape, bool)
+    for s, e in zip(prepared.peaks.branch_start, prepared.peaks.branch_end, strict=True):
+        mask[int(s) : int(e) + 1] = True
+    return mask & (x > 0.0)
+
+
 def _check_peaks(curve: AFMCurve, peaks, index):
     p = np.asarray(peaks, dtype=float).ravel()
     if p.size == 0:
@@ -164,8 +186,12 @@ def _check_peaks(curve: AFMCurve, peaks, index):
     return p
 
 
-def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series):
-    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax)."""
+def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series, point_masks=None):
+    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax).
+
+    point_masks: per curve, the samples of the force-curve loss (bool [T]), in place
+    of fit_from < x <= last rupture + tail.
+    """
     n_t = max(len(c) for c in curves)
     n_k = max(len(p) for p in peaks)
     C = len(curves)
@@ -180,7 +206,10 @@ def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series
     for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
         t = len(c)
         x[i, :t], f[i, :t] = c.extension, c.force
-        pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        if point_masks is None:
+            pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        else:
+            pm[i, :t] = point_masks[i]
         xr[i, : len(p)] = p
         xr[i, len(p) :] = p[-1] + 1.0 + np.arange(n_k - len(p))  # padding: finite, increasing
         km[i, : len(p)] = True
@@ -211,17 +240,18 @@ def initial_available_lengths(batch: CurveBatch, params: PolymerParams, window=3
     x = np.asarray(batch.extension)
     f = np.asarray(batch.force)
     xr = np.asarray(batch.rupture_extension)
-    la = np.zeros_like(xr)
+    f_k = np.zeros_like(xr)
+    x_k = np.zeros_like(xr)
     for i in range(xr.shape[0]):
         for k in range(xr.shape[1]):
             sel = (x[i] > xr[i, k] - window) & (x[i] <= xr[i, k])
             if not np.any(sel):
                 sel = np.abs(x[i] - xr[i, k]) == np.min(np.abs(x[i] - xr[i, k]))
-            f_k = max(float(np.mean(f[i, sel])), 5.0)
-            z = float(wlc_extension(f_k, 1.0, params))
-            la[i, k] = np.mean(x[i, sel]) / z
-            la[i, k] = max(la[i, k], 1.02 * xr[i, k])
-    return la
+            f_k[i, k] = max(float(np.mean(f[i, sel])), 5.0)
+            x_k[i, k] = np.mean(x[i, sel])
+    # one call for all peaks: an eager call per peak cost 0.15 s each (900 for CNGA1)
+    z = np.asarray(wlc_extension(jnp.asarray(f_k), 1.0, params))
+    return np.maximum(x_k / z, 1.02 * xr)
 
 
 def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
@@ -237,21 +267,68 @@ def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
     return jax.vmap(per_curve)(log_la, batch)
 
 
+def _curve_derivatives(log_g, log_la, batch, kT, nll_weight=1.0):
+    """Per curve: loss [C], gradient [C, 5 + K] and Hessian [C, 5 + K, 5 + K] in (log θ_g, log L_k).
+
+    One forward-over-reverse pass (jacfwd of value_and_grad) gives all three.
+    """
+    n_g = log_g.shape[0]
+
+    def per_curve(log_la_c, batch_c):
+        def f(theta):
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight)
+
+        def grad_with_value(theta):
+            v, g = jax.value_and_grad(f)(theta)
+            return g, (v, g)
+
+        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(jnp.concatenate([log_g, log_la_c]))
+        return v, g, hess
+
+    return jax.vmap(per_curve)(log_la, batch)
+
+
 @jax.jit
-def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_weight, la_free):
+def _newton_stage(
+    log_g0, log_la0, lo, hi, lo_l, hi_l, free_g, free_l, batch, kT, nll_weight, max_iter, gtol
+):
+    """One stage of the fit by `arrow_newton`; every stage shares this one compilation."""
+    return arrow_newton(
+        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight),
+        lambda g, la: total_loss(g, la, batch, kT, nll_weight),
+        log_g0,
+        log_la0,
+        lo_g=lo,
+        hi_g=hi,
+        lo_l=lo_l,
+        hi_l=hi_l,
+        free_g=free_g,
+        free_l=free_l,
+        max_iter=max_iter,
+        gtol=gtol,
+    )
+
+
+@jax.jit
+def _minimise(
+    log_g0, log_la0, d_g, d_l, lo, hi, lo_l, hi_l, batch, kT, max_iter, gtol, nll_weight, la_free
+):
     """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
 
     The variables are scaled by d = sqrt|diag H| at the start (d_g, d_l), so that a unit step
     is about one standard error for every parameter: the L_k (hundreds of points
     each) and the Bell parameters (a few events each) differ in curvature by
     ~1e4, which plain L-BFGS crosses slowly. gtol applies to the scaled gradient.
-    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them.
+    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them; log L_k clipped to
+    [lo_l, hi_l].
     """
 
     def loss(u):
         u_g, u_l = u
         u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
-        return total_loss(jnp.clip(u_g / d_g, lo, hi), u_l / d_l, batch, kT, nll_weight)
+        return total_loss(
+            jnp.clip(u_g / d_g, lo, hi), jnp.clip(u_l / d_l, lo_l, hi_l), batch, kT, nll_weight
+        )
 
     opt = optax.lbfgs()  # zoom line search: a backtracking one stalled in stage 3
     value_and_grad = optax.value_and_grad_from_state(loss)
@@ -273,26 +350,31 @@ def _minimise(log_g0, log_la0, d_g, d_l, lo, hi, batch, kT, max_iter, gtol, nll_
     u_g, u_l = u
     return (
         jnp.clip(u_g / d_g, lo, hi),
-        u_l / d_l,
+        jnp.clip(u_l / d_l, lo_l, hi_l),
         otu.tree_get(state, "value"),
         otu.tree_get(state, "count"),
     )
 
 
-def _global_covariance(log_g, log_la, batch, kT):
+def _covariance_from_hessians(h, free_l, n_g=5):
+    """Cov of log θ_g from per-curve Hessians h [C, n_g + K, n_g + K].
+
+    The free L_k (free_l [C, K]: valid peaks not held at a bound) are eliminated by a
+    Schur complement per curve; the others are held fixed. Returns (cov, information).
+    """
+    h = np.asarray(h)
+    total = np.zeros((n_g, n_g))
+    for h_c, free in zip(h, np.asarray(free_l), strict=True):
+        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:][:, free], h_c[n_g:, n_g:][free][:, free]
+        total += h_gg - h_gl @ np.linalg.solve(h_ll, h_gl.T) if free.any() else h_gg
+    return np.linalg.inv(total), total
+
+
+def _global_covariance(log_g, log_la, batch, kT, free_l=None):
     """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
-    n_g = log_g.shape[0]
     h = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
-
-    def schur(h_c, peak_mask):
-        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:], h_c[n_g:, n_g:]
-        pad = ~peak_mask
-        h_ll = jnp.where(pad[:, None] | pad[None, :], 0.0, h_ll) + jnp.diag(pad.astype(float))
-        h_gl = jnp.where(pad[None, :], 0.0, h_gl)
-        return h_gg - h_gl @ jnp.linalg.solve(h_ll, h_gl.T)
-
-    total = jnp.sum(jax.vmap(schur)(h, batch.peak_mask), axis=0)
-    return jnp.linalg.inv(total), total
+    free_l = batch.peak_mask if free_l is None else free_l
+    return _covariance_from_hessians(h, free_l, log_g.shape[0])
 
 
 _hessians_jit = jax.jit(_curve_hessians)
@@ -311,6 +393,8 @@ def fit_afm(
     spring_in_series: bool = False,
     max_iter: int = 500,
     gtol: float = 1e-3,
+    method: str = "newton",
+    points: str = "curve",
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
@@ -324,15 +408,28 @@ def fit_afm(
     to estimate it per curve. fit_from: nm, points at smaller extension (the
     contact region) are left out; tail: nm past the last rupture kept in the
     loss. spring_in_series: include each curve's cantilever in the loading rate.
+    method: "newton" (damped Newton on the exact block-arrow Hessian, `newton.arrow_newton`;
+    max_iter trial steps per stage) or "lbfgs" (optax L-BFGS, max_iter per stage);
+    both stop at a scaled gradient below gtol. points: the samples of the force-curve
+    loss: "curve", every sample with fit_from < x <= last rupture + tail (contact region,
+    plateaus and tail included); "branches" (prepared curves only), the rising branches
+    with x > 0, the samples `fit_per_peak` fits.
     """
     require_x64()
+    if method not in ("newton", "lbfgs"):
+        raise ValueError(f"fit_afm: method must be 'newton' or 'lbfgs', got {method!r}")
     t_start = time.perf_counter()
     curves = list(curves)
     if not curves:
         raise ValueError("fit_afm: no curves given")
     from .preprocess import PreparedCurve, prepare_curve
 
+    if points not in ("curve", "branches"):
+        raise ValueError(f"fit_afm: points must be 'curve' or 'branches', got {points!r}")
+    if points == "branches" and peaks is not None:
+        raise ValueError("fit_afm: points='branches' needs peaks=None (prepared curves)")
     curve_noise = None
+    curve_points = None
     if peaks is None:
         # preprocessing (sbhl_jax.afm.preprocess): contact point, baseline, peaks
         prepared = [c if isinstance(c, PreparedCurve) else prepare_curve(c) for c in curves]
@@ -340,6 +437,8 @@ def fit_afm(
         # the raw maximum of each rising branch: the last sample before the drop
         peaks = [pc.curve.extension[pc.peaks.branch_end] for pc in prepared]
         curve_noise = [pc.noise for pc in prepared]
+        if points == "branches":
+            curve_points = [_branch_points(pc) for pc in prepared]
     for i, c in enumerate(curves):
         if not isinstance(c, AFMCurve):
             raise TypeError(
@@ -358,7 +457,7 @@ def fit_afm(
     start = PolymerParams(formation=False) if start is None else start
     kT = float(start.kT)
 
-    kept, kept_peaks, kept_noise, skipped = [], [], [], []
+    kept, kept_peaks, kept_noise, kept_points, skipped = [], [], [], [], []
     for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
         p = _check_peaks(c, p, i)
         if p.size == 0:
@@ -369,6 +468,8 @@ def fit_afm(
             kept_peaks.append(p)
             if curve_noise is not None and noise is None:
                 kept_noise.append(curve_noise[i])
+            if curve_points is not None:
+                kept_points.append(curve_points[i])
     if not kept:
         raise ValueError(f"fit_afm: none of the {len(curves)} curves has peaks")
 
@@ -380,37 +481,17 @@ def fit_afm(
         fit_from=fit_from,
         tail=tail,
         spring_in_series=spring_in_series,
+        point_masks=kept_points if curve_points is not None else None,
     )
     lo = jnp.log(jnp.array([bounds[n][0] for n in GLOBAL_NAMES]))
     hi = jnp.log(jnp.array([bounds[n][1] for n in GLOBAL_NAMES]))
     log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in GLOBAL_NAMES]))
     if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
         raise ValueError("fit_afm: the start parameters lie outside the bounds")
-    log_la0 = jnp.log(jnp.asarray(initial_available_lengths(batch, start)))
-
-    # stage 1: b and the L_k from the force curves alone. From a start far off,
-    # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
-    # factors overflow (e^700) and the line search stalls; the shapes fix that first.
-    def run(log_g, log_la, nll_weight, la_free):
-        w = jnp.asarray(nll_weight)
-        h = _hessians_jit(log_g, log_la, batch, kT, w)
-        diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
-        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
-        d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
-        return _minimise(
-            log_g,
-            log_la,
-            d_g,
-            d_l,
-            lo,
-            hi,
-            batch,
-            kT,
-            jnp.asarray(max_iter),
-            jnp.asarray(gtol),
-            w,
-            jnp.asarray(la_free),
-        )
+    xr = np.asarray(batch.rupture_extension)
+    lo_l = jnp.asarray(np.log(xr / float(start.z_reg)))
+    hi_l = jnp.asarray(np.log(xr / Z_RUPTURE_MIN))
+    log_la0 = jnp.clip(jnp.log(jnp.asarray(initial_available_lengths(batch, start))), lo_l, hi_l)
 
     def check(stage, log_g, log_la):
         if not (np.all(np.isfinite(np.asarray(log_g))) and np.all(np.isfinite(np.asarray(log_la)))):
@@ -419,21 +500,105 @@ def fit_afm(
                 f"(log θ_g = {np.asarray(log_g).tolist()}); check the peaks and the start values"
             )
 
-    log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
-    check(1, log_g1, log_la)
-    log_g1 = log_g0.at[0].set(log_g1[0])
-    # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
-    # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
-    # onto the bounds); stage 3: everything, from there (the optimum the
-    # Hessian needs).
-    log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
-    check(2, log_g2, log_la)
-    log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
-    check(3, log_g, log_la)
-    n_iter1 = n_iter1 + n_iter2
+    # stage 1: b and the L_k from the force curves alone. From a start far off,
+    # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
+    # factors are astronomical (capped at e^200); the shapes fix that first.
+    t_stage = []
+    if method == "newton":
+
+        def run(log_g, log_la, nll_weight, free_g):
+            st = _newton_stage(
+                log_g,
+                log_la,
+                lo,
+                hi,
+                lo_l,
+                hi_l,
+                jnp.asarray(free_g),
+                batch.peak_mask,
+                batch,
+                kT,
+                jnp.asarray(nll_weight),
+                jnp.asarray(max_iter),
+                jnp.asarray(gtol),
+            )
+            jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
+            t_stage.append(time.perf_counter())
+            return st
+
+        s1 = run(log_g0, log_la0, 0.0, [True, False, False, False, False])
+        check(1, s1.theta_g, s1.theta_l)
+        # stage 2: everything from there: Newton steps on the exact Hessian need no
+        # separate stage for the Bell parameters (L-BFGS did, see below)
+        s2 = run(s1.theta_g, s1.theta_l, 1.0, [True] * len(GLOBAL_NAMES))
+        check(2, s2.theta_g, s2.theta_l)
+        log_g, log_la = s2.theta_g, s2.theta_l
+        loss = float(jnp.sum(s2.value))
+        n_iter, n_iter1 = int(s2.n_iter), int(s1.n_iter)
+        outcome = RESULTS(int(s2.result))
+        converged = outcome == RESULTS.successful
+        if not converged:
+            warnings.warn(
+                f"fit_afm: {outcome.message} (|scaled gradient| = {float(s2.grad_norm):.3g}, "
+                f"gtol = {gtol})",
+                stacklevel=2,
+            )
+        hess = s2.hess
+        optimiser = {
+            "method": "newton",
+            "hessian_evaluations": int(s1.n_accepted) + int(s2.n_accepted) + 2,
+            "result": outcome.message,
+            "grad_norm": float(s2.grad_norm),
+            "seconds_stage": [t_stage[0] - t_start, t_stage[1] - t_stage[0]],
+        }
+    else:
+
+        def run(log_g, log_la, nll_weight, la_free):
+            w = jnp.asarray(nll_weight)
+            h = _hessians_jit(log_g, log_la, batch, kT, w)
+            diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
+            d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
+            d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
+            return _minimise(
+                log_g,
+                log_la,
+                d_g,
+                d_l,
+                lo,
+                hi,
+                lo_l,
+                hi_l,
+                batch,
+                kT,
+                jnp.asarray(max_iter),
+                jnp.asarray(gtol),
+                w,
+                jnp.asarray(la_free),
+            )
+
+        log_g1, log_la, _, n_iter1 = run(log_g0, log_la0, 0.0, 1.0)
+        check(1, log_g1, log_la)
+        log_g1 = log_g0.at[0].set(log_g1[0])
+        # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
+        # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
+        # onto the bounds); stage 3: everything, from there (the optimum the
+        # Hessian needs).
+        log_g2, _, _, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
+        check(2, log_g2, log_la)
+        log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
+        check(3, log_g, log_la)
+        n_iter1, n_iter, loss = int(n_iter1 + n_iter2), int(n_iter), float(loss)
+        converged = n_iter < max_iter
+        hess = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+        optimiser = {"method": "lbfgs"}
     t_fit = time.perf_counter() - t_start
-    cov, _ = _global_covariance(log_g, log_la, batch, kT)
-    cov = np.asarray(cov)
+    la_at_bound = np.asarray(batch.peak_mask) & (
+        (np.asarray(log_la) <= np.asarray(lo_l) + 1e-9)
+        | (np.asarray(log_la) >= np.asarray(hi_l) - 1e-9)
+    )
+    cov, _ = _covariance_from_hessians(
+        hess, np.asarray(batch.peak_mask) & ~la_at_bound, len(GLOBAL_NAMES)
+    )
     params = _params_from_log(log_g, kT)
     params = jax.tree_util.tree_map(lambda a: float(a) if isinstance(a, jax.Array) else a, params)
     std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
@@ -447,7 +612,6 @@ def fit_afm(
     }
     la = np.exp(np.asarray(log_la))
     km = np.asarray(batch.peak_mask)
-    xr = np.asarray(batch.rupture_extension)
     available_lengths = [la[i, km[i]] for i in range(len(kept))]
     rupture_extensions = [xr[i, km[i]] for i in range(len(kept))]
 
@@ -462,16 +626,26 @@ def fit_afm(
         names=[c.name for c in kept],
         covariance=cov,
         batch=batch,
+        hessians=np.asarray(hess),
     )
     report = fit_report(
         result,
-        n_iter=int(n_iter),
-        n_iter_stage1=int(n_iter1),
-        loss=float(loss),
+        n_iter=n_iter,
+        n_iter_stage1=n_iter1,
+        loss=loss,
         seconds=time.perf_counter() - t_start,
         seconds_fit=t_fit,
         skipped=skipped,
         start=start,
         max_iter=max_iter,
+        converged=bool(converged),
+        optimiser={
+            **optimiser,
+            "points": points,
+            "n_available_lengths_at_bound": int(la_at_bound.sum()),
+            "available_lengths_at_bound": [
+                [kept[i].name, int(k)] for i, k in zip(*np.nonzero(la_at_bound), strict=True)
+            ],
+        },
     )
     return dataclasses.replace(result, report=report)
