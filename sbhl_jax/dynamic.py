@@ -371,13 +371,15 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     used = jnp.maximum(
         used, jnp.max(local_error(state.acceleration[1:], af, dt, p)) / p.local_error_tol
     )
-    # the rate integrals' trapezoid correction grows as Δt²: sized like the motion, the
-    # next step lands near `integration_tol` instead of cycling through halvings
+    used = jnp.where(jnp.isfinite(used), used, jnp.inf)
+    coarse_motion = used > 1.0
+    # the rate integrals' trapezoid correction grows as Δt²: the next step is sized from
+    # it too, so that it lands near `integration_tol` instead of cycling through halvings
+    # (a step over it is rejected by the kinetics rules, as `coarse_integral`)
     used = jnp.maximum(
         used, jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol)
     )
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
-    coarse_motion = used > 1.0
     too_coarse = kt.too_coarse | coarse_motion
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
@@ -427,7 +429,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     ).astype(jnp.int32)
     fit = 0.9 / jnp.maximum(used, 1e-300)  # the step that would have used 90 % of it
     grow = jnp.clip(dt * jnp.minimum(p.growth, fit), p.dt_min, p.dt_max)
-    shrink_by = jnp.where(coarse_motion & converged, jnp.clip(fit, 0.1, 0.5), 0.5)
+    shrink_by = jnp.where((used > 1.0) & converged, jnp.clip(fit, 0.1, 0.5), 0.5)
     shrink = jnp.maximum(dt * shrink_by, p.dt_min)
     return DynState(
         t=jnp.where(accept, t1, state.t),
