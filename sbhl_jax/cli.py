@@ -210,6 +210,26 @@ def _prepare(out: pathlib.Path, args, kind: str, fingerprint: str, config_toml: 
     return None
 
 
+def _open_run(out: pathlib.Path, args, argv, kind: str, fingerprint: str, config_toml, old, fields):
+    """Write the resolved config and a "running" run.json into `out` (after `_prepare`);
+    `fields` are the kind's own run.json entries. Returns the run.json dict."""
+    from . import rundir
+
+    out.mkdir(parents=True, exist_ok=True)
+    rundir.write_atomic(out / "config.toml", config_toml)
+    info = {
+        "kind": kind,
+        "preset": args.preset,
+        **fields,
+        "fingerprint": fingerprint,
+        "status": "running",
+        **rundir.provenance(argv),
+        "timings": (old or {}).get("timings", {}),
+    }
+    rundir.write_json(out / "run.json", info)
+    return info
+
+
 RUN_FILES = (
     *("run.json", "config.toml", "results.npz", "metrics.json", "sweep.csv", "*.png"),
     *("checkpoint", "values"),
@@ -257,19 +277,10 @@ def cmd_simulate(args, argv):
         rundir.report(out, args.kappa, args.window)
         return 0
 
-    out.mkdir(parents=True, exist_ok=True)
-    rundir.write_atomic(out / "config.toml", config_toml)
-    info = {
-        "kind": "simulate",
-        "preset": args.preset,
-        "seeds": seeds,
-        "fingerprint": fp,
-        "lengths": [float(config.fibril.length), float(config.fibril.block_length)],
-        "status": "running",
-        **rundir.provenance(argv),
-        "timings": (old or {}).get("timings", {}),
-    }
-    rundir.write_json(out / "run.json", info)
+    lengths = [float(config.fibril.length), float(config.fibril.block_length)]
+    info = _open_run(
+        out, args, argv, "simulate", fp, config_toml, old, {"seeds": seeds, "lengths": lengths}
+    )
     _log(args, f"sbhl simulate -> {out}")
 
     per_seed = []
@@ -325,18 +336,8 @@ def cmd_pull(args, argv):
     config_toml = runfile.to_toml(config, f"sbhl pull: resolved config (preset {args.preset})")
     fp = runfile.fingerprint(config_toml, seeds, _version())
     out = _out_dir(args, "pull")
-    _prepare(out, args, "pull", fp, config_toml, {"seeds": seeds})
-    out.mkdir(parents=True, exist_ok=True)
-    rundir.write_atomic(out / "config.toml", config_toml)
-    info = {
-        "kind": "pull",
-        "preset": args.preset,
-        "seeds": seeds,
-        "fingerprint": fp,
-        "status": "running",
-    }
-    info.update(rundir.provenance(argv), timings={})
-    rundir.write_json(out / "run.json", info)
+    old = _prepare(out, args, "pull", fp, config_toml, {"seeds": seeds})
+    info = _open_run(out, args, argv, "pull", fp, config_toml, old, {"seeds": seeds})
     pp = config.pull
     protocol = load_unload(pp.speed, list(pp.waypoints)) if pp.waypoints else None
     per_seed = []
@@ -406,22 +407,9 @@ def cmd_sweep(args, argv):
     out = _out_dir(args, "sweep")
     spec = {"seeds": seeds, "param": name, "values": values}
     old = _prepare(out, args, "sweep", fp, config_toml, spec)
-    out.mkdir(parents=True, exist_ok=True)
+    lengths = [[float(c.fibril.length), float(c.fibril.block_length)] for c in configs]
+    info = _open_run(out, args, argv, "sweep", fp, config_toml, old, {**spec, "lengths": lengths})
     (out / "values").mkdir(exist_ok=True)
-    rundir.write_atomic(out / "config.toml", config_toml)
-    info = {
-        "kind": "sweep",
-        "preset": args.preset,
-        "param": name,
-        "values": values,
-        "seeds": seeds,
-        "fingerprint": fp,
-        "lengths": [[float(c.fibril.length), float(c.fibril.block_length)] for c in configs],
-        "status": "running",
-        **rundir.provenance(argv),
-        "timings": (old or {}).get("timings", {}),
-    }
-    rundir.write_json(out / "run.json", info)
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
     for i, (v, cfg) in enumerate(zip(values, configs, strict=True)):
         path = out / "values" / f"{i}.npz"
