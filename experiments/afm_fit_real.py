@@ -11,7 +11,11 @@ on the whole curve (the default: contact region, plateaus and tail included).
 A third RMS separates the cost of a shared b from that of the rupture
 likelihood: each branch refitted by curve_fit with p fixed at the global b
 (L free, 1 parameter per peak, no rupture term); a fourth, one p per curve and L
-free per branch, how much of the per-peak fit's advantage is per-molecule variation of p.
+free per branch, how much of the per-peak fit's advantage is per-molecule variation of p;
+a fifth and sixth, one shared p with per-curve nuisances that a global model could
+carry (a force offset per curve: the baseline and any constant background such as
+the CNGA1 membrane plateau; and that plus a contact-point shift per curve), with p
+fitted by a bounded 1-D search over the summed per-curve least squares.
 
 Writes results/afm_fit/{cnga1,jpk}/report.{json,md}, overlay PNGs and
 docs/figures/afm_fit.png. Speed: CNGA1 files do not say; 500 nm/s is assumed
@@ -120,6 +124,62 @@ def per_curve_b_rms(samples, kT):
     return float(np.sqrt(sq / n)), n_par
 
 
+#: Bound (nm) of the per-curve contact shift in `offset_rms`: a contact point is
+#: uncertain by a few nm; a shift that reaches this bound is not a contact correction.
+CONTACT_SHIFT_MAX = 20.0
+
+
+def offset_rms(samples, kT, contact=False):
+    """RMS (pN) of Marko-Siggia fits with one p shared by all curves, L free per branch and,
+    per curve, a force offset f_c (and, with contact, a contact shift δ_c, |δ_c| <= 20 nm):
+    F = F_MS(x + δ_c; p, L_j) + f_c. p by a bounded search on log p in [0.1, 1] nm.
+
+    Returns (rms, p, parameters, curves with δ_c at its bound).
+    """
+    from scipy.optimize import least_squares, minimize_scalar
+
+    by_curve = {}
+    for name, x, f in samples:
+        by_curve.setdefault(name, []).append((x, f))
+    n_off = 2 if contact else 1
+
+    def fit_curve(branches, p):
+        nb = len(branches)
+
+        def residuals(u):
+            dx = u[nb + 1] if contact else 0.0
+            return np.concatenate(
+                [
+                    f
+                    - sb.afm.marko_siggia(x + dx, p, (x + dx).max() * (1.0 + np.exp(v)), kT)
+                    - u[nb]
+                    for (x, f), v in zip(branches, u[:nb], strict=True)
+                ]
+            )
+
+        u0 = np.concatenate([np.full(nb, np.log(0.2)), np.zeros(n_off)])
+        d_max = [CONTACT_SHIFT_MAX] if contact else []
+        lo = np.concatenate([np.full(nb, -12.0), [-100.0], -np.asarray(d_max)])
+        hi = np.concatenate([np.full(nb, 5.0), [100.0], d_max])
+        r = least_squares(residuals, u0, bounds=(lo, hi), method="trf")
+        at_bound = contact and abs(r.x[-1]) > 0.99 * CONTACT_SHIFT_MAX
+        return float(np.sum(r.fun**2)), r.fun.size, at_bound
+
+    def rms(log_p):
+        out = [fit_curve(b, float(np.exp(log_p))) for b in by_curve.values()]
+        return float(np.sqrt(sum(o[0] for o in out) / sum(o[1] for o in out))), out
+
+    opt = minimize_scalar(
+        lambda u: rms(u)[0],
+        bounds=(np.log(0.1), np.log(1.0)),
+        method="bounded",
+        options={"xatol": 0.01},
+    )
+    value, out = rms(opt.x)
+    n_par = 1 + len(samples) + n_off * len(by_curve)
+    return value, float(np.exp(opt.x)), n_par, int(sum(o[2] for o in out))
+
+
 def run(name, curves, speed):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -145,6 +205,8 @@ def run(name, curves, speed):
     )
     rms_fixed_b = fixed_b_rms(samples, float(res.params.persistence_length), float(START.kT))
     rms_curve_b, n_curve_b = per_curve_b_rms(samples, float(START.kT))
+    rms_off, p_off, n_off, _ = offset_rms(samples, float(START.kT))
+    rms_off2, p_off2, n_off2, n_shift_bound = offset_rms(samples, float(START.kT), contact=True)
     report = dict(res.report)
     report.update(
         n_curves=len(curves),
@@ -157,6 +219,11 @@ def run(name, curves, speed):
         branch_rms_per_peak_pN=per_peak.rms_total,
         branch_rms_fixed_b_pN=rms_fixed_b,
         branch_rms_per_curve_b_pN=rms_curve_b,
+        branch_rms_force_offset_pN=rms_off,
+        force_offset_persistence_length_nm=p_off,
+        branch_rms_force_offset_contact_shift_pN=rms_off2,
+        force_offset_contact_shift_persistence_length_nm=p_off2,
+        contact_shifts_at_bound=n_shift_bound,
         rms_ratio=rms["branches"] / per_peak.rms_total,
         rms_ratio_whole_curve_fit=rms["curve"] / per_peak.rms_total,
         per_peak_n_params=per_peak.n_params,
@@ -193,12 +260,20 @@ def run(name, curves, speed):
         f"| per branch, p fixed at the global b, L free | {len(samples) + 1} | "
         f"{rms_fixed_b:.2f} |\n"
         f"| one p per curve (molecule), L free per branch | {n_curve_b} | {rms_curve_b:.2f} |\n"
+        f"| one shared p ({p_off:.3g} nm), L free per branch, a force offset per curve | "
+        f"{n_off} | {rms_off:.2f} |\n"
+        f"| one shared p ({p_off2:.3g} nm), L free, force offset and contact shift per curve "
+        f"({n_shift_bound} shifts at ±{CONTACT_SHIFT_MAX:g} nm) | {n_off2} | {rms_off2:.2f} |\n"
         f"| per-peak Marko-Siggia, free (p, L) | {per_peak.n_params} | "
         f"{per_peak.rms_total:.2f} |\n"
     )
     print(
         f"- RMS ratio global / per-peak: {report['rms_ratio']:.3f} (fitted on the branches), "
         f"{report['rms_ratio_whole_curve_fit']:.3f} (fitted on the whole curve); target <= 1.2"
+    )
+    print(
+        f"- RMS ratio with per-curve nuisances / per-peak: {rms_off / per_peak.rms_total:.3f} "
+        f"(force offset), {rms_off2 / per_peak.rms_total:.3f} (force offset and contact shift)"
     )
     print(
         f"- per-peak p: median {report['per_peak_persistence_length_median_nm']:.3g} nm, "
