@@ -94,6 +94,14 @@ def fixed_b_rms(samples, b, kT):
     return float(np.sqrt(sq / n))
 
 
+def _by_curve(samples):
+    """{curve name: [(x, F) of each branch]}: the samples of `branch_samples` grouped by curve."""
+    by_curve = {}
+    for name, x, f in samples:
+        by_curve.setdefault(name, []).append((x, f))
+    return by_curve
+
+
 def per_curve_b_rms(samples, kT):
     """RMS (pN) of Marko-Siggia fits with one p per curve (molecule) and L free per branch.
 
@@ -101,9 +109,7 @@ def per_curve_b_rms(samples, kT):
     """
     from scipy.optimize import least_squares
 
-    by_curve = {}
-    for name, x, f in samples:
-        by_curve.setdefault(name, []).append((x, f))
+    by_curve = _by_curve(samples)
     sq, n, n_par = 0.0, 0, 0
     for branches in by_curve.values():
 
@@ -138,9 +144,7 @@ def offset_rms(samples, kT, contact=False):
     """
     from scipy.optimize import least_squares, minimize_scalar
 
-    by_curve = {}
-    for name, x, f in samples:
-        by_curve.setdefault(name, []).append((x, f))
+    by_curve = _by_curve(samples)
     n_off = 2 if contact else 1
 
     def fit_curve(branches, p):
