@@ -198,9 +198,14 @@ class Ref:
             quiet = loading & ~ev
             corr = np.maximum(np.abs(g1s - gs), np.abs(g1e - ge)) * 0.5 * h
             err = corr[quiet].max() if quiet.any() else 0.0
-            bad = (over > sol["event_tol"]) and (released > sol["release_tol"] * abs(f1.sum()))
+            release = released / (sol["release_tol"] * abs(f1.sum()))
+            bad = (over > sol["event_tol"]) and (release > 1.0)
+            # predictive control: each allowance's used fraction, scaled to ~ dt
+            used = max(release if over > sol["event_tol"] else 0.0, np.sqrt(err / sol["integration_tol"]))
+            fit = sol["safety"] / max(used, 1e-300)
             if (bad or double or err > sol["integration_tol"]) and not at_floor:
-                dt = max(0.5 * h, sol["dt_min"])
+                shrink = min(max(fit, 0.1), 0.5) if sol["predictive"] and used > 1.0 else 0.5
+                dt = max(shrink * h, sol["dt_min"])
                 continue
             g2s, g2e = self.rates(f2, nb_new)
             gs = np.where(ev, np.where(att_new, g2s, 0), g1s)
@@ -213,7 +218,7 @@ class Ref:
             emax = np.maximum(emax, e)
             vel = (u1 - u) / h
             u, t = u1, t1
-            dt = min(h * sol["growth"], cap)
+            dt = min(h * (min(sol["growth"], fit) if sol["predictive"] else sol["growth"]), cap)
             if t >= n_out * output_interval * (1 - 1e-12) or t >= self.T or not att.any():
                 detached = att.sum(1) == 0
                 out_t.append(t)
@@ -243,6 +248,8 @@ def solver_dict(solver) -> dict:
     )
     d = {k: float(getattr(solver, k)) for k in keys}
     d["newton_max_iter"] = int(solver.newton_max_iter)
+    d["safety"] = float(solver.safety)
+    d["predictive"] = solver.step_control == "predictive"
     return d
 
 

@@ -31,7 +31,7 @@ from .fibril import (
 from .kinetics import BondState, BondTables, make_tables
 from .params import THRESHOLD_MODES, DynamicParams, PolymerParams, PopulationParams, SolverParams
 from .population import Population, sample_population
-from .wlc import wlc_energy, wlc_force, wlc_tangent
+from .wlc import wlc_energy, wlc_force, wlc_force_tangent
 
 
 class LoadingParams(eqx.Module):
@@ -52,7 +52,13 @@ class ChainConfig(eqx.Module):
     population: PopulationParams = eqx.field(default_factory=PopulationParams)
     polymer: PolymerParams = eqx.field(default_factory=PolymerParams)
     loading: LoadingParams = eqx.field(default_factory=LoadingParams)
-    solver: SolverParams = eqx.field(default_factory=lambda: SolverParams(dt_max=5e-4))
+    # chain runs: tolerances where the crack metrics agree with 4x tighter ones to 0.3 %
+    # (MODEL.md, step control); SolverParams' own defaults are the pulling experiments'
+    solver: SolverParams = eqx.field(
+        default_factory=lambda: SolverParams(
+            dt_max=5e-4, event_tol=2e-3, release_tol=2e-3, integration_tol=2e-3
+        )
+    )
     dynamic: DynamicParams = eqx.field(default_factory=DynamicParams)
     thresholds: str = eqx.field(default="deterministic", static=True)
     max_polymers_per_block: int | None = eqx.field(default=None, static=True)  # padding for sweeps
@@ -103,11 +109,25 @@ def sample_chain_population(key, config: ChainConfig) -> Population:
     )(keys)
 
 
+def event_block_size(width: int, largest: int = 32) -> int:
+    """Slots per event row for blocks of `width` polymers: the largest divisor of `width` up
+    to `largest` when one of at least 8 exists, so that every row lies in one fibril block
+    (per-block sums of a step's events are then sums of whole rows); else `largest`."""
+    for c in range(min(largest, width), 7, -1):
+        if width % c == 0:
+            return c
+    return largest
+
+
 def chain_tables(key, config: ChainConfig) -> BondTables:
     k_pop, k_theta = jax.random.split(key)
     pop = sample_chain_population(k_pop, config)
     return make_tables(
-        pop, config.thresholds, k_theta if config.thresholds == "stochastic" else None
+        pop,
+        config.thresholds,
+        k_theta if config.thresholds == "stochastic" else None,
+        block_size=event_block_size(config.slots_per_block),
+        max_event_blocks=config.solver.max_event_blocks,
     )
 
 
@@ -116,14 +136,24 @@ def _per_block(a, tables: BondTables):
     return a[: n * width].reshape(n, width)
 
 
-def block_polymer_force(u, bonds: BondState, tables: BondTables, params: PolymerParams):
-    """F_p,i (pN) and dF_p,i/du_i (pN/nm) of every block at displacements u [n]."""
+def polymer_force_tangent(u, bonds: BondState, tables: BondTables, params: PolymerParams):
+    """Every polymer's force (pN) and tangent (pN/nm), [n, width], at block displacements u [n]."""
     la = _per_block(bonds.available_length, tables)
     att = _per_block(bonds.attached, tables)
-    x = u[:, None]
-    f = jnp.sum(jnp.where(att, wlc_force(x, la, params), 0.0), axis=1)
-    k = jnp.sum(jnp.where(att, wlc_tangent(x, la, params), 0.0), axis=1)
-    return f, k
+    f, k = wlc_force_tangent(u[:, None], la, params)
+    return jnp.where(att, f, 0.0), jnp.where(att, k, 0.0)
+
+
+def block_polymer_force(u, bonds: BondState, tables: BondTables, params: PolymerParams):
+    """F_p,i (pN) and dF_p,i/du_i (pN/nm) of every block at displacements u [n]."""
+    f, k = polymer_force_tangent(u, bonds, tables, params)
+    return jnp.sum(f, axis=1), jnp.sum(k, axis=1)
+
+
+def slots(per_block, tables: BondTables):
+    """[n, width] per-block polymer values -> the flat, padded slot axis [M]."""
+    flat = per_block.reshape(-1)
+    return jnp.pad(flat, (0, tables.n_slots - flat.shape[0]))
 
 
 def block_polymer_energy(u, bonds: BondState, tables: BondTables, params: PolymerParams):
@@ -158,11 +188,13 @@ def _spring_stiffness(u, history, fibril):
 
 
 def _evaluate(u, history, bonds, tables, config: ChainConfig):
-    """Residual R_i (i = 1..n-1), its force scale, and the tridiagonal tangent, in one pass."""
+    """Residual R_i (i = 1..n-1), its force scale, the tridiagonal tangent, and every
+    polymer's force [n, width] (for the kinetics of the step), in one pass."""
     fib = config.fibril
     s = spring_forces(u, history, fib)
     s_k = _spring_stiffness(u, history, fib)
-    f, f_k = block_polymer_force(u, bonds, tables, config.polymer)
+    f_poly, k_poly = polymer_force_tangent(u, bonds, tables, config.polymer)
+    f, f_k = jnp.sum(f_poly, axis=1), jnp.sum(k_poly, axis=1)
     zero = jnp.zeros((1,), s.dtype)
     s_ext = jnp.concatenate([s, zero])
     r = s_ext[:-1] - s_ext[1:] - f[1:]
@@ -173,21 +205,31 @@ def _evaluate(u, history, bonds, tables, config: ChainConfig):
     diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - 1e-12 * fib.stiffness
     lower = jnp.concatenate([zero, s_k[1:]])  # dR_i/du_{i-1}
     upper = jnp.concatenate([s_k[1:], zero])  # dR_i/du_{i+1}
-    return r, scale, (lower, diag, upper)
+    return r, scale, (lower, diag, upper), f_poly
 
 
 def residual(u, history, bonds, tables, config: ChainConfig):
     """R_i for the free blocks i = 1..n-1 (pN), and the force scale it is judged against."""
-    r, scale, _ = _evaluate(u, history, bonds, tables, config)
+    r, scale, _, _ = _evaluate(u, history, bonds, tables, config)
     return r, scale
 
 
-def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
+class Equilibrium(eqx.Module):
+    """What `newton_equilibrium` found."""
+
+    u: jax.Array  # [n] nm
+    converged: jax.Array  # bool
+    iterations: jax.Array
+    finite: jax.Array  # [n] bool: displacement and residual finite (block 0: the edge)
+    polymer_force: jax.Array  # [n, width] pN, every polymer's force at u
+    tangent: tuple  # (lower, diag, upper) of dR/du at u, [n-1] each
+
+
+def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig) -> Equilibrium:
     """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
 
-    Each iteration evaluates residual and tangent once. Returns (u, converged,
-    iterations, finite_per_block): the last flags blocks whose displacement or
-    residual is not finite (block 0: the edge).
+    Each iteration evaluates residual and tangent once; the last evaluation's polymer
+    forces and tangent come back with the answer (the step's kinetics and energy use them).
     """
     fib, sol = config.fibril, config.solver
 
@@ -195,12 +237,12 @@ def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
         return jnp.max(jnp.abs(r)) / scale
 
     def cond(c):
-        _, r, scale, _, it = c
+        _, r, scale, _, _, it = c
         err = err_of(r, scale)
         return (err > sol.newton_rtol) & (it < sol.newton_max_iter) & jnp.isfinite(err)
 
     def body(c):
-        u, r, _, (lower, diag, upper), it = c
+        u, r, _, (lower, diag, upper), _, it = c
         delta = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -r[:, None])[:, 0]
         # trust region: no update moves a spring strain by more than a quarter
         # tooth, so Newton cannot leap across the softening branches of the law
@@ -208,16 +250,16 @@ def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig):
         d_eps = jnp.max(jnp.abs(d_full[:-1] - d_full[1:])) / fib.block_length
         shrink = jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
         u = u.at[1:].add(shrink * delta)
-        r, scale, tangent = _evaluate(u, history, bonds, tables, config)
-        return u, r, scale, tangent, it + 1
+        r, scale, tangent, f_poly = _evaluate(u, history, bonds, tables, config)
+        return u, r, scale, tangent, f_poly, it + 1
 
-    r0, scale0, tangent0 = _evaluate(u_guess, history, bonds, tables, config)
-    u, r, scale, _, it = jax.lax.while_loop(
-        cond, body, (u_guess, r0, scale0, tangent0, jnp.asarray(0))
+    init = _evaluate(u_guess, history, bonds, tables, config)
+    u, r, scale, tangent, f_poly, it = jax.lax.while_loop(
+        cond, body, (u_guess, *init, jnp.asarray(0))
     )
     finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r)])
     converged = (err_of(r, scale) <= sol.newton_rtol) & jnp.all(finite)
-    return u, converged, it, finite
+    return Equilibrium(u, converged, it, finite, f_poly, tangent)
 
 
 class Energy(eqx.Module):
@@ -229,6 +271,9 @@ class Energy(eqx.Module):
     kinetic: jax.Array
     dissipated_polymers: jax.Array
     dissipated_fibril: jax.Array
+    # the chain's elastic energy given up as it settles into equilibrium after a step's
+    # ruptures (quasistatic steps; the dynamic phase carries it as kinetic energy instead)
+    dissipated_relaxation: jax.Array
 
     @property
     def stored(self):
@@ -236,7 +281,7 @@ class Energy(eqx.Module):
 
     @property
     def dissipated(self):
-        return self.dissipated_polymers + self.dissipated_fibril
+        return self.dissipated_polymers + self.dissipated_fibril + self.dissipated_relaxation
 
     @property
     def balance_error(self):
@@ -245,7 +290,15 @@ class Energy(eqx.Module):
 
 
 def energy_account(
-    u, history, bonds, tables, config: ChainConfig, external_work, dissipated_polymers, kinetic=0.0
+    u,
+    history,
+    bonds,
+    tables,
+    config: ChainConfig,
+    external_work,
+    dissipated_polymers,
+    kinetic=0.0,
+    dissipated_relaxation=0.0,
 ):
     fib = config.fibril
     volume = fib.area * fib.block_length
@@ -257,6 +310,7 @@ def energy_account(
         kinetic=jnp.asarray(kinetic, u.dtype),
         dissipated_polymers=dissipated_polymers,
         dissipated_fibril=volume * jnp.sum(dissipated_energy(history, fib)),
+        dissipated_relaxation=jnp.asarray(dissipated_relaxation, u.dtype),
     )
 
 

@@ -31,6 +31,7 @@ EXAMPLES = {
     "sweep": """examples:
   sbhl sweep --param population.density=5,10,15,20,25 --seeds 8 --out runs/density
   sbhl sweep --preset smoke --param population.n_bonds=0,2,4 --seeds 2
+  sbhl sweep --param population.density=5,15,25 --seeds 8 --scheduler tcp://10.0.0.5:8786
 """,
     "figure": """examples:
   sbhl figure 4                 # paper Fig. 4 into results/fig4
@@ -135,6 +136,18 @@ def parser() -> argparse.ArgumentParser:
         help="the parameter and its values",
     )
     p.add_argument("--chunk-size", type=int, default=2000, help="trial steps per jitted chunk")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes for each value's seeds (default: one per core)",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run the seeds on the Dask cluster at ADDRESS (e.g. tcp://10.0.0.5:8786; needs the dask extra)",
+    )
     p.add_argument(
         "--resume", action="store_true", help="skip the values already finished in --out"
     )
@@ -385,6 +398,8 @@ def cmd_sweep(args, argv):
     from . import rundir, runfile
     from .simulate import simulate_ensemble
 
+    if args.workers is not None and args.workers < 1:
+        raise CLIError(f"--workers must be a positive integer, got {args.workers}")
     base = runfile.build("simulate", args.preset, args.config, args.set)
     name, values = _parse_param(args.param)
     seeds = _seeds(args)
@@ -418,7 +433,14 @@ def cmd_sweep(args, argv):
             continue
         _log(args, f"{name} = {v} ({i + 1}/{len(values)}), {len(seeds)} seeds")
         t0 = time.perf_counter()
-        res = simulate_ensemble(cfg, keys, chunk_size=args.chunk_size, progress=not args.quiet)
+        res = simulate_ensemble(
+            cfg,
+            keys,
+            chunk_size=args.chunk_size,
+            progress=not args.quiet,
+            workers=args.workers,
+            scheduler=args.scheduler,
+        )
         rundir.save_npz(path, rundir.result_arrays(res))
         info["timings"][str(v)] = {"wall_s": time.perf_counter() - t0}
         rundir.write_json(out / "run.json", info)
@@ -519,6 +541,9 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the Bell rates overflow float32
+    from .parallel import enable_compilation_cache
+
+    enable_compilation_cache()  # repeated sbhl calls load their compiled programs
     from .checkpoint import CheckpointMismatch
     from .rundir import RunDirError
     from .runfile import ConfigError

@@ -194,6 +194,7 @@ class DynState(eqx.Module):
     external_work: jax.Array
     reaction: jax.Array
     dissipated_polymers: jax.Array
+    dissipated_relaxation: jax.Array  # pN·nm, the quasistatic phase's (constant here)
     n_attached: jax.Array
     block_detach_time: jax.Array
     t_switch: jax.Array  # s, start of the dynamic phase
@@ -216,7 +217,7 @@ def _chain_dofs(u0_next, history, bonds, tables, config):
 
     def evaluate(u_free):
         u = jnp.concatenate([u0_next[None], u_free])
-        return _evaluate(u, history, bonds, tables, config)
+        return _evaluate(u, history, bonds, tables, config)[:3]
 
     fib = config.fibril
 
@@ -265,7 +266,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
     n = config.fibril.n_blocks
     dtype = qs.u.dtype
     p = config.dynamic
-    r, _, (lower, diag, upper) = _evaluate(qs.u, qs.history, qs.bonds, tables, config)
+    r, _, (lower, diag, upper), _ = _evaluate(qs.u, qs.history, qs.bonds, tables, config)
     acc = jnp.concatenate([jnp.zeros((1,), dtype), r / config.fibril.block_mass])
     velocity = qs.velocity.at[0].set(config.loading.speed)
     if p.mode == "dynamic":
@@ -290,6 +291,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         external_work=qs.external_work,
         reaction=qs.reaction,
         dissipated_polymers=qs.dissipated_polymers,
+        dissipated_relaxation=qs.dissipated_relaxation,
         n_attached=qs.n_attached,
         block_detach_time=qs.block_detach_time,
         t_switch=qs.t,
@@ -405,7 +407,15 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
 
     def record(o):
         energy = energy_account(
-            u1, history, bonds, tables, config, work, diss, kinetic_energy(v1, config)
+            u1,
+            history,
+            bonds,
+            tables,
+            config,
+            work,
+            diss,
+            kinetic_energy(v1, config),
+            dissipated_relaxation=state.dissipated_relaxation,
         )
         return _record(o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_DYNAMIC)
 
@@ -443,6 +453,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         external_work=jnp.where(accept, work, state.external_work),
         reaction=jnp.where(accept, r_post, state.reaction),
         dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
+        dissipated_relaxation=state.dissipated_relaxation,
         n_attached=jnp.where(accept, n_att, state.n_attached),
         block_detach_time=jnp.where(
             accept & jnp.isnan(state.block_detach_time) & (att_block == 0),

@@ -32,17 +32,24 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .params import PolymerParams, check_thresholds
+from .params import PRECISIONS, PolymerParams, check_thresholds
 from .population import Population
 from .wlc import wlc_energy, wlc_force, wlc_regularised
 
-#: Exponents of the Bell factors are clipped here (exp(700) ~ 1e304): a force
-#: this far past any rupture force only ever means "breaks now".
+#: Exponents of the Bell factors are clipped here (exp(700) ~ 1e304 in float64,
+#: exp(80) ~ 5.5e34 in float32, SPEC 0): a force this far past any rupture force
+#: only ever means "breaks now".
 MAX_BELL_EXPONENT = 700.0
+MAX_BELL_EXPONENT_F32 = 80.0
+
 
 
 def _bell(rate0, force, distance, params: PolymerParams):
-    return rate0 * jnp.exp(jnp.minimum(force * distance / params.kT, MAX_BELL_EXPONENT))
+    # the parameters take the force's precision, so a float32 kernel stays float32
+    dtype = jnp.result_type(force, float)
+    cap = MAX_BELL_EXPONENT_F32 if dtype == jnp.float32 else MAX_BELL_EXPONENT
+    beta = jnp.asarray(distance / params.kT, dtype)
+    return jnp.asarray(rate0, dtype) * jnp.exp(jnp.minimum(force * beta, cap))
 
 
 def k_break(force, params: PolymerParams):
@@ -62,10 +69,11 @@ def k_end(force, params: PolymerParams):
 
 def sacrificial_rate(force, n_intact, contour_length, params: PolymerParams):
     """Integrand of Eq. (A1.7): k_break N_b - k_form N_f (1/s); 0 once N_b = 0."""
-    n_b = n_intact.astype(force.dtype)
+    dtype = jnp.result_type(force, float)
+    n_b = n_intact.astype(dtype)
     g = k_break(force, params) * n_b
     if params.formation:
-        n_free = contour_length / params.persistence_length - 2.0 * n_b
+        n_free = jnp.asarray(contour_length / params.persistence_length, dtype) - 2.0 * n_b
         g = g - k_form(force, params) * n_free
     return jnp.where(n_intact > 0, g, 0.0)
 
@@ -133,6 +141,8 @@ class Trial(eqx.Module):
     hit_s: jax.Array  # [K, C] bool
     hit_e: jax.Array  # [K, C] bool
     broken_before: jax.Array  # [K, C] int32, loops released before the step
+    n_event_blocks: jax.Array  # blocks holding an event (> max_event_blocks: deferred)
+    released_rows: jax.Array  # [K, C] pN, each event slot's force drop f1 - f2
 
 
 def make_tables(
@@ -230,60 +240,63 @@ def trial_step(
     dt,
     loading,
     params: PolymerParams,
+    *,
+    force=None,
+    extension_start=None,
+    precision: str = "float64",
 ) -> Trial:
     """Advance the rate integrals over one step ending at `extension` (nm; scalar or [M]).
 
     `loading` (bool, scalar or [M]) says where the extension grew during the
-    step; elsewhere the integrals are frozen. The candidate is accepted with
-    `commit` or dropped by the caller.
+    step; elsewhere the integrals are frozen. `force` [M] (pN), if given, is
+    every slot's force at `extension` with its current La, already computed by
+    the caller (the last Newton evaluation): the kernel then evaluates no WLC.
+    `extension_start` (nm) is the extension at the step's start, for the event
+    log's interpolation. `precision` ("float64" or "mixed") is the arithmetic of
+    the Bell factors; the rate integrals are float64 either way. The candidate
+    is accepted with `commit` or dropped by the caller.
     """
+    if precision not in PRECISIONS:
+        raise ValueError(f"trial_step: precision must be one of {PRECISIONS}, got {precision!r}")
     m, c = tables.n_slots, tables.block_size
     n_blocks = m // c
     k_rows = tables.max_event_blocks
     lc = tables.contour_length
     la = state.available_length
-    x = jnp.broadcast_to(jnp.asarray(extension, la.dtype), la.shape)
+    dtype = la.dtype
+    kernel = jnp.float32 if precision == "mixed" else dtype
+    x = jnp.broadcast_to(jnp.asarray(extension, dtype), la.shape)
+    x0 = x if extension_start is None else jnp.broadcast_to(jnp.asarray(extension_start, dtype), la.shape)
     active = state.attached & jnp.broadcast_to(loading, la.shape)
 
+    def rates(f, nb, att, lc_):
+        """(g_s, g_e) in float64 from forces f: the Bell factors in the kernel's precision."""
+        fk = f.astype(kernel)
+        g_s = sacrificial_rate(fk, nb, lc_.astype(kernel), params).astype(dtype)
+        g_e = k_end(fk, params).astype(dtype)
+        return jnp.where(att, g_s, 0.0), jnp.where(att, g_e, 0.0)
+
     # dense part: every slot, every step (kept lean: it sets the throughput)
-    def dense(args):
-        la, nb, att, i_s0, i_e0, g0_s, g0_e, th, th_e, lc_, act, x_ = args
-        f1 = jnp.where(att, wlc_force(x_, la, params), 0.0)
-        g1_s = jnp.where(att, sacrificial_rate(f1, nb, lc_, params), 0.0)
-        g1_e = jnp.where(att, k_end(f1, params), 0.0)
-        i_s = jnp.where(act, i_s0 + 0.5 * (g0_s + g1_s) * dt, i_s0)
-        i_e = jnp.where(act, i_e0 + 0.5 * (g0_e + g1_e) * dt, i_e0)
-        ev_s = act & (nb > 0) & (i_s >= th)
-        ev_e = act & (i_e >= th_e)
-        ev = ev_s | ev_e
-        corr = jnp.maximum(jnp.abs(g1_s - g0_s), jnp.abs(g1_e - g0_e)) * (0.5 * dt)
-        stats = (
-            jnp.max(jnp.where(act & ~ev, corr, 0.0), initial=0.0),
-            jnp.sum(f1),
-            jnp.sum(att & wlc_regularised(x_, la, params), dtype=jnp.int32),
-            jnp.all(jnp.isfinite(f1) & jnp.isfinite(i_s) & jnp.isfinite(i_e)),
-        )
-        return i_s, i_e, g1_s, g1_e, ev_s, ev_e, stats
-
-    dense_in = (
-        la,
-        state.n_intact,
-        state.attached,
-        state.integral_s,
-        state.integral_e,
-        state.rate_s,
-        state.rate_e,
-        state.theta_now,
-        tables.theta_e,
-        lc,
-        active,
-        x,
-    )
-    i_s, i_e, g1_s, g1_e, ev_s, ev_e, stats = dense(dense_in)
-    integration_error, force_before, n_reg, finite = stats
+    if force is None:
+        # the force law in the kernel's precision too (a float32 WLC is exact to 1e-6
+        # relative below z_reg); totals and integrals are float64 either way
+        f1 = wlc_force(x.astype(kernel), la.astype(kernel), params).astype(dtype)
+        f1 = jnp.where(state.attached, f1, 0.0)
+    else:
+        f1 = jnp.broadcast_to(jnp.asarray(force, dtype), la.shape)
+    g1_s, g1_e = rates(f1, state.n_intact, state.attached, lc)
+    i_s = jnp.where(active, state.integral_s + 0.5 * (state.rate_s + g1_s) * dt, state.integral_s)
+    i_e = jnp.where(active, state.integral_e + 0.5 * (state.rate_e + g1_e) * dt, state.integral_e)
+    ev_s = active & (state.n_intact > 0) & (i_s >= state.theta_now)
+    ev_e = active & (i_e >= tables.theta_e)
     ev = ev_s | ev_e
+    corr = jnp.maximum(jnp.abs(g1_s - state.rate_s), jnp.abs(g1_e - state.rate_e)) * (0.5 * dt)
+    integration_error = jnp.max(jnp.where(active & ~ev, corr, 0.0), initial=0.0)
+    force_before = jnp.sum(f1)
+    n_reg = jnp.sum(state.attached & wlc_regularised(x, la, params), dtype=jnp.int32)
+    finite = jnp.all(jnp.isfinite(f1) & jnp.isfinite(i_s) & jnp.isfinite(i_e))
 
-    # sparse part: rows of the blocks that hold an event
+    # sparse part: rows of the blocks that hold an event (a few per step)
     block_ev = ev.reshape(n_blocks, c).any(axis=1)
     n_ev_blocks = jnp.sum(block_ev, dtype=jnp.int32)
     rows = jnp.nonzero(block_ev, size=k_rows, fill_value=n_blocks)[0].astype(jnp.int32)
@@ -296,11 +309,9 @@ def trial_step(
     r_ev_s = take(ev_s) & valid_row[:, None]
     r_ev_e = take(ev_e) & valid_row[:, None]
     r_la, r_nb, r_att = take(la), take(state.n_intact), take(state.attached)
-    r_lc, r_x = take(lc), take(x)
-    r_f1 = jnp.where(r_att, wlc_force(r_x, r_la, params), 0.0)
-    r_is, r_ie = take(i_s), take(i_e)
+    r_lc, r_x, r_f1 = take(lc), take(x), take(f1)
+    r_is0, r_ie0, r_is, r_ie = take(state.integral_s), take(state.integral_e), take(i_s), take(i_e)
     r_theta, r_theta_e = take(state.theta_now), take(tables.theta_e)
-    r_g1s, r_g1e = take(g1_s), take(g1_e)
     r_broken = take(tables.n_bonds) - r_nb
     r_loop = _gather_last(take(tables.hidden_lengths), r_broken)
     r_theta_next = _gather_last(take(tables.theta_s), r_broken + 1)
@@ -309,13 +320,8 @@ def trial_step(
     nb_new = jnp.where(r_ev_s, r_nb - 1, r_nb)
     att_new = r_att & ~r_ev_e
     f2 = jnp.where(att_new, wlc_force(r_x, la_new, params), 0.0)
-    g2_s = jnp.where(att_new, sacrificial_rate(f2, nb_new, r_lc, params), 0.0)
-    g2_e = jnp.where(att_new, k_end(f2, params), 0.0)
+    g2_s, g2_e = rates(f2, nb_new, att_new, r_lc)
     r_any = r_ev_s | r_ev_e
-    rate_s_new = jnp.where(r_any, g2_s, r_g1s)
-    rate_e_new = jnp.where(r_any, g2_e, r_g1e)
-    is_new = jnp.where(r_ev_s, 0.0, r_is)
-    theta_new = jnp.where(r_ev_s, r_theta_next, r_theta)
 
     released = jnp.sum(jnp.where(r_any, r_f1 - f2, 0.0))
     u_old = wlc_energy(r_x, r_la, params)
@@ -326,6 +332,16 @@ def trial_step(
     )
     max_overshoot = jnp.max(over, initial=-jnp.inf)
     double = jnp.any(r_ev_s & (nb_new > 0) & (r_is - r_theta >= r_theta_next))
+
+    # the log: where within the step each integral crossed its threshold (linear in the
+    # integral, whose trapezoid error `integration_tol` bounds), as a fraction of the step
+    def crossing(i0, i1, theta):
+        rise = i1 - i0
+        return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
+
+    frac_s = crossing(r_is0, r_is, r_theta)
+    frac_e = crossing(r_ie0, r_ie, r_theta_e)
+    r_x0 = take(x0)
 
     cand = BondState(
         available_length=la,
@@ -343,16 +359,17 @@ def trial_step(
         available_length=la_new,
         n_intact=nb_new,
         attached=att_new,
-        integral_s=is_new,
+        integral_s=jnp.where(r_ev_s, 0.0, r_is),
         integral_e=r_ie,
-        rate_s=rate_s_new,
-        rate_e=rate_e_new,
-        theta_now=theta_new,
-        event_time=r_x,  # the row's extensions, for the log
-        event_extension=r_x,
+        rate_s=jnp.where(r_any, g2_s, take(g1_s)),
+        rate_e=jnp.where(r_any, g2_e, take(g1_e)),
+        theta_now=jnp.where(r_ev_s, r_theta_next, r_theta),
+        # [K, C, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
+        event_time=jnp.stack([frac_s, frac_e], axis=-1),
+        event_extension=jnp.stack([r_x0 + frac_s * (r_x - r_x0), r_x0 + frac_e * (r_x - r_x0)], -1),
     )
-    # events in blocks beyond max_event_blocks are not applied: undo their
-    # integral resets by keeping them over threshold; they fire next step
+    # events in blocks beyond max_event_blocks are not applied: the dense candidate
+    # keeps their integrals over threshold, so they fire next step
     return Trial(
         state=cand,
         row_values=row_values,
@@ -372,68 +389,50 @@ def trial_step(
         hit_s=r_ev_s,
         hit_e=r_ev_e,
         broken_before=r_broken,
+        n_event_blocks=n_ev_blocks,
+        released_rows=jnp.where(r_any, r_f1 - f2, 0.0),
     )
 
 
-def commit(state: BondState, trial: Trial, tables: BondTables, time, accept):
+def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0):
     """The new state: the trial's candidate with its events applied and logged, if `accept`.
 
-    The event rows are written in place, one block at a time.
+    Dense arrays are selected by masking; the event rows are scattered in place, one
+    scatter per array (a rejected step scatters to no row). `time` (s) is the step's
+    end and `dt` its length: the log holds each event's interpolated crossing time.
     """
     c = tables.block_size
+    n_blocks = tables.n_slots // c
     k = state.event_time.shape[-1]
     cols = jnp.arange(k)
     rv = trial.row_values
+    cand = trial.state
+    rows = jnp.where(accept & (trial.rows < n_blocks), trial.rows, n_blocks)  # n_blocks: dropped
 
-    def apply(state):
-        cand = trial.state
-        arrays = (
-            state.available_length,
-            state.n_intact,
-            state.attached,
-            cand.integral_s,
-            cand.rate_s,
-            cand.rate_e,
-            state.theta_now,
-            state.event_time,
-            state.event_extension,
-        )
+    def put(dense, row_vals):
+        a2 = dense.reshape((n_blocks, c) + dense.shape[1:])
+        return a2.at[rows].set(row_vals.astype(dense.dtype), mode="drop").reshape(dense.shape)
 
-        def put_row(j, arrays):
-            la, nb, att, i_s, g_s, g_e, th, et, ex = arrays
-            start = trial.rows[j] * c
-            hit = (trial.hit_s[j][:, None] & (cols == trial.broken_before[j][:, None])) | (
-                trial.hit_e[j][:, None] & (cols == k - 1)
-            )
-            et_rows = jax.lax.dynamic_slice(et, (start, jnp.zeros((), start.dtype)), (c, k))
-            ex_rows = jax.lax.dynamic_slice(ex, (start, jnp.zeros((), start.dtype)), (c, k))
-            et_rows = jnp.where(hit, jnp.asarray(time, et.dtype), et_rows)
-            ex_rows = jnp.where(hit, rv.event_extension[j][:, None], ex_rows)
-            dus = jax.lax.dynamic_update_slice
-            return (
-                dus(la, rv.available_length[j], (start,)),
-                dus(nb, rv.n_intact[j], (start,)),
-                dus(att, rv.attached[j], (start,)),
-                dus(i_s, rv.integral_s[j], (start,)),
-                dus(g_s, rv.rate_s[j], (start,)),
-                dus(g_e, rv.rate_e[j], (start,)),
-                dus(th, rv.theta_now[j], (start,)),
-                dus(et, et_rows, (start, jnp.zeros((), start.dtype))),
-                dus(ex, ex_rows, (start, jnp.zeros((), start.dtype))),
-            )
+    def take(a):
+        a2 = a.reshape((n_blocks, c) + a.shape[1:])
+        return jnp.take(a2, rows, axis=0, mode="clip")
 
-        la, nb, att, i_s, g_s, g_e, th, et, ex = jax.lax.fori_loop(0, trial.n_rows, put_row, arrays)
-        return BondState(
-            available_length=la,
-            n_intact=nb,
-            attached=att,
-            integral_s=i_s,
-            integral_e=cand.integral_e,
-            rate_s=g_s,
-            rate_e=g_e,
-            theta_now=th,
-            event_time=et,
-            event_extension=ex,
-        )
-
-    return jax.lax.cond(accept, apply, lambda s: s, state)
+    hit_s = trial.hit_s[:, :, None] & (cols == trial.broken_before[:, :, None])
+    hit_e = trial.hit_e[:, :, None] & (cols == k - 1)
+    frac, x_ev = rv.event_time, rv.event_extension
+    t_ev = jnp.where(hit_s, time - (1.0 - frac[..., :1]) * dt, time - (1.0 - frac[..., 1:]) * dt)
+    x_row = jnp.where(hit_s, x_ev[..., :1], x_ev[..., 1:])
+    hit = hit_s | hit_e
+    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+    return BondState(
+        available_length=put(state.available_length, rv.available_length),
+        n_intact=put(state.n_intact, rv.n_intact),
+        attached=put(state.attached, rv.attached),
+        integral_s=put(keep(cand.integral_s, state.integral_s), rv.integral_s),
+        integral_e=keep(cand.integral_e, state.integral_e),
+        rate_s=put(keep(cand.rate_s, state.rate_s), rv.rate_s),
+        rate_e=put(keep(cand.rate_e, state.rate_e), rv.rate_e),
+        theta_now=put(state.theta_now, rv.theta_now),
+        event_time=put(state.event_time, jnp.where(hit, t_ev, take(state.event_time))),
+        event_extension=put(state.event_extension, jnp.where(hit, x_row, take(state.event_extension))),
+    )

@@ -142,7 +142,11 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
     switch = np.nan if switch is None else float(np.asarray(switch))
     runaway_speed = _speed(t_j[last:], c_j[last:]) if len(t_j) else np.nan
     if np.isfinite(switch) and len(t_j):
-        first = max(int(np.searchsorted(t_j, switch)) - 1, 0)  # the crack at the switch
+        # from the crack before the switch's step: its last jump before the switch, and
+        # at a runaway switch (whose own jump falls inside that step) the critical size
+        first = max(int(np.searchsorted(t_j, switch)) - 1, 0)
+        if onset == "runaway":
+            first = min(first, last)
         dynamic_speed = _speed(t_j[first:], c_j[first:]) if t_j[-1] >= switch else np.nan
     else:
         dynamic_speed = np.nan

@@ -23,6 +23,8 @@ from ._validation import (
 BOLTZMANN_PN_NM = 1.380649e-2
 
 THRESHOLD_MODES = ("deterministic", "stochastic")
+STEP_CONTROLS = ("predictive", "halving")
+PRECISIONS = ("float64", "mixed")  # the kinetics kernel's Bell factors (SolverParams.precision)
 
 
 class PolymerParams(eqx.Module):
@@ -106,6 +108,12 @@ class SolverParams(eqx.Module):
       the integrals A1.7-A1.8 between events).
     An accepted easy step grows the next one by `growth`, up to `dt_max`.
     At `dt_min` a step is accepted whatever it does (counted as forced).
+
+    `step_control`: "predictive" sizes the next step from how much of each allowance
+    the last one used (released force and event rows ~ Δt, trapezoid correction ~ Δt²),
+    aiming at `safety` of the tightest; "halving" is the paper's rule (grow by `growth`,
+    halve on rejection). `precision`: the Bell factors of the kinetics kernel in
+    float32 ("mixed", the rate integrals stay float64) or "float64" (for checking).
     """
 
     dt_initial: float = 1e-5  # s
@@ -121,8 +129,16 @@ class SolverParams(eqx.Module):
     output_interval: float = 1e-3  # s, chain runs: simulated time between outputs
     max_steps: int = eqx.field(default=20_000, static=True)  # pull output buffer size
     max_trials: int = eqx.field(default=200_000, static=True)  # accepted + rejected
+    step_control: str = eqx.field(default="predictive", static=True)  # or "halving"
+    safety: float = 0.9  # predictive control aims at this fraction of an allowance
+    # event rows per step: blocks of 32 polymer slots holding an event (more wait a step)
+    max_event_blocks: int = eqx.field(default=256, static=True)
+    precision: str = eqx.field(default="mixed", static=True)  # or "float64" (for checking)
 
     def __check_init__(self):
+        check_choice("SolverParams", "step_control", self.step_control, STEP_CONTROLS)
+        check_choice("SolverParams", "precision", self.precision, PRECISIONS)
+        check_open_interval("SolverParams", "safety", self.safety, 0.0, 1.0)
         for name in (
             "dt_initial",
             "dt_min",
@@ -140,6 +156,9 @@ class SolverParams(eqx.Module):
             raise ValueError(f"SolverParams.growth must be >= 1, got {self.growth!r}")
         check_count("SolverParams", "max_steps", self.max_steps)
         check_count("SolverParams", "max_trials", self.max_trials)
+        check_count("SolverParams", "max_event_blocks", self.max_event_blocks)
+        if self.max_event_blocks < 1:
+            raise ValueError(f"SolverParams.max_event_blocks must be >= 1, got {self.max_event_blocks}")
         if self.max_steps < 2:
             raise ValueError(f"SolverParams.max_steps must be >= 2, got {self.max_steps}")
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):

@@ -29,6 +29,7 @@ from .kinetics import (
 from .params import PolymerParams, SolverParams, check_thresholds
 from .population import Population
 from .protocol import Protocol, constant_speed
+from .step_control import judge, next_dt
 from .wlc import wlc_force
 
 
@@ -160,19 +161,21 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         t1 = jnp.minimum(c.t + c.dt, protocol.next_breakpoint(c.t))
         dt = t1 - c.t
         x1 = protocol(t1)
-        trial = trial_step(c.bonds, tables, x1, dt, x1 > c.x, params)
-        bad_event = (trial.max_overshoot > solver.event_tol) & (
-            trial.released_force > solver.release_tol * jnp.abs(trial.force_before)
+        trial = trial_step(
+            c.bonds,
+            tables,
+            x1,
+            dt,
+            x1 > c.x,
+            params,
+            extension_start=c.x,
+            precision=solver.precision,
         )
-        too_coarse = (
-            bad_event
-            | trial.double_event
-            | trial.deferred
-            | (trial.integration_error > solver.integration_tol)
-        )
+        v = judge(trial, tables.max_event_blocks, solver)
+        too_coarse = v.too_coarse
         at_floor = dt <= solver.dt_min
         accept = (~too_coarse | at_floor) & trial.finite
-        bonds = commit(c.bonds, trial, tables, t1, accept)
+        bonds = commit(c.bonds, trial, tables, t1, accept, dt)
         n_att = c.n_attached - jnp.sum(trial.hit_e, dtype=jnp.int32)
         diss = c.dissipated + trial.dissipated
         i = jnp.where(accept, c.n_out, n)  # out-of-range index: the write is dropped
@@ -199,11 +202,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         return _Carry(
             t=t_new,
             x=jnp.where(accept, x1, c.x),
-            dt=jnp.where(
-                accept,
-                jnp.minimum(dt * solver.growth, dt_cap),
-                jnp.maximum(0.5 * dt, solver.dt_min),
-            ),
+            dt=next_dt(dt, v.used, accept, dt_cap, solver),
             bonds=bonds,
             n_attached=att_new,
             n_out=n_out,
@@ -292,7 +291,7 @@ def pull(
     check_thresholds("pull", thresholds)
     if protocol is None:
         protocol = constant_speed(speed, x_max)
-    tables = make_tables(population, thresholds, key)
+    tables = make_tables(population, thresholds, key, max_event_blocks=solver.max_event_blocks)
     res = _pull_jit(tables, params, protocol, solver)
     if is_concrete(res.n_steps):
         code = RESULTS(int(res.result))

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from .chain import (
     ChainConfig,
+    slots,
     attached_per_block,
     block_polymer_force,
     crack_length,
@@ -36,6 +37,7 @@ from .chain import (
 )
 from .fibril import SpringHistory, init_history, update_history
 from .kinetics import BondState, BondTables, commit, init_bonds, trial_step
+from .step_control import judge, next_dt
 
 
 class RESULTS(enum.IntEnum):
@@ -70,6 +72,7 @@ ENERGY_FIELDS = (
     "kinetic",
     "dissipated_polymers",
     "dissipated_fibril",
+    "dissipated_relaxation",
 )
 
 
@@ -94,12 +97,14 @@ class QSState(eqx.Module):
     velocity: (
         jax.Array
     )  # [n] nm/s, from the last accepted step (a predictor, and for a dynamic switch)
+    settle: jax.Array  # [n] nm, where the last step's ruptures move the equilibrium (predictor)
     dt: jax.Array
     bonds: BondState
     history: SpringHistory
     external_work: jax.Array  # pN·nm
     reaction: jax.Array  # pN, R after the last step's events
     dissipated_polymers: jax.Array
+    dissipated_relaxation: jax.Array  # pN·nm, Energy.dissipated_relaxation
     n_attached: jax.Array
     block_detach_time: jax.Array  # [n] s, when each block lost its last polymer (NaN: not yet)
     n_trials: jax.Array
@@ -142,11 +147,14 @@ def _init_jumps(window: int, dtype) -> CrackJumps:
     )
 
 
-def _advance_jumps(jumps: CrackJumps, att_block, t1, accept, config: ChainConfig):
-    """(new jumps, whether this step's jump is a runaway), SPEC 8 as in `metrics.stable_regime`."""
+def _advance_jumps(jumps: CrackJumps, att_block, detach_time, accept, config: ChainConfig):
+    """(new jumps, whether this step's jump is a runaway), SPEC 8 as in `metrics.stable_regime`,
+    on the same jump times: the tip's arrival, the latest detachment of the leading blocks."""
     p, a = config.dynamic, config.fibril.block_length
     tip = jnp.sum(jnp.cumprod(att_block == 0), dtype=jnp.int32)
     jump = accept & (tip > jumps.tip)
+    leading = jnp.arange(att_block.shape[0]) < tip
+    t1 = jnp.max(jnp.where(leading & jnp.isfinite(detach_time), detach_time, -jnp.inf))
     t_first = jnp.where(jump & (jumps.count == 0), t1, jumps.t_first)
     tau, c = t1 - t_first, tip.astype(t1.dtype) * a
     m = jumps.count.astype(t1.dtype)
@@ -227,12 +235,14 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         t=zero,
         u=u,
         velocity=jnp.zeros_like(u).at[0].set(load.speed),
+        settle=jnp.zeros_like(u),
         dt=jnp.minimum(sol.dt_initial, _dt_cap(config)),
         bonds=bonds,
         history=history,
         external_work=zero,
         reaction=zero,
         dissipated_polymers=zero,
+        dissipated_relaxation=zero,
         n_attached=jnp.sum(bonds.attached, dtype=jnp.int32),
         block_detach_time=jnp.where(attached_per_block(bonds, tables) == 0, zero, jnp.nan),
         n_trials=jnp.asarray(0, jnp.int32),
@@ -272,24 +282,68 @@ class KineticsTrial(eqx.Module):
     bad_event: jax.Array  # overshoot with a large force release (the 1 + ε rule)
     coarse_integral: jax.Array  # trapezoid correction of a rate integral too large
     too_coarse: jax.Array  # any event rule asks for a shorter step
+    used: jax.Array  # the tightest allowance's used fraction (step_control.judge)
 
 
-def kinetics_trial(bonds, tables, config, u1, dt, loading_block) -> KineticsTrial:
+def kinetics_trial(
+    bonds, tables, config, u1, dt, loading_block, *, polymer_force=None, u0=None
+) -> KineticsTrial:
     """Advance every polymer's rate integrals to its block's displacement u1 [n] (shared by
-    the quasistatic and the dynamic stepper); `loading_block` [n] says which blocks load."""
-    sol = config.solver
-    n, width = config.fibril.n_blocks, tables.shape[1]
-    pad = (0, tables.n_slots - n * width)
-    x_slots = jnp.pad(jnp.repeat(u1, width), pad)
-    loading = jnp.pad(jnp.repeat(loading_block, width), pad)
-    trial = trial_step(bonds, tables, x_slots, dt, loading, config.polymer)
-    # release judged against the interface force: events matter through equilibrium
-    bad_event = (trial.max_overshoot > sol.event_tol) & (
-        trial.released_force > sol.release_tol * jnp.abs(trial.force_before)
+    the quasistatic and the dynamic stepper); `loading_block` [n] says which blocks load.
+    `polymer_force` [n, width] (pN): the forces at u1 from the last Newton evaluation,
+    reused so the kinetics evaluate no WLC; `u0` [n]: the step's start, for the log."""
+    width = tables.shape[1]
+
+    def per_slot(a):
+        return slots(jnp.repeat(a[:, None], width, axis=1), tables)
+
+    trial = trial_step(
+        bonds,
+        tables,
+        per_slot(u1),
+        dt,
+        per_slot(loading_block),
+        config.polymer,
+        force=None if polymer_force is None else slots(polymer_force, tables),
+        extension_start=None if u0 is None else per_slot(u0),
+        precision=config.solver.precision,
     )
-    coarse_integral = trial.integration_error > sol.integration_tol
-    too_coarse = bad_event | trial.double_event | trial.deferred | coarse_integral
-    return KineticsTrial(trial, bad_event, coarse_integral, too_coarse)
+    v = judge(trial, tables.max_event_blocks, config.solver)
+    return KineticsTrial(trial, v.bad_event, v.coarse_integral, v.too_coarse, v.used)
+
+
+def last_detachment(trial, tables: BondTables, t1, dt, n_blocks: int):
+    """[n] s: the latest end-bond crossing of each fibril block within this step, from the
+    event rows (interpolated as in the log; -inf where no end bond broke)."""
+    c, width = tables.block_size, tables.shape[1]
+    slot = trial.rows[:, None] * c + jnp.arange(c)
+    t_cross = t1 - (1.0 - trial.row_values.event_time[..., 1]) * dt
+    t_cross = jnp.where(trial.hit_e, t_cross, -jnp.inf)
+    block = jnp.where(trial.hit_e, slot // width, n_blocks)  # n_blocks: dropped
+    return jnp.full((n_blocks,), -jnp.inf, t_cross.dtype).at[block].max(t_cross, mode="drop")
+
+
+def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
+    """(energy pN·nm, settlement [n] nm) of the chain settling into equilibrium after the
+    step's ruptures. The energy is the elastic energy the chain gives up settling after the step's
+    ruptures, to second order: ½ δr·(-J)⁻¹ δr, with δr_i the force the ruptures took off
+    free block i and J the tangent of the step's equilibrium. An event resolved alone
+    gives up a negligible δf²; the events a step gathers give up (Σ δf)², so this is the
+    discretisation loss of grouping events, and it keeps the energy account balanced."""
+    c, width = tables.block_size, tables.shape[1]
+    drop = jnp.where(trial.hit_s | trial.hit_e, trial.released_rows, 0.0)
+    if width % c == 0:  # a row lies in one fibril block: sum rows first
+        block = jnp.where(trial.rows < tables.n_slots // c, trial.rows * c // width, n_blocks)
+        df = jnp.zeros((n_blocks,), drop.dtype).at[block].add(jnp.sum(drop, axis=1), mode="drop")
+    else:
+        block = (trial.rows[:, None] * c + jnp.arange(c)) // width
+        df = jnp.zeros((n_blocks,), drop.dtype).at[block].add(drop, mode="drop")
+    lower, diag, upper = tangent
+    dr = df[1:]  # R_i = s_{i-1} - s_i - F_p,i grows by what the polymers let go
+    du = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, dr[:, None])[:, 0]
+    # the settlement -J⁻¹ δr also predicts the next step's equilibrium (fewer Newton steps)
+    settle = jnp.concatenate([jnp.zeros((1,), du.dtype), -du])
+    return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), settle
 
 
 def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept):
@@ -297,7 +351,7 @@ def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept):
     account over the step: (bonds, history, work, dissipated, reaction after the events,
     attached per block)."""
     fib = config.fibril
-    bonds = commit(state.bonds, kt.trial, tables, t1, accept)
+    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
     r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
     history = update_history(strains(u1, fib), state.history, fib)
     r_post = reaction_force(u1, history, bonds, tables, config)
@@ -311,14 +365,16 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     sol, load, fib = config.solver, config.loading, config.fibril
     t1 = jnp.minimum(state.t + state.dt, load.duration)
     dt = t1 - state.t
-    guess = state.u + state.velocity * dt
+    # the last step's ruptures move the equilibrium by `settle`; the loading by v·dt
+    guess = state.u + state.settle + state.velocity * dt
     guess = guess.at[0].set(load.speed * t1)
-    u1, converged, iters, finite_blocks = newton_equilibrium(
-        guess, state.history, state.bonds, tables, config
-    )
+    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config)
+    u1, converged, iters, finite_blocks = eq.u, eq.converged, eq.iterations, eq.finite
 
     # kinetics at the new displacements; each polymer loads when its block moves forward
-    kt = kinetics_trial(state.bonds, tables, config, u1, dt, u1 > state.u)
+    kt = kinetics_trial(
+        state.bonds, tables, config, u1, dt, u1 > state.u, polymer_force=eq.polymer_force, u0=state.u
+    )
     trial, bad_event, too_coarse = kt.trial, kt.bad_event, kt.too_coarse
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
     finite = jnp.all(finite_blocks) & trial.finite
@@ -340,7 +396,15 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     bonds, history, work, diss, r_post, att_block = account_step(
         state, kt, tables, config, u1, t1, accept
     )
-    jumps, runaway = _advance_jumps(state.jumps, att_block, t1, accept, config)
+    relax_energy, settle = relaxation(trial, tables, eq.tangent, fib.n_blocks)
+    relax = state.dissipated_relaxation + relax_energy
+    # when its last polymer let go, interpolated within the step as the event log is
+    detach_time = jnp.where(
+        accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
+        jnp.clip(last_detachment(trial, tables, t1, dt, fib.n_blocks), state.t, t1),
+        state.block_detach_time,
+    )
+    jumps, runaway = _advance_jumps(state.jumps, att_block, detach_time, accept, config)
     runaway = runaway & (config.dynamic.mode == "auto") & config.dynamic.follow_runaway
 
     # outputs: the first accepted step at or past the next output time
@@ -351,7 +415,9 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     write = accept & (due | ended)
 
     def record(o):  # the energy account is only needed where it is recorded
-        energy = energy_account(u1, history, bonds, tables, config, work, diss)
+        energy = energy_account(
+            u1, history, bonds, tables, config, work, diss, dissipated_relaxation=relax
+        )
         return _record(
             o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC
         )
@@ -375,24 +441,20 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     )
     bad_block = jnp.argmax(~finite_blocks).astype(jnp.int32)
     failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
-    grow = jnp.minimum(dt * sol.growth, _dt_cap(config))
-    shrink = jnp.maximum(0.5 * dt, sol.dt_min)
     return QSState(
         t=jnp.where(accept, t1, state.t),
         u=pick(u1, state.u),
-        velocity=pick((u1 - state.u) / dt, state.velocity),
-        dt=jnp.where(accept, grow, shrink),
+        velocity=pick((u1 - state.u - state.settle) / dt, state.velocity),
+        settle=pick(settle, state.settle),
+        dt=next_dt(dt, jnp.where(converged, kt.used, 0.0), accept, _dt_cap(config), sol),
         bonds=bonds,
         history=pick(history, state.history),
         external_work=jnp.where(accept, work, state.external_work),
         reaction=jnp.where(accept, r_post, state.reaction),
         dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
+        dissipated_relaxation=jnp.where(accept, relax, state.dissipated_relaxation),
         n_attached=jnp.where(accept, n_att, state.n_attached),
-        block_detach_time=jnp.where(
-            accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
-            t1,
-            state.block_detach_time,
-        ),
+        block_detach_time=detach_time,
         n_trials=state.n_trials + 1,
         n_accepted=state.n_accepted + accept,
         n_forced=state.n_forced + (accept & too_coarse),

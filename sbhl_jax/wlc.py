@@ -19,12 +19,18 @@ from .params import PolymerParams
 
 
 def _odd(fn, x):
-    """fn(x) for x >= 0 extended as an odd function; differentiable at 0 (no sign())."""
-    return jnp.where(x >= 0, fn(x), -fn(-x))
+    """fn(x) for x >= 0 extended as an odd function, with one evaluation of fn.
+
+    F(x) = s·fn(s·x) with s = ±1 held constant: differentiable at 0 (dF/dx = fn'(|x|),
+    where sign() would give 0), and half the work of evaluating both branches.
+    """
+    s = jnp.where(x >= 0, 1.0, -1.0).astype(jnp.result_type(x, float))
+    return s * fn(s * x)
 
 
 def _even(fn, x):
-    return jnp.where(x >= 0, fn(x), fn(-x))
+    s = jnp.where(x >= 0, 1.0, -1.0).astype(jnp.result_type(x, float))
+    return fn(s * x)
 
 
 def _reduced(x, available_length, params: PolymerParams):
@@ -89,6 +95,18 @@ def wlc_energy(x, available_length, params: PolymerParams):
         return jnp.where(beyond, u_out, _energy_reduced(z_safe, params))
 
     return params.kT * available_length / params.persistence_length * _even(u, x)
+
+
+def wlc_force_tangent(x, available_length, params: PolymerParams):
+    """(F, dF/dx) of Eq. (1) in one pass over (x, La): what Newton needs per polymer."""
+    s = jnp.where(x >= 0, 1.0, -1.0).astype(jnp.result_type(x, float))
+    z, beyond, z_safe = _reduced(s * x, available_length, params)
+    zr = params.z_reg
+    k_reg = _tangent_reduced(zr, params)
+    f = jnp.where(beyond, _force_reduced(zr, params) + k_reg * (z - zr), _force_reduced(z_safe, params))
+    k = jnp.where(beyond, k_reg, _tangent_reduced(z_safe, params))
+    scale = params.kT / params.persistence_length
+    return scale * s * f, scale / available_length * k
 
 
 def wlc_regularised(x, available_length, params: PolymerParams):

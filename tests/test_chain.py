@@ -34,7 +34,8 @@ def test_newton_matches_independent_root_finder():
     hist = init_history(cfg.fibril.n_blocks - 1)
     u0 = 2.0  # a load step from rest, guess: the unloaded chain
     guess = jnp.zeros((cfg.fibril.n_blocks,)).at[0].set(u0)
-    u, converged, it, _ = newton_equilibrium(guess, hist, bonds, tables, cfg)
+    eq = newton_equilibrium(guess, hist, bonds, tables, cfg)
+    u, converged, it = eq.u, eq.converged, eq.iterations
     assert bool(converged)
 
     def r(free):
@@ -284,3 +285,42 @@ def test_stack_configs_names_what_differs():
         sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
     with pytest.raises(TypeError, match="item 1"):
         sb.stack_configs([a, "fibril"])
+
+
+def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
+    """Issue 12, item 2 at reduced scale: the default step program (mixed-precision
+    kinetics, default tolerances, predictive step control) against float64 with every
+    step tolerance 4x tighter."""
+    import dataclasses
+
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=30, length=600.0),
+        population=sb.PopulationParams(density=1.0, n_bonds=4),
+    )
+    s = cfg.solver
+    tight = dataclasses.replace(
+        s,
+        precision="float64",
+        event_tol=s.event_tol / 4,
+        release_tol=s.release_tol / 4,
+        integration_tol=s.integration_tol / 4,
+    )
+    key = jax.random.PRNGKey(0)
+    fast = sb.simulate(cfg, key)
+    ref = sb.simulate(dataclasses.replace(cfg, solver=tight), key)
+    assert s.precision == "mixed" and s.step_control == "predictive"  # the defaults
+    assert int(ref.stats["trial_steps"]) > 2 * int(fast.stats["trial_steps"])
+    m_fast, m_ref = sb.crack_metrics(fast), sb.crack_metrics(ref)
+    for name in (
+        "peak_f_avg",
+        "initiation_time",
+        "critical_length",
+        "stable_speed",
+        "energy_dissipated",
+    ):
+        assert np.isfinite(m_ref[name]) and m_ref[name] > 0, name
+        assert m_fast[name] == pytest.approx(m_ref[name], rel=5e-3), name
+    for run in (fast, ref):
+        k = int(run.n_outputs)
+        w = float(run.energy["external_work"][k - 1])
+        assert abs(float(run.energy["balance_error"][k - 1])) <= 1e-3 * w

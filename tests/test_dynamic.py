@@ -261,9 +261,12 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     assert m_qs["dynamic_onset"] == "runaway"
     # the online rule switches at the very jump the offline metric says ends the regime
     t_j, _ = sb.metrics.exact_crack_jumps(qs.block_detach_time, qs.block_length)
-    runaway_jump = t_j[np.searchsorted(t_j, m_qs["critical_time"]) + 1]
+    i_run = np.searchsorted(t_j, m_qs["critical_time"]) + 1
     assert int(dy.result) == sb.QS_RESULTS.runaway
-    assert float(dy.switch_time) == pytest.approx(runaway_jump, rel=1e-12)
+    # the switch comes at the end of the step holding that jump (jump times are
+    # interpolated within steps), before the next one
+    assert t_j[i_run] <= float(dy.switch_time)
+    assert i_run + 1 == len(t_j) or float(dy.switch_time) < t_j[i_run + 1]
     # the dynamic phase carries the crack to the free end
     k = int(dy.n_outputs)
     assert int(dy.dynamic_result) == 0 and int(dy.n_attached[k - 1]) == 0

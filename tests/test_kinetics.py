@@ -67,14 +67,17 @@ def test_stochastic_ruptures_follow_bell_evans_density(single_bond_params):
     assert abs(f.mean() - f_star(rate, p)) < p.kT / p.dx_break
 
 
-def test_no_rupture_while_unloading(params):
+@pytest.mark.parametrize("precision, rtol", [("float64", 1e-12), ("mixed", 1e-6)])
+def test_no_rupture_while_unloading(params, precision, rtol):
+    # float64 retraces Eq. (1) to rounding; the mixed kernel's float32 force law to 1e-6
+    solver = sb.SolverParams(precision=precision)
     pop = sb.sample_population(jax.random.PRNGKey(2), 1, 4)
-    loaded = sb.pull(pop, params, 1e3, 300.0)
+    loaded = sb.pull(pop, params, 1e3, 300.0, solver=solver)
     first = loaded.events.flat()["extension"][0]
     # unload from just short of the first rupture, where the force is highest
     x_turn = first - 0.05
     proto = sb.load_unload(1e3, [x_turn, 0.3 * x_turn, 300.0])
-    res = sb.pull(pop, params, protocol=proto)
+    res = sb.pull(pop, params, protocol=proto, solver=solver)
     ev = res.events.flat()
     t_turn, t_back = proto.times[1], proto.times[2]
     assert not np.any((ev["time"] > float(t_turn)) & (ev["time"] <= float(t_back)))
@@ -82,7 +85,7 @@ def test_no_rupture_while_unloading(params):
     on_way_back = (res.time > t_turn) & (res.time < t_back)
     la0 = float(pop.initial_length[0])
     np.testing.assert_allclose(
-        res.force[on_way_back], sb.wlc_force(res.extension[on_way_back], la0, params), rtol=1e-12
+        res.force[on_way_back], sb.wlc_force(res.extension[on_way_back], la0, params), rtol=rtol
     )
     # the integral was frozen, not reset: reloading ruptures sooner than from scratch,
     # i.e. at an extension at or below the first loaded rupture
@@ -103,8 +106,13 @@ def test_detached_polymer_carries_no_force(params):
     ev = res.events.flat()
     assert list(ev["kind"]) == ["end"]
     assert float(res.force[-1]) == 0.0 and int(res.n_attached[-1]) == 0
-    # detachment dissipates the whole stored energy
-    x_end = ev["extension"][0]
+    # detachment dissipates the whole stored energy, at the end of the step that applies it
+    k = int(np.argmax(np.asarray(res.n_attached) == 0))
+    x_applied = float(res.extension[k])
     assert float(res.dissipated[-1]) == pytest.approx(
-        float(sb.wlc_energy(x_end, 100.0, params)), rel=1e-12
+        float(sb.wlc_energy(x_applied, 100.0, params)), rel=1e-12
     )
+    # the log holds the crossing itself, interpolated inside that step
+    x_prev = float(res.extension[k - 1])
+    assert x_prev < ev["extension"][0] <= x_applied
+    assert float(res.time[k - 1]) < ev["time"][0] <= float(res.time[k])

@@ -17,6 +17,8 @@ def test_same_population_same_crack_history():
         fibril=sb.FibrilParams(n_blocks=8, length=160.0),
         population=sb.PopulationParams(density=1.0, n_bonds=3),
         loading=sb.LoadingParams(duration=0.25),
+        # the reference computes in float64 and has no event-row budget
+        solver=sb.SolverParams(dt_max=5e-4, precision="float64"),
     )
     key = jax.random.PRNGKey(3)
     ref = run_reference(cfg, key)

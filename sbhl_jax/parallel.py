@@ -1,0 +1,130 @@
+"""Chain runs across processes: one single-threaded worker per core, or a Dask cluster.
+
+On a CPU, XLA spreads one run over the cores poorly (the second of two cores
+gives 1.17x) and a vmapped batch of adaptive runs is slower still (every seed
+steps until the slowest ends, and both sides of every branch run for all).
+Independent runs in separate single-threaded processes use every core fully.
+The same code path runs on a Dask distributed cluster (the `dask` extra), given
+the scheduler's address: `concurrent.futures` locally, `distributed.Client`
+beyond one machine. Each worker compiles once; JAX's persistent compilation
+cache (`enable_compilation_cache`) lets later workers and later `sbhl` calls
+load the compiled program instead.
+
+A run's numbers do not depend on where it ran: each worker calls
+`simulate(config, key)` exactly as a sequential loop would.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+import os
+import pathlib
+
+import numpy as np
+
+#: XLA flags of a worker process: one thread, so that workers do not compete for cores.
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+_POOL: dict = {}  # (workers, cache dir) -> ProcessPoolExecutor, kept for later calls
+
+
+def default_cache_dir() -> pathlib.Path:
+    """Where compiled programs are kept: $SBHL_CACHE_DIR, else ~/.cache/sbhl-jax/xla."""
+    env = os.environ.get("SBHL_CACHE_DIR")
+    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "sbhl-jax" / "xla"
+
+
+def enable_compilation_cache(path=None) -> pathlib.Path | None:
+    """Turn on JAX's persistent compilation cache (for entry points and workers; the library
+    never sets it at import). `SBHL_CACHE_DIR=off` disables it. Returns the folder used."""
+    import jax
+
+    if os.environ.get("SBHL_CACHE_DIR", "").lower() == "off":
+        return None
+    folder = pathlib.Path(path) if path is not None else default_cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # a read-only home: run without the cache rather than fail
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # the chain programs take seconds to compile; tiny helpers are not worth a file
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return folder
+
+
+def _init_worker(cache: bool = True):
+    # before the first computation initialises XLA's CPU backend in this process
+    flags = os.environ.get("XLA_FLAGS", "")
+    if WORKER_XLA_FLAGS not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + WORKER_XLA_FLAGS).strip()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if cache:
+        enable_compilation_cache()  # this machine's folder
+
+
+def run_one(config, key, chunk_size: int = 2000, cache: bool = True):
+    """One `simulate(config, key)` in this process, as numpy arrays (what a worker returns)."""
+    _init_worker(cache)
+    import jax
+
+    from .simulate import simulate
+
+    res = simulate(config, np.asarray(key), chunk_size=chunk_size, throw=False)
+    return jax.tree.map(np.asarray, res)
+
+
+def _local_pool(workers: int):
+    key = (workers, os.environ.get("SBHL_CACHE_DIR"))
+    pool = _POOL.get(key)
+    if pool is None:
+        # spawn, not fork: a forked child would inherit this process's XLA threads
+        ctx = multiprocessing.get_context("spawn")
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=_init_worker
+        )
+        _POOL[key] = pool
+    return pool
+
+
+def shutdown_pools() -> None:
+    """Stop the worker processes kept for later calls."""
+    for pool in _POOL.values():
+        pool.shutdown(cancel_futures=True)
+    _POOL.clear()
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # not on Linux
+        return max(os.cpu_count() or 1, 1)
+
+
+def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000) -> list:
+    """`simulate(config, key)` for every key, in worker processes: a local pool of `workers`
+    single-threaded processes, or the Dask cluster at `scheduler` (an address such as
+    "tcp://10.0.0.5:8786", or a `distributed.Client`). Results in the order of `keys`."""
+    keys = [np.asarray(k) for k in np.asarray(keys)]
+    if scheduler is not None:
+        try:
+            import distributed
+        except ImportError as e:
+            raise ImportError(
+                "a Dask scheduler was given but Dask is not installed: "
+                'pip install "sbhl-jax[dask]" (or dask[distributed])'
+            ) from e
+        client = scheduler if isinstance(scheduler, distributed.Client) else distributed.Client(scheduler)
+        # each worker uses its own machine's cache folder
+        futures = client.map(run_one, [config] * len(keys), keys, chunk_size=chunk_size, pure=False)
+        try:
+            return client.gather(futures)
+        finally:
+            if client is not scheduler:
+                client.close()
+    pool = _local_pool(workers or default_workers())
+    futures = [pool.submit(run_one, config, k, chunk_size) for k in keys]
+    return [f.result() for f in futures]

@@ -1,0 +1,86 @@
+"""Ensembles across processes: a local pool of single-threaded workers, and Dask distributed.
+
+A run's numbers must not depend on where it ran: every way of running an ensemble
+gives the arrays of `simulate(config, key)` for each key, bit for bit.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+import sbhl_jax as sb
+from sbhl_jax import parallel
+
+FIELDS = ("time", "crack_length", "interface_force", "block_displacement", "block_detach_time")
+
+
+def small_config():
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+        population=sb.PopulationParams(density=1.0, n_bonds=3),
+        loading=sb.LoadingParams(duration=0.25),
+        solver=sb.SolverParams(dt_max=5e-4),
+    )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache_dir(tmp_path_factory):
+    # workers and repeated runs share one persistent compilation cache (in a test folder)
+    folder = tmp_path_factory.mktemp("xla-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SBHL_CACHE_DIR", str(folder))
+    yield folder
+    parallel.shutdown_pools()
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def reference():
+    cfg = small_config()
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    return cfg, keys, [sb.simulate(cfg, k) for k in keys]
+
+
+def assert_same_runs(batch, runs):
+    for i, one in enumerate(runs):
+        for name in FIELDS:
+            np.testing.assert_array_equal(np.asarray(getattr(batch, name))[i], np.asarray(getattr(one, name)))
+        np.testing.assert_array_equal(
+            np.asarray(batch.energy["balance_error"])[i], np.asarray(one.energy["balance_error"])
+        )
+        assert int(batch.stats["trial_steps"][i]) == int(one.stats["trial_steps"])
+
+
+def test_process_pool_ensemble_equals_sequential_runs(reference, cache_dir):
+    cfg, keys, runs = reference
+    batch = sb.simulate_ensemble(cfg, keys, parallel="processes", workers=2)
+    assert batch.time.shape[0] == 2
+    assert_same_runs(batch, runs)
+    # the workers wrote compiled programs for later workers and later calls
+    assert any(cache_dir.iterdir())
+
+
+def test_sequential_mode_equals_single_runs(reference):
+    cfg, keys, runs = reference
+    assert_same_runs(sb.simulate_ensemble(cfg, keys, parallel="sequential"), runs)
+
+
+def test_dask_local_cluster_equals_in_process_runs(reference):
+    distributed = pytest.importorskip("distributed", reason="Dask distributed (the dask extra) is not installed")
+    cfg, keys, runs = reference
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        batch = sb.simulate_ensemble(cfg, keys, scheduler=cluster.scheduler_address)
+    assert_same_runs(batch, runs)
+
+
+def test_bad_ensemble_arguments_are_refused_before_work():
+    cfg = small_config()
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    with pytest.raises(ValueError, match="parallel"):
+        sb.simulate_ensemble(cfg, keys, parallel="threads")
+    with pytest.raises(ValueError, match="workers"):
+        sb.simulate_ensemble(cfg, keys, parallel="processes", workers=0)
+    with pytest.raises(ValueError, match="keys"):
+        sb.simulate_ensemble(cfg, jax.random.PRNGKey(0))
