@@ -19,7 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_choice, check_positive, is_concrete
+from ._validation import (
+    check_choice,
+    check_optional_int,
+    check_positive,
+    check_type,
+    is_concrete,
+    show,
+)
 from .fibril import (
     FibrilParams,
     SpringHistory,
@@ -59,11 +66,24 @@ class ChainConfig(eqx.Module):
     output_rows: int | None = eqx.field(default=None, static=True)  # fixed by resolved()
 
     def __check_init__(self):
+        # a dict or a wrong object here would surface as an AttributeError inside JAX
+        for name, cls in (
+            ("fibril", FibrilParams),
+            ("population", PopulationParams),
+            ("polymer", PolymerParams),
+            ("loading", LoadingParams),
+            ("solver", SolverParams),
+            ("dynamic", DynamicParams),
+        ):
+            check_type("ChainConfig", name, getattr(self, name), cls)
         check_choice("ChainConfig", "thresholds", self.thresholds, THRESHOLD_MODES)
+        check_optional_int("ChainConfig", "max_polymers_per_block", self.max_polymers_per_block, 1)
+        # two rows at least: the start and the end of the run
+        check_optional_int("ChainConfig", "output_rows", self.output_rows, 2)
         if is_concrete(self.population.density) and self.max_polymers_per_block is not None:
             if self.polymers_per_block_exact() > self.max_polymers_per_block:
                 raise ValueError(
-                    f"ChainConfig.max_polymers_per_block ({self.max_polymers_per_block}) is below "
+                    f"ChainConfig.max_polymers_per_block ({show(self.max_polymers_per_block)}) is below "
                     f"round(D·a) = {self.polymers_per_block_exact()}"
                 )
 

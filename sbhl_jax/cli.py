@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import enum
+import math
 import os
 import pathlib
 import shutil
@@ -41,8 +43,10 @@ EXAMPLES = {
   sbhl report runs/fig6         # metrics.json and the PNGs again, from results.npz
   sbhl report runs/fig6 --kappa 2 --window 3
 """,
-    "fit": """examples:
-  sbhl fit ../shared/data/afm/*.csv --out runs/fit
+    "fit": """examples (the Fodis curves: see the README's "AFM force curves" for where to get them):
+  sbhl fit data/afm/fodis/CNGA1_104_selected.txt --max-curves 8 --out runs/fit
+  sbhl fit data/afm/fodis/ --out runs/jpk     # a folder: its unreadable files are skipped
+  sbhl fit my_curve.csv --speed 1000 --out runs/mine --overwrite
 """,
 }
 
@@ -61,8 +65,22 @@ FIGURES = {
 FIGURE_DIRS = {"11": "fig11_12", "12": "fig11_12", "A2.1": "figA21"}
 
 
+class EXIT(enum.IntEnum):
+    """Exit statuses of `sbhl`: scripts can tell a bad call from a failed or unfinished run."""
+
+    ok = 0
+    failed = 1  # the run started and failed: its run.json says "failed" and why
+    bad_input = 2  # refused before any work (argparse uses 2 too)
+    not_converged = 3  # `sbhl fit`: the optimiser stopped before convergence
+    interrupted = 130  # Ctrl-C (128 + SIGINT, the shell's convention)
+
+
 class CLIError(ValueError):
     """Bad command-line input: printed as `sbhl: error: ...`, exit status 2."""
+
+
+class RunFailed(RuntimeError):
+    """A run that started and failed; its run.json already says so. Exit status 1."""
 
 
 def _config_args(p, kind):
@@ -158,6 +176,13 @@ def parser() -> argparse.ArgumentParser:
         default=500,
         help="optimiser iterations per stage (Newton trial steps)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace what is already in --out")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail on an unreadable file in a folder (default: skip it with a warning)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no stage messages")
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")
@@ -186,6 +211,11 @@ def _prepare(out: pathlib.Path, args, kind: str, fingerprint: str, config_toml: 
         old = read_json(info_path)
         if old.get("kind") != kind:
             raise CLIError(f"--resume: {out} holds a {old.get('kind')} run, not a {kind} run")
+        if old.get("status") == "failed":
+            raise CLIError(
+                f"--resume: the run in {out} failed ({old.get('error')}); resumed, it would fail "
+                "the same way: change the config and pass --overwrite"
+            )
         if old.get("fingerprint") != fingerprint:
             why = []
             if old.get("package_version") != _version():
@@ -243,9 +273,72 @@ def _version():
 
 
 def _seeds(args):
-    if args.seeds < 1:
-        raise CLIError(f"--seeds must be >= 1, got {args.seeds}")
     return list(range(args.first_seed, args.first_seed + args.seeds))
+
+
+def check_args(args) -> None:
+    """The options every command shares, checked before any work (CLIError: exit status 2)."""
+    a = vars(args)
+    if "seeds" in a and args.seeds < 1:
+        raise CLIError(f"--seeds must be >= 1, got {args.seeds}")
+    if "first_seed" in a and args.first_seed < 0:
+        # the seeds are the keys PRNGKey(seed): negative ones would wrap onto other runs' keys
+        raise CLIError(f"--first-seed must be >= 0, got {args.first_seed}")
+    if a.get("resume") and a.get("overwrite"):
+        raise CLIError("--resume continues the run in --out, --overwrite replaces it: pass one")
+    if "kappa" in a and not (math.isfinite(args.kappa) and args.kappa > 0):
+        raise CLIError(f"--kappa must be finite and > 0, got {args.kappa}")
+    if "window" in a and args.window < 1:
+        raise CLIError(f"--window must be >= 1 (jumps), got {args.window}")
+    if "chunk_size" in a and args.chunk_size < 1:
+        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if "speed" in a and not (math.isfinite(args.speed) and args.speed > 0):
+        raise CLIError(f"--speed must be finite and > 0 nm/s, got {args.speed}")
+    if "max_iter" in a and args.max_iter < 0:
+        raise CLIError(f"--max-iter must be >= 0, got {args.max_iter}")
+    if a.get("max_curves") is not None and args.max_curves < 1:
+        raise CLIError(f"--max-curves must be >= 1, got {args.max_curves}")
+
+
+def _refuse_unused_max_steps(config):
+    """solver.max_steps sizes the output buffer of `pull` only: on a chain run it would do
+    nothing, silently. Refused, so that nobody believes it bounds the run."""
+    from .params import SolverParams
+
+    default = SolverParams().max_steps
+    if config.solver.max_steps != default:
+        raise CLIError(
+            f"solver.max_steps = {config.solver.max_steps} has no effect on a chain run (it sizes "
+            "the output buffer of `sbhl pull`); a chain run is bounded by solver.max_trials and "
+            f"its outputs by output_rows: leave solver.max_steps at {default}"
+        )
+
+
+def _failed(out: pathlib.Path, info: dict, err: BaseException, advice: str):
+    """Mark the run directory failed, with the reason, and raise RunFailed (exit status 1)."""
+    from . import rundir
+
+    reason = f"{type(err).__name__}: {_first_line(err)}"
+    info["status"] = "failed"
+    info["error"] = reason
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rundir.write_json(out / "run.json", info)
+    raise RunFailed(f"the run failed: {reason}; {out}/run.json says so. {advice}") from err
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip() or type(err).__name__
+    return text.splitlines()[0]
+
+
+def _interrupted(out: pathlib.Path, info: dict, resumable: bool):
+    from . import rundir
+
+    info["status"] = "interrupted"
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rundir.write_json(out / "run.json", info)
+    then = "the same command with --resume continues it" if resumable else "run it again"
+    raise KeyboardInterrupt(f"interrupted; {out}/run.json says so: {then}")
 
 
 def _log(args, msg):
@@ -258,16 +351,11 @@ def _log(args, msg):
 
 
 def cmd_simulate(args, argv):
-    import jax
-
     from . import rundir, runfile
-    from .checkpoint import Checkpoint
-    from .simulate import simulate
 
     config = runfile.build("simulate", args.preset, args.config, args.set).resolved()
+    _refuse_unused_max_steps(config)
     seeds = _seeds(args)
-    if args.chunk_size < 1:
-        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     config_toml = runfile.to_toml(config, f"sbhl simulate: resolved config (preset {args.preset})")
     fp = runfile.fingerprint(config_toml, seeds, _version())
     out = _out_dir(args, "simulate")
@@ -275,13 +363,30 @@ def cmd_simulate(args, argv):
     if old is not None and old.get("status") == "complete":
         _log(args, f"{out}: already complete; redrawing")
         rundir.report(out, args.kappa, args.window)
-        return 0
+        return EXIT.ok
 
     lengths = [float(config.fibril.length), float(config.fibril.block_length)]
     info = _open_run(
         out, args, argv, "simulate", fp, config_toml, old, {"seeds": seeds, "lengths": lengths}
     )
     _log(args, f"sbhl simulate -> {out}")
+    try:
+        _simulate_seeds(args, config, seeds, out, info)
+    except KeyboardInterrupt:
+        _interrupted(out, info, resumable=True)
+    except Exception as err:  # noqa: BLE001 - any failure of the run is reported, not traced
+        # the checkpoint stays: it is where the run failed, for a look with sb.Checkpoint
+        _failed(out, info, err, "Change the config and run again with --overwrite.")
+    rundir.report(out, args.kappa, args.window)
+    return EXIT.ok
+
+
+def _simulate_seeds(args, config, seeds, out, info):
+    import jax
+
+    from . import rundir
+    from .checkpoint import Checkpoint
+    from .simulate import simulate
 
     per_seed = []
     for seed in seeds:
@@ -319,17 +424,10 @@ def cmd_simulate(args, argv):
     info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     rundir.write_json(out / "run.json", info)
     shutil.rmtree(out / "checkpoint", ignore_errors=True)
-    rundir.report(out, args.kappa, args.window)
-    return 0
 
 
 def cmd_pull(args, argv):
-    import jax
-
     from . import rundir, runfile
-    from .population import sample_population
-    from .protocol import load_unload
-    from .pull import pull
 
     config = runfile.build("pull", args.preset, args.config, args.set)
     seeds = _seeds(args)
@@ -338,10 +436,37 @@ def cmd_pull(args, argv):
     out = _out_dir(args, "pull")
     old = _prepare(out, args, "pull", fp, config_toml, {"seeds": seeds})
     info = _open_run(out, args, argv, "pull", fp, config_toml, old, {"seeds": seeds})
+    _log(args, f"sbhl pull -> {out}")
+    try:
+        _pull_seeds(args, config, seeds, out, info)
+    except KeyboardInterrupt:
+        _interrupted(out, info, resumable=False)
+    except Exception as err:  # noqa: BLE001 - any failure of the run is reported, not traced
+        _failed(out, info, err, "Change the config and run again with --overwrite.")
+    rundir.report(out)
+    return EXIT.ok
+
+
+def _bar(frac: float, width: int = 30) -> str:
+    return "[" + "#" * int(width * min(max(frac, 0.0), 1.0)) + " " * (width - int(width * frac)) + "]"
+
+
+def _pull_seeds(args, config, seeds, out, info):
+    import jax
+
+    from . import rundir
+    from .population import sample_population
+    from .protocol import load_unload
+    from .pull import pull
+
     pp = config.pull
     protocol = load_unload(pp.speed, list(pp.waypoints)) if pp.waypoints else None
     per_seed = []
-    for seed in seeds:
+    started = time.perf_counter()
+    for i, seed in enumerate(seeds):
+        # one jitted pull per seed: the bar advances by seeds; the first one compiles
+        what = "compiling and pulling" if i == 0 else "pulling"
+        _progress_line(args, f"{_bar(i / len(seeds))} seed {seed} ({i + 1}/{len(seeds)}): {what}")
         k_pop, k_theta = jax.random.split(jax.random.PRNGKey(seed))
         pop = sample_population(k_pop, pp.n_polymers, config.population.n_bonds, config.population)
         t0 = time.perf_counter()
@@ -356,16 +481,27 @@ def cmd_pull(args, argv):
             solver=config.solver,
         )
         info["timings"][str(seed)] = {"wall_s": time.perf_counter() - t0}
+        info["timings"][str(seed)]["steps"] = int(res.n_steps)
         per_seed.append(rundir.result_arrays(res))
-        _log(
-            args,
-            f"seed {seed}: {int(res.n_steps)} steps, {info['timings'][str(seed)]['wall_s']:.1f} s",
-        )
+    _progress_line(
+        args,
+        f"{_bar(1.0)} {len(seeds)} seed(s) pulled, {sum(t['steps'] for t in info['timings'].values())} "
+        f"steps ({time.perf_counter() - started:.1f} s)",
+        end=True,
+    )
     rundir.save_npz(out / "results.npz", rundir.stack(per_seed))
     info["status"] = "complete"
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     rundir.write_json(out / "run.json", info)
-    rundir.report(out)
-    return 0
+
+
+def _progress_line(args, text, end=False):
+    """One progress line, redrawn in place (\r) on a terminal, one line per update elsewhere."""
+    if getattr(args, "quiet", False):
+        return
+    tty = sys.stderr.isatty()
+    sys.stderr.write(("\r" + text + ("\n" if end else "")) if tty else text + "\n")
+    sys.stderr.flush()
 
 
 def _parse_param(text):
@@ -380,13 +516,12 @@ def _parse_param(text):
 
 
 def cmd_sweep(args, argv):
-    import jax
-
     from . import rundir, runfile
-    from .simulate import simulate_ensemble
 
     base = runfile.build("simulate", args.preset, args.config, args.set)
     name, values = _parse_param(args.param)
+    if name in ("solver.max_steps",):
+        raise CLIError(f"--param {name}: has no effect on a chain run (it sizes pull's buffer)")
     seeds = _seeds(args)
     # every value's config is built (and checked) before any run starts
     configs = [
@@ -395,6 +530,7 @@ def cmd_sweep(args, argv):
         ).resolved()
         for v in values
     ]
+    _refuse_unused_max_steps(base)
     if base.max_polymers_per_block is None:
         # one padded width for every value (a sweep over D): one compiled program, not one per
         # value; padded slots carry no polymer and the first polymers of a block stay the same
@@ -409,6 +545,28 @@ def cmd_sweep(args, argv):
     old = _prepare(out, args, "sweep", fp, config_toml, spec)
     lengths = [[float(c.fibril.length), float(c.fibril.block_length)] for c in configs]
     info = _open_run(out, args, argv, "sweep", fp, config_toml, old, {**spec, "lengths": lengths})
+    try:
+        _sweep_values(args, name, values, configs, seeds, out, info)
+    except KeyboardInterrupt:
+        _interrupted(out, info, resumable=True)
+    except Exception as err:  # noqa: BLE001 - any failure of the run is reported, not traced
+        _failed(
+            out,
+            info,
+            err,
+            "The values finished before are kept in values/; change the config and run again "
+            "with --overwrite.",
+        )
+    rundir.report(out, args.kappa, args.window)
+    return EXIT.ok
+
+
+def _sweep_values(args, name, values, configs, seeds, out, info):
+    import jax
+
+    from . import rundir
+    from .simulate import simulate_ensemble
+
     (out / "values").mkdir(exist_ok=True)
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
     for i, (v, cfg) in enumerate(zip(values, configs, strict=True)):
@@ -423,9 +581,8 @@ def cmd_sweep(args, argv):
         info["timings"][str(v)] = {"wall_s": time.perf_counter() - t0}
         rundir.write_json(out / "run.json", info)
     info["status"] = "complete"
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     rundir.write_json(out / "run.json", info)
-    rundir.report(out, args.kappa, args.window)
-    return 0
 
 
 def experiments_dir() -> pathlib.Path:
@@ -463,43 +620,141 @@ def cmd_figure(args, argv):
         rc = subprocess.call(cmd, env=env)
         if rc != 0:
             raise CLIError(f"figure {n}: {script} exited with status {rc}")
-    return 0
+    return EXIT.ok
+
+
+FIT_FILES = ("run.json", "report.json", "report.md", "overlay.png")
+
+
+def _prepare_fit_out(out: pathlib.Path, args):
+    """Refuse an --out that holds anything (a simulate run, an older fit) unless --overwrite."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise CLIError(f"--out {out} is a file, not a folder")
+    if any(out.iterdir()):
+        if not args.overwrite:
+            raise CLIError(
+                f"{out} is not empty (it holds {', '.join(sorted(p.name for p in out.iterdir())[:4])}"
+                f"{', ...' if len(list(out.iterdir())) > 4 else ''}); pass --overwrite to replace "
+                "what a run wrote there, or choose another --out"
+            )
+        for name in (*RUN_FILES, *FIT_FILES):
+            for path in out.glob(name):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
+def _warn(args, msg):
+    sys.stderr.write(f"sbhl {args.command}: warning: {msg}\n")
+    sys.stderr.flush()
+
+
+def _load_fit_curves(args):
+    """The curves of every file and folder named; a folder's unreadable files are skipped with a
+    warning each (or refused with --strict), a named file that cannot be read is refused."""
+    from .afm import io as afm_io
+
+    readable = (ValueError, ImportError, OSError)  # the loaders wrap everything else into these
+    curves, unreadable = [], []
+    for f in args.files:
+        p = pathlib.Path(f)
+        if not p.exists():
+            raise CLIError(f"no such AFM file or folder: {f}")
+        if not p.is_dir():
+            try:
+                curves += afm_io.load_afm(p)
+            except readable as err:
+                raise CLIError(_first_line(err)) from None
+            continue
+        files = afm_io.curve_files(p)
+        if not files:
+            raise CLIError(
+                f"{p}: folder holds no curve files (suffixes "
+                f"{', '.join(afm_io.TEXT_SUFFIXES + afm_io.VENDOR_SUFFIXES)})"
+            )
+        for g in files:
+            try:
+                curves += afm_io.load_afm(g)
+            except readable as err:
+                if args.strict:
+                    raise CLIError(f"{_first_line(err)} (--strict: no file is skipped)") from None
+                _warn(args, f"skipped unreadable file: {_first_line(err)}")
+                unreadable.append({"file": str(g), "error": _first_line(err)})
+    if not curves:
+        raise CLIError(
+            f"no readable curves in {', '.join(args.files)} ({len(unreadable)} file(s) skipped)"
+        )
+    return curves, unreadable
 
 
 def cmd_fit(args, argv):
+    import warnings
+
     import sbhl_jax as sb
 
-    if not hasattr(sb, "fit_afm") or not hasattr(sb, "load_afm"):
-        raise CLIError("sbhl fit needs sbhl_jax.afm.fit_afm, not yet merged")
     from . import rundir
-
-    missing = [f for f in args.files if not pathlib.Path(f).exists()]
-    if missing:
-        raise CLIError(f"no such AFM file: {', '.join(missing)}")
-    if args.max_curves is not None and args.max_curves < 1:
-        raise CLIError(f"--max-curves must be >= 1, got {args.max_curves}")
-    curves = [c for f in args.files for c in sb.load_afm(f)]
-    if args.max_curves is not None:
-        curves = curves[: args.max_curves]
     from .afm import report as afm_report
 
-    fit = sb.fit_afm(curves, speed=args.speed, max_iter=args.max_iter)
     out = _out_dir(args, "fit")
+    _prepare_fit_out(out, args)
+    curves, unreadable = _load_fit_curves(args)
+    if args.max_curves is not None:
+        curves = curves[: args.max_curves]
+    info = {
+        "kind": "fit",
+        "files": args.files,
+        "n_curves": len(curves),
+        "unreadable_files": unreadable,
+        "status": "running",
+        **rundir.provenance(argv),
+    }
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            fit = sb.fit_afm(
+                curves,
+                speed=args.speed,
+                max_iter=args.max_iter,
+                progress=(lambda msg: _log(args, msg)),
+            )
+        except ValueError as err:  # curves the fit cannot use (no peaks, ...): bad input
+            raise CLIError(_first_line(err)) from None
+        except KeyboardInterrupt:
+            raise
+        except Exception as err:  # noqa: BLE001 - a failed fit is reported, not traced
+            out.mkdir(parents=True, exist_ok=True)
+            _failed(out, info, err, "Check the curves (sb.load_afm, afm.preprocess).")
+    for w in caught:  # one line each, without the source line Python would print
+        if "did not converge" not in str(w.message) and "max_iter" not in str(w.message):
+            _warn(args, str(w.message))
+    report = fit.report
+    report["n_unreadable"] = len(unreadable)
+    report["unreadable_files"] = unreadable
     out.mkdir(parents=True, exist_ok=True)
-    afm_report.save_report(fit.report, out)
+    afm_report.save_report(report, out)
     afm_report.plot_overlay(fit, path=out / "overlay.png")
-    rundir.write_json(
-        out / "run.json", {"kind": "fit", "files": args.files, **rundir.provenance(argv)}
-    )
-    print(afm_report.report_markdown(fit.report))
-    return 0
+    info["status"] = "complete" if report["converged"] else "not_converged"
+    info["converged"] = bool(report["converged"])
+    info["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rundir.write_json(out / "run.json", info)
+    print(afm_report.report_markdown(report))
+    _log(args, f"sbhl fit -> {out} (report.md, report.json, overlay.png, run.json)")
+    if not report["converged"]:
+        _warn(
+            args,
+            f"the fit did not converge ({report.get('result', 'max_iter reached')}; --max-iter "
+            f"{args.max_iter}): the values are where it stopped, uncertainties unavailable; "
+            f"exit status {int(EXIT.not_converged)}",
+        )
+        return EXIT.not_converged
+    return EXIT.ok
 
 
 def cmd_report(args, argv):
     from . import rundir
 
     rundir.report(args.run_dir, args.kappa, args.window)
-    return 0
+    return EXIT.ok
 
 
 COMMANDS = {
@@ -513,7 +768,7 @@ COMMANDS = {
 
 
 def main(argv=None) -> int:
-    """Entry point of `sbhl`; returns the exit status (2 for bad input, with a message)."""
+    """Entry point of `sbhl`; returns the exit status (`EXIT`: 2 for bad input, with a message)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(argv)
     import jax
@@ -523,14 +778,31 @@ def main(argv=None) -> int:
     from .rundir import RunDirError
     from .runfile import ConfigError
 
+    def error(msg):
+        sys.stderr.write(f"sbhl {args.command}: error: {msg}\n")
+
     try:
-        return COMMANDS[args.command](args, argv)
+        check_args(args)
+        return int(COMMANDS[args.command](args, argv))
     except (CLIError, ConfigError, CheckpointMismatch, RunDirError) as err:
-        sys.stderr.write(f"sbhl {args.command}: error: {err}\n")
-        return 2
+        error(err)
+        return int(EXIT.bad_input)
+    except RunFailed as err:
+        error(err)
+        return int(EXIT.failed)
+    except KeyboardInterrupt as err:
+        error(str(err) or "interrupted")
+        return int(EXIT.interrupted)
     except BrokenPipeError:  # `sbhl report DIR | head`: the reader left, nothing is wrong
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python docs' recipe
-        return 0
+        return int(EXIT.ok)
+    except Exception as err:
+        # a bug, not bad input: one line by default; SBHL_TRACEBACK=1 shows where
+        if os.environ.get("SBHL_TRACEBACK") == "1":
+            raise
+        error(f"internal error: {type(err).__name__}: {_first_line(err)} (set SBHL_TRACEBACK=1 "
+              "for the traceback, and please report it)")
+        return int(EXIT.failed)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_closed_interval, check_positive, is_concrete
+from ._validation import (
+    check_closed_interval,
+    check_int,
+    check_number,
+    check_positive,
+    is_concrete,
+    show,
+)
 
 #: Unit conversion: 1 GPa = 1e3 pN/nm^2.
 GPA = 1e3
@@ -113,15 +120,14 @@ class FibrilParams(eqx.Module):
         for name in ("hardening_unmineralized", "hardening_mineralized"):
             v = getattr(self, name)
             if is_concrete(v) and not (np.isfinite(float(v)) and float(v) >= 0):
-                raise ValueError(f"FibrilParams.{name} must be finite and >= 0, got {v!r}")
-        if self.n_blocks < 2:
-            raise ValueError(f"FibrilParams.n_blocks must be >= 2, got {self.n_blocks!r}")
+                raise ValueError(f"FibrilParams.{name} must be finite and >= 0, got {show(v)}")
+        check_int("FibrilParams", "n_blocks", self.n_blocks, 2)
         if is_concrete(self.failure_strain_unmineralized) and float(
             self.failure_strain_unmineralized
         ) <= float(self.yield_strain):
             raise ValueError(
                 "FibrilParams.failure_strain_unmineralized "
-                f"({self.failure_strain_unmineralized!r}) must exceed yield_strain ({self.yield_strain!r})"
+                f"({show(self.failure_strain_unmineralized)}) must exceed yield_strain ({show(self.yield_strain)})"
             )
 
     def __init__(self, **kwargs):
@@ -134,7 +140,11 @@ class FibrilParams(eqx.Module):
             if name != "failure_strain_mineralized"
         }
         defaults.update(kwargs)
+        # types first: the failure-strain bisection below would fail on a string, unnamed
+        check_int("FibrilParams", "n_blocks", defaults["n_blocks"], 2)
         for k, v in defaults.items():
+            if k != "n_blocks":
+                check_number("FibrilParams", k, v)
             setattr(self, k, v)
         eps_f_min = kwargs.get("failure_strain_mineralized")
         if eps_f_min is None:
@@ -159,7 +169,7 @@ class FibrilParams(eqx.Module):
         }
         for k, v in vals.items():
             if not np.isfinite(v):
-                raise ValueError(f"FibrilParams.{k} must be finite, got {v!r}")
+                raise ValueError(f"FibrilParams.{k} must be finite, got {show(v)}")
         ey = vals["yield_strain"]
         w0 = energy_to_failure(
             vals["modulus_unmineralized"],

@@ -14,9 +14,11 @@ import equinox as eqx
 from ._validation import (
     check_choice,
     check_count,
+    check_int,
     check_open_interval,
     check_positive,
     is_concrete,
+    show,
 )
 
 #: Boltzmann constant in pN·nm/K.
@@ -76,6 +78,7 @@ class PopulationParams(eqx.Module):
     def __check_init__(self):
         check_positive("PopulationParams", "density", self.density)
         check_count("PopulationParams", "n_bonds", self.n_bonds)
+        check_int("PopulationParams", "n_bonds", self.n_bonds, 0)
         check_positive("PopulationParams", "lc_min", self.lc_min)
         check_positive("PopulationParams", "lc_max", self.lc_max)
         check_positive("PopulationParams", "hidden_coeff", self.hidden_coeff)
@@ -83,14 +86,14 @@ class PopulationParams(eqx.Module):
         if is_concrete(self.lc_min) and is_concrete(self.lc_max):
             if float(self.lc_min) > float(self.lc_max):
                 raise ValueError(
-                    f"PopulationParams.lc_min ({self.lc_min!r}) must not exceed "
-                    f"lc_max ({self.lc_max!r})"
+                    f"PopulationParams.lc_min ({show(self.lc_min)}) must not exceed "
+                    f"lc_max ({show(self.lc_max)})"
                 )
             if float(self.min_initial_length) >= float(self.lc_min):
                 raise ValueError(
                     "PopulationParams.min_initial_length "
-                    f"({self.min_initial_length!r}) must be below lc_min "
-                    f"({self.lc_min!r})"
+                    f"({show(self.min_initial_length)}) must be below lc_min "
+                    f"({show(self.lc_min)})"
                 )
 
 
@@ -137,16 +140,19 @@ class SolverParams(eqx.Module):
             check_positive("SolverParams", name, getattr(self, name))
         check_positive("SolverParams", "growth", self.growth)
         if is_concrete(self.growth) and float(self.growth) < 1.0:
-            raise ValueError(f"SolverParams.growth must be >= 1, got {self.growth!r}")
+            raise ValueError(f"SolverParams.growth must be >= 1, got {show(self.growth)}")
         check_count("SolverParams", "max_steps", self.max_steps)
         check_count("SolverParams", "max_trials", self.max_trials)
+        check_int("SolverParams", "max_steps", self.max_steps, 2)
+        check_int("SolverParams", "max_trials", self.max_trials, 1)
+        check_int("SolverParams", "newton_max_iter", self.newton_max_iter, 1)
         if self.max_steps < 2:
             raise ValueError(f"SolverParams.max_steps must be >= 2, got {self.max_steps}")
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):
             if float(self.dt_min) > float(self.dt_max):
                 raise ValueError(
-                    f"SolverParams.dt_min ({self.dt_min!r}) must not exceed "
-                    f"dt_max ({self.dt_max!r})"
+                    f"SolverParams.dt_min ({show(self.dt_min)}) must not exceed "
+                    f"dt_max ({show(self.dt_max)})"
                 )
 
 
@@ -225,14 +231,14 @@ class DynamicParams(eqx.Module):
             check_positive("DynamicParams", name, getattr(self, name))
         if is_concrete(self.local_error_tol) and not float(self.local_error_tol) > 0.0:
             raise ValueError(
-                f"DynamicParams.local_error_tol must be > 0 (inf: off), got {self.local_error_tol!r}"
+                f"DynamicParams.local_error_tol must be > 0 (inf: off), got {show(self.local_error_tol)}"
             )
         check_positive("DynamicParams", "growth", self.growth)
         if is_concrete(self.growth) and float(self.growth) < 1.0:
-            raise ValueError(f"DynamicParams.growth must be >= 1, got {self.growth!r}")
+            raise ValueError(f"DynamicParams.growth must be >= 1, got {show(self.growth)}")
         if is_concrete(self.switch_margin) and not 0.0 <= float(self.switch_margin) < 1.0:
             raise ValueError(
-                f"DynamicParams.switch_margin must lie in [0, 1), got {self.switch_margin!r}"
+                f"DynamicParams.switch_margin must lie in [0, 1), got {show(self.switch_margin)}"
             )
         for name in (
             "max_corrector_iter",
@@ -243,19 +249,20 @@ class DynamicParams(eqx.Module):
             "runaway_min_jumps",
         ):
             check_count("DynamicParams", name, getattr(self, name))
+            check_int("DynamicParams", name, getattr(self, name), 0)
         check_positive("DynamicParams", "runaway_kappa", self.runaway_kappa)
         if self.runaway_window < 1:
             raise ValueError(
-                f"DynamicParams.runaway_window must be >= 1, got {self.runaway_window!r}"
+                f"DynamicParams.runaway_window must be >= 1, got {show(self.runaway_window)}"
             )
         if not isinstance(self.follow_runaway, bool):
             raise TypeError(
-                f"DynamicParams.follow_runaway must be True or False, got {self.follow_runaway!r}"
+                f"DynamicParams.follow_runaway must be True or False, got {show(self.follow_runaway)}"
             )
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):
             if float(self.dt_min) > float(self.dt_max):
                 raise ValueError(
-                    f"DynamicParams.dt_min ({self.dt_min!r}) must not exceed dt_max ({self.dt_max!r})"
+                    f"DynamicParams.dt_min ({show(self.dt_min)}) must not exceed dt_max ({show(self.dt_max)})"
                 )
 
 

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_count, check_positive, is_concrete, require_x64
+from ._validation import check_count, check_positive, is_concrete, require_x64, show
 from .params import PopulationParams
 
 
@@ -95,7 +95,7 @@ def _check_population_values(lc, h, nb, ex):
         i = int(np.argmax(bad))
         raise ValueError(
             "Population: initial available length L0 = Lc - sum(hidden) must be "
-            f"> 0; polymer {i} has L0 = {l0.ravel()[i]!r} nm"
+            f"> 0; polymer {i} has L0 = {show(l0.ravel()[i])} nm"
         )
 
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_positive, is_concrete
+from ._validation import check_positive, is_concrete, show
 
 
 class Protocol(eqx.Module):
@@ -34,8 +34,8 @@ class Protocol(eqx.Module):
             if np.any(np.diff(tn) <= 0):
                 i = int(np.argmax(np.diff(tn) <= 0))
                 raise ValueError(
-                    f"Protocol.times must increase strictly; times[{i + 1}] = {tn[i + 1]!r} "
-                    f"follows {tn[i]!r}"
+                    f"Protocol.times must increase strictly; times[{i + 1}] = {show(tn[i + 1])} "
+                    f"follows {show(tn[i])}"
                 )
         self.times = t
         self.extensions = x

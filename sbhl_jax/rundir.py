@@ -343,11 +343,22 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
     if not info_path.exists():
         raise RunDirError(f"{run_dir} is not a run directory (no run.json)")
     info = read_json(info_path)
-    if info.get("status") != "complete":
+    kind, status = info.get("kind"), info.get("status")
+    if status == "failed":
         raise RunDirError(
-            f"{run_dir}: the run is {info.get('status')!r}; finish it with --resume first"
+            f"{run_dir}: the {kind} run failed: {info.get('error', 'no reason recorded')}; "
+            "nothing to report (run.json)"
         )
-    kind, seeds = info["kind"], info["seeds"]
+    if kind == "fit":
+        return _report_fit(run_dir, info, stream)
+    if status != "complete":
+        how = (
+            "continue it with the same command and --resume"
+            if kind in ("simulate", "sweep")
+            else "run it again with --overwrite"
+        )
+        raise RunDirError(f"{run_dir}: the {kind} run is {status!r}, not complete: {how}")
+    seeds = info["seeds"]
     if kind == "simulate":
         res = simulation_result(load_npz(run_dir / "results.npz"), *info["lengths"])
         metrics = metrics_of_simulation(res, seeds, kappa, window)
@@ -390,6 +401,17 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
     for p in pngs:
         stream.write(f"wrote {p}\n")
     return pngs
+
+
+def _report_fit(run_dir, info, stream) -> list[pathlib.Path]:
+    """A fit directory: its report again (the overlay needs the fit itself: `sbhl fit` draws it)."""
+    md = run_dir / "report.md"
+    if not md.exists():
+        raise RunDirError(f"{run_dir}: a fit directory without report.md")
+    if info.get("status") == "not_converged":
+        stream.write("the fit did not converge: its uncertainties are unavailable\n")
+    stream.write(md.read_text())
+    return sorted(run_dir.glob("*.png"))
 
 
 def _fmt(x):

@@ -25,7 +25,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10 (the `tomli` dependency)
     import tomli as tomllib
 
-from ._validation import check_choice, check_positive
+from ._validation import check_choice, check_int, check_positive, show
 from .chain import ChainConfig, LoadingParams
 from .fibril import FibrilParams
 from .params import THRESHOLD_MODES, DynamicParams, PolymerParams, PopulationParams, SolverParams
@@ -48,8 +48,24 @@ class PullParams(eqx.Module):
         check_positive("PullParams", "speed", self.speed)
         check_positive("PullParams", "x_max", self.x_max)
         check_choice("PullParams", "thresholds", self.thresholds, THRESHOLD_MODES)
-        if self.n_polymers < 1:
-            raise ValueError(f"PullParams.n_polymers must be >= 1, got {self.n_polymers!r}")
+        check_int("PullParams", "n_polymers", self.n_polymers, 1)
+        # extensions from the start: a NaN or negative one would push the polymers through
+        # the surface (or nowhere) and only fail, as NaN forces, deep in the run
+        for i, x in enumerate(self.waypoints):
+            if not (isinstance(x, int | float) and not isinstance(x, bool)):
+                raise TypeError(f"PullParams.waypoints[{i}] must be a number, got {show(x)}")
+            if not (math.isfinite(x) and x >= 0):
+                raise ValueError(
+                    f"PullParams.waypoints[{i}] must be finite and >= 0 nm, got {show(x)}"
+                )
+        for i in range(1, len(self.waypoints)):
+            if self.waypoints[i] == self.waypoints[i - 1]:
+                raise ValueError(
+                    f"PullParams.waypoints[{i}] repeats waypoints[{i - 1}] ({show(self.waypoints[i])}): "
+                    "consecutive waypoints must differ"
+                )
+        if self.waypoints and self.waypoints[0] == 0:
+            raise ValueError("PullParams.waypoints[0] must be > 0 nm (the pull starts at 0)")
 
 
 class PullConfig(eqx.Module):

@@ -238,13 +238,17 @@ def _check_config(config: ChainConfig):
         )
 
 
-def _progress(state, config, started, stream):
+def _progress(state, config, started, stream, final=False):
     t = float(np.max(np.asarray(state.t)))
     crack = float(np.max(np.asarray(state.out.crack_length)))
     frac = min(t / float(np.max(np.asarray(config.loading.duration))), 1.0)
+    if final and not np.any(np.asarray(state.result) == RESULTS.max_trials_reached):
+        # a run ends at full detachment, usually well before loading.duration: it is done
+        frac = 1.0
     bar = "#" * int(30 * frac)
     stream.write(
-        f"\r[{bar:<30}] t = {t:.4f} s  crack = {crack:7.1f} nm  ({_time.perf_counter() - started:5.1f} s)"
+        f"\r[{bar:<30}] {100 * frac:3.0f} %  t = {t:.4f} s  crack = {crack:7.1f} nm  "
+        f"({_time.perf_counter() - started:5.1f} s)"
     )
     stream.flush()
 
@@ -252,18 +256,30 @@ def _progress(state, config, started, stream):
 def _drive(state, tables, config, chunk, progress, done=_done, show=_progress, save=None):
     """Call the jitted `chunk(state, tables)` until every run has ended (`save(state)` after each)."""
     started = _time.perf_counter()
+    if progress:
+        # the first chunk compiles the program (seconds, silent otherwise); later calls reuse it
+        sys.stderr.write("compiling (first chunk; later chunks and seeds reuse it) ...")
+        sys.stderr.flush()
+    first = True
     while not done(state, config):
         state = chunk(state, tables)
         if save is not None:
             save(state)
         if progress:
+            if first:
+                sys.stderr.write(f" {_time.perf_counter() - started:.1f} s\n")
+                first = False
             show(state, config, started, sys.stderr)
     if progress:
+        if first:
+            sys.stderr.write(" nothing to run\n")
+        else:
+            show(state, config, started, sys.stderr, final=True)
         sys.stderr.write("\n")
     return state
 
 
-def _dyn_progress(state, config, started, stream):
+def _dyn_progress(state, config, started, stream, final=False):
     t = float(np.max(np.asarray(state.t - state.t_switch)))
     stream.write(
         f"\r[dynamic] t - t_switch = {t * 1e9:10.3f} ns  steps = {int(np.max(np.asarray(state.n_trials)))}"

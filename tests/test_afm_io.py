@@ -177,9 +177,13 @@ def test_load_afm_directory_list_and_missing_extra(tmp_path, monkeypatch):
     assert [c.name for c in curves] == ["a#0", "a#1", "b", "c"]
     assert len(sb.load_afm([tmp_path / "b.txt", tmp_path / "c.csv"])) == 2
     monkeypatch.setitem(__import__("sys").modules, "afmformats", None)  # not installed
-    (tmp_path / "d.jpk-force").write_bytes(b"\x00")
+    (tmp_path / "d.ibw").write_bytes(b"\x00")
     with pytest.raises(ImportError, match=r"sbhl-jax\[afm\]"):
-        sb.load_afm(tmp_path / "d.jpk-force")
+        sb.load_afm(tmp_path / "d.ibw")
+    # .jpk-force files are read natively (no afmformats): a broken one is a ValueError
+    (tmp_path / "e.jpk-force").write_bytes(b"\x00")
+    with pytest.raises(ValueError, match="e.jpk-force: not a .jpk-force archive"):
+        sb.load_afm(tmp_path / "e.jpk-force")
     with pytest.raises(FileNotFoundError, match="nope"):
         sb.load_afm(tmp_path / "nope.txt")
 

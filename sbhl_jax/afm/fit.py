@@ -380,6 +380,21 @@ def _global_covariance(log_g, log_la, batch, kT, free_l=None):
 _hessians_jit = jax.jit(_curve_hessians)
 
 
+def _progress_writer(progress):
+    """`progress` of `fit_afm` as a function of one message."""
+    if callable(progress):
+        return progress
+    if progress:
+        import sys
+
+        def write(msg):
+            sys.stderr.write(f"fit_afm: {msg}\n")
+            sys.stderr.flush()
+
+        return write
+    return lambda msg: None
+
+
 def fit_afm(
     curves,
     peaks=None,
@@ -395,6 +410,7 @@ def fit_afm(
     gtol: float = 1e-3,
     method: str = "newton",
     points: str = "curve",
+    progress=False,
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
@@ -413,9 +429,13 @@ def fit_afm(
     both stop at a scaled gradient below gtol. points: the samples of the force-curve
     loss: "curve", every sample with fit_from < x <= last rupture + tail (contact region,
     plateaus and tail included); "branches" (prepared curves only), the rising branches
-    with x > 0, the samples `fit_per_peak` fits.
+    with x > 0, the samples `fit_per_peak` fits. progress: True (stage messages on stderr)
+    or a callable taking each message (preprocessing, each stage's loss, scaled gradient
+    norm and time, the report). A fit that did not converge warns, and its uncertainties
+    are NaN with `available` False: a Hessian away from the optimum says nothing about them.
     """
     require_x64()
+    say = _progress_writer(progress)
     if method not in ("newton", "lbfgs"):
         raise ValueError(f"fit_afm: method must be 'newton' or 'lbfgs', got {method!r}")
     t_start = time.perf_counter()
@@ -432,6 +452,7 @@ def fit_afm(
     curve_points = None
     if peaks is None:
         # preprocessing (sbhl_jax.afm.preprocess): contact point, baseline, peaks
+        say(f"preprocessing {len(curves)} curves (contact point, baseline, peaks)")
         prepared = [c if isinstance(c, PreparedCurve) else prepare_curve(c) for c in curves]
         curves = [pc.curve for pc in prepared]
         # the raw maximum of each rising branch: the last sample before the drop
@@ -524,8 +545,20 @@ def fit_afm(
             )
             jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
             t_stage.append(time.perf_counter())
+            say(
+                f"stage {len(t_stage)} ({what[len(t_stage) - 1]}): loss {float(jnp.sum(st.value)):.6g}, "
+                f"|scaled gradient| {float(st.grad_norm):.3g} (gtol {gtol}), {int(st.n_iter)} "
+                f"iterations, {RESULTS(int(st.result)).message.split(':')[0]} "
+                f"({t_stage[-1] - (t_stage[-2] if len(t_stage) > 1 else t_start):.1f} s"
+                f"{', with compilation' if len(t_stage) == 1 else ''})"
+            )
             return st
 
+        what = ("b and the L_k, force curves only", "all parameters, force curves and ruptures")
+        say(
+            f"fitting {len(kept)} curves, {int(np.asarray(batch.peak_mask).sum())} peaks: "
+            "damped Newton, 2 stages (the first compiles, ~5-10 s)"
+        )
         s1 = run(log_g0, log_la0, 0.0, [True, False, False, False, False])
         check(1, s1.theta_g, s1.theta_l)
         # stage 2: everything from there: Newton steps on the exact Hessian need no
@@ -606,8 +639,16 @@ def fit_afm(
     at_bound = (np.asarray(log_g) <= np.asarray(lo) + 1e-9) | (
         np.asarray(log_g) >= np.asarray(hi) - 1e-9
     )
+    if not converged:
+        # the Hessian of a point that is not the optimum is no covariance: say so, not ±0
+        std_log = np.full_like(std_log, np.nan)
     uncertainty = {
-        n: {"std_log": float(s), "plus_minus": float(v * s), "at_bound": bool(b)}
+        n: {
+            "std_log": float(s),
+            "plus_minus": float(v * s),
+            "at_bound": bool(b),
+            "available": bool(converged),
+        }
         for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
     }
     la = np.exp(np.asarray(log_la))
@@ -617,6 +658,7 @@ def fit_afm(
 
     from .report import fit_report
 
+    say("report: residuals and rupture-force statistics")
     result = AFMFitResult(
         params=params,
         uncertainty=uncertainty,

@@ -9,7 +9,15 @@ Formats (docs/afm.md):
   negative) flipped so that tension is positive.
 - Plain CSV (`load_csv`): header `extension_nm,force_pN`, optional `# key: value`
   comment lines (`speed_nm_per_s`, `spring_constant_pN_per_nm`).
-- Anything else through `afmformats` (optional extra `afm`).
+- Text with a unit header line (`load_units_text`): a Bruker NanoScope export,
+  two columns, separation and force, under a line naming their units (`nm  nN`).
+- JPK `.jpk-force` files saved by JPK data processing (`load_jpk_force`): a zip of
+  `header.properties` and binary channels, read natively (afmformats reads raw files only).
+- Anything else through `afmformats` (optional extra `afm`); its errors become ValueError.
+
+Every curve is checked against what an AFM can measure (|force| <= 1e6 pN,
+|extension| <= 1e5 nm): a file read in the wrong units is refused, naming the
+likely mistake, instead of loading as nonsense.
 
 Extensions are the separation the file stores (zero at the surface, as the
 instrument defines it); `preprocess` moves the origin to the detected contact.
@@ -36,6 +44,26 @@ TEXT_SUFFIXES = (".txt", ".dat", ".tsv", ".csv")
 VENDOR_SUFFIXES = (".jpk-force", ".jpk-force-map", ".jpk-qi-data", ".ibw", ".h5", ".hdf5", ".tab")
 
 CSV_COLUMNS = ("extension_nm", "force_pN")
+
+#: Largest magnitudes a single-molecule AFM curve can hold: 1 µN (a cantilever would break
+#: first) and 100 µm (the longest piezo travel). Beyond, the file's units were misread.
+MAX_FORCE_PN = 1e6
+MAX_EXTENSION_NM = 1e5
+
+#: Length and force units of a unit header line, as factors to nm and pN.
+LENGTH_UNITS = {"m": 1e9, "mm": 1e6, "um": 1e3, "µm": 1e3, "nm": 1.0, "pm": 1e-3, "a": 0.1}
+FORCE_UNITS = {"n": 1e12, "mn": 1e9, "un": 1e6, "µn": 1e6, "nn": 1e3, "pn": 1.0, "fn": 1e-3}
+
+#: What each format assumes, for the message when magnitudes say the units were wrong.
+UNIT_HINTS = {
+    "fodis": "a file without a header is read as Fodis columns, force in N and separation in m; "
+    "a file in nm and nN (a Bruker NanoScope export) needs its unit header line, e.g. 'nm  nN'",
+    "csv": "the CSV columns extension_nm and force_pN must hold nm and pN",
+    "jpk": "the JPK '# units:' line must name the columns' units (m, N)",
+    "units": "the unit header line must name the columns' units",
+    "jpk-force": "the .jpk-force conversion properties did not give m and N",
+    "afmformats": "afmformats returned other units than m and N",
+}
 
 
 def _parse_rows(lines, linenos, path, delimiter=None):
@@ -200,6 +228,12 @@ def load_jpk(path) -> AFMCurve:
     else:
         raise ValueError(f"{where}: vDeflection in {f_unit!r}; need N, or m with a springConstant")
 
+    finite = np.isfinite(force) & np.isfinite(data[:, i_x])
+    if not finite.any():
+        raise ValueError(
+            f"{where}: the retract segment's force (vDeflection) or separation is NaN in every "
+            f"one of its {len(force)} rows: nothing to fit"
+        )
     # the JPK header names the retract travel and its duration
     z_start = h.get(
         "force-settings.relative-z-start", header.get("force-settings.relative-z-start")
@@ -232,9 +266,11 @@ def load_jpk(path) -> AFMCurve:
         "header": header,
         "retract_header": h,
     }
+    if not finite.all():  # a few NaN rows (a dropped sample): left out, and counted
+        metadata["dropped_nonfinite_rows"] = int((~finite).sum())
     return AFMCurve(
-        extension=data[:, i_x] * M_TO_NM,
-        force=force,
+        extension=data[finite, i_x] * M_TO_NM,
+        force=force[finite],
         name=path.stem,
         source=str(path),
         speed=speed,
@@ -306,8 +342,234 @@ def save_csv(curve: AFMCurve, path) -> pathlib.Path:
     return path
 
 
+def _unit_factors(tokens):
+    """(length factor to nm, force factor to pN) of a unit header line, or None if it is not one."""
+    if len(tokens) != 2:
+        return None
+    length = LENGTH_UNITS.get(tokens[0].strip("[]()").replace("μ", "µ"))
+    force = FORCE_UNITS.get(tokens[1].strip("[]()").replace("μ", "µ").lower())
+    return None if length is None or force is None else (length, force)
+
+
+def load_units_text(path) -> AFMCurve:
+    """A two-column text curve (separation, force) under a unit header line (`nm  nN`).
+
+    This is how Bruker NanoScope exports a force curve. The sign of the force is
+    decided by the curve's shape, not assumed: the contact region (the smallest
+    separations, where the tip presses on the surface) must come out compressive,
+    i.e. negative, so a file whose contact force is positive (Bruker's repulsive-positive
+    convention) is flipped (`metadata["force_sign_flipped"]`). Rows are put in order of
+    increasing separation, the retraction's order."""
+    path, lines = _read_lines(path)
+    factors, rows, linenos = None, [], []
+    for lineno, line in enumerate(lines, start=1):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        if factors is None:
+            factors = _unit_factors(tokens)
+            if factors is None:
+                raise ValueError(
+                    f"{path}:{lineno}: expected a unit header line naming a length and a force "
+                    f"unit (e.g. 'nm  nN'), got {line.strip()!r}"
+                )
+            unit_line = lineno
+            continue
+        if len(tokens) != 2:
+            raise ValueError(f"{path}:{lineno}: {len(tokens)} columns, the unit header has 2")
+        rows.append(line)
+        linenos.append(lineno)
+    if not rows:
+        raise ValueError(f"{path}: no data rows under the unit header line")
+    data = _parse_rows(rows, linenos, path)
+    if not np.isfinite(data).all():
+        raise ValueError(f"{path}:{linenos[int(np.argmax(~np.isfinite(data).all(1)))]}: non-finite value")
+    x, f = data[:, 0] * factors[0], data[:, 1] * factors[1]
+    order = np.argsort(x, kind="stable")
+    x, f = x[order], f[order]
+    n_contact = max(len(x) // 50, 3)  # the 2 % closest to the surface
+    flip = bool(np.median(f[:n_contact]) > np.median(f[n_contact:]))
+    return AFMCurve(
+        extension=x,
+        force=-f if flip else f,
+        name=path.stem,
+        source=str(path),
+        metadata={
+            "format": "units",
+            "units": lines[unit_line - 1].split(),
+            "force_sign_flipped": flip,
+            "reordered": bool(np.any(order != np.arange(len(order)))),
+        },
+    )
+
+
+def _properties(text: str) -> dict:
+    """A Java .properties text as a dict of strings (JPK headers; `\\:` unescaped)."""
+    out = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line[0] in "#!":
+            continue
+        key, sep, value = line.partition("=")
+        if sep:
+            out[key.strip()] = value.strip().replace("\\:", ":").replace("\\=", "=")
+    return out
+
+
+#: JPK channel data types (big-endian) and whether their values go through the encoder.
+_JPK_DTYPES = {
+    "float-data": ">f4",
+    "float": ">f4",
+    "double-data": ">f8",
+    "double": ">f8",
+    "integer-data": ">i4",
+    "memory-integer-data": ">i4",
+    "short-data": ">i2",
+    "short": ">i2",
+    "memory-short-data": ">i2",
+    "long-data": ">i8",
+}
+
+
+def _jpk_channel(zf, path, seg: str, seg_props: dict, shared: dict, channel: str):
+    """(values in the channel's default calibrated unit, that unit, the conversion chain).
+
+    JPK's recipe: raw numbers -> encoder scaling (integer data) -> the conversions from the
+    base calibration slot up to the default one, each `offset + multiplier * value`."""
+    idx = seg_props.get(f"channel.{channel}.lcd-info.*")
+    if idx is not None:
+        prefix, props = f"lcd-info.{idx}.", shared
+    else:  # files without shared-data keep the channel's description in the segment header
+        prefix, props = f"channel.{channel}.", seg_props
+    info = {k[len(prefix) :]: v for k, v in props.items() if k.startswith(prefix)}
+    kind = info.get("type", seg_props.get(f"channel.{channel}.data.type", ""))
+    if kind == "raster-data":
+        n = int(seg_props[f"channel.{channel}.data.num-points"])
+        start = float(seg_props[f"channel.{channel}.data.start"])
+        step = float(seg_props[f"channel.{channel}.data.step"])
+        return start + step * np.arange(n), info.get("unit.unit", ""), []
+    if kind not in _JPK_DTYPES:
+        raise ValueError(f"{path}: segment {seg}: channel {channel!r} has data type {kind!r}")
+    name = seg_props.get(f"channel.{channel}.data.file.name", f"channels/{channel}.dat")
+    raw = np.frombuffer(zf.read(f"segments/{seg}/{name}"), dtype=_JPK_DTYPES[kind]).astype(float)
+    unit = info.get("unit.unit", "")
+    if "encoder.scaling.multiplier" in info:
+        raw = float(info.get("encoder.scaling.offset", 0.0)) + float(
+            info["encoder.scaling.multiplier"]
+        ) * raw
+        unit = info.get("encoder.scaling.unit.unit", unit)
+    conv = "conversion-set.conversion."
+    target = info.get("conversion-set.conversions.default", "")
+    base = info.get("conversion-set.conversions.base", "")
+    chain = []
+    while target and target != base and info.get(f"{conv}{target}.defined") == "true":
+        chain.append(target)
+        target = info.get(f"{conv}{target}.base-calibration-slot", "")
+        if len(chain) > 10:
+            raise ValueError(f"{path}: channel {channel!r}: circular JPK conversions")
+    for c in reversed(chain):
+        style = info.get(f"{conv}{c}.scaling.style", "offsetmultiplier")
+        if style != "offsetmultiplier":
+            raise ValueError(f"{path}: channel {channel!r}: JPK scaling style {style!r}")
+        raw = float(info.get(f"{conv}{c}.scaling.offset", 0.0)) + float(
+            info[f"{conv}{c}.scaling.multiplier"]
+        ) * raw
+        unit = info.get(f"{conv}{c}.scaling.unit.unit", unit)
+    factors = {c: float(info[f"{conv}{c}.scaling.multiplier"]) for c in chain}
+    return raw, unit, factors
+
+
+def load_jpk_force(path) -> AFMCurve:
+    """The retract segment of a `.jpk-force` file saved by JPK data processing (a zip).
+
+    Read as JPK documents it: `header.properties` (and `shared-data/header.properties`)
+    describe each channel (`lcd-info`: data type, encoder, conversions); each segment has
+    `segment-header.properties` and `channels/<name>.dat`. Separation: tipSampleSeparation
+    (m); force: vDeflection in its force calibration (N), flipped to tension positive;
+    spring constant: the force conversion's multiplier (N/m); speed: relative-z-start /
+    retract-scan-time, as for the text export. The same numbers as `load_jpk` on the
+    file's text export."""
+    import zipfile
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as err:
+        raise ValueError(f"{path}: not a .jpk-force archive (a zip): {err}") from None
+    with zf:
+        names = set(zf.namelist())
+        if "header.properties" not in names:
+            raise ValueError(f"{path}: no header.properties in the archive: not a JPK force file")
+        header = _properties(zf.read("header.properties").decode("latin-1"))
+        shared = {}
+        if "shared-data/header.properties" in names:
+            shared = _properties(zf.read("shared-data/header.properties").decode("latin-1"))
+        segs = sorted(
+            {n.split("/")[1] for n in names if n.startswith("segments/") and n.count("/") >= 2},
+            key=lambda v: int(v) if v.isdigit() else 0,
+        )
+        styles, seg_props = [], {}
+        for seg in segs:
+            key = f"segments/{seg}/segment-header.properties"
+            if key not in names:
+                continue
+            props = _properties(zf.read(key).decode("latin-1"))
+            seg_props[seg] = props
+            styles.append(props.get("force-segment-header.settings.style", ""))
+        if "retract" not in styles:
+            raise ValueError(f"{path}: no retract segment; segment styles found: {styles}")
+        seg = list(seg_props)[styles.index("retract")]
+        props = seg_props[seg]
+        try:
+            x, x_unit, _ = _jpk_channel(zf, path, seg, props, shared, "tipSampleSeparation")
+            d, d_unit, d_factors = _jpk_channel(zf, path, seg, props, shared, "vDeflection")
+        except KeyError as err:
+            raise ValueError(f"{path}: segment {seg}: missing JPK property or file {err}") from None
+    if x_unit != "m" or d_unit != "N":
+        raise ValueError(
+            f"{path}: tipSampleSeparation in {x_unit!r} and vDeflection in {d_unit!r}; need m and N"
+        )
+    if len(x) != len(d):
+        raise ValueError(f"{path}: segment {seg}: {len(x)} separations but {len(d)} forces")
+    spring = d_factors.get("force")  # N/m: JPK's force calibration is F = k · deflection
+    force = -d * N_TO_PN
+    finite = np.isfinite(force) & np.isfinite(x)
+    if not finite.any():
+        raise ValueError(f"{path}: segment {seg}: force or separation is NaN in every row")
+
+    def setting(name):
+        for key in (f"force-scan-series.header.force-settings.{name}", f"force-settings.{name}"):
+            if key in header:
+                try:
+                    return float(header[key])
+                except ValueError:
+                    return None
+        return None
+
+    z_start, t_retract = setting("relative-z-start"), setting("retract-scan-time")
+    speed = abs(z_start) * M_TO_NM / t_retract if z_start and t_retract else None
+    return AFMCurve(
+        extension=x[finite] * M_TO_NM,
+        force=force[finite],
+        name=path.stem,
+        source=str(path),
+        speed=speed,
+        spring_constant=spring * N_PER_M_TO_PN_PER_NM if spring else None,
+        metadata={
+            "format": "jpk-force",
+            "segments": styles,
+            "segment_points": [int(p.get("force-segment-header.num-points", 0)) for p in seg_props.values()],
+            "header": header,
+            "retract_header": props,
+            **({"dropped_nonfinite_rows": int((~finite).sum())} if not finite.all() else {}),
+        },
+    )
+
+
 def _sniff(path, lines_to_read=100):
-    """'jpk', 'csv' or 'fodis' from a text file's first lines."""
+    """'jpk', 'csv', 'units' or 'fodis' from a text file's first lines."""
     with open(path, encoding="utf-8", errors="replace") as fh:
         head = [fh.readline() for _ in range(lines_to_read)]
     for line in head:
@@ -316,8 +578,30 @@ def _sniff(path, lines_to_read=100):
             return "jpk"
         if not s or s.startswith("#"):
             continue
-        return "csv" if s.split(",")[0].strip() == CSV_COLUMNS[0] else "fodis"
+        if s.split(",")[0].strip() == CSV_COLUMNS[0]:
+            return "csv"
+        return "units" if _unit_factors(s.split()) is not None else "fodis"
     return "jpk" if any(line.startswith("#") for line in head) else "fodis"
+
+
+def _check_magnitudes(curves, path, kind):
+    """Refuse curves no AFM produces: their file was read in the wrong units."""
+    for c in curves:
+        f = np.abs(c.force[np.isfinite(c.force)])
+        x = np.abs(c.extension[np.isfinite(c.extension)])
+        f_max = float(f.max()) if f.size else 0.0
+        x_max = float(x.max()) if x.size else 0.0
+        if f_max > MAX_FORCE_PN or x_max > MAX_EXTENSION_NM:
+            what = (
+                f"force reaches {f_max:.3g} pN (an AFM measures below {MAX_FORCE_PN:.0e} pN)"
+                if f_max > MAX_FORCE_PN
+                else f"extension reaches {x_max:.3g} nm (an AFM travels below {MAX_EXTENSION_NM:.0e} nm)"
+            )
+            raise ValueError(
+                f"{path}: curve {c.name!r}: {what}: the units are probably wrong; "
+                f"{UNIT_HINTS.get(kind, '')}"
+            )
+    return curves
 
 
 def _load_afmformats(path) -> list[AFMCurve]:
@@ -328,8 +612,20 @@ def _load_afmformats(path) -> list[AFMCurve]:
             f"{path}: reading {path.suffix or 'this'} files needs afmformats: "
             "pip install 'sbhl-jax[afm]'"
         ) from err
+    try:
+        # afmformats signals unreadable files with exceptions derived from BaseException (not
+        # Exception), which `except Exception` lets through: every one becomes our ValueError
+        data = list(afmformats.load_data(path))
+    except (KeyboardInterrupt, SystemExit, GeneratorExit):
+        raise
+    except BaseException as err:  # noqa: BLE001 - see above
+        text = str(err).strip().splitlines()
+        raise ValueError(
+            f"{path}: afmformats cannot read it: {type(err).__name__}"
+            + (f": {text[0]}" if text else "")
+        ) from None
     curves = []
-    for k, fd in enumerate(afmformats.load_data(path)):
+    for k, fd in enumerate(data):
         retract = np.asarray(fd["segment"], dtype=bool)  # afmformats: 0 approach, 1 retract
         if not retract.any():
             raise ValueError(f"{path}: curve {k} has no retract segment")
@@ -364,14 +660,35 @@ def _load_afmformats(path) -> list[AFMCurve]:
 
 def _load_file(path) -> list[AFMCurve]:
     path = pathlib.Path(path)
-    if path.suffix.lower() in TEXT_SUFFIXES:
-        kind = "csv" if path.suffix.lower() == ".csv" else _sniff(path)
+    suffix = path.suffix.lower()
+    if suffix in TEXT_SUFFIXES:
+        if path.is_file() and path.stat().st_size == 0:
+            raise ValueError(f"{path}: empty file")
+        kind = "csv" if suffix == ".csv" else _sniff(path)
         if kind == "jpk":
-            return [load_jpk(path)]
-        if kind == "csv":
-            return [load_csv(path)]
-        return load_fodis(path)
-    return _load_afmformats(path)
+            curves = [load_jpk(path)]
+        elif kind == "csv":
+            curves = [load_csv(path)]
+        elif kind == "units":
+            curves = [load_units_text(path)]
+        else:
+            curves = load_fodis(path)
+    elif suffix == ".jpk-force":
+        kind, curves = "jpk-force", [load_jpk_force(path)]
+    else:
+        kind, curves = "afmformats", _load_afmformats(path)
+    return _check_magnitudes(curves, path, kind)
+
+
+def curve_files(directory) -> list[pathlib.Path]:
+    """The files of a directory `load_afm` reads (sorted, not recursing, no hidden files)."""
+    return sorted(
+        f
+        for f in pathlib.Path(directory).iterdir()
+        if f.is_file()
+        and not f.name.startswith(".")
+        and f.suffix.lower() in TEXT_SUFFIXES + VENDOR_SUFFIXES
+    )
 
 
 def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
@@ -384,13 +701,7 @@ def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
     if isinstance(path, (str, os.PathLike)):
         p = pathlib.Path(path)
         if p.is_dir():
-            files = sorted(
-                f
-                for f in p.iterdir()
-                if f.is_file()
-                and not f.name.startswith(".")
-                and f.suffix.lower() in TEXT_SUFFIXES + VENDOR_SUFFIXES
-            )
+            files = curve_files(p)
             if not files:
                 raise ValueError(f"{p}: directory holds no curve files")
             return [c for f in files for c in _load_file(f)]

@@ -124,8 +124,9 @@ def fit_report(
             {
                 "parameter": name,
                 "value": float(getattr(result.params, name)),
-                "plus_minus": u["plus_minus"],
-                "std_log10": u["std_log"] / np.log(10.0),
+                # None (JSON null) where the fit did not converge: no uncertainty is known
+                "plus_minus": u["plus_minus"] if u.get("available", True) else None,
+                "std_log10": u["std_log"] / np.log(10.0) if u.get("available", True) else None,
                 "start": float(getattr(start, name)),
                 "at_bound": u["at_bound"],
             }
@@ -144,6 +145,7 @@ def fit_report(
         "iterations": n_iter,
         "iterations_stage1": n_iter_stage1,
         "converged": n_iter < max_iter if converged is None else converged,
+        "uncertainty_available": all(u.get("available", True) for u in result.uncertainty.values()),
         "seconds": seconds,
         "seconds_fit": seconds_fit,
         "ks_pit": st["ks_pit"],
@@ -172,12 +174,24 @@ def report_markdown(report: dict) -> str:
     ]
     for row in report["table"]:
         flag = " (at bound)" if row["at_bound"] else ""
+        pm = "n/a" if row["plus_minus"] is None else f"{row['plus_minus']:.2g}"
+        sl = "n/a" if row["std_log10"] is None else f"{row['std_log10']:.2g}"
         lines.append(
-            f"| {row['parameter']} | {row['value']:.4g}{flag} | {row['plus_minus']:.2g} | "
-            f"{row['std_log10']:.2g} | {row['start']:.4g} | {_UNITS[row['parameter']]} |"
+            f"| {row['parameter']} | {row['value']:.4g}{flag} | {pm} | "
+            f"{sl} | {row['start']:.4g} | {_UNITS[row['parameter']]} |"
+        )
+    lines.append("")
+    if not report.get("converged", True):
+        lines.append(
+            f"- **not converged** ({report.get('result', 'max_iter reached')}): the values are "
+            "where the optimiser stopped; uncertainties unavailable"
+        )
+    if report.get("n_unreadable"):
+        lines.append(
+            f"- {report['n_unreadable']} unreadable file(s) skipped: "
+            + "; ".join(f"{u['file']} ({u['error']})" for u in report["unreadable_files"])
         )
     lines += [
-        "",
         f"- curves: {report['n_fitted']} fitted, {report['n_skipped']} skipped (no peaks); "
         f"{report['n_peaks']} peaks; {report['n_parameters']} parameters",
         f"- residual RMS {report['residual_rms_pN']:.2f} pN (median noise estimate "
@@ -219,8 +233,8 @@ def plot_overlay(result, indices=None, path=None, stats=None):
         ax.plot(xs, result.model_force(i, xs), "r-", lw=1.0, label="model")
         ax.set_title(result.names[i], fontsize=8)
         ax.set_xlabel("extension (nm)")
+        ax.set_ylabel("force (pN)")  # on every panel: each has its own force scale
         ax.set_xlim(0.0, x[m].max())
-    axes[0].set_ylabel("force (pN)")
     axes[0].legend(fontsize=7)
     ax = axes[-1]
     bins = np.linspace(0, max(stats["observed_force"].max(), 1.0) * 1.2, 30)
@@ -229,6 +243,7 @@ def plot_overlay(result, indices=None, path=None, stats=None):
         stats["predicted_force"].ravel(), bins=bins, density=True, histtype="step", label="model"
     )
     ax.set_xlabel("rupture force (pN)")
+    ax.set_ylabel("probability density (1/pN)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     if path is not None:
