@@ -775,7 +775,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)  # the Bell rates overflow float32
     from .checkpoint import CheckpointMismatch
-    from .rundir import RunDirError
+    from .rundir import FailedRunError, RunDirError
     from .runfile import ConfigError
 
     def error(msg):
@@ -784,6 +784,9 @@ def main(argv=None) -> int:
     try:
         check_args(args)
         return int(COMMANDS[args.command](args, argv))
+    except FailedRunError as err:  # `sbhl report` of a run that failed: says what failed
+        error(err)
+        return int(EXIT.failed)
     except (CLIError, ConfigError, CheckpointMismatch, RunDirError) as err:
         error(err)
         return int(EXIT.bad_input)

@@ -49,6 +49,10 @@ class RunDirError(ValueError):
     """A run directory that is missing, incomplete or of another kind."""
 
 
+class FailedRunError(RunDirError):
+    """A run directory whose run failed (run.json says why): `sbhl report` exits 1 on it."""
+
+
 # ---------------------------------------------------------------------------- files
 
 
@@ -153,8 +157,23 @@ def result_arrays(res) -> dict:
 
 
 def stack(results: list[dict]) -> dict:
-    """Per-seed array dicts stacked on a leading seed axis."""
-    return {k: np.stack([r[k] for r in results]) for k in results[0]}
+    """Per-seed array dicts stacked on a leading seed axis.
+
+    Pull results are trimmed to their own number of steps, which differs from seed to
+    seed: shorter ones are padded at the end (NaN, or 0 for integers), past `n_steps`,
+    where no reader looks."""
+    out = {}
+    for k in results[0]:
+        arrays = [np.asarray(r[k]) for r in results]
+        if arrays[0].ndim and len({a.shape for a in arrays}) > 1:
+            n = max(a.shape[0] for a in arrays)
+            fill = {"f": np.nan, "c": np.nan}.get(arrays[0].dtype.kind, 0)
+            arrays = [
+                np.concatenate([a, np.full((n - a.shape[0], *a.shape[1:]), fill, a.dtype)])
+                for a in arrays
+            ]
+        out[k] = np.stack(arrays)
+    return out
 
 
 def simulation_result(arrays: dict, fibril_length: float, block_length: float) -> SimulationResult:
@@ -345,7 +364,7 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
     info = read_json(info_path)
     kind, status = info.get("kind"), info.get("status")
     if status == "failed":
-        raise RunDirError(
+        raise FailedRunError(
             f"{run_dir}: the {kind} run failed: {info.get('error', 'no reason recorded')}; "
             "nothing to report (run.json)"
         )

@@ -91,6 +91,12 @@ def _read_lines(path):
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        if b"\x00" in fh.read(4096):  # text exports hold no NUL byte; binaries nearly always do
+            raise ValueError(
+                f"{path}: a binary file, not a text export (vendor binaries need their own "
+                f"suffix: {', '.join(VENDOR_SUFFIXES)})"
+            )
     with open(path, encoding="utf-8", errors="replace") as fh:
         return path, fh.read().splitlines()
 

@@ -1,0 +1,293 @@
+"""Bad input, failed runs and feedback of the `sbhl` command line (issue 13).
+
+Bad input is refused before any work: `cli.main` returns 2 (it is what the console
+script passes to `sys.exit`, so a returned status means no traceback escaped), with
+one `sbhl CMD: error: ...` line, and nothing is left on disk. Run-time failures go
+through a subprocess of the real entry point: exit 1, no traceback, run.json "failed"
+with the reason, and `sbhl report` saying what failed.
+"""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sbhl_jax import cli
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def one_error_line(err: str, command: str) -> str:
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert "Traceback" not in err
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"sbhl {command}: error: "), err
+    return lines[0]
+
+
+def run_entry_point(argv, env, cwd):
+    """`python -m sbhl_jax.cli ...`: the module the `sbhl` script runs, in a fresh process."""
+    return subprocess.run(
+        [sys.executable, "-m", "sbhl_jax.cli", *argv],
+        env=env,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+# ---------------------------------------------------------------- simulate, pull, sweep, report
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["simulate", "--kappa", "nan"], "--kappa must be finite and > 0, got nan"),
+        (["simulate", "--kappa", "inf"], "--kappa must be finite and > 0, got inf"),
+        (["simulate", "--kappa", "-1"], "--kappa must be finite and > 0, got -1.0"),
+        (["simulate", "--window", "0"], "--window must be >= 1 (jumps), got 0"),
+        (["simulate", "--window", "-3"], "--window must be >= 1 (jumps), got -3"),
+        (["simulate", "--first-seed", "-1"], "--first-seed must be >= 0, got -1"),
+        (["simulate", "--resume", "--overwrite"], "--resume continues the run in --out"),
+        (["simulate", "--set", "solver.max_steps=100"], "solver.max_steps = 100 has no effect"),
+        (["simulate", "--set", "output_rows=0"], "ChainConfig.output_rows must be >= 2, got 0"),
+        (["simulate", "--set", "output_rows=-1"], "ChainConfig.output_rows must be >= 2, got -1"),
+        (
+            ["pull", "--set", "pull.waypoints=[100, nan]"],
+            "PullParams.waypoints[1] must be finite and >= 0 nm, got nan",
+        ),
+        (
+            ["pull", "--set", "pull.waypoints=[100, -40]"],
+            "PullParams.waypoints[1] must be finite and >= 0 nm, got -40.0",
+        ),
+        (["pull", "--first-seed", "-1"], "--first-seed must be >= 0"),
+        (
+            ["sweep", "--param", "population.density=2,3", "--kappa", "nan"],
+            "--kappa must be finite and > 0",
+        ),
+        (
+            ["sweep", "--param", "solver.max_steps=100,200"],
+            "solver.max_steps: has no effect on a chain run",
+        ),
+        (
+            ["sweep", "--param", "population.density=2,3", "--set", "solver.max_steps=7"],
+            "solver.max_steps = 7 has no effect",
+        ),
+    ],
+)
+def test_bad_options_refused_before_any_work(tmp_path, capsys, argv, message):
+    out = tmp_path / "run"
+    assert cli.main([*argv, "--preset", "smoke", "--out", str(out), "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err, argv[0])
+    assert message in line
+    assert "np.float64" not in line
+    assert not out.exists()
+
+
+def test_report_options_and_missing_folder(tmp_path, capsys):
+    assert cli.main(["report", str(tmp_path), "--window", "0"]) == 2
+    assert "--window must be >= 1" in one_error_line(capsys.readouterr().err, "report")
+    assert cli.main(["report", str(tmp_path / "none")]) == 2
+    assert "is not a run directory" in one_error_line(capsys.readouterr().err, "report")
+
+
+@pytest.fixture(scope="module")
+def env(subprocess_env):
+    return subprocess_env
+
+
+def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env):
+    out = tmp_path / "sim"
+    argv = ["simulate", "--preset", "smoke", "--set", "solver.max_trials=300", "--out", str(out)]
+    p = run_entry_point(argv, env, tmp_path)
+    assert p.returncode == 1
+    assert "Traceback" not in p.stderr
+    assert "compiling" in p.stderr  # said before the silent seconds of compilation
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("sbhl simulate: error: the run failed: RuntimeError: ")
+    assert "max_trials" in last and "--overwrite" in last and "--resume" not in last
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "failed" and "max_trials" in info["error"]
+    assert not (out / "results.npz").exists()
+    # the report says what failed (exit 1: the run failed), and --resume is refused
+    r = run_entry_point(["report", str(out)], env, tmp_path)
+    assert r.returncode == 1
+    line = one_error_line(r.stderr, "report")
+    assert "the simulate run failed: RuntimeError" in line and "max_trials" in line
+    assert cli.main([*argv, "--resume", "--quiet"]) == 2
+
+
+def test_failed_pull_marks_run_json(tmp_path, env, capsys):
+    out = tmp_path / "pull"
+    argv = ["pull", "--preset", "smoke", "--set", "solver.max_steps=5", "--out", str(out)]
+    p = run_entry_point([*argv, "--quiet"], env, tmp_path)
+    assert p.returncode == 1
+    line = one_error_line(p.stderr, "pull")
+    assert "the run failed: RuntimeError" in line and "max_steps" in line
+    assert "--resume" not in line  # pull has none
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "failed" and "output buffer full" in info["error"]
+    assert cli.main(["report", str(out)]) == 1
+    assert "the pull run failed" in one_error_line(capsys.readouterr().err, "report")
+
+
+def test_pull_shows_a_bar(tmp_path, capsys):
+    out = tmp_path / "pull"
+    assert cli.main(["pull", "--preset", "smoke", "--seeds", "2", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "seed 0 (1/2): compiling and pulling" in err and "seed 1 (2/2)" in err
+    assert "[" + "#" * 30 + "] 2 seed(s) pulled" in err
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+
+
+def test_failed_sweep_marks_run_json(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--preset", "smoke", "--param", "population.density=2.5"]
+    assert cli.main([*argv, "--set", "solver.max_trials=200", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "compiling" in err and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("sbhl sweep: error: the run failed: ")
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "failed" and "max_trials" in info["error"]
+
+
+# ---------------------------------------------------------------- fit
+
+
+def _jpk_text(path, force_value="{f:.17g}"):
+    """A tiny JPK text export (retract only) whose force column is `force_value`."""
+    x = np.linspace(0.0, 100e-9, 50)
+    rows = "\n".join(f"{v:.17g} {force_value.format(f=-1e-11)}" for v in x)
+    path.write_text(
+        "# TEXT EXPORT\n# segmentIndex: 0\n# segment: retract\n"
+        "# columns: tipSampleSeparation vDeflection\n# units: m N\n" + rows + "\n"
+    )
+    return path
+
+
+def _flat_csv(path):
+    x = np.linspace(-5.0, 200.0, 400)
+    f = np.where(x < 0, 300.0 * x, 0.0) + np.random.default_rng(0).normal(0, 3.0, x.size)
+    path.write_text("extension_nm,force_pN\n" + "\n".join(f"{a},{b}" for a, b in zip(x, f)))
+    return path
+
+
+FIT_FILES = {
+    "empty.txt": (lambda p: p.write_text(""), "empty file"),
+    "blank.txt": (lambda p: p.write_text("\n   \n\n"), "no data rows"),
+    "binary.txt": (lambda p: p.write_bytes(bytes(range(256)) * 4), "binary.txt: a binary file, not a text export"),
+    "token.txt": (lambda p: p.write_text("1e-10 2e-9\n3e-10 abc\n"), ":2: not a number: 'abc'"),
+    "columns.csv": (lambda p: p.write_text("x,force\n1,2\n"), "lacks ['extension_nm', 'force_pN']"),
+    "header.csv": (lambda p: p.write_text("extension_nm,force_pN\n"), "no data rows"),
+    "nan.txt": (lambda p: _jpk_text(p, "nan"), "NaN in every one of its 50 rows"),
+    "flat.csv": (_flat_csv, "none of the 1 curves has peaks"),
+    "units.txt": (
+        lambda p: p.write_text("469.4 -0.04\n469.3 -0.03\n0.1 2.1\n"),
+        "the units are probably wrong",
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FIT_FILES))
+def test_fit_bad_file_is_one_line_exit_2(tmp_path, capsys, name):
+    make, message = FIT_FILES[name]
+    path = tmp_path / name
+    make(path)
+    out = tmp_path / "fit"
+    assert cli.main(["fit", str(path), "--out", str(out), "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err, "fit")
+    assert message in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "option, message",
+    [
+        (["--speed", "0"], "--speed must be finite and > 0 nm/s, got 0.0"),
+        (["--speed", "-500"], "--speed must be finite and > 0 nm/s, got -500.0"),
+        (["--speed", "nan"], "--speed must be finite and > 0 nm/s, got nan"),
+        (["--max-iter", "-1"], "--max-iter must be >= 0"),
+        (["--max-curves", "0"], "--max-curves must be >= 1"),
+    ],
+)
+def test_fit_bad_options(tmp_path, capsys, option, message):
+    path = _flat_csv(tmp_path / "c.csv")
+    out = tmp_path / "fit"
+    assert cli.main(["fit", str(path), *option, "--out", str(out)]) == 2
+    assert message in one_error_line(capsys.readouterr().err, "fit")
+    assert not out.exists()
+
+
+def test_fit_empty_folder_and_folder_of_unreadable_files(tmp_path, capsys):
+    folder = tmp_path / "curves"
+    folder.mkdir()
+    assert cli.main(["fit", str(folder), "--out", str(tmp_path / "fit")]) == 2
+    assert "folder holds no curve files" in one_error_line(capsys.readouterr().err, "fit")
+    (folder / "empty.txt").write_text("")
+    assert cli.main(["fit", str(folder), "--out", str(tmp_path / "fit")]) == 2
+    err = capsys.readouterr().err
+    assert "warning: skipped unreadable file" in err
+    assert "no readable curves" in err.strip().splitlines()[-1]
+    assert not (tmp_path / "fit").exists()
+
+
+def test_fit_refuses_an_existing_folder(tmp_path, capsys):
+    out = tmp_path / "sim"
+    out.mkdir()
+    (out / "run.json").write_text('{"kind": "simulate", "status": "complete"}')
+    (out / "results.npz").write_bytes(b"keep")
+    path = _flat_csv(tmp_path / "c.csv")
+    assert cli.main(["fit", str(path), "--out", str(out)]) == 2
+    line = one_error_line(capsys.readouterr().err, "fit")
+    assert "is not empty" in line and "--overwrite" in line
+    assert (out / "results.npz").read_bytes() == b"keep"  # untouched
+
+
+def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir):
+    """--max-iter 0: a warning, uncertainties unavailable, exit 3; the folder's unreadable
+    files are skipped with a warning each and counted in the report (--strict refuses)."""
+    folder = tmp_path / "curves"
+    folder.mkdir()
+    (folder / "a.txt").write_bytes((afm_dir / "fodis" / "jpk-force-save-0441.txt").read_bytes())
+    (folder / "b_empty.txt").write_text("")
+    _jpk_text(folder / "c_nan.txt", "nan")
+    out = tmp_path / "fit"
+    rc = cli.main(["fit", str(folder), "--max-iter", "0", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 3 == cli.EXIT.not_converged
+    err = captured.err
+    assert "Traceback" not in err
+    assert err.count("warning: skipped unreadable file") == 2
+    for stage in ("preprocessing 1 curves", "stage 1", "stage 2", "report: residuals"):
+        assert stage in err
+    assert "loss" in err and "|scaled gradient|" in err
+    assert f"sbhl fit -> {out}" in err  # the output folder, named at the end
+    assert err.strip().splitlines()[-1].startswith("sbhl fit: warning: the fit did not converge")
+    report = json.loads((out / "report.json").read_text())
+    assert report["converged"] is False and report["uncertainty_available"] is False
+    assert all(row["plus_minus"] is None for row in report["table"])
+    assert report["n_unreadable"] == 2
+    assert [pathlib.Path(u["file"]).name for u in report["unreadable_files"]] == [
+        "b_empty.txt",
+        "c_nan.txt",
+    ]
+    assert "not converged" in captured.out and "| n/a |" in captured.out
+    assert "2 unreadable file(s) skipped" in (out / "report.md").read_text()
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "not_converged" and info["kind"] == "fit"
+    assert (out / "overlay.png").stat().st_size > 0
+    # `sbhl report` of a fit folder prints its report again
+    assert cli.main(["report", str(out)]) == 0
+    assert "did not converge" in capsys.readouterr().out
+    # --strict: the first unreadable file fails the fit, before any work
+    assert cli.main(["fit", str(folder), "--strict", "--out", str(tmp_path / "strict")]) == 2
+    line = one_error_line(capsys.readouterr().err, "fit")
+    assert "b_empty.txt: empty file (--strict" in line
+    assert not (tmp_path / "strict").exists()
+    # the existing output folder needs --overwrite
+    assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 2
+    assert "--overwrite" in one_error_line(capsys.readouterr().err, "fit")
