@@ -143,7 +143,7 @@ class FibrilParams(eqx.Module):
         # types first: the failure-strain bisection below would fail on a string, unnamed
         check_int("FibrilParams", "n_blocks", defaults["n_blocks"], 2)
         for k, v in defaults.items():
-            if k != "n_blocks":
+            if k != "n_blocks" and not (k == "failure_strain_mineralized" and v is None):
                 check_number("FibrilParams", k, v)
             setattr(self, k, v)
         eps_f_min = kwargs.get("failure_strain_mineralized")

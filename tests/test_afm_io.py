@@ -385,3 +385,117 @@ def test_fit_per_peak_on_sawtooth():
     assert noisy.rms_total == pytest.approx(10.0, rel=0.15)
     assert (np.abs(noisy.persistence_length - SAW_P) < 4 * noisy.persistence_length_se).all()
     assert (np.abs(noisy.contour_length - SAW_LC) < 4 * noisy.contour_length_se + 0.5).all()
+
+
+# ---------------------------------------------------------------- vendor files, units, errors
+
+
+def test_jpk_force_files_load_as_their_text_exports(afm_dir):
+    """The five .jpk-force files (zip: header.properties, binary channels, conversions) give the
+    retract curve of their text exports: the same samples, speed and spring constant."""
+    files = sorted((afm_dir / "fodis" / "jpk-force").glob("force-save-*.jpk-force"))
+    if not files:
+        pytest.skip(f"no .jpk-force files in {afm_dir / 'fodis' / 'jpk-force'}")
+    assert len(files) == 5
+    for path in files:
+        (binary,) = sb.load_afm(path)
+        (text,) = sb.load_afm(afm_dir / "fodis" / f"jpk-{path.stem}.txt")
+        assert binary.metadata["format"] == "jpk-force"
+        assert binary.metadata["segments"] == ["extend", "pause", "retract"]
+        assert len(binary) == len(text) == 4096
+        # the export prints 8 digits; the separation is a float32 around its 15 µm offset
+        np.testing.assert_allclose(binary.extension, text.extension, rtol=0, atol=1e-3)  # nm
+        np.testing.assert_allclose(binary.force, text.force, rtol=1e-6, atol=1e-3)  # pN
+        assert binary.speed == pytest.approx(text.speed, rel=1e-12) == 500.0
+        assert binary.spring_constant == pytest.approx(text.spring_constant, rel=1e-12)
+
+
+def test_jpk_force_broken_archive_named(tmp_path):
+    import zipfile
+
+    path = tmp_path / "x.jpk-force"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("segments/0/segment-header.properties", "force-segment-header.num-points=1\n")
+    with pytest.raises(ValueError, match=re.escape(f"{path}: no header.properties")):
+        sb.load_afm(path)
+
+
+def test_bruker_text_export_with_unit_header(afm_dir):
+    path = afm_dir / "bruker" / "Bruker_extracted_file1.txt"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    (curve,) = sb.load_afm(path)
+    assert curve.metadata["units"] == ["nm", "nN"] and curve.metadata["format"] == "units"
+    assert len(curve) == 2048
+    assert np.all(np.diff(curve.extension) >= 0)  # put in retraction order
+    assert 0.0 < curve.extension[0] < 1.0 and 469.0 < curve.extension[-1] < 470.0  # nm
+    # nN -> pN, and the sign fixed by the shape: the contact presses (negative, ~ -2 nN),
+    # the sawtooth pulls (positive, ~ 100 pN)
+    assert curve.metadata["force_sign_flipped"] is True
+    assert -2300.0 < curve.force[:20].mean() < -1900.0
+    far = (curve.extension > 10.0) & (curve.extension < 100.0)
+    assert 100.0 < curve.force[far].max() < 150.0
+
+
+def test_implausible_magnitudes_name_the_unit_mistake(tmp_path, afm_dir):
+    path = afm_dir / "bruker" / "Bruker_extracted_file1.txt"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    bare = tmp_path / "bruker_no_header.txt"
+    bare.write_text("\n".join(path.read_text().splitlines()[1:]) + "\n")  # a temporary copy
+    with pytest.raises(ValueError) as err:
+        sb.load_afm(bare)
+    msg = str(err.value)
+    assert msg.startswith(f"{bare}: curve 'bruker_no_header#0': force reaches 4.69e+14 pN")
+    assert "units are probably wrong" in msg and "unit header line" in msg
+    # the same for an extension: a CSV in m read as nm
+    save_csv(sb.AFMCurve(np.array([0.0, 2e5]), np.array([0.0, 10.0]), name="m"), tmp_path / "m.csv")
+    with pytest.raises(ValueError, match=r"extension reaches 2e\+05 nm.*extension_nm"):
+        sb.load_afm(tmp_path / "m.csv")
+    # a unit header line that names no known units is an error on its line
+    (tmp_path / "u.txt").write_text("nm  nN\n1 2\n")
+    assert sb.load_afm(tmp_path / "u.txt")[0].force[0] == pytest.approx(2000.0)
+    (tmp_path / "v.txt").write_text("nm  kg\n1 2\n")
+    with pytest.raises(ValueError, match=r"v.txt:1: not a number: 'nm'"):
+        sb.load_afm(tmp_path / "v.txt")
+
+
+def test_jpk_all_nan_force_refused_at_load(tmp_path):
+    x, f = _curve(20, 4)
+    _write_jpk(tmp_path / "a.txt", [("retract", x, np.full_like(f, np.nan))])
+    with pytest.raises(ValueError, match="force .vDeflection. or separation is NaN in every one"):
+        sb.load_afm(tmp_path / "a.txt")
+    # a few NaN rows are left out and counted
+    f[3] = np.nan
+    _write_jpk(tmp_path / "b.txt", [("retract", x, f)])
+    (curve,) = sb.load_afm(tmp_path / "b.txt")
+    assert len(curve) == 19 and curve.metadata["dropped_nonfinite_rows"] == 1
+
+
+def test_third_party_reader_errors_become_value_errors(tmp_path, monkeypatch):
+    """afmformats signals unreadable files with a BaseException subclass, which
+    `except Exception` does not catch; the loader turns it into its ValueError."""
+    import types
+
+    class ReaderError(BaseException):
+        pass
+
+    def load_data(path):
+        raise ReaderError("make sure you are working with raw data")
+
+    fake = types.SimpleNamespace(load_data=load_data)
+    monkeypatch.setitem(__import__("sys").modules, "afmformats", fake)
+    path = tmp_path / "x.ibw"
+    path.write_bytes(b"\x00\x01")
+    with pytest.raises(ValueError) as err:
+        sb.load_afm(path)
+    assert str(err.value) == (
+        f"{path}: afmformats cannot read it: ReaderError: make sure you are working with raw data"
+    )
+
+    def interrupted(path):
+        raise KeyboardInterrupt
+
+    fake.load_data = interrupted  # Ctrl-C is not a reader error
+    with pytest.raises(KeyboardInterrupt):
+        sb.load_afm(path)

@@ -2,6 +2,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import sbhl_jax as sb
@@ -109,3 +110,51 @@ def test_entry_points_need_float64():
         env={"JAX_ENABLE_X64": "0", "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"},
     )
     assert out.stdout.strip() == "True"
+
+
+@pytest.mark.parametrize(
+    "build, error, message",
+    [
+        (lambda: sb.PopulationParams(density="10"), TypeError, "PopulationParams.density must be a number, got '10'"),
+        (lambda: sb.PolymerParams(alpha0=None), TypeError, "PolymerParams.alpha0 must be a number, got None"),
+        (lambda: sb.FibrilParams(n_blocks=3.5), TypeError, "FibrilParams.n_blocks must be an integer, got 3.5"),
+        (lambda: sb.FibrilParams(n_blocks=1), ValueError, "FibrilParams.n_blocks must be >= 2, got 1"),
+        (lambda: sb.FibrilParams(side="wide"), TypeError, "FibrilParams.side must be a number, got 'wide'"),
+        (lambda: sb.PopulationParams(n_bonds=2.0), TypeError, "PopulationParams.n_bonds must be an integer, got 2.0"),
+        (lambda: sb.SolverParams(max_trials=1.5e5), TypeError, "SolverParams.max_trials must be an integer, got 150000.0"),
+        (lambda: sb.ChainConfig(output_rows=-1), ValueError, "ChainConfig.output_rows must be >= 2, got -1"),
+        (lambda: sb.ChainConfig(output_rows=10.0), TypeError, "ChainConfig.output_rows must be an integer, got 10.0"),
+        (lambda: sb.ChainConfig(max_polymers_per_block=0), ValueError, "ChainConfig.max_polymers_per_block must be >= 1"),
+        (
+            lambda: sb.ChainConfig(population={"density": 3}),
+            TypeError,
+            "ChainConfig.population must be a PopulationParams, got dict {'density': 3}",
+        ),
+        (lambda: sb.ChainConfig(fibril=sb.PolymerParams()), TypeError, "ChainConfig.fibril must be a FibrilParams"),
+        (lambda: sb.PolymerParams(kT=np.float64(-1.0)), ValueError, "PolymerParams.kT must be finite and > 0, got -1.0"),
+    ],
+)
+def test_constructors_check_types_and_name_field_and_value(build, error, message):
+    """Refused where the object is built, naming field and value as typed (no np.float64(...))."""
+    with pytest.raises(error) as err:
+        build()
+    assert message in str(err.value)
+    assert "np." not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "waypoints, message",
+    [
+        ((100.0, float("nan")), "PullParams.waypoints[1] must be finite and >= 0 nm, got nan"),
+        ((100.0, -40.0), "PullParams.waypoints[1] must be finite and >= 0 nm, got -40.0"),
+        ((100.0, 100.0), "PullParams.waypoints[1] repeats waypoints[0]"),
+        ((0.0, 50.0), "PullParams.waypoints[0] must be > 0 nm"),
+    ],
+)
+def test_pull_waypoints_checked(waypoints, message):
+    from sbhl_jax.runfile import PullParams
+
+    with pytest.raises(ValueError) as err:
+        PullParams(waypoints=waypoints)
+    assert message in str(err.value)
+    assert PullParams(waypoints=(100.0, 40.0, 300.0)).waypoints == (100.0, 40.0, 300.0)
