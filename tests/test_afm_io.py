@@ -499,3 +499,13 @@ def test_third_party_reader_errors_become_value_errors(tmp_path, monkeypatch):
     fake.load_data = interrupted  # Ctrl-C is not a reader error
     with pytest.raises(KeyboardInterrupt):
         sb.load_afm(path)
+
+
+def test_afmformats_errors_wrapped_without_its_traceback(tmp_path, capfd):
+    pytest.importorskip("afmformats", reason="optional extra 'afm' not installed")
+    for name, content in (("bad.ibw", b"\x00\x01garbage"), ("bad.tab", b"garbage")):
+        path = tmp_path / name
+        path.write_bytes(content)
+        with pytest.raises(ValueError, match=re.escape(f"{path}: afmformats cannot read it: ")):
+            sb.load_afm(path)
+    assert "Traceback" not in capfd.readouterr().err  # afmformats logs one unless silenced

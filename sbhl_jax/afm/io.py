@@ -618,6 +618,13 @@ def _load_afmformats(path) -> list[AFMCurve]:
             f"{path}: reading {path.suffix or 'this'} files needs afmformats: "
             "pip install 'sbhl-jax[afm]'"
         ) from err
+    import logging
+
+    # afmformats logs a full traceback for every file it cannot read (logger.exception)
+    # before raising: the error below says it in one line instead
+    log = logging.getLogger("afmformats")
+    level = log.level
+    log.setLevel(logging.CRITICAL + 1)
     try:
         # afmformats signals unreadable files with exceptions derived from BaseException (not
         # Exception), which `except Exception` lets through: every one becomes our ValueError
@@ -630,6 +637,8 @@ def _load_afmformats(path) -> list[AFMCurve]:
             f"{path}: afmformats cannot read it: {type(err).__name__}"
             + (f": {text[0]}" if text else "")
         ) from None
+    finally:
+        log.setLevel(level)
     curves = []
     for k, fd in enumerate(data):
         retract = np.asarray(fd["segment"], dtype=bool)  # afmformats: 0 approach, 1 retract
