@@ -56,3 +56,9 @@ from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch
 from .simulate import simulate_ensemble as simulate_ensemble
 from .simulate import stack_configs as stack_configs
+
+# the command line's modules, so that `sb.runfile`, `sb.rundir` and `sb.cli` are there
+# after `import sbhl_jax as sb` (the README's API table); last, as they import the above
+from . import runfile as runfile  # noqa: E402
+from . import rundir as rundir  # noqa: E402
+from . import cli as cli  # noqa: E402

@@ -43,10 +43,13 @@ EXAMPLES = {
   sbhl report runs/fig6         # metrics.json and the PNGs again, from results.npz
   sbhl report runs/fig6 --kappa 2 --window 3
 """,
-    "fit": """examples (the Fodis curves: see the README's "AFM force curves" for where to get them):
-  sbhl fit data/afm/fodis/CNGA1_104_selected.txt --max-curves 8 --out runs/fit
-  sbhl fit data/afm/fodis/ --out runs/jpk     # a folder: its unreadable files are skipped
+    "fit": """examples (public curves: git clone https://github.com/galvanetto/Fodis ../Fodis,
+Apache-2.0; the README's "AFM force curves" says more):
+  sbhl fit "../Fodis/Datasets/TXT universal import files/104_CNGA1_selected.txt" --max-curves 8 --out runs/fit
+  sbhl fit "../Fodis/Datasets/JPK example files/jpk-force" --out runs/jpk   # a folder (--strict)
   sbhl fit my_curve.csv --speed 1000 --out runs/mine --overwrite
+
+exit status: 0 converged, 2 bad input, 3 not converged (uncertainties unavailable), 1 failed
 """,
 }
 

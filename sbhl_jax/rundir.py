@@ -225,24 +225,34 @@ def summarise(rows: list[dict]) -> dict:
 # ---------------------------------------------------------------------------- figures
 
 
-def draw_simulation(out, res: SimulationResult, seeds) -> list[pathlib.Path]:
+#: Line styles that tell seeds apart where their curves overlap (colour alone hides one
+#: seed's curve exactly under another's).
+SEED_STYLES = ("-", "--", "-.", ":")
+
+
+def draw_simulation(out, res: SimulationResult, seeds, title: str = "") -> list[pathlib.Path]:
     """crack length vs time, f_avg vs edge displacement, energies vs time (one line per seed)."""
-    fig, (ax_c, ax_f, ax_e) = plotting.figure(1, 3, figsize=(14, 4))
+    fig, (ax_c, ax_f, ax_e) = plotting.figure(1, 3, figsize=(14, 4.3))
     for i, seed in enumerate(seeds):
         r = index(res, i)
         k = int(r.n_outputs)
         t = np.asarray(r.time)[:k]
         t_j, c_j = exact_crack_jumps(r.block_detach_time, r.block_length)
+        style = {"color": f"C{i % 10}", "ls": SEED_STYLES[i % len(SEED_STYLES)], "alpha": 0.8}
         ax_c.step(
             np.concatenate([[0.0], t_j]),
             np.concatenate([[0.0], c_j]),
             where="post",
-            lw=0.9,
+            lw=1.1,
             label=f"seed {seed}",
+            **style,
         )
-        ax_f.plot(np.asarray(r.edge_displacement)[:k], np.asarray(r.f_avg)[:k], lw=0.9)
-        ax_e.plot(t, np.asarray(r.energy["external_work"])[:k], lw=0.9, color=f"C{i}")
-        ax_e.plot(t, np.asarray(r.energy["dissipated"])[:k], lw=0.9, ls="--", color=f"C{i}")
+        ax_f.plot(np.asarray(r.edge_displacement)[:k], np.asarray(r.f_avg)[:k], lw=1.1, **style)
+        # here the line style says work or dissipated; the seeds differ by colour (and alpha)
+        ax_e.plot(t, np.asarray(r.energy["external_work"])[:k], lw=1.1, color=f"C{i % 10}",
+                  alpha=0.8)
+        ax_e.plot(t, np.asarray(r.energy["dissipated"])[:k], lw=1.1, ls="--",
+                  color=f"C{i % 10}", alpha=0.8)
     ax_c.set_xlabel("time (s)")
     ax_c.set_ylabel("crack length (nm)")
     ax_c.legend(frameon=False, fontsize=7)
@@ -250,8 +260,37 @@ def draw_simulation(out, res: SimulationResult, seeds) -> list[pathlib.Path]:
     ax_f.set_ylabel("f_avg (pN/nm)")
     ax_e.set_xlabel("time (s)")
     ax_e.set_ylabel("energy (pN·nm): work —, dissipated --")
+    if title:
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return [plotting.save(fig, pathlib.Path(out) / "simulation.png")]
+
+
+def case_title(run_dir, info) -> str:
+    """What a chain run computed, for its figure's title: preset, chain, layer, seeds."""
+    path = pathlib.Path(run_dir) / "config.toml"
+    try:
+        from .runfile import tomllib
+
+        c = tomllib.loads(path.read_text())
+    except (OSError, ValueError):
+        c = {}
+    fib, pop = c.get("fibril", {}), c.get("population", {})
+    seeds = info.get("seeds", [])
+    seed_text = (
+        f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}" if seeds else ""
+    )
+    parts = [
+        f"{fib.get('n_blocks', '?')} blocks of {fib.get('length', float('nan')) / fib.get('n_blocks', 1):.4g} nm",
+        f"D = {pop.get('density', '?')}/nm",
+        f"N = {pop.get('n_bonds', '?')}",
+        f"φ = {fib.get('mineralization', '?')}",
+        str(c.get("thresholds", "deterministic")),
+        seed_text,
+    ]
+    return f"sbhl {info.get('kind', 'simulate')} (preset {info.get('preset', '?')}): " + ", ".join(
+        p for p in parts if p
+    )
 
 
 def draw_pull(out, res: PullResult, seeds) -> list[pathlib.Path]:
@@ -268,19 +307,61 @@ def draw_pull(out, res: PullResult, seeds) -> list[pathlib.Path]:
 
 SWEEP_PANELS = ("stable_speed", "critical_length", "peak_f_avg", "energy_dissipated")
 
+#: Units of the parameters a sweep is usually over (run-file units: nm, pN, s).
+PARAM_UNITS = {
+    "population.density": "polymers/nm",
+    "population.n_bonds": "bonds per polymer",
+    "population.lc_min": "nm",
+    "population.lc_max": "nm",
+    "population.hidden_coeff": "-",
+    "fibril.mineralization": "φ, 0 to 1",
+    "fibril.length": "nm",
+    "fibril.n_blocks": "blocks",
+    "fibril.side": "nm",
+    "fibril.yield_strain": "-",
+    "fibril.modulus_unmineralized": "pN/nm²",
+    "fibril.modulus_mineralized": "pN/nm²",
+    "loading.speed": "nm/s",
+    "loading.duration": "s",
+    "polymer.kT": "pN·nm",
+    "polymer.persistence_length": "nm",
+    "polymer.alpha0": "1/s",
+    "polymer.beta0": "1/s",
+    "polymer.alpha_end": "1/s",
+    "polymer.dx_break": "nm",
+    "polymer.dx_form": "nm",
+    "polymer.dx_end": "nm",
+}
+
+
+def param_label(param: str) -> str:
+    unit = PARAM_UNITS.get(param)
+    return f"{param} ({unit})" if unit else f"{param} (run-file units: nm, pN, s)"
+
 
 def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
-    """Mean ± std over seeds of four metrics vs the swept value."""
-    fig, axes = plotting.figure(1, len(SWEEP_PANELS), figsize=(4 * len(SWEEP_PANELS), 3.6))
+    """Mean ± std over seeds of four metrics vs the swept value; a point computed from fewer
+    seeds than the run has (a metric undefined for some of them) is hollow, with its n."""
+    fig, axes = plotting.figure(1, len(SWEEP_PANELS), figsize=(4 * len(SWEEP_PANELS), 3.8))
     x = np.asarray(values, float)
+    n_seeds = len(rows_by_value[0])
     for ax, key in zip(axes, SWEEP_PANELS, strict=True):
         s = [summarise(rows)[key] for rows in rows_by_value]
         mean = np.array([np.nan if d["mean"] is None else d["mean"] for d in s])
         std = np.array([np.nan if d["std"] is None else d["std"] for d in s])
+        n = np.array([d["n"] for d in s])
         ax.errorbar(x, mean, yerr=std, marker="o", capsize=3, color="tab:red")
-        ax.set_xlabel(param)
+        fewer = (n < n_seeds) & np.isfinite(mean)
+        if fewer.any():
+            ax.plot(x[fewer], mean[fewer], "o", mfc="white", mec="tab:red", ms=8, zorder=3,
+                    label="fewer seeds")
+            for xi, yi, ni in zip(x[fewer], mean[fewer], n[fewer], strict=True):
+                ax.annotate(f"n = {ni}", (xi, yi), textcoords="offset points", xytext=(4, 6),
+                            fontsize=7)
+            ax.legend(frameon=False, fontsize=7)
+        ax.set_xlabel(param_label(param))
         ax.set_ylabel(f"{key} ({UNITS[key]})")
-    fig.suptitle(f"mean ± std over {len(rows_by_value[0])} seeds")
+    fig.suptitle(f"mean ± std over {n_seeds} seeds (hollow: over fewer, n shown)")
     fig.tight_layout()
     return [plotting.save(fig, pathlib.Path(out) / "sweep.png")]
 
@@ -382,7 +463,7 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
         res = simulation_result(load_npz(run_dir / "results.npz"), *info["lengths"])
         metrics = metrics_of_simulation(res, seeds, kappa, window)
         write_json(run_dir / "metrics.json", metrics)
-        pngs = draw_simulation(run_dir, res, seeds)
+        pngs = draw_simulation(run_dir, res, seeds, case_title(run_dir, info))
         for k in (
             "initiation_time",
             "stable_speed",

@@ -46,6 +46,7 @@ def reference(tmp_path_factory, env):
     p = run_cli(["simulate", "--preset", "smoke", "--chunk-size", CHUNK, "--out", str(out)], env)
     _, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
+    (out.parent / "reference.stderr").write_text(err)  # what the user saw (test_progress_...)
     return out
 
 
@@ -162,6 +163,36 @@ def test_run_directory_holds_everything(reference):
     assert int(res.n_attached[0, k - 1]) == 0
     work = res.energy["external_work"][0, k - 1]
     assert abs(res.energy["balance_error"][0, k - 1]) < 1e-2 * work
+
+
+def test_progress_says_compiling_and_ends_at_100_percent(reference):
+    """The run ends at full detachment, long before loading.duration: its bar reads 100 %."""
+    err = (reference.parent / "reference.stderr").read_text()
+    assert err.index("compiling") < err.index("t = ")  # said before the silent compilation
+    bars = [b for b in err.replace("\r", "\n").splitlines() if b.startswith("[")]
+    assert bars[-1].startswith("[" + "#" * 30 + "] 100 %")
+    assert "100 %" not in bars[0]
+    info = json.loads((reference / "run.json").read_text())
+    assert info["status"] == "complete"
+
+
+def test_simulation_figure_names_the_case_and_tells_seeds_apart(reference, monkeypatch):
+    from sbhl_jax import plotting
+
+    figs = []
+    monkeypatch.setattr(plotting, "save", lambda fig, path: figs.append(fig) or path)
+    info = json.loads((reference / "run.json").read_text())
+    res = rundir.simulation_result(read_npz(reference / "results.npz"), *info["lengths"])
+    two = jax.tree.map(lambda a: np.concatenate([a, a]), res)  # seed 1 = seed 0: overlapping
+    rundir.draw_simulation(reference, two, [0, 1], rundir.case_title(reference, info))
+    (fig,) = figs
+    title = fig._suptitle.get_text()
+    assert title.startswith("sbhl simulate (preset smoke): 8 blocks of 20 nm, D = 2.5/nm, N = 2")
+    crack, force, _ = fig.axes
+    for ax in (crack, force):
+        a, b = ax.get_lines()[:2]
+        assert a.get_linestyle() != b.get_linestyle()  # the second seed is not hidden
+        assert a.get_alpha() < 1
 
 
 def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, capsys):

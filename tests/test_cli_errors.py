@@ -247,12 +247,19 @@ def test_fit_refuses_an_existing_folder(tmp_path, capsys):
     assert (out / "results.npz").read_bytes() == b"keep"  # untouched
 
 
-def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir):
+def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     """--max-iter 0: a warning, uncertainties unavailable, exit 3; the folder's unreadable
     files are skipped with a warning each and counted in the report (--strict refuses)."""
+    from sbhl_jax.afm import report as afm_report
+
+    figures = []
+    draw = afm_report.plot_overlay
+    monkeypatch.setattr(afm_report, "plot_overlay", lambda *a, **k: figures.append(draw(*a, **k)))
     folder = tmp_path / "curves"
     folder.mkdir()
-    (folder / "a.txt").write_bytes((afm_dir / "fodis" / "jpk-force-save-0441.txt").read_bytes())
+    for name in ("0441", "0446"):  # temporary copies of the shared data, never in the repo
+        src = afm_dir / "fodis" / f"jpk-force-save-{name}.txt"
+        (folder / f"a{name}.txt").write_bytes(src.read_bytes())
     (folder / "b_empty.txt").write_text("")
     _jpk_text(folder / "c_nan.txt", "nan")
     out = tmp_path / "fit"
@@ -262,7 +269,7 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir):
     err = captured.err
     assert "Traceback" not in err
     assert err.count("warning: skipped unreadable file") == 2
-    for stage in ("preprocessing 1 curves", "stage 1", "stage 2", "report: residuals"):
+    for stage in ("preprocessing 2 curves", "stage 1", "stage 2", "report: residuals"):
         assert stage in err
     assert "loss" in err and "|scaled gradient|" in err
     assert f"sbhl fit -> {out}" in err  # the output folder, named at the end
@@ -280,6 +287,10 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir):
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "not_converged" and info["kind"] == "fit"
     assert (out / "overlay.png").stat().st_size > 0
+    (fig,) = figures  # force labelled on every curve panel, the histogram's density too
+    *curve_axes, hist = fig.axes
+    assert len(curve_axes) == 2 and all(ax.get_ylabel() == "force (pN)" for ax in curve_axes)
+    assert hist.get_ylabel() == "probability density (1/pN)"
     # `sbhl report` of a fit folder prints its report again
     assert cli.main(["report", str(out)]) == 0
     assert "did not converge" in capsys.readouterr().out
@@ -291,3 +302,61 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir):
     # the existing output folder needs --overwrite
     assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 2
     assert "--overwrite" in one_error_line(capsys.readouterr().err, "fit")
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _capture_figures(monkeypatch):
+    from sbhl_jax import plotting
+
+    figs = []
+    monkeypatch.setattr(plotting, "save", lambda fig, path: figs.append(fig) or path)
+    return figs
+
+
+def test_sweep_figure_units_and_points_from_fewer_seeds(monkeypatch):
+    from sbhl_jax import rundir
+
+    figs = _capture_figures(monkeypatch)
+    row = {k: 1.0 for k in rundir.SCALARS}
+    short = {**row, "stable_speed": None}  # a metric undefined for one seed
+    rundir.draw_sweep(".", "population.density", [5.0, 10.0], [[row, row], [row, short]])
+    (fig,) = figs
+    ax_speed = fig.axes[0]
+    assert ax_speed.get_xlabel() == "population.density (polymers/nm)"
+    assert [t.get_text() for t in ax_speed.texts] == ["n = 1"]  # the hollow point says its n
+    assert not fig.axes[1].texts  # critical_length has both seeds everywhere
+    assert "hollow: over fewer" in fig._suptitle.get_text()
+    assert rundir.param_label("dynamic.beta") == "dynamic.beta (run-file units: nm, pN, s)"
+
+
+# ---------------------------------------------------------------- the README's claims
+
+
+def test_readme_api_table_names_exist():
+    """Every name in the README's API table is an attribute after `import sbhl_jax as sb`."""
+    import re
+
+    import sbhl_jax as sb
+
+    text = (ROOT / "README.md").read_text()
+    table = text[text.index("API overview (all in `sbhl_jax`)") :].split("\n\n")[1]
+    names = set()
+    for row in table.splitlines()[2:]:
+        first = row.split("|")[1]
+        names |= {re.sub(r"\(.*", "", n) for n in re.findall(r"`([^`]+)`", first)}
+    assert {"runfile.build", "rundir.simulation_result", "cli.main", "cli.EXIT"} <= names
+    for name in sorted(names):
+        obj = sb
+        for part in name.split("."):
+            assert hasattr(obj, part), f"README names sb.{name}, which does not exist"
+            obj = getattr(obj, part)
+
+
+def test_readme_fit_paths_and_data_source():
+    text = (ROOT / "README.md").read_text()
+    assert "github.com/galvanetto/Fodis" in text and "Apache License 2.0" in text
+    assert 'info = rundir.read_json(DIR / "run.json")' in text  # the snippet defines `info`
+    assert "`sbhl fit` gives the 1.35x fit" in text
+    assert "../shared/data/afm/*.csv" not in cli.EXAMPLES["fit"]
