@@ -38,8 +38,12 @@ from .wlc import wlc_tangent as wlc_tangent
 
 __version__ = "0.1.0"
 
+# `sb.rundir`, `sb.runfile` (and `sb.cli`, below): the command line's modules are attributes
+# after `import sbhl_jax as sb`, as the README's API table says
 from . import afm as afm
 from . import metrics as metrics
+from . import rundir as rundir
+from . import runfile as runfile
 from .afm import AFMCurve as AFMCurve
 from .afm import load_afm as load_afm
 from .afm.fit import AFMFitResult as AFMFitResult
@@ -57,8 +61,12 @@ from .simulate import simulate_batch as simulate_batch
 from .simulate import simulate_ensemble as simulate_ensemble
 from .simulate import stack_configs as stack_configs
 
-# the command line's modules, so that `sb.runfile`, `sb.rundir` and `sb.cli` are there
-# after `import sbhl_jax as sb` (the README's API table); last, as they import the above
-from . import runfile as runfile  # noqa: E402
-from . import rundir as rundir  # noqa: E402
-from . import cli as cli  # noqa: E402
+
+def __getattr__(name):
+    # `sb.cli` on first use: imported here eagerly, `python -m sbhl_jax.cli` would find the
+    # module already loaded and warn (runpy's RuntimeWarning) on every run
+    if name == "cli":
+        import importlib
+
+        return importlib.import_module(".cli", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -232,10 +232,18 @@ def _prepare(out: pathlib.Path, args, kind: str, fingerprint: str, config_toml: 
         return read_json(info_path)
     if info_path.exists():
         if not args.overwrite:
-            raise CLIError(
-                f"{out} already holds a run; pass --resume to continue it, --overwrite to replace it, "
-                "or choose another --out"
-            )
+            try:
+                old = read_json(info_path)
+            except ValueError:  # not JSON: still somebody's run.json, kept
+                old = {}
+            status = old.get("status")
+            if status == "failed":
+                what = f"a failed run ({old.get('error')}); pass --overwrite to replace it"
+            elif status == "complete" or not hasattr(args, "resume"):
+                what = f"a {status} run; pass --overwrite to replace it"
+            else:  # running (or killed) and interrupted runs of simulate and sweep continue
+                what = "a run; pass --resume to continue it, --overwrite to replace it"
+            raise CLIError(f"{out} already holds {what}, or choose another --out")
         # only what a run writes: --out may be a folder that holds other things too
         for name in RUN_FILES:
             for path in out.glob(name):
@@ -451,7 +459,9 @@ def cmd_pull(args, argv):
 
 
 def _bar(frac: float, width: int = 30) -> str:
-    return "[" + "#" * int(width * min(max(frac, 0.0), 1.0)) + " " * (width - int(width * frac)) + "]"
+    return (
+        "[" + "#" * int(width * min(max(frac, 0.0), 1.0)) + " " * (width - int(width * frac)) + "]"
+    )
 
 
 def _pull_seeds(args, config, seeds, out, info):
@@ -806,8 +816,10 @@ def main(argv=None) -> int:
         # a bug, not bad input: one line by default; SBHL_TRACEBACK=1 shows where
         if os.environ.get("SBHL_TRACEBACK") == "1":
             raise
-        error(f"internal error: {type(err).__name__}: {_first_line(err)} (set SBHL_TRACEBACK=1 "
-              "for the traceback, and please report it)")
+        error(
+            f"internal error: {type(err).__name__}: {_first_line(err)} (set SBHL_TRACEBACK=1 "
+            "for the traceback, and please report it)"
+        )
         return int(EXIT.failed)
 
 

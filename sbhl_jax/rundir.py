@@ -249,10 +249,17 @@ def draw_simulation(out, res: SimulationResult, seeds, title: str = "") -> list[
         )
         ax_f.plot(np.asarray(r.edge_displacement)[:k], np.asarray(r.f_avg)[:k], lw=1.1, **style)
         # here the line style says work or dissipated; the seeds differ by colour (and alpha)
-        ax_e.plot(t, np.asarray(r.energy["external_work"])[:k], lw=1.1, color=f"C{i % 10}",
-                  alpha=0.8)
-        ax_e.plot(t, np.asarray(r.energy["dissipated"])[:k], lw=1.1, ls="--",
-                  color=f"C{i % 10}", alpha=0.8)
+        ax_e.plot(
+            t, np.asarray(r.energy["external_work"])[:k], lw=1.1, color=f"C{i % 10}", alpha=0.8
+        )
+        ax_e.plot(
+            t,
+            np.asarray(r.energy["dissipated"])[:k],
+            lw=1.1,
+            ls="--",
+            color=f"C{i % 10}",
+            alpha=0.8,
+        )
     ax_c.set_xlabel("time (s)")
     ax_c.set_ylabel("crack length (nm)")
     ax_c.legend(frameon=False, fontsize=7)
@@ -353,11 +360,20 @@ def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
         ax.errorbar(x, mean, yerr=std, marker="o", capsize=3, color="tab:red")
         fewer = (n < n_seeds) & np.isfinite(mean)
         if fewer.any():
-            ax.plot(x[fewer], mean[fewer], "o", mfc="white", mec="tab:red", ms=8, zorder=3,
-                    label="fewer seeds")
+            ax.plot(
+                x[fewer],
+                mean[fewer],
+                "o",
+                mfc="white",
+                mec="tab:red",
+                ms=8,
+                zorder=3,
+                label="fewer seeds",
+            )
             for xi, yi, ni in zip(x[fewer], mean[fewer], n[fewer], strict=True):
-                ax.annotate(f"n = {ni}", (xi, yi), textcoords="offset points", xytext=(4, 6),
-                            fontsize=7)
+                ax.annotate(
+                    f"n = {ni}", (xi, yi), textcoords="offset points", xytext=(4, 6), fontsize=7
+                )
             ax.legend(frameon=False, fontsize=7)
         ax.set_xlabel(param_label(param))
         ax.set_ylabel(f"{key} ({UNITS[key]})")

@@ -100,7 +100,7 @@ def env(subprocess_env):
     return subprocess_env
 
 
-def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env):
+def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env, capsys):
     out = tmp_path / "sim"
     argv = ["simulate", "--preset", "smoke", "--set", "solver.max_trials=300", "--out", str(out)]
     p = run_entry_point(argv, env, tmp_path)
@@ -119,6 +119,8 @@ def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env):
     line = one_error_line(r.stderr, "report")
     assert "the simulate run failed: RuntimeError" in line and "max_trials" in line
     assert cli.main([*argv, "--resume", "--quiet"]) == 2
+    assert cli.main([*argv, "--quiet"]) == 2  # without: says it failed, and --overwrite
+    assert "already holds a failed run (RuntimeError" in capsys.readouterr().err
 
 
 def test_failed_pull_marks_run_json(tmp_path, env, capsys):
@@ -133,6 +135,9 @@ def test_failed_pull_marks_run_json(tmp_path, env, capsys):
     assert info["status"] == "failed" and "output buffer full" in info["error"]
     assert cli.main(["report", str(out)]) == 1
     assert "the pull run failed" in one_error_line(capsys.readouterr().err, "report")
+    assert cli.main([*argv, "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err, "pull")
+    assert "already holds a failed run" in line and "--resume" not in line
 
 
 def test_pull_shows_a_bar(tmp_path, capsys):
@@ -172,14 +177,19 @@ def _jpk_text(path, force_value="{f:.17g}"):
 def _flat_csv(path):
     x = np.linspace(-5.0, 200.0, 400)
     f = np.where(x < 0, 300.0 * x, 0.0) + np.random.default_rng(0).normal(0, 3.0, x.size)
-    path.write_text("extension_nm,force_pN\n" + "\n".join(f"{a},{b}" for a, b in zip(x, f)))
+    path.write_text(
+        "extension_nm,force_pN\n" + "\n".join(f"{a},{b}" for a, b in zip(x, f, strict=True))
+    )
     return path
 
 
 FIT_FILES = {
     "empty.txt": (lambda p: p.write_text(""), "empty file"),
     "blank.txt": (lambda p: p.write_text("\n   \n\n"), "no data rows"),
-    "binary.txt": (lambda p: p.write_bytes(bytes(range(256)) * 4), "binary.txt: a binary file, not a text export"),
+    "binary.txt": (
+        lambda p: p.write_bytes(bytes(range(256)) * 4),
+        "binary.txt: a binary file, not a text export",
+    ),
     "token.txt": (lambda p: p.write_text("1e-10 2e-9\n3e-10 abc\n"), ":2: not a number: 'abc'"),
     "columns.csv": (lambda p: p.write_text("x,force\n1,2\n"), "lacks ['extension_nm', 'force_pN']"),
     "header.csv": (lambda p: p.write_text("extension_nm,force_pN\n"), "no data rows"),

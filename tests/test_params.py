@@ -115,23 +115,71 @@ def test_entry_points_need_float64():
 @pytest.mark.parametrize(
     "build, error, message",
     [
-        (lambda: sb.PopulationParams(density="10"), TypeError, "PopulationParams.density must be a number, got '10'"),
-        (lambda: sb.PolymerParams(alpha0=None), TypeError, "PolymerParams.alpha0 must be a number, got None"),
-        (lambda: sb.FibrilParams(n_blocks=3.5), TypeError, "FibrilParams.n_blocks must be an integer, got 3.5"),
-        (lambda: sb.FibrilParams(n_blocks=1), ValueError, "FibrilParams.n_blocks must be >= 2, got 1"),
-        (lambda: sb.FibrilParams(side="wide"), TypeError, "FibrilParams.side must be a number, got 'wide'"),
-        (lambda: sb.PopulationParams(n_bonds=2.0), TypeError, "PopulationParams.n_bonds must be an integer, got 2.0"),
-        (lambda: sb.SolverParams(max_trials=1.5e5), TypeError, "SolverParams.max_trials must be an integer, got 150000.0"),
-        (lambda: sb.ChainConfig(output_rows=-1), ValueError, "ChainConfig.output_rows must be >= 2, got -1"),
-        (lambda: sb.ChainConfig(output_rows=10.0), TypeError, "ChainConfig.output_rows must be an integer, got 10.0"),
-        (lambda: sb.ChainConfig(max_polymers_per_block=0), ValueError, "ChainConfig.max_polymers_per_block must be >= 1"),
+        (
+            lambda: sb.PopulationParams(density="10"),
+            TypeError,
+            "PopulationParams.density must be a number, got '10'",
+        ),
+        (
+            lambda: sb.PolymerParams(alpha0=None),
+            TypeError,
+            "PolymerParams.alpha0 must be a number, got None",
+        ),
+        (
+            lambda: sb.FibrilParams(n_blocks=3.5),
+            TypeError,
+            "FibrilParams.n_blocks must be an integer, got 3.5",
+        ),
+        (
+            lambda: sb.FibrilParams(n_blocks=1),
+            ValueError,
+            "FibrilParams.n_blocks must be >= 2, got 1",
+        ),
+        (
+            lambda: sb.FibrilParams(side="wide"),
+            TypeError,
+            "FibrilParams.side must be a number, got 'wide'",
+        ),
+        (
+            lambda: sb.PopulationParams(n_bonds=2.0),
+            TypeError,
+            "PopulationParams.n_bonds must be an integer, got 2.0",
+        ),
+        (
+            lambda: sb.SolverParams(max_trials=1.5e5),
+            TypeError,
+            "SolverParams.max_trials must be an integer, got 150000.0",
+        ),
+        (
+            lambda: sb.ChainConfig(output_rows=-1),
+            ValueError,
+            "ChainConfig.output_rows must be >= 2, got -1",
+        ),
+        (
+            lambda: sb.ChainConfig(output_rows=10.0),
+            TypeError,
+            "ChainConfig.output_rows must be an integer, got 10.0",
+        ),
+        (
+            lambda: sb.ChainConfig(max_polymers_per_block=0),
+            ValueError,
+            "ChainConfig.max_polymers_per_block must be >= 1",
+        ),
         (
             lambda: sb.ChainConfig(population={"density": 3}),
             TypeError,
             "ChainConfig.population must be a PopulationParams, got dict {'density': 3}",
         ),
-        (lambda: sb.ChainConfig(fibril=sb.PolymerParams()), TypeError, "ChainConfig.fibril must be a FibrilParams"),
-        (lambda: sb.PolymerParams(kT=np.float64(-1.0)), ValueError, "PolymerParams.kT must be finite and > 0, got -1.0"),
+        (
+            lambda: sb.ChainConfig(fibril=sb.PolymerParams()),
+            TypeError,
+            "ChainConfig.fibril must be a FibrilParams",
+        ),
+        (
+            lambda: sb.PolymerParams(kT=np.float64(-1.0)),
+            ValueError,
+            "PolymerParams.kT must be finite and > 0, got -1.0",
+        ),
     ],
 )
 def test_constructors_check_types_and_name_field_and_value(build, error, message):

@@ -9,6 +9,8 @@ from .io import load_afm as load_afm
 from .io import load_csv as load_csv
 from .io import load_fodis as load_fodis
 from .io import load_jpk as load_jpk
+from .io import load_jpk_force as load_jpk_force
+from .io import load_units_text as load_units_text
 from .io import save_csv as save_csv
 from .losses import force_curve_loss as force_curve_loss
 from .losses import predicted_force_curve_loss as predicted_force_curve_loss

@@ -389,7 +389,9 @@ def load_units_text(path) -> AFMCurve:
         raise ValueError(f"{path}: no data rows under the unit header line")
     data = _parse_rows(rows, linenos, path)
     if not np.isfinite(data).all():
-        raise ValueError(f"{path}:{linenos[int(np.argmax(~np.isfinite(data).all(1)))]}: non-finite value")
+        raise ValueError(
+            f"{path}:{linenos[int(np.argmax(~np.isfinite(data).all(1)))]}: non-finite value"
+        )
     x, f = data[:, 0] * factors[0], data[:, 1] * factors[1]
     order = np.argsort(x, kind="stable")
     x, f = x[order], f[order]
@@ -460,9 +462,10 @@ def _jpk_channel(zf, path, seg: str, seg_props: dict, shared: dict, channel: str
     raw = np.frombuffer(zf.read(f"segments/{seg}/{name}"), dtype=_JPK_DTYPES[kind]).astype(float)
     unit = info.get("unit.unit", "")
     if "encoder.scaling.multiplier" in info:
-        raw = float(info.get("encoder.scaling.offset", 0.0)) + float(
-            info["encoder.scaling.multiplier"]
-        ) * raw
+        raw = (
+            float(info.get("encoder.scaling.offset", 0.0))
+            + float(info["encoder.scaling.multiplier"]) * raw
+        )
         unit = info.get("encoder.scaling.unit.unit", unit)
     conv = "conversion-set.conversion."
     target = info.get("conversion-set.conversions.default", "")
@@ -477,9 +480,10 @@ def _jpk_channel(zf, path, seg: str, seg_props: dict, shared: dict, channel: str
         style = info.get(f"{conv}{c}.scaling.style", "offsetmultiplier")
         if style != "offsetmultiplier":
             raise ValueError(f"{path}: channel {channel!r}: JPK scaling style {style!r}")
-        raw = float(info.get(f"{conv}{c}.scaling.offset", 0.0)) + float(
-            info[f"{conv}{c}.scaling.multiplier"]
-        ) * raw
+        raw = (
+            float(info.get(f"{conv}{c}.scaling.offset", 0.0))
+            + float(info[f"{conv}{c}.scaling.multiplier"]) * raw
+        )
         unit = info.get(f"{conv}{c}.scaling.unit.unit", unit)
     factors = {c: float(info[f"{conv}{c}.scaling.multiplier"]) for c in chain}
     return raw, unit, factors
@@ -566,7 +570,9 @@ def load_jpk_force(path) -> AFMCurve:
         metadata={
             "format": "jpk-force",
             "segments": styles,
-            "segment_points": [int(p.get("force-segment-header.num-points", 0)) for p in seg_props.values()],
+            "segment_points": [
+                int(p.get("force-segment-header.num-points", 0)) for p in seg_props.values()
+            ],
             "header": header,
             "retract_header": props,
             **({"dropped_nonfinite_rows": int((~finite).sum())} if not finite.all() else {}),
