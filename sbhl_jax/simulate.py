@@ -242,8 +242,12 @@ def _progress(state, config, started, stream, final=False):
     t = float(np.max(np.asarray(state.t)))
     crack = float(np.max(np.asarray(state.out.crack_length)))
     frac = min(t / float(np.max(np.asarray(config.loading.duration))), 1.0)
-    if final and not np.any(np.asarray(state.result) == RESULTS.max_trials_reached):
+    finished = (np.asarray(state.n_attached) == 0) | (
+        np.asarray(state.t) >= np.asarray(config.loading.duration)
+    )
+    if final and np.all(finished):
         # a run ends at full detachment, usually well before loading.duration: it is done
+        # (one stopped by a failure or handed to the dynamic solver is not, and says so)
         frac = 1.0
     bar = "#" * int(30 * frac)
     stream.write(

@@ -114,9 +114,8 @@ def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env, capsy
     assert info["status"] == "failed" and "max_trials" in info["error"]
     assert not (out / "results.npz").exists()
     # the report says what failed (exit 1: the run failed), and --resume is refused
-    r = run_entry_point(["report", str(out)], env, tmp_path)
-    assert r.returncode == 1
-    line = one_error_line(r.stderr, "report")
+    assert cli.main(["report", str(out)]) == 1
+    line = one_error_line(capsys.readouterr().err, "report")
     assert "the simulate run failed: RuntimeError" in line and "max_trials" in line
     assert cli.main([*argv, "--resume", "--quiet"]) == 2
     assert cli.main([*argv, "--quiet"]) == 2  # without: says it failed, and --overwrite
@@ -149,15 +148,24 @@ def test_pull_shows_a_bar(tmp_path, capsys):
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
 
 
-def test_failed_sweep_marks_run_json(tmp_path, capsys):
+def test_failed_sweep_marks_run_json(tmp_path, capsys, monkeypatch):
+    """A value whose ensemble fails: run.json says "failed", with the reason (the failure
+    itself is the simulate test's; here the ensemble raises it, without compiling one)."""
+    module = sys.modules["sbhl_jax.simulate"]
+
+    def fails(cfg, keys, **kw):
+        raise RuntimeError("run 0: too many trial steps: raise SolverParams.max_trials")
+
+    monkeypatch.setattr(module, "simulate_ensemble", fails)
     out = tmp_path / "sweep"
-    argv = ["sweep", "--preset", "smoke", "--param", "population.density=2.5"]
-    assert cli.main([*argv, "--set", "solver.max_trials=200", "--out", str(out)]) == 1
-    err = capsys.readouterr().err
-    assert "compiling" in err and "Traceback" not in err
-    assert err.strip().splitlines()[-1].startswith("sbhl sweep: error: the run failed: ")
+    argv = ["sweep", "--preset", "smoke", "--param", "population.density=2.5,3", "--quiet"]
+    assert cli.main([*argv, "--out", str(out)]) == 1
+    line = one_error_line(capsys.readouterr().err, "sweep")
+    assert "the run failed: RuntimeError: run 0: too many trial steps" in line
+    assert "values/" in line and "--overwrite" in line
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "failed" and "max_trials" in info["error"]
+    assert not list((out / "values").iterdir())
 
 
 # ---------------------------------------------------------------- fit
@@ -370,3 +378,38 @@ def test_readme_fit_paths_and_data_source():
     assert 'info = rundir.read_json(DIR / "run.json")' in text  # the snippet defines `info`
     assert "`sbhl fit` gives the 1.35x fit" in text
     assert "../shared/data/afm/*.csv" not in cli.EXAMPLES["fit"]
+
+
+def test_run_stopped_inside_the_library(tmp_path, capsys, monkeypatch):
+    """Whatever stops a run (an IndexError from inside JAX, Ctrl-C) leaves a truthful run.json."""
+    module = sys.modules["sbhl_jax.simulate"]  # `sbhl_jax.simulate` is the function
+
+    def index_error(*a, **k):
+        raise IndexError("index 7 is out of bounds for axis 0 with size 2")
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    argv = ["simulate", "--preset", "smoke", "--quiet", "--out"]
+    monkeypatch.setattr(module, "simulate", index_error)
+    assert cli.main([*argv, str(tmp_path / "a")]) == 1
+    line = one_error_line(capsys.readouterr().err, "simulate")
+    assert "the run failed: IndexError: index 7 is out of bounds" in line
+    info = json.loads((tmp_path / "a" / "run.json").read_text())
+    assert info["status"] == "failed" and info["error"].startswith("IndexError: index 7")
+
+    monkeypatch.setattr(module, "simulate", interrupt)
+    assert cli.main([*argv, str(tmp_path / "b")]) == 130
+    line = one_error_line(capsys.readouterr().err, "simulate")
+    assert "interrupted" in line and "--resume" in line
+    assert json.loads((tmp_path / "b" / "run.json").read_text())["status"] == "interrupted"
+    assert cli.main(["report", str(tmp_path / "b")]) == 2
+    line = one_error_line(capsys.readouterr().err, "report")
+    assert "the simulate run is 'interrupted', not complete: continue it" in line
+
+
+def test_report_of_a_running_pull_says_run_it_again(tmp_path, capsys):
+    (tmp_path / "run.json").write_text('{"kind": "pull", "status": "running", "seeds": [0]}')
+    assert cli.main(["report", str(tmp_path)]) == 2
+    line = one_error_line(capsys.readouterr().err, "report")
+    assert "the pull run is 'running', not complete: run it again with --overwrite" in line
