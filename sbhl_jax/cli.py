@@ -639,8 +639,10 @@ def cmd_figure(args, argv):
 FIT_FILES = ("run.json", "report.json", "report.md", "overlay.png")
 
 
-def _prepare_fit_out(out: pathlib.Path, args):
-    """Refuse an --out that holds anything (a simulate run, an older fit) unless --overwrite."""
+def _prepare_fit_out(out: pathlib.Path, args, remove: bool = False):
+    """Refuse an --out that holds anything (a simulate run, an older fit) unless --overwrite;
+    with `remove`, delete what a run wrote there (only once the fit has succeeded: bad input
+    must leave the old results in place)."""
     if not out.exists():
         return
     if not out.is_dir():
@@ -652,7 +654,7 @@ def _prepare_fit_out(out: pathlib.Path, args):
                 f"{', ...' if len(list(out.iterdir())) > 4 else ''}); pass --overwrite to replace "
                 "what a run wrote there, or choose another --out"
             )
-        for name in (*RUN_FILES, *FIT_FILES):
+        for name in (*RUN_FILES, *FIT_FILES) if remove else ():
             for path in out.glob(name):
                 shutil.rmtree(path) if path.is_dir() else path.unlink()
 
@@ -735,6 +737,7 @@ def cmd_fit(args, argv):
         except KeyboardInterrupt:
             raise
         except Exception as err:  # noqa: BLE001 - a failed fit is reported, not traced
+            _prepare_fit_out(out, args, remove=True)
             out.mkdir(parents=True, exist_ok=True)
             _failed(out, info, err, "Check the curves (sb.load_afm, afm.preprocess).")
     for w in caught:  # one line each, without the source line Python would print
@@ -743,6 +746,7 @@ def cmd_fit(args, argv):
     report = fit.report
     report["n_unreadable"] = len(unreadable)
     report["unreadable_files"] = unreadable
+    _prepare_fit_out(out, args, remove=True)
     out.mkdir(parents=True, exist_ok=True)
     afm_report.save_report(report, out)
     afm_report.plot_overlay(fit, path=out / "overlay.png")

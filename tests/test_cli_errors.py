@@ -263,6 +263,11 @@ def test_fit_refuses_an_existing_folder(tmp_path, capsys):
     line = one_error_line(capsys.readouterr().err, "fit")
     assert "is not empty" in line and "--overwrite" in line
     assert (out / "results.npz").read_bytes() == b"keep"  # untouched
+    # --overwrite replaces them only once a fit has succeeded: bad input leaves them
+    (tmp_path / "bad.csv").write_text("extension_nm,force_pN\n")
+    assert cli.main(["fit", str(tmp_path / "bad.csv"), "--out", str(out), "--overwrite"]) == 2
+    assert "no data rows" in one_error_line(capsys.readouterr().err, "fit")
+    assert (out / "results.npz").read_bytes() == b"keep"
 
 
 def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
