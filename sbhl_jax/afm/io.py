@@ -396,7 +396,8 @@ def load_units_text(path) -> AFMCurve:
     order = np.argsort(x, kind="stable")
     x, f = x[order], f[order]
     n_contact = max(len(x) // 50, 3)  # the 2 % closest to the surface
-    flip = bool(np.median(f[:n_contact]) > np.median(f[n_contact:]))
+    # too short a curve to tell its contact region: the force is kept as written
+    flip = len(x) > 2 * n_contact and bool(np.median(f[:n_contact]) > np.median(f[n_contact:]))
     return AFMCurve(
         extension=x,
         force=-f if flip else f,
