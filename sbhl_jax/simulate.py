@@ -240,13 +240,21 @@ def _check_config(config: ChainConfig):
         )
 
 
-def _progress(state, config, started, stream):
+def _progress(state, config, started, stream, final=False):
     t = float(np.max(np.asarray(state.t)))
     crack = float(np.max(np.asarray(state.out.crack_length)))
     frac = min(t / float(np.max(np.asarray(config.loading.duration))), 1.0)
+    finished = (np.asarray(state.n_attached) == 0) | (
+        np.asarray(state.t) >= np.asarray(config.loading.duration)
+    )
+    if final and np.all(finished):
+        # a run ends at full detachment, usually well before loading.duration: it is done
+        # (one stopped by a failure or handed to the dynamic solver is not, and says so)
+        frac = 1.0
     bar = "#" * int(30 * frac)
     stream.write(
-        f"\r[{bar:<30}] t = {t:.4f} s  crack = {crack:7.1f} nm  ({_time.perf_counter() - started:5.1f} s)"
+        f"\r[{bar:<30}] {100 * frac:3.0f} %  t = {t:.4f} s  crack = {crack:7.1f} nm  "
+        f"({_time.perf_counter() - started:5.1f} s)"
     )
     stream.flush()
 
@@ -254,18 +262,30 @@ def _progress(state, config, started, stream):
 def _drive(state, tables, config, chunk, progress, done=_done, show=_progress, save=None):
     """Call the jitted `chunk(state, tables)` until every run has ended (`save(state)` after each)."""
     started = _time.perf_counter()
+    if progress:
+        # the first chunk compiles the program (seconds, silent otherwise); later calls reuse it
+        sys.stderr.write("compiling (first chunk; later chunks and seeds reuse it) ...")
+        sys.stderr.flush()
+    first = True
     while not done(state, config):
         state = chunk(state, tables)
         if save is not None:
             save(state)
         if progress:
+            if first:
+                sys.stderr.write(f" {_time.perf_counter() - started:.1f} s\n")
+                first = False
             show(state, config, started, sys.stderr)
     if progress:
+        if first:
+            sys.stderr.write(" nothing to run\n")
+        else:
+            show(state, config, started, sys.stderr, final=True)
         sys.stderr.write("\n")
     return state
 
 
-def _dyn_progress(state, config, started, stream):
+def _dyn_progress(state, config, started, stream, final=False):
     t = float(np.max(np.asarray(state.t - state.t_switch)))
     stream.write(
         f"\r[dynamic] t - t_switch = {t * 1e9:10.3f} ns  steps = {int(np.max(np.asarray(state.n_trials)))}"
