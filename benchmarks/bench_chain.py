@@ -1,15 +1,24 @@
-"""Paper-scale quasistatic chain (issue 3's figures): 100 blocks, D = 25/nm
-(50 000 polymers), N = 8, φ = 1, deterministic thresholds, to full detachment.
+"""Paper-scale chain run (issue 12's figures): 100 blocks, D = 25/nm (50 000 polymers),
+N = 8, φ = 1, deterministic thresholds, seed 0, to full detachment.
 
-Prints compile time, run time and polymer-steps/s of the JAX solver; with
---numpy also the plain NumPy/SciPy baseline (benchmarks/numpy_reference.py) on
-the same population, and the speed-up; with --seeds K an ensemble of K seeds.
+Prints, all timed in this process on this machine:
+- compile time and run time (median of --repeats) of the default step program, its
+  trial steps and polymer-steps/s, and where its trial steps went;
+- the plain fixed-step float64 scan (benchmarks/fixed_step_reference.py: dt = 1e-5 s,
+  6 Newton iterations) and the speed-up over it (--baseline-repeats, 0 to skip);
+- the accuracy table: the crack metrics against a float64 run with every step
+  tolerance 4x tighter, and both runs' energy balance (--no-accuracy to skip);
+- with --seeds K an ensemble of K seeds (`simulate_ensemble`: one single-threaded
+  worker process per core), cold (workers start and load or compile) and warm;
+- with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
-    python benchmarks/bench_chain.py [--numpy] [--seeds 8] [--n-blocks 100] [--density 25]
+    python benchmarks/bench_chain.py [--repeats 3] [--baseline-repeats 1] [--seeds 8] [--numpy]
 """
 
 import argparse
+import dataclasses
 import pathlib
+import statistics
 import sys
 import time
 
@@ -21,7 +30,30 @@ import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.simulate import _chunk_jit, _drive, _setup, _to_result  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from fixed_step_reference import fixed_step_run, summary  # noqa: E402
 from numpy_reference import run_reference  # noqa: E402
+
+from sbhl_jax import parallel  # noqa: E402
+
+METRICS = ("peak_f_avg", "initiation_time", "critical_length", "stable_speed", "energy_dissipated")
+
+
+def timed_run(cfg, key, chunk=4000):
+    """(compile s, run s, result) of one quasistatic run through the library's driver."""
+    t0 = time.perf_counter()
+    tables, state = _setup(key, cfg)
+    jax.block_until_ready(state)
+    compiled = _chunk_jit.lower(state, tables, cfg, n_trials=chunk).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state = _drive(state, tables, cfg, lambda s, t: compiled(s, t), progress=False)
+    jax.block_until_ready(state)
+    return t_compile, time.perf_counter() - t0, _to_result(state, cfg)
+
+
+def balance(res):
+    k = int(res.n_outputs) - 1
+    return float(res.energy["balance_error"][k] / res.energy["external_work"][k])
 
 
 def main(argv=None):
@@ -31,6 +63,9 @@ def main(argv=None):
     ap.add_argument("--n-blocks", type=int, default=100)
     ap.add_argument("--density", type=float, default=25.0)
     ap.add_argument("--n-bonds", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline-repeats", type=int, default=1)
+    ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--numpy", action="store_true", help="also time the NumPy baseline")
     ap.add_argument("--seeds", type=int, default=0, help="also time an ensemble of this many seeds")
     args = ap.parse_args(argv)
@@ -40,49 +75,85 @@ def main(argv=None):
     ).resolved()
     key = jax.random.PRNGKey(0)
     n_poly = args.n_blocks * cfg.slots_per_block
-
-    t0 = time.perf_counter()
-    tables, state = _setup(key, cfg)
-    jax.block_until_ready(state)
-    _chunk_jit.lower(state, tables, cfg, n_trials=2000).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state = _drive(
-        state, tables, cfg, lambda s, t: _chunk_jit(s, t, cfg, n_trials=2000), progress=False
+    sol = cfg.solver
+    print(f"devices: {jax.devices()}; {n_poly} polymers, N = {args.n_bonds}")
+    print(
+        f"step program: precision {sol.precision}, step control {sol.step_control}, "
+        f"tolerances event {sol.event_tol:g} release {sol.release_tol:g} integration {sol.integration_tol:g}"
     )
-    jax.block_until_ready(state)
-    t_run = time.perf_counter() - t0
-    res = _to_result(state, cfg)
+
+    runs = []
+    for _ in range(max(args.repeats, 1)):
+        t_compile, t_run, res = timed_run(cfg, key)
+        runs.append(t_run)
+    t_run = statistics.median(runs)
     m = sb.crack_metrics(res)
     trials = int(res.stats["trial_steps"])
-    print(
-        f"chain: {args.n_blocks} blocks, {n_poly} polymers, N = {args.n_bonds}; result {int(res.result)}"
-    )
     print("stats:", {k: int(v) for k, v in res.stats.items()})
-    print(
-        f"initiation {m['initiation_time']:.4f} s, critical crack {m['critical_length']:.0f} nm, "
-        f"stable speed {m['stable_speed'] / 1e3:.1f} um/s, peak F_int {m['peak_f_avg'] * 2000 / 1e6:.2f} uN"
-    )
     print(f"compile time: {t_compile:.1f} s (target <= 30 s)")
-    print(f"run time:     {t_run:.1f} s (target <= 5 s)")
+    print(
+        f"run time:     {t_run:.2f} s, median of {len(runs)} ({', '.join(f'{r:.2f}' for r in runs)}) "
+        f"(target <= 5 s); {1e6 * t_run / trials:.0f} us per trial step"
+    )
     print(f"polymer-steps/s (trial steps): {n_poly * trials / t_run:.3e}")
+
+    if args.baseline_repeats:
+        full = dataclasses.replace(cfg, loading=sb.LoadingParams(duration=0.2))
+        run, times = fixed_step_run(full, key, dt=1e-5, newton_iters=6)
+        compiled = run.lower().compile()
+        base = []
+        for _ in range(args.baseline_repeats):
+            t0 = time.perf_counter()
+            force, crack = jax.block_until_ready(compiled())
+            base.append(time.perf_counter() - t0)
+        t_base = statistics.median(base)
+        s = summary(force, crack, times)
+        print(
+            f"fixed-step float64 baseline (dt 1e-5 s, 6 Newton, {len(times)} steps): {t_base:.1f} s "
+            f"(median of {len(base)}); peak F_int {s['peak_force'] / 1e6:.4f} uN, crack starts "
+            f"{s['crack_start']:.5f} s, all detached {s['all_detached']:.5f} s"
+        )
+        print(f"speed-up over the baseline: {t_base / t_run:.1f}x (target >= 6x)")
+
+    if not args.no_accuracy:
+        tight = dataclasses.replace(
+            sol,
+            precision="float64",
+            event_tol=sol.event_tol / 4,
+            release_tol=sol.release_tol / 4,
+            integration_tol=sol.integration_tol / 4,
+        )
+        _, t_ref, ref = timed_run(dataclasses.replace(cfg, solver=tight), key)
+        m_ref = sb.crack_metrics(ref)
+        print(
+            f"\naccuracy against float64 with 4x tighter tolerances ({int(ref.stats['trial_steps'])} "
+            f"trial steps, {t_ref:.1f} s):"
+        )
+        print("| metric | default | reference | relative difference |\n|---|---|---|---|")
+        for name in METRICS:
+            d = m[name] / m_ref[name] - 1.0
+            print(f"| {name} | {m[name]:.6g} | {m_ref[name]:.6g} | {d:+.2e} |")
+        print(f"energy balance / external work: default {balance(res):.2e}, reference {balance(ref):.2e}")
+
     if args.numpy:
         t0 = time.perf_counter()
-        ref = run_reference(cfg, key)
+        ref_np = run_reference(cfg, key)
         t_np = time.perf_counter() - t0
         print(
-            f"NumPy baseline: {t_np:.1f} s, {ref['trial_steps']} trial steps; JAX speed-up {t_np / t_run:.1f}x "
-            "(target >= 10x)"
+            f"NumPy baseline: {t_np:.1f} s, {ref_np['trial_steps']} trial steps; JAX speed-up "
+            f"{t_np / t_run:.1f}x (target >= 10x)"
         )
     if args.seeds:
         keys = jax.random.split(key, args.seeds)
-        t0 = time.perf_counter()
-        sb.simulate_ensemble(cfg, keys)
-        t_ens = time.perf_counter() - t0
-        print(
-            f"ensemble of {args.seeds}: {t_ens:.1f} s incl. compile = {t_ens / t_run:.1f}x the single run "
-            "(target <= 6x)"
-        )
+        for label in ("cold", "warm"):
+            t0 = time.perf_counter()
+            sb.simulate_ensemble(cfg, keys, parallel="processes")
+            t_ens = time.perf_counter() - t0
+            print(
+                f"ensemble of {args.seeds} ({label}, {parallel.default_workers()} workers): "
+                f"{t_ens:.1f} s = {t_ens / t_run:.1f}x the single run (target <= 4.5x)"
+            )
+        parallel.shutdown_pools()
 
 
 if __name__ == "__main__":

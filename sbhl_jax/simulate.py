@@ -381,7 +381,7 @@ def simulate(
 #: Below this many polymer slots a run takes about a second: worker processes (which
 #: start and compile in seconds) would cost more than they save, so such an ensemble
 #: on a CPU runs its seeds one after another in this process.
-PROCESS_MIN_SLOTS = 10_000
+PROCESS_MIN_SLOTS = 20_000
 
 PARALLEL_MODES = ("auto", "processes", "sequential", "vmap")
 
