@@ -42,6 +42,7 @@ __version__ = "0.1.0"
 # after `import sbhl_jax as sb`, as the README's API table says
 from . import afm as afm
 from . import metrics as metrics
+from . import parallel as parallel
 from . import rundir as rundir
 from . import runfile as runfile
 from .afm import AFMCurve as AFMCurve
