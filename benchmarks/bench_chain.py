@@ -46,7 +46,7 @@ def timed_run(cfg, key, chunk=4000):
     compiled = _chunk_jit.lower(state, tables, cfg, n_trials=chunk).compile()
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    state = _drive(state, tables, cfg, lambda s, t: compiled(s, t), progress=False)
+    state = _drive(state, tables, cfg, lambda s, t: compiled(s, t, cfg), progress=False)
     jax.block_until_ready(state)
     return t_compile, time.perf_counter() - t0, _to_result(state, cfg)
 

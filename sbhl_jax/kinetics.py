@@ -17,9 +17,11 @@ Layout. Polymers live on one flat axis of M slots (a population of shape
 [..., P] is flattened and padded). The work every polymer needs every step
 (force, three Bell factors, the two integrals) is dense; the work only
 rupturing polymers need (next loop, new force and rates, dissipated energy,
-the event log) is done on the few blocks of `block_size` slots that hold an
-event, gathered as rows: at most `max_event_blocks` per step, further events
-wait for the next step (and the step controller shrinks the step). Events are
+the event log) is done on the event slots alone, found in two levels (the
+blocks of `block_size` slots that hold an event, then the events in them) and
+written back by one in-place scatter per array: at most `max_event_blocks`
+blocks and events per step, further events wait for the next step (and the
+step controller shrinks the step). Events are
 applied by masking, never by Python branching, so the same code runs under
 jit, vmap and grad.
 """
@@ -123,26 +125,25 @@ class Trial(eqx.Module):
     """A trial step: the candidate state and what the step controller needs."""
 
     state: BondState  # dense candidate: integrals and rates, events not yet applied
-    row_values: BondState  # [K, C] post-event values of the event rows
-    n_rows: jax.Array  # event rows in use
+    event_values: BondState  # [E] post-event values of the event slots (log fields: [E, 2])
     force_before: jax.Array  # scalar pN: total force at the new extension, before events
     force_after: jax.Array  # scalar pN: total force after events
     max_overshoot: jax.Array  # max I - θ over the step's events (-inf if none)
     double_event: jax.Array  # bool: some polymer owed two sacrificial events
-    deferred: jax.Array  # bool: events in more blocks than max_event_blocks
+    deferred: jax.Array  # bool: more event blocks or events than max_event_blocks
     released_force: jax.Array  # pN, sum of force drops by events
     integration_error: jax.Array  # max trapezoid correction |g1 - g0| dt/2 without events
     dissipated: jax.Array  # pN·nm, energy released by the step's events
     n_events: jax.Array  # events applied
     n_regularised: jax.Array  # attached polymers past z_reg
     finite: jax.Array  # bool: all forces and integrals finite
-    # event rows, for the log
-    rows: jax.Array  # [K] int32 indices of the event blocks (n_blocks: none)
-    hit_s: jax.Array  # [K, C] bool
-    hit_e: jax.Array  # [K, C] bool
-    broken_before: jax.Array  # [K, C] int32, loops released before the step
-    n_event_blocks: jax.Array  # blocks holding an event (> max_event_blocks: deferred)
-    released_rows: jax.Array  # [K, C] pN, each event slot's force drop f1 - f2
+    # the event slots, E = max_event_blocks of them
+    slots: jax.Array  # [E] int32 flat slot index (n_slots: none)
+    hit_s: jax.Array  # [E] bool, a loop released
+    hit_e: jax.Array  # [E] bool, the end bond broke
+    broken_before: jax.Array  # [E] int32, loops released before the step
+    n_event_blocks: jax.Array  # the larger of event blocks and events (budget: max_event_blocks)
+    released_events: jax.Array  # [E] pN, each event slot's force drop f1 - f2
 
 
 def make_tables(
@@ -296,42 +297,51 @@ def trial_step(
     n_reg = jnp.sum(state.attached & wlc_regularised(x, la, params), dtype=jnp.int32)
     finite = jnp.all(jnp.isfinite(f1) & jnp.isfinite(i_s) & jnp.isfinite(i_e))
 
-    # sparse part: rows of the blocks that hold an event (a few per step)
+    # sparse part, compacted in two levels so that no pass scans every slot serially:
+    # the blocks of `block_size` slots holding an event (at most max_event_blocks), then
+    # the events in those rows (at most max_event_blocks); only these get the work of a
+    # rupture (next loop, new force and rates, dissipated energy, the log)
+    n_events_max = k_rows
     block_ev = ev.reshape(n_blocks, c).any(axis=1)
     n_ev_blocks = jnp.sum(block_ev, dtype=jnp.int32)
     rows = jnp.nonzero(block_ev, size=k_rows, fill_value=n_blocks)[0].astype(jnp.int32)
-    valid_row = rows < n_blocks
+    row_slots = rows[:, None] * c + jnp.arange(c, dtype=jnp.int32)  # [K, C], >= m: none
+    in_rows = (rows < n_blocks)[:, None] & jnp.take(ev, jnp.minimum(row_slots, m - 1))
+    n_ev_slots = jnp.sum(in_rows, dtype=jnp.int32)
+    pick = jnp.nonzero(in_rows.reshape(-1), size=n_events_max, fill_value=k_rows * c)[0]
+    slot = jnp.concatenate([row_slots.reshape(-1), jnp.full((1,), m, jnp.int32)])[pick]
+    valid = slot < m
 
     def take(a):
-        a2 = a.reshape((n_blocks, c) + a.shape[1:])
-        return jnp.take(a2, rows, axis=0, mode="clip")
+        return jnp.take(a, jnp.minimum(slot, m - 1), axis=0)
 
-    r_ev_s = take(ev_s) & valid_row[:, None]
-    r_ev_e = take(ev_e) & valid_row[:, None]
-    r_la, r_nb, r_att = take(la), take(state.n_intact), take(state.attached)
-    r_lc, r_x, r_f1 = take(lc), take(x), take(f1)
-    r_is0, r_ie0, r_is, r_ie = take(state.integral_s), take(state.integral_e), take(i_s), take(i_e)
-    r_theta, r_theta_e = take(state.theta_now), take(tables.theta_e)
-    r_broken = take(tables.n_bonds) - r_nb
-    r_loop = _gather_last(take(tables.hidden_lengths), r_broken)
-    r_theta_next = _gather_last(take(tables.theta_s), r_broken + 1)
+    e_ev_s = take(ev_s) & valid
+    e_ev_e = take(ev_e) & valid
+    e_la, e_nb, e_att = take(la), take(state.n_intact), take(state.attached)
+    e_lc, e_x, e_x0, e_f1 = take(lc), take(x), take(x0), take(f1)
+    e_is0, e_ie0, e_is, e_ie = take(state.integral_s), take(state.integral_e), take(i_s), take(i_e)
+    e_theta, e_theta_e = take(state.theta_now), take(tables.theta_e)
+    e_broken = take(tables.n_bonds) - e_nb
+    e_loop = _gather_last(take(tables.hidden_lengths), e_broken)
+    e_theta_next = _gather_last(take(tables.theta_s), e_broken + 1)
 
-    la_new = jnp.where(r_ev_s, r_la + r_loop, r_la)
-    nb_new = jnp.where(r_ev_s, r_nb - 1, r_nb)
-    att_new = r_att & ~r_ev_e
-    f2 = jnp.where(att_new, wlc_force(r_x, la_new, params), 0.0)
-    g2_s, g2_e = rates(f2, nb_new, att_new, r_lc)
-    r_any = r_ev_s | r_ev_e
+    la_new = jnp.where(e_ev_s, e_la + e_loop, e_la)
+    nb_new = jnp.where(e_ev_s, e_nb - 1, e_nb)
+    att_new = e_att & ~e_ev_e
+    f2 = jnp.where(att_new, wlc_force(e_x, la_new, params), 0.0)
+    g2_s, g2_e = rates(f2, nb_new, att_new, e_lc)
+    e_any = e_ev_s | e_ev_e
 
-    released = jnp.sum(jnp.where(r_any, r_f1 - f2, 0.0))
-    u_old = wlc_energy(r_x, r_la, params)
-    u_new = jnp.where(att_new, wlc_energy(r_x, la_new, params), 0.0)
-    dissipated = jnp.sum(jnp.where(r_any, u_old - u_new, 0.0))
+    e_released = jnp.where(e_any, e_f1 - f2, 0.0)
+    released = jnp.sum(e_released)
+    u_old = wlc_energy(e_x, e_la, params)
+    u_new = jnp.where(att_new, wlc_energy(e_x, la_new, params), 0.0)
+    dissipated = jnp.sum(jnp.where(e_any, u_old - u_new, 0.0))
     over = jnp.maximum(
-        jnp.where(r_ev_s, r_is - r_theta, -jnp.inf), jnp.where(r_ev_e, r_ie - r_theta_e, -jnp.inf)
+        jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
     )
     max_overshoot = jnp.max(over, initial=-jnp.inf)
-    double = jnp.any(r_ev_s & (nb_new > 0) & (r_is - r_theta >= r_theta_next))
+    double = jnp.any(e_ev_s & (nb_new > 0) & (e_is - e_theta >= e_theta_next))
 
     # the log: where within the step each integral crossed its threshold (linear in the
     # integral, whose trapezoid error `integration_tol` bounds), as a fraction of the step
@@ -339,9 +349,8 @@ def trial_step(
         rise = i1 - i0
         return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
 
-    frac_s = crossing(r_is0, r_is, r_theta)
-    frac_e = crossing(r_ie0, r_ie, r_theta_e)
-    r_x0 = take(x0)
+    frac_s = crossing(e_is0, e_is, e_theta)
+    frac_e = crossing(e_ie0, e_ie, e_theta_e)
 
     cand = BondState(
         available_length=la,
@@ -355,84 +364,81 @@ def trial_step(
         event_time=state.event_time,
         event_extension=state.event_extension,
     )
-    row_values = BondState(
+    event_values = BondState(
         available_length=la_new,
         n_intact=nb_new,
         attached=att_new,
-        integral_s=jnp.where(r_ev_s, 0.0, r_is),
-        integral_e=r_ie,
-        rate_s=jnp.where(r_any, g2_s, take(g1_s)),
-        rate_e=jnp.where(r_any, g2_e, take(g1_e)),
-        theta_now=jnp.where(r_ev_s, r_theta_next, r_theta),
-        # [K, C, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
+        integral_s=jnp.where(e_ev_s, 0.0, e_is),
+        integral_e=e_ie,
+        rate_s=g2_s,
+        rate_e=g2_e,
+        theta_now=jnp.where(e_ev_s, e_theta_next, e_theta),
+        # [E, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
         event_time=jnp.stack([frac_s, frac_e], axis=-1),
-        event_extension=jnp.stack([r_x0 + frac_s * (r_x - r_x0), r_x0 + frac_e * (r_x - r_x0)], -1),
+        event_extension=jnp.stack([e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)], -1),
     )
-    # events in blocks beyond max_event_blocks are not applied: the dense candidate
-    # keeps their integrals over threshold, so they fire next step
+    # events beyond the budgets are not applied: the dense candidate keeps their
+    # integrals over threshold, so they fire next step
     return Trial(
         state=cand,
-        row_values=row_values,
-        n_rows=jnp.minimum(n_ev_blocks, k_rows),
+        event_values=event_values,
         force_before=force_before,
         force_after=force_before - released,
         max_overshoot=max_overshoot,
         double_event=double,
-        deferred=n_ev_blocks > k_rows,
+        deferred=(n_ev_blocks > k_rows) | (n_ev_slots > n_events_max),
         released_force=released,
         integration_error=integration_error,
         dissipated=dissipated,
-        n_events=jnp.sum(r_ev_s, dtype=jnp.int32) + jnp.sum(r_ev_e, dtype=jnp.int32),
+        n_events=jnp.sum(e_ev_s, dtype=jnp.int32) + jnp.sum(e_ev_e, dtype=jnp.int32),
         n_regularised=n_reg,
         finite=finite,
-        rows=rows,
-        hit_s=r_ev_s,
-        hit_e=r_ev_e,
-        broken_before=r_broken,
-        n_event_blocks=n_ev_blocks,
-        released_rows=jnp.where(r_any, r_f1 - f2, 0.0),
+        slots=jnp.where(valid, slot, m),
+        hit_s=e_ev_s,
+        hit_e=e_ev_e,
+        broken_before=e_broken,
+        n_event_blocks=jnp.maximum(n_ev_blocks, n_ev_slots),
+        released_events=e_released,
     )
 
 
 def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0):
     """The new state: the trial's candidate with its events applied and logged, if `accept`.
 
-    Dense arrays are selected by masking; the event rows are scattered in place, one
-    scatter per array (a rejected step scatters to no row). `time` (s) is the step's
-    end and `dt` its length: the log holds each event's interpolated crossing time.
+    Dense arrays are selected by masking; each event slot's new values are scattered in
+    place, one scatter of at most max_event_blocks entries per array (a rejected step
+    scatters to no slot). `time` (s) is the step's end and `dt` its length: the log holds
+    each event's interpolated crossing time and extension.
     """
-    c = tables.block_size
-    n_blocks = tables.n_slots // c
+    m = tables.n_slots
     k = state.event_time.shape[-1]
-    cols = jnp.arange(k)
-    rv = trial.row_values
+    ev = trial.event_values
     cand = trial.state
-    rows = jnp.where(accept & (trial.rows < n_blocks), trial.rows, n_blocks)  # n_blocks: dropped
+    slot = jnp.where(accept, trial.slots, m)  # m: dropped
 
-    def put(dense, row_vals):
-        a2 = dense.reshape((n_blocks, c) + dense.shape[1:])
-        return a2.at[rows].set(row_vals.astype(dense.dtype), mode="drop").reshape(dense.shape)
+    def put(dense, values, where=None):
+        idx = slot if where is None else jnp.where(where, slot, m)
+        return dense.at[idx].set(values.astype(dense.dtype), mode="drop")
 
-    def take(a):
-        a2 = a.reshape((n_blocks, c) + a.shape[1:])
-        return jnp.take(a2, rows, axis=0, mode="clip")
+    def put_log(log, column, values, hit):
+        return log.at[jnp.where(hit, slot, m), column].set(values, mode="drop")
 
-    hit_s = trial.hit_s[:, :, None] & (cols == trial.broken_before[:, :, None])
-    hit_e = trial.hit_e[:, :, None] & (cols == k - 1)
-    frac, x_ev = rv.event_time, rv.event_extension
-    t_ev = jnp.where(hit_s, time - (1.0 - frac[..., :1]) * dt, time - (1.0 - frac[..., 1:]) * dt)
-    x_row = jnp.where(hit_s, x_ev[..., :1], x_ev[..., 1:])
-    hit = hit_s | hit_e
+    frac, x_ev = ev.event_time, ev.event_extension
+    t_s, t_e = time - (1.0 - frac[:, 0]) * dt, time - (1.0 - frac[:, 1]) * dt
     keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+    event_time = put_log(state.event_time, trial.broken_before, t_s, trial.hit_s)
+    event_time = put_log(event_time, k - 1, t_e, trial.hit_e)
+    event_ext = put_log(state.event_extension, trial.broken_before, x_ev[:, 0], trial.hit_s)
+    event_ext = put_log(event_ext, k - 1, x_ev[:, 1], trial.hit_e)
     return BondState(
-        available_length=put(state.available_length, rv.available_length),
-        n_intact=put(state.n_intact, rv.n_intact),
-        attached=put(state.attached, rv.attached),
-        integral_s=put(keep(cand.integral_s, state.integral_s), rv.integral_s),
+        available_length=put(state.available_length, ev.available_length),
+        n_intact=put(state.n_intact, ev.n_intact),
+        attached=put(state.attached, ev.attached),
+        integral_s=put(keep(cand.integral_s, state.integral_s), ev.integral_s),
         integral_e=keep(cand.integral_e, state.integral_e),
-        rate_s=put(keep(cand.rate_s, state.rate_s), rv.rate_s),
-        rate_e=put(keep(cand.rate_e, state.rate_e), rv.rate_e),
-        theta_now=put(state.theta_now, rv.theta_now),
-        event_time=put(state.event_time, jnp.where(hit, t_ev, take(state.event_time))),
-        event_extension=put(state.event_extension, jnp.where(hit, x_row, take(state.event_extension))),
+        rate_s=put(keep(cand.rate_s, state.rate_s), ev.rate_s),
+        rate_e=put(keep(cand.rate_e, state.rate_e), ev.rate_e),
+        theta_now=put(state.theta_now, ev.theta_now),
+        event_time=event_time,
+        event_extension=event_ext,
     )

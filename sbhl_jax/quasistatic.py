@@ -312,32 +312,32 @@ def kinetics_trial(
     return KineticsTrial(trial, v.bad_event, v.coarse_integral, v.too_coarse, v.used)
 
 
+def _per_fibril_block(trial, tables: BondTables, n_blocks: int, values, reduce: str):
+    """Reduce [E] values of the step's event slots into the fibril blocks [n] ("sum" or
+    "max"), through a one-hot [E, n]: a few thousand operations, where a scatter would be
+    a serial loop on a CPU."""
+    empty = 0.0 if reduce == "sum" else -jnp.inf
+    block = trial.slots // tables.shape[1]  # padding and unused slots fall past n - 1
+    picked = jnp.where(block[:, None] == jnp.arange(n_blocks), values[:, None], empty)
+    return jnp.sum(picked, axis=0) if reduce == "sum" else jnp.max(picked, axis=0)
+
+
 def last_detachment(trial, tables: BondTables, t1, dt, n_blocks: int):
     """[n] s: the latest end-bond crossing of each fibril block within this step, from the
-    event rows (interpolated as in the log; -inf where no end bond broke)."""
-    c, width = tables.block_size, tables.shape[1]
-    slot = trial.rows[:, None] * c + jnp.arange(c)
-    t_cross = t1 - (1.0 - trial.row_values.event_time[..., 1]) * dt
+    event slots (interpolated as in the log; -inf where no end bond broke)."""
+    t_cross = t1 - (1.0 - trial.event_values.event_time[:, 1]) * dt
     t_cross = jnp.where(trial.hit_e, t_cross, -jnp.inf)
-    block = jnp.where(trial.hit_e, slot // width, n_blocks)  # n_blocks: dropped
-    return jnp.full((n_blocks,), -jnp.inf, t_cross.dtype).at[block].max(t_cross, mode="drop")
+    return _per_fibril_block(trial, tables, n_blocks, t_cross, "max")
 
 
 def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
     """(energy pN·nm, settlement [n] nm) of the chain settling into equilibrium after the
-    step's ruptures. The energy is the elastic energy the chain gives up settling after the step's
-    ruptures, to second order: ½ δr·(-J)⁻¹ δr, with δr_i the force the ruptures took off
-    free block i and J the tangent of the step's equilibrium. An event resolved alone
-    gives up a negligible δf²; the events a step gathers give up (Σ δf)², so this is the
-    discretisation loss of grouping events, and it keeps the energy account balanced."""
-    c, width = tables.block_size, tables.shape[1]
-    drop = jnp.where(trial.hit_s | trial.hit_e, trial.released_rows, 0.0)
-    if width % c == 0:  # a row lies in one fibril block: sum rows first
-        block = jnp.where(trial.rows < tables.n_slots // c, trial.rows * c // width, n_blocks)
-        df = jnp.zeros((n_blocks,), drop.dtype).at[block].add(jnp.sum(drop, axis=1), mode="drop")
-    else:
-        block = (trial.rows[:, None] * c + jnp.arange(c)) // width
-        df = jnp.zeros((n_blocks,), drop.dtype).at[block].add(drop, mode="drop")
+    step's ruptures. The energy is the elastic energy the chain gives up, to second order:
+    ½ δr·(-J)⁻¹ δr, with δr_i the force the ruptures took off free block i and J the
+    tangent of the step's equilibrium. An event resolved alone gives up a negligible δf²;
+    the events a step gathers give up (Σ δf)², so this is the discretisation loss of
+    grouping events, and it keeps the energy account balanced."""
+    df = _per_fibril_block(trial, tables, n_blocks, trial.released_events, "sum")
     lower, diag, upper = tangent
     dr = df[1:]  # R_i = s_{i-1} - s_i - F_p,i grows by what the polymers let go
     du = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, dr[:, None])[:, 0]
