@@ -158,6 +158,42 @@ def parser() -> argparse.ArgumentParser:
         default=500,
         help="optimiser iterations per stage (Newton trial steps)",
     )
+    p.add_argument(
+        "--variant",
+        choices=["shared", "offset", "hierarchical", "hierarchical+offset"],
+        default="shared",
+        help="model: one b (shared), a force offset per curve, b per curve about a fitted "
+        "log-normal population (hierarchical), or both (default shared)",
+    )
+    p.add_argument(
+        "--uncertainty",
+        choices=["sandwich", "hessian", "bootstrap"],
+        default="sandwich",
+        help="covariance behind the ± (default sandwich: robust, clustered by curve)",
+    )
+    p.add_argument(
+        "--n-bootstrap", type=int, default=200, help="bootstrap resamples (default 200)"
+    )
+    p.add_argument(
+        "--cv-folds",
+        type=int,
+        default=5,
+        help="K-fold cross-validated PIT over curves in the report (default 5; 0: off)",
+    )
+    p.add_argument(
+        "--points",
+        choices=["curve", "branches"],
+        default="curve",
+        help="samples of the force loss: the whole curve (default) or the rising branches",
+    )
+    p.add_argument(
+        "--compare-variants",
+        action="store_true",
+        help="also fit every variant and the per-peak WLC fits: residual ratio, parameters, "
+        "AIC, BIC in the report",
+    )
+    p.add_argument("--seed", type=int, default=0, help="folds and bootstrap resamples (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")
@@ -483,7 +519,43 @@ def cmd_fit(args, argv):
         curves = curves[: args.max_curves]
     from .afm import report as afm_report
 
-    fit = sb.fit_afm(curves, speed=args.speed, max_iter=args.max_iter)
+    if args.n_bootstrap < 2:
+        raise CLIError(f"--n-bootstrap must be >= 2, got {args.n_bootstrap}")
+    if args.cv_folds == 1 or args.cv_folds < 0:
+        raise CLIError(f"--cv-folds must be 0 (off) or >= 2, got {args.cv_folds}")
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        prepared = sb.afm.prepare_curves(curves).curves
+    for w in caught:
+        _log(args, f"warning: {w.message}")
+    if not prepared:
+        raise CLIError("no curve with rupture peaks to fit")
+    cv_folds = min(args.cv_folds, len(prepared)) if args.cv_folds else 0
+    options = dict(
+        speed=args.speed,
+        max_iter=args.max_iter,
+        points=args.points,
+        start=sb.PolymerParams(formation=False, persistence_length=0.4),
+    )
+    fit = sb.fit_afm(
+        prepared,
+        variant=args.variant,
+        uncertainty=args.uncertainty,
+        n_bootstrap=args.n_bootstrap,
+        cv_folds=cv_folds if cv_folds >= 2 else 0,
+        seed=args.seed,
+        progress=not args.quiet,
+        **options,
+    )
+    report = dict(fit.report)
+    if args.compare_variants:
+        table = sb.afm.compare_variants(prepared, **{**options, "points": "branches"})
+        report["variant_table"] = [
+            {k: v for k, v in r.items() if k not in ("spread",)} for r in table["rows"]
+        ]
+    fit = dataclasses.replace(fit, report=report)
     out = _out_dir(args, "fit")
     out.mkdir(parents=True, exist_ok=True)
     afm_report.save_report(fit.report, out)

@@ -27,9 +27,15 @@ from .report import plot_overlay as plot_overlay
 from .report import report_markdown as report_markdown
 from .report import rupture_statistics as rupture_statistics
 from .report import save_report as save_report
+from .report import variant_table_markdown as variant_table_markdown
 from .synthetic import synthetic_curves as synthetic_curves
+from .synthetic import synthetic_sawtooth as synthetic_sawtooth
+from .uncertainty import bootstrap as bootstrap
+from .uncertainty import cross_validate as cross_validate
+from .fit import VARIANTS as VARIANTS
 from .wlc_fit import BranchFit as BranchFit
 from .wlc_fit import PerPeakWLCFit as PerPeakWLCFit
 from .wlc_fit import fit_branch as fit_branch
 from .wlc_fit import fit_per_peak as fit_per_peak
 from .wlc_fit import marko_siggia as marko_siggia
+from .variants import compare_variants as compare_variants

@@ -1,23 +1,35 @@
 """Global fit of the polymer model to many AFM sawtooth curves (`sb.fit_afm`, SPEC 11).
 
 Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e), fitted in log space within
-bounds; per-curve nuisance parameters L_k (the available length of each
-segment, i.e. the contour length between ruptures), one per peak. The loss is
-the negative log-likelihood of the data:
+bounds; per-curve nuisance parameters θ_l: the L_k (the available length of
+each segment, i.e. the contour length between ruptures), one per peak, and, by
+model variant (`VARIANTS`), a force baseline offset f_c per curve and/or a
+persistence length b_c per curve drawn about a population mean (log-normal,
+log b_c ~ N(log b, s²); "hierarchical": b is then the population median and the
+spread s is fitted by Laplace-EM). The loss is the negative log-likelihood of the data:
   Σ_curves [ force-curve loss (Gaussian noise σ_c, ruptures at the observed
   extensions; `losses.force_curve_loss`) + rupture NLL (Bell first passage
-  along the curve's own loading history; `losses.rupture_nll`) ],
+  along the curve's own loading history; `losses.rupture_nll`) (+ the prior
+  of log b_c) ],
 vmapped over padded curves and minimised by damped Newton steps on the
-block-arrow Hessian (`newton.arrow_newton`: exact per-curve (5 + K)² Hessians,
-the L_k eliminated by a Schur complement per curve), or by L-BFGS (optax,
-`method="lbfgs"`). Uncertainties: the inverse of that Hessian at the optimum,
-reduced to the five globals by the same Schur complements.
+block-arrow Hessian (`newton.arrow_newton`: exact per-curve (5 + K')² Hessians,
+the θ_l eliminated by a Schur complement per curve), or by L-BFGS (optax,
+`method="lbfgs"`, shared b only). Every curve's loss carries a weight (1 by
+default): a bootstrap resample or a cross-validation fold is the same problem
+with other weights, solved from the full fit's optimum in the same compilation
+(`sbhl_jax.afm.uncertainty`). Covariances: the inverse of that Hessian at the
+optimum, reduced to the five globals by the same Schur complements, and the
+sandwich (robust) covariance clustered by curve, H⁻¹ (Σ_c s_c s_cᵀ) H⁻¹ with
+s_c the profile score of curve c: the default, since the samples of one curve
+are not independent (correlated noise, model error).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+import typing
 import warnings
 
 import equinox as eqx
@@ -36,6 +48,9 @@ from .newton import RESULTS, arrow_newton
 
 #: The fitted global parameters, in the order of the log-space vector.
 GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
+
+#: The covariance methods of `fit_afm(uncertainty=...)`.
+UNCERTAINTY_METHODS = ("sandwich", "hessian", "bootstrap")
 
 #: Default bounds (nm, 1/s): wide, physical ranges; a fit that ends on one says so.
 DEFAULT_BOUNDS = {
@@ -68,17 +83,68 @@ class CurveBatch(eqx.Module):
     spring_constant: jax.Array  # [C] pN/nm (inf: no cantilever in series)
 
 
+class Layout(typing.NamedTuple):
+    """Which per-curve parameters follow the L_k in θ_l: [log L_1..K, f_c?, log b_c?]."""
+
+    offset: bool = False  # a force baseline offset f_c (pN) per curve
+    hierarchical: bool = False  # log b_c per curve, prior N(log b, s²)
+
+    @property
+    def n_extra(self) -> int:
+        return int(self.offset) + int(self.hierarchical)
+
+
+#: The model variants of `fit_afm(variant=...)`.
+VARIANTS = {
+    "shared": Layout(),
+    "offset": Layout(offset=True),
+    "hierarchical": Layout(hierarchical=True),
+    "hierarchical+offset": Layout(offset=True, hierarchical=True),
+}
+
+#: |f_c| bound (pN) of the per-curve force offset: a baseline residual, not a force scale.
+OFFSET_BOUND = 200.0
+
+#: Floor of the hierarchical spread s (log units): at s -> 0 the prior's curvature 1/s² diverges.
+SPREAD_MIN = 1e-3
+
+#: Laplace-EM of the spread: at most EM_MAX_ITER updates, stopped at |Δ log s| < EM_TOL.
+EM_MAX_ITER = 40
+EM_TOL = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything a refit of the same curves needs (bootstrap, cross-validation)."""
+
+    batch: CurveBatch
+    layout: Layout
+    kT: float
+    lo: jax.Array  # [5] log bounds of θ_g
+    hi: jax.Array
+    lo_l: jax.Array  # [C, K + n_extra] bounds of θ_l
+    hi_l: jax.Array
+    free_l: jax.Array  # [C, K + n_extra] bool: valid entries of θ_l
+    theta_l0: jax.Array  # [C, K + n_extra] the initial θ_l (from the data alone)
+    max_iter: int
+    gtol: float
+
+
 @dataclasses.dataclass(frozen=True)
 class AFMFitResult:
     """What `fit_afm` returns.
 
-    params: the fitted PolymerParams (formation off); uncertainty: per global
-    parameter, the standard deviation of its natural log (≈ relative error) and
-    the ± in its own unit; report: numbers for the fit report (see
-    `sbhl_jax.afm.report`); available_lengths / rupture_extensions: per fitted
-    curve, L_k and x_k (nm); names: the fitted curves; covariance: 5x5 of the log
-    global parameters; hessians: per fitted curve, the Hessian of its loss at the
-    optimum in (log θ_g, log L_k), [C, 5 + K, 5 + K] (padded peaks: zero rows).
+    params: the fitted PolymerParams (formation off; for a hierarchical variant
+    b is the population median exp(μ)); uncertainty: per global parameter, the
+    standard deviation of its natural log (≈ relative error) and the ± in its own
+    unit, by the default method (`uncertainty_method`); covariances: 5x5 of the log
+    global parameters by each method ("hessian", "sandwich", "bootstrap" when run);
+    covariance: the Hessian one (the inverse information); report: numbers for
+    the fit report (see `sbhl_jax.afm.report`); available_lengths /
+    rupture_extensions: per fitted curve, L_k and x_k (nm); persistence_lengths,
+    offsets: per fitted curve, b_c (nm) and f_c (pN); spread: s of log b_c
+    (hierarchical variants; else None); names: the fitted curves; hessians: per
+    fitted curve, the Hessian of its loss at the optimum in (log θ_g, θ_l).
     """
 
     params: PolymerParams
@@ -90,16 +156,36 @@ class AFMFitResult:
     covariance: np.ndarray
     batch: CurveBatch = dataclasses.field(repr=False)
     hessians: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    variant: str = "shared"
+    persistence_lengths: np.ndarray | None = None
+    offsets: np.ndarray | None = None
+    spread: float | None = None
+    covariances: dict = dataclasses.field(default_factory=dict, repr=False)
+    uncertainty_method: str = "hessian"
+    theta_g: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    theta_l: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    problem: Problem | None = dataclasses.field(default=None, repr=False)
+
+    def curve_params(self, i: int) -> PolymerParams:
+        """The PolymerParams of fitted curve i (its own b_c in a hierarchical variant)."""
+        if self.persistence_lengths is None:
+            return self.params
+        return eqx.tree_at(
+            lambda p: p.persistence_length, self.params, float(self.persistence_lengths[i])
+        )
 
     def model_force(self, i: int, extension=None):
-        """Model force (pN) of fitted curve i at `extension` (nm; default: its data points)."""
+        """Model force (pN) of fitted curve i at `extension` (nm; default: its data points),
+        its baseline offset included."""
         from .losses import model_force
 
         b = self.batch
         x = b.extension[i] if extension is None else jnp.asarray(extension, dtype=float)
         la = jnp.asarray(self.available_lengths[i])
         xr = jnp.asarray(self.rupture_extensions[i])
-        return np.asarray(model_force(x, la, xr, jnp.ones(la.shape, bool), self.params))
+        f = model_force(x, la, xr, jnp.ones(la.shape, bool), self.curve_params(i))
+        off = 0.0 if self.offsets is None else float(self.offsets[i])
+        return np.asarray(f) + off
 
 
 def _params_from_log(log_g, kT):
@@ -115,13 +201,23 @@ def _params_from_log(log_g, kT):
     )
 
 
-def curve_loss(log_g, log_la, batch_c: CurveBatch, kT, nll_weight=1.0):
-    """Loss of one curve (the fields of `batch_c` without the leading C axis).
+def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, kT, spread=1.0, layout=Layout()):
+    """(force-curve loss, rupture NLL, prior of log b_c) of one curve (no leading C axis).
 
-    nll_weight = 0: the force-curve loss alone (stage 1 of the fit: b and L_k);
-    a traced weight, not a Python branch, so that every stage shares one compilation.
+    theta_l = [log L_1..K, f_c (offset variants), log b_c (hierarchical variants)].
+    The offset is a baseline of the measured force, not a tension: the rupture NLL
+    sees the chain's own force.
     """
-    params = _params_from_log(log_g, kT)
+    k = batch_c.peak_mask.shape[0]
+    log_la = theta_l[:k]
+    offset = theta_l[k] if layout.offset else 0.0
+    if layout.hierarchical:
+        u = theta_l[k + int(layout.offset)]
+        params = _params_from_log(log_g.at[0].set(u), kT)
+        prior = 0.5 * ((u - log_g[0]) / spread) ** 2 + jnp.log(spread)
+    else:
+        params = _params_from_log(log_g, kT)
+        prior = jnp.zeros(())
     la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
     fl = force_curve_loss(
         params,
@@ -129,7 +225,7 @@ def curve_loss(log_g, log_la, batch_c: CurveBatch, kT, nll_weight=1.0):
         batch_c.rupture_extension,
         batch_c.peak_mask,
         batch_c.extension,
-        batch_c.force,
+        batch_c.force - offset,
         batch_c.point_mask,
         batch_c.noise,
     )
@@ -141,15 +237,27 @@ def curve_loss(log_g, log_la, batch_c: CurveBatch, kT, nll_weight=1.0):
         batch_c.speed,
         batch_c.spring_constant,
     )
-    return fl + nll_weight * nll
+    return fl, nll, prior
 
 
-def total_loss(log_g, log_la, batch: CurveBatch, kT, nll_weight=1.0):
-    """Σ over curves of `curve_loss` (vmapped)."""
-    per = jax.vmap(curve_loss, in_axes=(None, 0, 0, None, None))(
-        log_g, log_la, batch, kT, nll_weight
+def curve_loss(log_g, theta_l, batch_c: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=Layout()):
+    """Loss of one curve (the fields of `batch_c` without the leading C axis).
+
+    nll_weight = 0: the force-curve loss alone (stage 1 of the fit: b and L_k);
+    a traced weight, not a Python branch, so that every stage shares one compilation.
+    """
+    fl, nll, prior = curve_loss_terms(log_g, theta_l, batch_c, kT, spread, layout)
+    return fl + nll_weight * nll + prior
+
+
+def total_loss(
+    log_g, theta_l, batch: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=Layout(), weights=None
+):
+    """Σ over curves of weight x `curve_loss` (vmapped; weights default 1)."""
+    per = jax.vmap(curve_loss, in_axes=(None, 0, 0, None, None, None, None))(
+        log_g, theta_l, batch, kT, nll_weight, spread, layout
     )
-    return jnp.sum(per)
+    return jnp.sum(per if weights is None else weights * per)
 
 
 def _noise_estimate(force):
@@ -254,50 +362,80 @@ def initial_available_lengths(batch: CurveBatch, params: PolymerParams, window=3
     return np.maximum(x_k / z, 1.02 * xr)
 
 
-def _curve_hessians(log_g, log_la, batch, kT, nll_weight=1.0):
-    """Per curve, the Hessian of its loss in (log θ_g, log L_k): [C, 5 + K, 5 + K]."""
+def _curve_hessians(log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=Layout()):
+    """Per curve, the Hessian of its loss in (log θ_g, θ_l): [C, 5 + K', 5 + K']."""
     n_g = log_g.shape[0]
 
-    def per_curve(log_la_c, batch_c):
+    def per_curve(theta_l_c, batch_c):
         def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight)
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
 
-        return jax.hessian(f)(jnp.concatenate([log_g, log_la_c]))
+        return jax.hessian(f)(jnp.concatenate([log_g, theta_l_c]))
 
-    return jax.vmap(per_curve)(log_la, batch)
+    return jax.vmap(per_curve)(theta_l, batch)
 
 
-def _curve_derivatives(log_g, log_la, batch, kT, nll_weight=1.0):
-    """Per curve: loss [C], gradient [C, 5 + K] and Hessian [C, 5 + K, 5 + K] in (log θ_g, log L_k).
+def _curve_derivatives(
+    log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=Layout(), weights=None
+):
+    """Per curve: loss [C], gradient [C, 5 + K'] and Hessian [C, 5 + K', 5 + K'] in (log θ_g, θ_l),
+    each times the curve's weight.
 
     One forward-over-reverse pass (jacfwd of value_and_grad) gives all three.
     """
     n_g = log_g.shape[0]
 
-    def per_curve(log_la_c, batch_c):
+    def per_curve(theta_l_c, batch_c):
         def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight)
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
 
         def grad_with_value(theta):
             v, g = jax.value_and_grad(f)(theta)
             return g, (v, g)
 
-        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(jnp.concatenate([log_g, log_la_c]))
+        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(
+            jnp.concatenate([log_g, theta_l_c])
+        )
         return v, g, hess
 
-    return jax.vmap(per_curve)(log_la, batch)
+    v, g, h = jax.vmap(per_curve)(theta_l, batch)
+    if weights is None:
+        return v, g, h
+    return weights * v, weights[:, None] * g, weights[:, None, None] * h
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames=("layout",))
 def _newton_stage(
-    log_g0, log_la0, lo, hi, lo_l, hi_l, free_g, free_l, batch, kT, nll_weight, max_iter, gtol
+    log_g0,
+    theta_l0,
+    lo,
+    hi,
+    lo_l,
+    hi_l,
+    free_g,
+    free_l,
+    batch,
+    kT,
+    nll_weight,
+    max_iter,
+    gtol,
+    weights=None,
+    spread=1.0,
+    *,
+    layout=Layout(),
 ):
-    """One stage of the fit by `arrow_newton`; every stage shares this one compilation."""
+    """One stage of the fit by `arrow_newton`; every stage shares this one compilation.
+
+    weights [C] (default 1): the curves' weights (a bootstrap resample, a fold);
+    a curve of weight 0 has its θ_l held.
+    """
+    if weights is not None:
+        free_l = free_l & (weights > 0.0)[:, None]
     return arrow_newton(
-        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight),
-        lambda g, la: total_loss(g, la, batch, kT, nll_weight),
+        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight, spread, layout, weights),
+        lambda g, la: total_loss(g, la, batch, kT, nll_weight, spread, layout, weights),
         log_g0,
-        log_la0,
+        theta_l0,
         lo_g=lo,
         hi_g=hi,
         lo_l=lo_l,
@@ -307,6 +445,193 @@ def _newton_stage(
         max_iter=max_iter,
         gtol=gtol,
     )
+
+
+_hessians_jit = jax.jit(_curve_hessians, static_argnames=("layout",))
+
+
+def _run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spread, free_l=None):
+    st = _newton_stage(
+        log_g,
+        theta_l,
+        problem.lo,
+        problem.hi,
+        problem.lo_l,
+        problem.hi_l,
+        jnp.asarray(free_g),
+        problem.free_l if free_l is None else free_l,
+        problem.batch,
+        problem.kT,
+        jnp.asarray(float(nll_weight)),
+        jnp.asarray(problem.max_iter),
+        jnp.asarray(problem.gtol),
+        jnp.asarray(weights, dtype=float),
+        jnp.asarray(float(spread)),
+        layout=problem.layout,
+    )
+    jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
+    return st
+
+
+def _check_finite(stage, st):
+    if not (np.all(np.isfinite(np.asarray(st.theta_g))) and np.all(np.isfinite(np.asarray(st.theta_l)))):
+        raise FloatingPointError(
+            f"fit_afm: stage {stage} of the fit ended with non-finite parameters "
+            f"(log θ_g = {np.asarray(st.theta_g).tolist()}); check the peaks and the start values"
+        )
+
+
+def _free_locals(problem: Problem, theta_l, weights=None):
+    """bool [C, K']: valid θ_l entries not held at a bound (of curves with weight > 0)."""
+    t = np.asarray(theta_l)
+    at = (t <= np.asarray(problem.lo_l) + 1e-9) | (t >= np.asarray(problem.hi_l) - 1e-9)
+    free = np.asarray(problem.free_l) & ~at
+    if weights is not None:
+        free &= np.asarray(weights)[:, None] > 0
+    return free
+
+
+def _em_spread(problem: Problem, st, weights, n_g=5):
+    """Laplace-EM update of s: s² = Σ w_c [(u_c - μ)² + v_c] / Σ w_c, v_c = Var(u_c | data)
+    from the curve's local Hessian (the prior's 1/s² included)."""
+    k = problem.batch.peak_mask.shape[1]
+    iu = k + int(problem.layout.offset)
+    w = np.asarray(weights, dtype=float)
+    h = np.asarray(st.hess)[:, n_g:, n_g:]
+    free = _free_locals(problem, st.theta_l, w)
+    u = np.asarray(st.theta_l)[:, iu]
+    mu = float(np.asarray(st.theta_g)[0])
+    num, den = 0.0, 0.0
+    for c in np.nonzero(w > 0)[0]:
+        f = free[c]
+        if not f[iu]:
+            v = 0.0
+        else:
+            a = h[c][np.ix_(f, f)] / w[c]
+            v = float(np.linalg.inv(a)[int(np.sum(f[:iu])), int(np.sum(f[:iu]))])
+        num += w[c] * ((u[c] - mu) ** 2 + v)
+        den += w[c]
+    return max(float(np.sqrt(num / den)), SPREAD_MIN)
+
+
+def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=True):
+    """The fit of `problem` from (log_g, theta_l) with curve weights (default 1).
+
+    stage 1 (stage1=True): b and the θ_l from the force curves alone; stage 2:
+    everything; hierarchical variants then alternate stage 2 with the Laplace-EM
+    update of the spread s. Returns (state, spread, iterations of stage 1, of the rest,
+    seconds of stage 1, EM updates).
+    """
+    c = problem.batch.peak_mask.shape[0]
+    weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
+    t0 = time.perf_counter()
+    n1 = 0
+    if stage1:
+        s1 = _run_stage(problem, log_g, theta_l, weights, 0.0, [True, False, False, False, False], spread)
+        _check_finite(1, s1)
+        log_g, theta_l, n1 = s1.theta_g, s1.theta_l, int(s1.n_iter)
+    t1 = time.perf_counter() - t0
+    st = _run_stage(problem, log_g, theta_l, weights, 1.0, [True] * 5, spread)
+    _check_finite(2, st)
+    n2, n_em = int(st.n_iter), 0
+    if problem.layout.hierarchical:
+        for n_em in range(1, EM_MAX_ITER + 1):
+            new = _em_spread(problem, st, weights)
+            done = abs(np.log(new / spread)) < EM_TOL
+            spread = new
+            st = _run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * 5, spread)
+            _check_finite(2, st)
+            n2 += int(st.n_iter)
+            if done:
+                break
+    return st, float(spread), n1, n2, t1, n_em
+
+
+def _reduce(h_c, g_c, free, n_g):
+    """Schur complement of one curve's locals: (H_gg - B A⁻¹ Bᵀ, g_g - B A⁻¹ g_l)."""
+    h_gg, g_g = h_c[:n_g, :n_g], g_c[:n_g]
+    if not free.any():
+        return h_gg, g_g
+    b = h_c[:n_g, n_g:][:, free]
+    a = h_c[n_g:, n_g:][free][:, free]
+    sol = np.linalg.solve(a, np.concatenate([b.T, g_c[n_g:][free][:, None]], axis=1))
+    return h_gg - b @ sol[:, :n_g], g_g - b @ sol[:, n_g]
+
+
+def _covariance_from_hessians(h, free_l, n_g=5):
+    """Cov of log θ_g from per-curve Hessians h [C, n_g + K, n_g + K].
+
+    The free θ_l (free_l [C, K]: valid entries not held at a bound) are eliminated by a
+    Schur complement per curve; the others are held fixed. Returns (cov, information).
+    """
+    h = np.asarray(h)
+    total = np.zeros((n_g, n_g))
+    for h_c, free in zip(h, np.asarray(free_l), strict=True):
+        total += _reduce(h_c, np.zeros(h_c.shape[0]), free, n_g)[0]
+    return np.linalg.inv(total), total
+
+
+def sandwich_covariance(h, g, free_l, n_g=5, correction="jackknife"):
+    """Sandwich covariance of log θ_g clustered by curve (Liang & Zeger 1986).
+
+    S = Σ_c S_c, S_c = (H_gg - B A⁻¹ Bᵀ)_c: the information with each curve's θ_l
+    profiled out (Schur complement); s_c = g_g - B A⁻¹ g_l: the profile score of curve c.
+    correction "cr1": S⁻¹ M S⁻¹ with M = C/(C-1) Σ_c s_c s_cᵀ (the plain robust
+    estimator, biased low with few curves: each curve pulls the fit towards itself);
+    "cr2" (Bell & McCaffrey 2002): each score scaled by (I - P_c)^(-1/2), P_c =
+    S^(-1/2) S_c S^(-1/2) the leverage of curve c; "jackknife" (the default, CR3;
+    MacKinnon & White 1985, Cameron & Miller 2015 §VI): the one-step delete-one-curve
+    jackknife, (C-1)/C Σ_c (d_c - d̄)(d_c - d̄)ᵀ with d_c = (S - S_c)⁻¹ s_c the Newton
+    shift of θ_g when curve c is left out, i.e. scores scaled by (I - P_c)^(-1).
+    On 40 replicate sets of 12 synthetic curves with correlated noise and model error
+    its 68 % intervals cover 55-72 % per parameter (CR2 50-62 %, CR1 42-55 %;
+    experiments/afm_coverage.py). Against exact leave-one-curve-out refits it agrees
+    within 10 % for b, α0, Δx_f and is larger for α_e, Δx_e (one event per curve:
+    leaving a curve out moves them non-linearly; tests). The meat has rank <= C - 1:
+    with C <= n_g curves the result is singular (the caller falls back).
+    """
+    h, g = np.asarray(h), np.asarray(g)
+    s_tot = np.zeros((n_g, n_g))
+    infos, scores = [], []
+    for h_c, g_c, free in zip(h, g, np.asarray(free_l), strict=True):
+        s_c, sc = _reduce(h_c, g_c, free, n_g)
+        s_tot += s_c
+        infos.append(s_c)
+        scores.append(sc)
+    scores = np.asarray(scores)
+    c = scores.shape[0]
+    if correction == "cr1":
+        scores = scores - scores.mean(axis=0)  # Σ s_c = 0 at the optimum, to the gtol
+        meat = scores.T @ scores * (c / max(c - 1, 1))
+        s_inv = np.linalg.inv(s_tot)
+        return s_inv @ meat @ s_inv
+    if correction not in ("cr2", "jackknife"):
+        raise ValueError(
+            f"sandwich_covariance: correction must be 'cr1', 'cr2' or 'jackknife', got {correction!r}"
+        )
+    if correction == "jackknife":
+        d = np.stack([np.linalg.solve(s_tot - s_c, sc) for s_c, sc in zip(infos, scores, strict=True)])
+        d = d - d.mean(axis=0)
+        return d.T @ d * ((c - 1) / c)
+    # CR2: in coordinates where S = I, the leverage of curve c is P_c = S^-1/2 S_c S^-1/2
+    # (Σ P_c = I) and its score is scaled by (I - P_c)^-1/2
+    w, v = np.linalg.eigh(s_tot)
+    root_inv = v @ np.diag(w**-0.5) @ v.T
+    meat = np.zeros((n_g, n_g))
+    for s_c, sc in zip(infos, scores, strict=True):
+        p_c = root_inv @ s_c @ root_inv
+        lw, lv = np.linalg.eigh(np.eye(n_g) - p_c)
+        adj = lv @ np.diag(np.clip(lw, 1e-6, None) ** -0.5) @ lv.T
+        z = adj @ (root_inv @ sc)
+        meat += np.outer(z, z)
+    return root_inv @ meat @ root_inv
+
+
+def _global_covariance(log_g, log_la, batch, kT, free_l=None):
+    """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
+    h = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+    free_l = batch.peak_mask if free_l is None else free_l
+    return _covariance_from_hessians(h, free_l, log_g.shape[0])
 
 
 @jax.jit
@@ -356,30 +681,6 @@ def _minimise(
     )
 
 
-def _covariance_from_hessians(h, free_l, n_g=5):
-    """Cov of log θ_g from per-curve Hessians h [C, n_g + K, n_g + K].
-
-    The free L_k (free_l [C, K]: valid peaks not held at a bound) are eliminated by a
-    Schur complement per curve; the others are held fixed. Returns (cov, information).
-    """
-    h = np.asarray(h)
-    total = np.zeros((n_g, n_g))
-    for h_c, free in zip(h, np.asarray(free_l), strict=True):
-        h_gg, h_gl, h_ll = h_c[:n_g, :n_g], h_c[:n_g, n_g:][:, free], h_c[n_g:, n_g:][free][:, free]
-        total += h_gg - h_gl @ np.linalg.solve(h_ll, h_gl.T) if free.any() else h_gg
-    return np.linalg.inv(total), total
-
-
-def _global_covariance(log_g, log_la, batch, kT, free_l=None):
-    """Cov of log θ_g: inverse of the Hessian with the L_k eliminated (Schur complement)."""
-    h = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
-    free_l = batch.peak_mask if free_l is None else free_l
-    return _covariance_from_hessians(h, free_l, log_g.shape[0])
-
-
-_hessians_jit = jax.jit(_curve_hessians)
-
-
 def fit_afm(
     curves,
     peaks=None,
@@ -395,6 +696,12 @@ def fit_afm(
     gtol: float = 1e-3,
     method: str = "newton",
     points: str = "curve",
+    variant: str = "shared",
+    uncertainty: str = "sandwich",
+    n_bootstrap: int = 200,
+    cv_folds: int = 0,
+    seed: int = 0,
+    progress: bool = False,
 ) -> AFMFitResult:
     """Fit b, α0, Δx_f, α_e, Δx_e (and each curve's L_k) to AFM sawtooth curves.
 
@@ -413,11 +720,33 @@ def fit_afm(
     both stop at a scaled gradient below gtol. points: the samples of the force-curve
     loss: "curve", every sample with fit_from < x <= last rupture + tail (contact region,
     plateaus and tail included); "branches" (prepared curves only), the rising branches
-    with x > 0, the samples `fit_per_peak` fits.
+    with x > 0, the samples `fit_per_peak` fits. variant: the model (`VARIANTS`): "shared"
+    (one b), "offset" (a force baseline offset per curve), "hierarchical" (b_c per curve,
+    log-normal about the fitted median b with fitted spread s), "hierarchical+offset".
+    uncertainty: the method behind `.uncertainty` and the report's ±: "sandwich" (robust,
+    clustered by curve; the default; the Hessian's where there are fewer curves than 6),
+    "hessian", or "bootstrap" (n_bootstrap resamples of whole curves, each refit
+    warm-started; `progress` draws a bar). cv_folds: K > 1 adds the K-fold cross-validated
+    predictive check over curves (`uncertainty.cross_validate`) to the report; seed: its
+    folds' and the bootstrap's random numbers. Every curve's own `speed` is used where it
+    has one: curves at several pulling speeds are fitted together.
     """
     require_x64()
     if method not in ("newton", "lbfgs"):
         raise ValueError(f"fit_afm: method must be 'newton' or 'lbfgs', got {method!r}")
+    if variant not in VARIANTS:
+        raise ValueError(f"fit_afm: variant must be one of {sorted(VARIANTS)}, got {variant!r}")
+    if method == "lbfgs" and variant != "shared":
+        raise ValueError("fit_afm: method='lbfgs' fits only variant='shared'")
+    if uncertainty not in UNCERTAINTY_METHODS:
+        raise ValueError(
+            f"fit_afm: uncertainty must be one of {UNCERTAINTY_METHODS}, got {uncertainty!r}"
+        )
+    if uncertainty == "bootstrap" and not n_bootstrap >= 2:
+        raise ValueError(f"fit_afm: n_bootstrap must be >= 2, got {n_bootstrap!r}")
+    if cv_folds == 1 or cv_folds < 0:
+        raise ValueError(f"fit_afm: cv_folds must be 0 (off) or >= 2, got {cv_folds!r}")
+    layout = VARIANTS[variant]
     t_start = time.perf_counter()
     curves = list(curves)
     if not curves:
@@ -489,9 +818,38 @@ def fit_afm(
     if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
         raise ValueError("fit_afm: the start parameters lie outside the bounds")
     xr = np.asarray(batch.rupture_extension)
-    lo_l = jnp.asarray(np.log(xr / float(start.z_reg)))
-    hi_l = jnp.asarray(np.log(xr / Z_RUPTURE_MIN))
-    log_la0 = jnp.clip(jnp.log(jnp.asarray(initial_available_lengths(batch, start))), lo_l, hi_l)
+    lo_la = np.log(xr / float(start.z_reg))
+    hi_la = np.log(xr / Z_RUPTURE_MIN)
+    log_la0 = np.clip(np.log(initial_available_lengths(batch, start)), lo_la, hi_la)
+    n_c, n_k = xr.shape
+    extra_lo, extra_hi, extra0 = [], [], []
+    if layout.offset:
+        extra_lo.append(-OFFSET_BOUND)
+        extra_hi.append(OFFSET_BOUND)
+        extra0.append(0.0)
+    if layout.hierarchical:
+        extra_lo.append(float(lo[0]))
+        extra_hi.append(float(hi[0]))
+        extra0.append(float(log_g0[0]))
+
+    def with_extra(base, values):
+        return jnp.asarray(np.concatenate([base, np.tile(values, (n_c, 1))], axis=1))
+
+    problem = Problem(
+        batch=batch,
+        layout=layout,
+        kT=kT,
+        lo=lo,
+        hi=hi,
+        lo_l=with_extra(lo_la, extra_lo),
+        hi_l=with_extra(hi_la, extra_hi),
+        free_l=with_extra(np.asarray(batch.peak_mask), [True] * layout.n_extra).astype(bool),
+        theta_l0=with_extra(log_la0, extra0),
+        max_iter=int(max_iter),
+        gtol=float(gtol),
+    )
+    lo_l, hi_l = problem.lo_l, problem.hi_l
+    log_la0 = jnp.asarray(log_la0)
 
     def check(stage, log_g, log_la):
         if not (np.all(np.isfinite(np.asarray(log_g))) and np.all(np.isfinite(np.asarray(log_la)))):
@@ -503,54 +861,32 @@ def fit_afm(
     # stage 1: b and the L_k from the force curves alone. From a start far off,
     # the initial L_k put ruptures near the pole of Eq. (1), where the Bell
     # factors are astronomical (capped at e^200); the shapes fix that first.
-    t_stage = []
+    # Stage 2: everything from there: Newton steps on the exact Hessian need no
+    # separate stage for the Bell parameters (L-BFGS did, see below).
+    spread = None
     if method == "newton":
-
-        def run(log_g, log_la, nll_weight, free_g):
-            st = _newton_stage(
-                log_g,
-                log_la,
-                lo,
-                hi,
-                lo_l,
-                hi_l,
-                jnp.asarray(free_g),
-                batch.peak_mask,
-                batch,
-                kT,
-                jnp.asarray(nll_weight),
-                jnp.asarray(max_iter),
-                jnp.asarray(gtol),
-            )
-            jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
-            t_stage.append(time.perf_counter())
-            return st
-
-        s1 = run(log_g0, log_la0, 0.0, [True, False, False, False, False])
-        check(1, s1.theta_g, s1.theta_l)
-        # stage 2: everything from there: Newton steps on the exact Hessian need no
-        # separate stage for the Bell parameters (L-BFGS did, see below)
-        s2 = run(s1.theta_g, s1.theta_l, 1.0, [True] * len(GLOBAL_NAMES))
-        check(2, s2.theta_g, s2.theta_l)
-        log_g, log_la = s2.theta_g, s2.theta_l
-        loss = float(jnp.sum(s2.value))
-        n_iter, n_iter1 = int(s2.n_iter), int(s1.n_iter)
-        outcome = RESULTS(int(s2.result))
+        st, spread, n_iter1, n_iter, t1, n_em = solve(problem, log_g0, problem.theta_l0)
+        log_g, theta_l = st.theta_g, st.theta_l
+        log_la = theta_l[:, :n_k]
+        loss = float(jnp.sum(st.value))
+        outcome = RESULTS(int(st.result))
         converged = outcome == RESULTS.successful
         if not converged:
             warnings.warn(
-                f"fit_afm: {outcome.message} (|scaled gradient| = {float(s2.grad_norm):.3g}, "
+                f"fit_afm: {outcome.message} (|scaled gradient| = {float(st.grad_norm):.3g}, "
                 f"gtol = {gtol})",
                 stacklevel=2,
             )
-        hess = s2.hess
+        hess, grad = st.hess, st.grad
         optimiser = {
             "method": "newton",
-            "hessian_evaluations": int(s1.n_accepted) + int(s2.n_accepted) + 2,
             "result": outcome.message,
-            "grad_norm": float(s2.grad_norm),
-            "seconds_stage": [t_stage[0] - t_start, t_stage[1] - t_stage[0]],
+            "grad_norm": float(st.grad_norm),
+            "seconds_stage": [t1, time.perf_counter() - t_start - t1],
+            "em_updates": n_em,
         }
+        if not layout.hierarchical:
+            spread = None
     else:
 
         def run(log_g, log_la, nll_weight, la_free):
@@ -587,47 +923,80 @@ def fit_afm(
         check(2, log_g2, log_la)
         log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
         check(3, log_g, log_la)
+        theta_l = log_la
         n_iter1, n_iter, loss = int(n_iter1 + n_iter2), int(n_iter), float(loss)
         converged = n_iter < max_iter
+        grad_fn = jax.jit(jax.vmap(jax.grad(
+            lambda t, bc: curve_loss(t[:5], t[5:], bc, kT)), in_axes=(0, 0)))
         hess = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+        grad = grad_fn(jnp.concatenate([jnp.tile(log_g, (n_c, 1)), log_la], axis=1), batch)
         optimiser = {"method": "lbfgs"}
     t_fit = time.perf_counter() - t_start
-    la_at_bound = np.asarray(batch.peak_mask) & (
-        (np.asarray(log_la) <= np.asarray(lo_l) + 1e-9)
-        | (np.asarray(log_la) >= np.asarray(hi_l) - 1e-9)
-    )
-    cov, _ = _covariance_from_hessians(
-        hess, np.asarray(batch.peak_mask) & ~la_at_bound, len(GLOBAL_NAMES)
-    )
+    theta_np = np.asarray(theta_l)
+    free_loc = _free_locals(problem, theta_np)
+    la_at_bound = np.asarray(batch.peak_mask) & ~free_loc[:, :n_k]
+    cov_h, _ = _covariance_from_hessians(hess, free_loc, len(GLOBAL_NAMES))
+    covariances = {"hessian": cov_h}
+    notes = []
+    if n_c > len(GLOBAL_NAMES):
+        covariances["sandwich"] = sandwich_covariance(hess, grad, free_loc, len(GLOBAL_NAMES))
+        for corr in ("cr1", "cr2"):
+            covariances[f"sandwich_{corr}"] = sandwich_covariance(
+                hess, grad, free_loc, len(GLOBAL_NAMES), correction=corr
+            )
+    else:
+        notes.append(
+            f"sandwich covariance not available: {n_c} curves for {len(GLOBAL_NAMES)} global "
+            "parameters (its curve-clustered meat has rank <= C - 1)"
+        )
     params = _params_from_log(log_g, kT)
     params = jax.tree_util.tree_map(lambda a: float(a) if isinstance(a, jax.Array) else a, params)
-    std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    values = np.exp(np.asarray(log_g))
-    at_bound = (np.asarray(log_g) <= np.asarray(lo) + 1e-9) | (
-        np.asarray(log_g) >= np.asarray(hi) - 1e-9
-    )
-    uncertainty = {
-        n: {"std_log": float(s), "plus_minus": float(v * s), "at_bound": bool(b)}
-        for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
-    }
-    la = np.exp(np.asarray(log_la))
     km = np.asarray(batch.peak_mask)
+    la = np.exp(theta_np[:, :n_k])
     available_lengths = [la[i, km[i]] for i in range(len(kept))]
     rupture_extensions = [xr[i, km[i]] for i in range(len(kept))]
+    offsets = theta_np[:, n_k] if layout.offset else None
+    b_c = np.exp(theta_np[:, n_k + int(layout.offset)]) if layout.hierarchical else None
 
     from .report import fit_report
+    from .uncertainty import bootstrap, cross_validate, uncertainty_table
 
     result = AFMFitResult(
         params=params,
-        uncertainty=uncertainty,
+        uncertainty={},
         report={},
         available_lengths=available_lengths,
         rupture_extensions=rupture_extensions,
         names=[c.name for c in kept],
-        covariance=cov,
+        covariance=cov_h,
         batch=batch,
         hessians=np.asarray(hess),
+        variant=variant,
+        persistence_lengths=b_c,
+        offsets=offsets,
+        spread=spread,
+        covariances=covariances,
+        theta_g=np.asarray(log_g),
+        theta_l=theta_np,
+        problem=problem,
     )
+    boot = None
+    if uncertainty == "bootstrap":
+        boot = bootstrap(result, n_bootstrap, seed=seed, progress=progress)
+        covariances["bootstrap"] = boot["covariance"]
+    method_used = uncertainty
+    if uncertainty not in covariances:
+        method_used = "hessian"
+        notes.append(f"uncertainty: {uncertainty!r} not available, the Hessian's is reported")
+    at_bound = (np.asarray(log_g) <= np.asarray(lo) + 1e-9) | (
+        np.asarray(log_g) >= np.asarray(hi) - 1e-9
+    )
+    result = dataclasses.replace(
+        result,
+        uncertainty=uncertainty_table(covariances[method_used], np.asarray(log_g), at_bound),
+        uncertainty_method=method_used,
+    )
+    cv = cross_validate(result, cv_folds, seed=seed) if cv_folds else None
     report = fit_report(
         result,
         n_iter=n_iter,
@@ -647,5 +1016,8 @@ def fit_afm(
                 [kept[i].name, int(k)] for i, k in zip(*np.nonzero(la_at_bound), strict=True)
             ],
         },
+        bootstrap=boot,
+        cross_validation=cv,
+        notes=notes,
     )
     return dataclasses.replace(result, report=report)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import pathlib
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,8 +26,12 @@ _DRAW_SPAN = 800.0
 _DRAW_POINTS = 161
 
 
-def _event_hazards(params, la, xr, mask, speed, k_c):
-    """Per event: the force at its start and at rupture, and the cumulative-hazard curve on a grid."""
+def _event_hazards(params, b, la, xr, mask, speed, k_c):
+    """Per event: the force at its start and at rupture, and the cumulative-hazard curve on a grid.
+
+    b: this curve's persistence length (nm; its own b_c in a hierarchical fit).
+    """
+    params = eqx.tree_at(lambda p: p.persistence_length, params, b)
     f_a, f_b = _segment_forces(xr, la, params)
     n = jnp.sum(mask)
     k = jnp.arange(xr.shape[0])
@@ -46,34 +51,64 @@ def _event_hazards(params, la, xr, mask, speed, k_c):
 
 
 #: Compiled once per shape (not per call: a second fit of the same curves reuses it).
-_event_hazards_batch = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0)))
+_event_hazards_batch = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0, 0)))
+
+
+def event_statistics(params, b_c, la, batch):
+    """Per curve and peak [C, K] (numpy): the chain force at rupture, its PIT value
+    u = 1 - exp(-H), whether it is the end bond, the mask of valid peaks, and the
+    cumulative hazard on a force grid (for drawing model ruptures).
+
+    params: the global parameters; b_c [C]: each curve's persistence length;
+    la [C, K]: the L_k (padding: any finite value).
+    """
+    mask = np.asarray(batch.peak_mask)
+    la = np.where(mask, np.asarray(la), 2.0 + 2.0 * np.asarray(batch.rupture_extension))
+    f_b, h_obs, grid, h_grid = _event_hazards_batch(
+        params,
+        jnp.asarray(b_c, dtype=float),
+        jnp.asarray(la),
+        batch.rupture_extension,
+        batch.peak_mask,
+        batch.speed,
+        batch.spring_constant,
+    )
+    n = mask.sum(axis=1)
+    return {
+        "mask": mask,
+        "force": np.asarray(f_b),
+        "pit": 1.0 - np.exp(-np.asarray(h_obs)),
+        "is_end": np.arange(mask.shape[1])[None, :] == (n[:, None] - 1),
+        "grid": np.asarray(grid),
+        "h_grid": np.asarray(h_grid),
+    }
+
+
+def _padded(result):
+    k = result.batch.peak_mask.shape[1]
+    return np.stack([np.pad(a, (0, k - len(a)), constant_values=1.0) for a in result.available_lengths])
+
+
+def _b_per_curve(result):
+    if result.persistence_lengths is not None:
+        return np.asarray(result.persistence_lengths)
+    return np.full(len(result.names), float(result.params.persistence_length))
 
 
 def rupture_statistics(result, key=None, draws_per_event=20):
     """Observed rupture forces, their PIT values and model draws (numpy), pooled over curves."""
     from scipy import stats
 
-    b = result.batch
     key = jax.random.PRNGKey(0) if key is None else key
-    la = jnp.stack(
-        [
-            jnp.concatenate([jnp.asarray(a), 2.0 + 2.0 * b.rupture_extension[i, len(a) :]])
-            for i, a in enumerate(result.available_lengths)
-        ]
-    )
-    f_b, h_obs, grid, h_grid = _event_hazards_batch(
-        result.params, la, b.rupture_extension, b.peak_mask, b.speed, b.spring_constant
-    )
-    mask = np.asarray(b.peak_mask)
-    n = mask.sum(axis=1)
-    is_end = np.arange(mask.shape[1])[None, :] == (n[:, None] - 1)
-    f_obs = np.asarray(f_b)[mask]
-    u = 1.0 - np.exp(-np.asarray(h_obs)[mask])
+    ev = event_statistics(result.params, _b_per_curve(result), _padded(result), result.batch)
+    mask = ev["mask"]
+    f_obs = ev["force"][mask]
+    u = ev["pit"][mask]
     theta = np.asarray(jax.random.exponential(key, (int(mask.sum()), draws_per_event)))
-    hg = np.asarray(h_grid)[mask]
-    gg = np.asarray(grid)[mask]
+    hg = ev["h_grid"][mask]
+    gg = ev["grid"][mask]
     draws = np.stack([np.interp(theta[j], hg[j], gg[j]) for j in range(hg.shape[0])])
-    ends = is_end[mask]
+    ends = ev["is_end"][mask]
     ks_pit = stats.kstest(u, "uniform")
     ks_f = stats.ks_2samp(f_obs, draws.ravel())
     return {
@@ -98,6 +133,50 @@ def residual_rms(result):
     return float(np.sqrt(sq / max(n, 1)))
 
 
+def information_criteria(result):
+    """Data NLL, parameter count, AIC and BIC of a fit (the same data for every variant).
+
+    NLL = Σ_curves [force-curve loss + Σ_j log(σ_c √(2π)) + rupture NLL], the prior of
+    the b_c left out: every b_c (and f_c, L_k) is counted as a parameter, so AIC = 2 NLL +
+    2k and BIC = 2 NLL + k ln n compare variants as fits of fixed effects (conservative for
+    the hierarchical ones, whose b_c are shrunk). n: force samples + ruptures.
+    """
+    from .fit import GLOBAL_NAMES, curve_loss_terms
+
+    pr = result.problem
+    b = result.batch
+    spread = 1.0 if result.spread is None else result.spread
+    fl, nll, _ = _terms_jit(
+        jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), b, pr.kT, spread, pr.layout
+    )
+    n_pts = np.asarray(b.point_mask).sum(axis=1)
+    const = float(np.sum(n_pts * np.log(np.asarray(b.noise) * np.sqrt(2.0 * np.pi))))
+    data_nll = float(np.sum(fl) + np.sum(nll)) + const
+    n_c = len(result.names)
+    n_peaks = int(np.asarray(b.peak_mask).sum())
+    k = len(GLOBAL_NAMES) + n_peaks + n_c * int(pr.layout.offset)
+    k += (n_c + 1) * int(pr.layout.hierarchical)  # b_c and the spread
+    n = int(n_pts.sum()) + n_peaks
+    return {
+        "data_nll": data_nll,
+        "n_parameters": int(k),
+        "n_observations": n,
+        "aic": 2.0 * data_nll + 2.0 * k,
+        "bic": 2.0 * data_nll + k * np.log(n),
+    }
+
+
+def _terms(log_g, theta_l, batch, kT, spread, layout):
+    from .fit import curve_loss_terms
+
+    return jax.vmap(curve_loss_terms, in_axes=(None, 0, 0, None, None, None))(
+        log_g, theta_l, batch, kT, spread, layout
+    )
+
+
+_terms_jit = jax.jit(_terms, static_argnames=("layout",))
+
+
 def fit_report(
     result,
     *,
@@ -111,9 +190,17 @@ def fit_report(
     max_iter,
     converged=None,
     optimiser=None,
+    bootstrap=None,
+    cross_validation=None,
+    notes=(),
 ):
-    """The report dict of a fit (JSON-serialisable); `optimiser`: its own numbers, merged in."""
+    """The report dict of a fit (JSON-serialisable); `optimiser`: its own numbers, merged in.
+
+    The ± of the table is the default method's (`result.uncertainty_method`);
+    `uncertainty_methods` has the std of every log parameter by each method.
+    """
     from .fit import GLOBAL_NAMES
+    from .uncertainty import CORRELATION_LIMIT, bell_correlations
 
     st = rupture_statistics(result)
     n_peaks = int(np.asarray(result.batch.peak_mask).sum())
@@ -130,14 +217,32 @@ def fit_report(
                 "at_bound": u["at_bound"],
             }
         )
-    return {
+    methods = {
+        m: {n: float(np.sqrt(max(c[i, i], 0.0))) for i, n in enumerate(GLOBAL_NAMES)}
+        for m, c in result.covariances.items()
+    }
+    corr = bell_correlations(result.covariances[result.uncertainty_method])
+    notes = list(notes)
+    for pair, r in corr.items():
+        if abs(r) > CORRELATION_LIMIT:
+            notes.append(
+                f"{pair}: correlation {r:.3f} (|corr| > {CORRELATION_LIMIT}): rate and distance are "
+                "not separately identified (at one pulling speed only a combination is); "
+                "fit curves at several speeds to separate them"
+            )
+    ic = information_criteria(result) if result.problem is not None else {}
+    rep = {
+        "variant": result.variant,
         "n_curves": len(result.names) + len(skipped),
         "n_fitted": len(result.names),
         "n_skipped": len(skipped),
         "skipped": list(skipped),
         "n_peaks": n_peaks,
-        "n_parameters": len(GLOBAL_NAMES) + n_peaks,
+        "n_parameters": ic.get("n_parameters", len(GLOBAL_NAMES) + n_peaks),
         "table": table,
+        "uncertainty_method": result.uncertainty_method,
+        "uncertainty_methods_std_log": methods,
+        "bell_correlation": corr,
         "residual_rms_pN": residual_rms(result),
         "noise_pN_median": float(np.median(np.asarray(result.batch.noise))),
         "loss": loss,
@@ -151,8 +256,35 @@ def fit_report(
         "mean_rupture_force_observed_pN": float(np.mean(st["observed_force"])),
         "mean_rupture_force_predicted_pN": float(np.mean(st["predicted_force"])),
         "speed_nm_per_s": sorted({float(v) for v in np.asarray(result.batch.speed)}),
+        **{k: v for k, v in ic.items() if k != "n_parameters"},
         **(optimiser or {}),
     }
+    if result.spread is not None:
+        rep["persistence_length_spread_log"] = float(result.spread)
+        q = np.percentile(result.persistence_lengths, [5, 25, 50, 75, 95])
+        rep["persistence_length_per_curve_quantiles_nm"] = [float(x) for x in q]
+    if result.offsets is not None:
+        q = np.percentile(result.offsets, [5, 25, 50, 75, 95])
+        rep["offset_per_curve_quantiles_pN"] = [float(x) for x in q]
+    if bootstrap is not None:
+        rep["bootstrap"] = {
+            k: bootstrap[k] for k in ("n_resamples", "n_not_converged", "seconds")
+        }
+        if bootstrap["spread"] is not None:
+            rep["bootstrap"]["spread_std_log"] = float(np.std(np.log(bootstrap["spread"])))
+    if cross_validation is not None:
+        cv = cross_validation
+        rep["cross_validation"] = {
+            "folds": cv["folds"],
+            "n_ruptures": int(cv["pit"].size),
+            "ks_pit": cv["ks"],
+            "misfit": cv["misfit"],
+            "n_not_converged": cv["n_not_converged"],
+            "seconds": cv["seconds"],
+            "pit": [float(u) for u in cv["pit"]],
+        }
+    rep["notes"] = notes
+    return rep
 
 
 _UNITS = {
@@ -164,31 +296,109 @@ _UNITS = {
 }
 
 
+def variant_table_markdown(rows) -> str:
+    """The model-variant table (`variants.compare_variants` rows) as markdown."""
+    lines = [
+        "| variant | residual RMS (pN) | ratio to per-peak | parameters | AIC | BIC | ΔAIC | ΔBIC |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    fitted = [r for r in rows if r.get("aic") is not None]
+    aic0 = min(r["aic"] for r in fitted) if fitted else 0.0
+    bic0 = min(r["bic"] for r in fitted) if fitted else 0.0
+    for r in rows:
+        if r.get("aic") is None:
+            lines.append(
+                f"| {r['variant']} | {r['rms_pN']:.2f} | 1 | {r['n_parameters']} | - | - | - | - |"
+            )
+        else:
+            lines.append(
+                f"| {r['variant']} | {r['rms_pN']:.2f} | {r['ratio']:.3f} | {r['n_parameters']} | "
+                f"{r['aic']:.1f} | {r['bic']:.1f} | {r['aic'] - aic0:.1f} | {r['bic'] - bic0:.1f} |"
+            )
+    return "\n".join(lines)
+
+
 def report_markdown(report: dict) -> str:
     """The parameter table and the summary numbers as markdown."""
+    methods = report.get("uncertainty_methods_std_log", {})
+    names = [m for m in ("sandwich", "bootstrap", "hessian") if m in methods]
+    default = report.get("uncertainty_method", "hessian")
     lines = [
-        "| parameter | value | ± (1σ) | σ(log10) | start | unit |",
-        "|---|---|---|---|---|---|",
+        f"Variant: {report.get('variant', 'shared')}; ± by the {default} covariance.",
+        "",
+        "| parameter | value | ± (1σ) | σ(log10) | "
+        + "".join(f"σ(ln) {m} | " for m in names)
+        + "start | unit |",
+        "|---|---|---|---|" + "---|" * len(names) + "---|---|",
     ]
     for row in report["table"]:
         flag = " (at bound)" if row["at_bound"] else ""
+        other = "".join(f"{methods[m][row['parameter']]:.2g} | " for m in names)
         lines.append(
             f"| {row['parameter']} | {row['value']:.4g}{flag} | {row['plus_minus']:.2g} | "
-            f"{row['std_log10']:.2g} | {row['start']:.4g} | {_UNITS[row['parameter']]} |"
+            f"{row['std_log10']:.2g} | {other}{row['start']:.4g} | {_UNITS[row['parameter']]} |"
         )
     lines += [
         "",
         f"- curves: {report['n_fitted']} fitted, {report['n_skipped']} skipped (no peaks); "
         f"{report['n_peaks']} peaks; {report['n_parameters']} parameters",
+    ]
+    if "persistence_length_spread_log" in report:
+        q = report["persistence_length_per_curve_quantiles_nm"]
+        lines.append(
+            f"- hierarchical b: median {report['table'][0]['value']:.4g} nm, spread s = "
+            f"{report['persistence_length_spread_log']:.3g} (log units); per-curve b quartiles "
+            f"{q[1]:.3g}-{q[3]:.3g} nm"
+        )
+    if "offset_per_curve_quantiles_pN" in report:
+        q = report["offset_per_curve_quantiles_pN"]
+        lines.append(f"- per-curve force offsets: quartiles {q[1]:.3g} to {q[3]:.3g} pN")
+    if "bell_correlation" in report:
+        lines.append(
+            "- Bell-parameter correlations (log): "
+            + ", ".join(f"{k} {v:+.3f}" for k, v in report["bell_correlation"].items())
+        )
+    if "aic" in report:
+        lines.append(
+            f"- data NLL {report['data_nll']:.1f}; AIC {report['aic']:.1f}; BIC {report['bic']:.1f} "
+            f"({report['n_observations']} observations)"
+        )
+    lines += [
         f"- residual RMS {report['residual_rms_pN']:.2f} pN (median noise estimate "
         f"{report['noise_pN_median']:.2f} pN)",
-        f"- rupture statistics: KS(PIT vs uniform) D = {report['ks_pit'][0]:.3f} "
+        f"- rupture statistics (in-sample): KS(PIT vs uniform) D = {report['ks_pit'][0]:.3f} "
         f"(p = {report['ks_pit'][1]:.3g}); KS(observed vs predicted forces) D = "
         f"{report['ks_rupture_force'][0]:.3f} (p = {report['ks_rupture_force'][1]:.3g})",
+    ]
+    cv = report.get("cross_validation")
+    if cv:
+        lines.append(
+            f"- {cv['folds']}-fold cross-validated PIT of {cv['n_ruptures']} held-out ruptures: "
+            f"KS D = {cv['ks_pit'][0]:.3f}, p = {cv['ks_pit'][1]:.3g} (goal p > 0.01)"
+        )
+        for r in cv["misfit"]:
+            lo, hi = r["force_range_pN"]
+            lines.append(
+                f"  - forces {lo:.0f}-{hi:.0f} pN ({r['n']}): mean PIT {r['mean_pit']:.2f}, "
+                f"{100 * r['below_0.1']:.0f} % below 0.1, {100 * r['above_0.9']:.0f} % above 0.9: "
+                f"{r['reading']}"
+            )
+    if "bootstrap" in report:
+        bs = report["bootstrap"]
+        lines.append(
+            f"- bootstrap: {bs['n_resamples']} resamples of whole curves, "
+            f"{bs['n_not_converged']} not converged, {bs['seconds']:.0f} s"
+        )
+    if "variant_table" in report:
+        lines += ["", "Model variants (residual on the per-peak fit's samples):", ""]
+        lines.append(variant_table_markdown(report["variant_table"]))
+    for note in report.get("notes", []):
+        lines.append(f"- note: {note}")
+    lines.append(
         f"- {report['iterations_stage1']} + {report['iterations']} "
         f"{'L-BFGS' if report.get('method') == 'lbfgs' else 'Newton'} iterations, "
-        f"{report['seconds']:.1f} s",
-    ]
+        f"{report['seconds']:.1f} s"
+    )
     return "\n".join(lines)
 
 
@@ -210,8 +420,12 @@ def plot_overlay(result, indices=None, path=None, stats=None):
     b = result.batch
     indices = list(range(min(4, len(result.names)))) if indices is None else list(indices)
     stats = rupture_statistics(result) if stats is None else stats
-    fig, axes = plt.subplots(1, len(indices) + 1, figsize=(3.6 * (len(indices) + 1), 3.2))
-    for ax, i in zip(axes[:-1], indices, strict=False):
+    cv = result.report.get("cross_validation") if result.report else None
+    n_extra = 2 if cv else 1
+    fig, axes = plt.subplots(
+        1, len(indices) + n_extra, figsize=(3.6 * (len(indices) + n_extra), 3.2)
+    )
+    for ax, i in zip(axes[: len(indices)], indices, strict=False):
         m = np.asarray(b.point_mask[i])
         x = np.asarray(b.extension[i])
         ax.plot(x, np.asarray(b.force[i]), ".", ms=1.5, color="0.6", label="data")
@@ -222,7 +436,7 @@ def plot_overlay(result, indices=None, path=None, stats=None):
         ax.set_xlim(0.0, x[m].max())
     axes[0].set_ylabel("force (pN)")
     axes[0].legend(fontsize=7)
-    ax = axes[-1]
+    ax = axes[len(indices)]
     bins = np.linspace(0, max(stats["observed_force"].max(), 1.0) * 1.2, 30)
     ax.hist(stats["observed_force"], bins=bins, density=True, alpha=0.5, label="observed")
     ax.hist(
@@ -230,6 +444,12 @@ def plot_overlay(result, indices=None, path=None, stats=None):
     )
     ax.set_xlabel("rupture force (pN)")
     ax.legend(fontsize=7)
+    if cv:
+        ax = axes[-1]
+        ax.hist(cv["pit"], bins=np.linspace(0.0, 1.0, 11), density=True, alpha=0.6)
+        ax.axhline(1.0, color="k", lw=0.8, ls="--")
+        ax.set_xlabel(f"held-out PIT ({cv['folds']}-fold)")
+        ax.set_title(f"KS D = {cv['ks_pit'][0]:.3f}, p = {cv['ks_pit'][1]:.2g}", fontsize=8)
     fig.tight_layout()
     if path is not None:
         pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,224 @@
+"""Curve-level uncertainty and the cross-validated predictive check of an AFM fit.
+
+The samples of one AFM curve are not independent (correlated noise, a model
+that does not describe every curve exactly): the curves are. So the honest
+resampling unit is the curve:
+
+- `bootstrap`: whole curves drawn with replacement, i.e. multinomial weights on
+  the curves' losses; each resample is refitted from the full fit's optimum
+  (warm start, no stage 1) in the fit's own compilation (same shapes, weights
+  are a traced argument). Covariance of log θ_g over the resamples (Efron &
+  Tibshirani 1993, ch. 6; resampling clusters: Davison & Hinkley 1997, §3.8).
+- the sandwich covariance clustered by curve is computed by `fit_afm` itself
+  (`fit.sandwich_covariance`).
+- `cross_validate`: K folds of curves; each fold's curves get weight 0, the
+  global parameters (and, hierarchical, the spread) are refitted on the others,
+  then each held-out curve's own L_k (offset, b_c) are fitted to its force curve
+  alone (no rupture term: its ruptures are what is predicted), and each of its
+  ruptures is scored by the probability integral transform u = 1 - exp(-H) of
+  the Bell first passage along its loading history (Dawid 1984, prequential PIT).
+  Under a model that predicts new curves, u ~ Uniform(0, 1): the KS test says
+  how far off; u near 0 = the rupture came at a lower force than predicted (the
+  model over-predicts that force), near 1 = at a higher one.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+#: The Bell parameter pairs (rate, distance) whose correlation is checked.
+BELL_PAIRS = (("alpha0", "dx_break"), ("alpha_end", "dx_end"))
+
+#: |corr| above which a (rate, distance) pair is reported as not separately identified.
+CORRELATION_LIMIT = 0.95
+
+
+def uncertainty_table(cov, log_g, at_bound):
+    """Per global parameter: std of its log, the ± in its unit, whether it is at a bound."""
+    from .fit import GLOBAL_NAMES
+
+    std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    values = np.exp(np.asarray(log_g))
+    return {
+        n: {"std_log": float(s), "plus_minus": float(v * s), "at_bound": bool(b)}
+        for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
+    }
+
+
+def bell_correlations(cov):
+    """{"alpha0/dx_break": corr, "alpha_end/dx_end": corr} of the log parameters."""
+    from .fit import GLOBAL_NAMES
+
+    d = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
+    corr = cov / np.outer(d, d)
+    idx = {n: i for i, n in enumerate(GLOBAL_NAMES)}
+    return {f"{a}/{b}": float(corr[idx[a], idx[b]]) for a, b in BELL_PAIRS}
+
+
+class _Progress:
+    """A text progress bar on stderr (no dependency): `n/total [####    ] elapsed, eta`."""
+
+    def __init__(self, total, label, enabled=True, width=30):
+        self.total, self.label, self.enabled, self.width = total, label, enabled, width
+        self.t0 = time.perf_counter()
+
+    def update(self, n):
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        eta = el / n * (self.total - n) if n else float("nan")
+        fill = int(self.width * n / self.total)
+        sys.stderr.write(
+            f"\r{self.label} {n}/{self.total} [{'#' * fill}{' ' * (self.width - fill)}] "
+            f"{el:.0f} s, eta {eta:.0f} s"
+        )
+        if n == self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
+    """Bootstrap over whole curves: `n_resamples` refits with multinomial curve weights.
+
+    Each refit starts at the full fit's optimum (warm start) and runs stage 2 (and,
+    hierarchical, the spread's EM). Returns {"samples": [R, 5] log θ_g, "spread":
+    [R] (hierarchical) or None, "covariance": 5x5, "n_resamples", "n_not_converged",
+    "seconds"}.
+    """
+    from .fit import solve
+    from .newton import RESULTS
+
+    pr = result.problem
+    c = pr.batch.peak_mask.shape[0]
+    rng = np.random.default_rng(seed)
+    bar = _Progress(n_resamples, "bootstrap", progress)
+    t0 = time.perf_counter()
+    samples, spreads, bad = [], [], 0
+    spread0 = result.spread if result.spread is not None else 1.0
+    for r in range(n_resamples):
+        w = rng.multinomial(c, np.full(c, 1.0 / c)).astype(float)
+        st, spread, *_ = solve(
+            pr, jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), w, spread0, stage1=False
+        )
+        bad += int(st.result) != int(RESULTS.successful)
+        samples.append(np.asarray(st.theta_g))
+        spreads.append(spread)
+        bar.update(r + 1)
+    samples = np.asarray(samples)
+    return {
+        "samples": samples,
+        "spread": np.asarray(spreads) if result.spread is not None else None,
+        "covariance": np.cov(samples, rowvar=False),
+        "n_resamples": int(n_resamples),
+        "n_not_converged": int(bad),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def held_out_pit(result, log_g, theta_l, curves):
+    """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy)."""
+    from .fit import _params_from_log
+    from .report import event_statistics
+
+    pr = result.problem
+    k = pr.batch.peak_mask.shape[1]
+    params = _params_from_log(jnp.asarray(log_g), pr.kT)
+    if pr.layout.hierarchical:
+        b_c = np.exp(np.asarray(theta_l)[:, k + int(pr.layout.offset)])
+    else:
+        b_c = np.full(theta_l.shape[0], float(np.exp(log_g[0])))
+    ev = event_statistics(params, b_c, np.exp(np.asarray(theta_l)[:, :k]), pr.batch)
+    sel = np.zeros(theta_l.shape[0], bool)
+    sel[np.asarray(curves, dtype=int)] = True
+    m = ev["mask"] & sel[:, None]
+    return ev["pit"][m], ev["force"][m], ev["is_end"][m]
+
+
+def pit_misfit(pit, force, n_bins=3):
+    """Where a PIT sample departs from uniform: by observed-force tercile, the mean PIT
+    (0.5 if calibrated) and the fractions below 0.1 and above 0.9 (0.1 each if calibrated)."""
+    edges = np.quantile(force, np.linspace(0.0, 1.0, n_bins + 1))
+    rows = []
+    for j in range(n_bins):
+        sel = (force >= edges[j]) & (force <= edges[j + 1] if j == n_bins - 1 else force < edges[j + 1])
+        u = pit[sel]
+        mean = float(np.mean(u)) if u.size else float("nan")
+        rows.append(
+            {
+                "force_range_pN": [float(edges[j]), float(edges[j + 1])],
+                "n": int(u.size),
+                "mean_pit": mean,
+                "below_0.1": float(np.mean(u < 0.1)) if u.size else float("nan"),
+                "above_0.9": float(np.mean(u > 0.9)) if u.size else float("nan"),
+                "reading": (
+                    "over-predicted (ruptures come at lower force than the model says)"
+                    if mean < 0.4
+                    else "under-predicted (ruptures come at higher force than the model says)"
+                    if mean > 0.6
+                    else "about right"
+                ),
+            }
+        )
+    return rows
+
+
+def cross_validate(result, folds=5, *, seed=0):
+    """K-fold cross-validated PIT of held-out ruptures (see the module docstring).
+
+    Returns {"folds", "pit", "observed_force", "is_end", "fold_of_curve", "ks": (D, p),
+    "misfit": `pit_misfit` rows, "seconds"}.
+    """
+    from scipy import stats
+
+    from .fit import solve
+    from .newton import RESULTS
+
+    pr = result.problem
+    c = pr.batch.peak_mask.shape[0]
+    if not 2 <= folds <= c:
+        raise ValueError(f"cross_validate: folds must be in [2, {c}] (the curves), got {folds!r}")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    fold_of = np.empty(c, int)
+    fold_of[rng.permutation(c)] = np.arange(c) % folds
+    spread0 = result.spread if result.spread is not None else 1.0
+    pit, force, is_end, bad = [], [], [], 0
+    for f in range(folds):
+        held = fold_of == f
+        w_train = (~held).astype(float)
+        st, spread, *_ = solve(
+            pr, jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), w_train, spread0,
+            stage1=False,
+        )  # fmt: skip
+        bad += int(st.result) != int(RESULTS.successful)
+        # the held-out curves' own θ_l from their force curves alone, from the data-only start
+        theta_l = np.where(held[:, None], np.asarray(pr.theta_l0), np.asarray(st.theta_l))
+        if pr.layout.hierarchical:
+            iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset)
+            theta_l[held, iu] = float(st.theta_g[0])
+        from .fit import _run_stage
+
+        st_h = _run_stage(
+            pr, st.theta_g, jnp.asarray(theta_l), held.astype(float), 0.0, [False] * 5, spread
+        )
+        u, fo, e = held_out_pit(result, np.asarray(st.theta_g), np.asarray(st_h.theta_l), np.nonzero(held)[0])
+        pit.append(u)
+        force.append(fo)
+        is_end.append(e)
+    pit, force, is_end = np.concatenate(pit), np.concatenate(force), np.concatenate(is_end)
+    ks = stats.kstest(pit, "uniform")
+    return {
+        "folds": int(folds),
+        "pit": pit,
+        "observed_force": force,
+        "is_end": is_end,
+        "fold_of_curve": fold_of,
+        "ks": (float(ks.statistic), float(ks.pvalue)),
+        "misfit": pit_misfit(pit, force),
+        "n_not_converged": int(bad),
+        "seconds": time.perf_counter() - t0,
+    }

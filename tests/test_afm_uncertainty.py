@@ -1,0 +1,204 @@
+"""Issue 15: curve-level uncertainty (sandwich, bootstrap), model variants, cross-validation,
+several pulling speeds in one fit."""
+
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+import sbhl_jax as sb
+from sbhl_jax.afm import fit as afm_fit
+
+TRUE = sb.PolymerParams(formation=False)
+NAMES = afm_fit.GLOBAL_NAMES
+TRUTH = np.log([float(getattr(TRUE, n)) for n in NAMES])
+
+
+def _fit(curves, peaks, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, **kw)
+
+
+def _sawtooth(seed, n, **kw):
+    kw = {"extent": 260.0, **kw}  # one grid: replicate fits share one compilation
+    return sb.afm.synthetic_sawtooth(jax.random.PRNGKey(seed), n, TRUE, **kw)
+
+
+def test_default_intervals_cover_under_correlated_noise_and_model_error():
+    """AR(1) noise (ρ = 0.9) and a persistence length per curve (log-normal, spread 0.1),
+    fitted with one shared b: over 40 replicate data sets of 12 curves, the default
+    (sandwich, curve-clustered) 68 % intervals cover the truth in 55-80 % of the fits,
+    pooled over the five parameters, and b's in more than half; the Hessian's, which
+    treat every sample as independent, cover b in under a third (experiments/afm_coverage.py
+    prints the full table)."""
+    hits = {"sandwich": [], "hessian": []}
+    ratio = []
+    for r in range(40):
+        curves, peaks, _ = _sawtooth(
+            1000 + r, 12, noise=10.0, noise_correlation=0.9, persistence_spread=0.1
+        )
+        res = _fit(curves, peaks)
+        assert res.uncertainty_method == "sandwich"
+        err = np.abs(res.theta_g - TRUTH)
+        for m in hits:
+            hits[m].append(err <= np.sqrt(np.diag(res.covariances[m])))
+        ratio.append(np.sqrt(res.covariances["sandwich"][0, 0] / res.covariances["hessian"][0, 0]))
+        std = res.uncertainty["persistence_length"]["std_log"]
+        assert std == pytest.approx(np.sqrt(res.covariances["sandwich"][0, 0]))
+    cover = {m: np.mean(h, axis=0) for m, h in hits.items()}
+    assert 0.55 <= cover["sandwich"].mean() <= 0.80, cover
+    assert cover["sandwich"][0] > 0.5, cover
+    assert cover["hessian"][0] < 1.0 / 3.0, cover
+    assert np.median(ratio) > 3.0  # the Hessian's σ(b) is several times too small
+
+
+def test_sandwich_matches_leave_one_curve_out_refits():
+    """The default sandwich (CR3: the one-step delete-one-curve jackknife) against exact
+    delete-one-curve refits (each curve's weight set to 0 and the fit rerun from the
+    optimum), 16 curves. For b, α0, Δx_f the variances agree within 15 %; for the end bond
+    (one event per curve, so leaving a curve out moves α_e, Δx_e non-linearly) the exact
+    jackknife lies between the uncorrected sandwich (CR1), which is too small, and CR3."""
+    n = 16
+    curves, peaks, _ = _sawtooth(7, n, noise_correlation=0.5, persistence_spread=0.1)
+    res = _fit(curves, peaks)
+    shifts = []
+    for c in range(n):
+        w = np.ones(n)
+        w[c] = 0.0
+        st, *_ = afm_fit.solve(res.problem, res.theta_g, res.theta_l, w, stage1=False)
+        shifts.append(np.asarray(st.theta_g) - res.theta_g)
+    d = np.asarray(shifts)
+    d = d - d.mean(axis=0)
+    exact = np.diag(d.T @ d * (n - 1) / n)
+    cr3 = np.diag(res.covariances["sandwich"])
+    cr1 = np.diag(res.covariances["sandwich_cr1"])
+    np.testing.assert_allclose(cr3[:3], exact[:3], rtol=0.15)
+    assert np.all((cr1[3:] < exact[3:]) & (exact[3:] < cr3[3:])), (cr1, exact, cr3)
+
+
+def test_bootstrap_over_curves_agrees_with_the_sandwich():
+    """100 resamples of whole curves, each refitted warm, none failing: σ of log b, α0, Δx_f
+    within a factor 1.5 of the default sandwich's (both estimate the curve-to-curve
+    variance; with 100 resamples σ itself is uncertain by ~7 %); for the end bond the
+    bootstrap, like exact leave-one-out refits, is below the one-step jackknife (CR3),
+    which is conservative there."""
+    curves, peaks, _ = _sawtooth(11, 14, noise_correlation=0.9, persistence_spread=0.1)
+    res = _fit(curves, peaks, uncertainty="bootstrap", n_bootstrap=100, seed=3)
+    assert res.uncertainty_method == "bootstrap"
+    assert res.report["bootstrap"]["n_not_converged"] == 0
+    s_boot = np.sqrt(np.diag(res.covariances["bootstrap"]))
+    s_sand = np.sqrt(np.diag(res.covariances["sandwich"]))
+    np.testing.assert_array_less(s_boot[:3] / s_sand[:3], 1.5)
+    np.testing.assert_array_less(s_sand[:3] / s_boot[:3], 1.5)
+    np.testing.assert_array_less(s_boot[3:], s_sand[3:])
+    assert res.report["uncertainty_method"] == "bootstrap"
+    assert set(res.report["uncertainty_methods_std_log"]) >= {"hessian", "sandwich", "bootstrap"}
+
+
+def test_hierarchical_persistence_length_recovers_the_population():
+    """b_c = b exp(s ξ_c), s = 0.25, 24 curves: the hierarchical variant's median b within
+    3 of its standard errors of 0.1 nm and its spread within 0.25 ± 0.08 (≈ 3 σ of an
+    estimate of s from 24 curves, s/√(2C) = 0.036); each curve's b_c tracks the truth."""
+    curves, peaks, info = _sawtooth(21, 24, persistence_spread=0.25)
+    res = _fit(curves, peaks, variant="hierarchical")
+    err = res.theta_g[0] - np.log(0.1)
+    assert abs(err) < 3.0 * res.uncertainty["persistence_length"]["std_log"]
+    assert res.spread == pytest.approx(0.25, abs=0.08)
+    true_b = info["persistence_lengths"]
+    assert np.corrcoef(np.log(res.persistence_lengths), np.log(true_b))[0, 1] > 0.9
+    rep = res.report
+    assert rep["variant"] == "hierarchical" and rep["n_parameters"] == 5 + rep["n_peaks"] + 25
+    # a shared b on the same curves: a worse fit by AIC and BIC
+    shared = _fit(curves, peaks)
+    assert rep["aic"] < shared.report["aic"] and rep["bic"] < shared.report["bic"]
+
+
+def test_force_offsets_are_recovered_per_curve():
+    """A known baseline offset per curve (N(0, 8 pN)) is fitted jointly with the shared
+    parameters: the errors in units of their own standard errors (from the block-arrow
+    Hessian: each curve's block and the globals' covariance; white noise here, so the
+    Hessian's) pass a χ²(10) test at the 1 % level, the fitted offsets correlated with the true ones (r > 0.95); the
+    shared-b fit without offsets is worse by AIC and BIC."""
+    curves, peaks, _ = _sawtooth(31, 10)
+    offs = 8.0 * np.random.default_rng(0).standard_normal(10)
+    shifted = [
+        sb.afm.AFMCurve(extension=c.extension, force=c.force + o, name=c.name, speed=c.speed)
+        for c, o in zip(curves, offs, strict=True)
+    ]
+    res = _fit(shifted, peaks, variant="offset")
+    k = res.batch.peak_mask.shape[1]
+    free = afm_fit._free_locals(res.problem, res.theta_l)
+    se = []
+    for c in range(10):  # Var = A⁻¹ + A⁻¹Bᵀ Cov_g B A⁻¹: the globals' uncertainty included
+        f = free[c]
+        a_inv = np.linalg.inv(res.hessians[c][5:, 5:][np.ix_(f, f)])
+        b = res.hessians[c][:5, 5:][:, f]
+        var = a_inv + a_inv @ b.T @ res.covariances["hessian"] @ b @ a_inv
+        j = int(f[:k].sum())
+        se.append(np.sqrt(var[j, j]))
+    from scipy import stats
+
+    chi2 = float(np.sum(((res.offsets - offs) / np.asarray(se)) ** 2))
+    assert stats.chi2.sf(chi2, 10) > 0.01, chi2
+    assert np.corrcoef(res.offsets, offs)[0, 1] > 0.95
+    plain = _fit(shifted, peaks).report
+    assert res.report["aic"] < plain["aic"] and res.report["bic"] < plain["bic"]
+
+
+def test_cross_validated_pit_is_uniform_for_the_true_model_and_not_for_a_wrong_one():
+    """5-fold cross-validation over 20 curves drawn from the model: the held-out PIT is
+    uniform (KS p > 0.01). The same curves fitted at a pulling speed 10x too low for half of
+    them (a model that cannot describe both halves): PIT far from uniform (p < 0.01)."""
+    curves, peaks, _ = _sawtooth(41, 20, speeds=(1e3,))
+    res = _fit(curves, peaks, cv_folds=5)
+    cv = res.report["cross_validation"]
+    assert cv["folds"] == 5 and cv["n_ruptures"] == sum(len(p) for p in peaks)
+    assert cv["ks_pit"][1] > 0.01, cv["ks_pit"]
+    wrong = [
+        sb.afm.AFMCurve(
+            extension=c.extension, force=c.force, name=c.name, speed=c.speed / (10.0 if i % 2 else 1.0)
+        )
+        for i, c in enumerate(curves)
+    ]  # fmt: skip
+    bad = _fit(wrong, peaks, cv_folds=5).report["cross_validation"]
+    assert bad["ks_pit"][1] < 0.01, bad["ks_pit"]
+
+
+def _speed_fits(n_curves, seed=51):
+    kw = {"n_bonds": 8, "noise": 10.0}
+    one, p_one, _ = _sawtooth(seed, n_curves, speeds=(1e3,), **kw)
+    three, p_three, _ = _sawtooth(seed, n_curves, speeds=(1e2, 1e3, 1e4), **kw)
+    return _fit(one, p_one), _fit(three, p_three)
+
+
+def test_several_speeds_separate_rate_and_distance_reduced():
+    """40 curves of 8 loops, each curve fitted at its own speed. At one speed (10³ nm/s) the
+    sacrificial bond's rate and distance are identified only together (|corr| > 0.95,
+    said in the report's notes); at 10², 10³, 10⁴ nm/s the correlation falls below 0.95,
+    σ(log α0) and σ(log Δx_f) shrink by more than 1.5x, and both errors lie within
+    3 σ of the truth. (The 10 % target needs ~10x the curves: the slow test below.)"""
+    r1, r3 = _speed_fits(40)
+    assert abs(r1.report["bell_correlation"]["alpha0/dx_break"]) > 0.95
+    assert any(n.startswith("alpha0/dx_break") for n in r1.report["notes"])
+    assert abs(r3.report["bell_correlation"]["alpha0/dx_break"]) < 0.95
+    s1 = np.sqrt(np.diag(r1.covariances["sandwich"]))[1:3]
+    s3 = np.sqrt(np.diag(r3.covariances["sandwich"]))[1:3]
+    np.testing.assert_array_less(1.5 * s3, s1)
+    np.testing.assert_array_less(np.abs(r3.theta_g - TRUTH)[1:3], 3.0 * s3)
+    assert r3.report["speed_nm_per_s"] == [1e2, 1e3, 1e4]
+
+
+@pytest.mark.slow
+def test_several_speeds_recover_rate_and_distance_within_10_percent():
+    """400 curves of 8 loops (3600 ruptures). At 10², 10³, 10⁴ nm/s: α0 and Δx_f each within
+    10 % of the truth, with σ(log) < 0.05 (10 % is > 2 σ: by design, not by luck). At one
+    speed, with as many curves: σ(log α0) > 0.05, i.e. 10 % cannot be promised, and
+    |corr(α0, Δx_f)| > 0.95."""
+    r1, r3 = _speed_fits(400)
+    err3 = np.abs(np.exp(r3.theta_g[1:3] - TRUTH[1:3]) - 1.0)
+    assert err3.max() < 0.10, err3
+    np.testing.assert_array_less(np.sqrt(np.diag(r3.covariances["sandwich"]))[1:3], 0.05)
+    assert np.sqrt(r1.covariances["sandwich"][1, 1]) > 0.05
+    assert abs(r1.report["bell_correlation"]["alpha0/dx_break"]) > 0.95
