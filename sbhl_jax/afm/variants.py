@@ -33,10 +33,14 @@ def branch_samples(prepared, min_points=5):
 def branch_rms(result, samples):
     """RMS (pN) of data minus a fit's model (offset included) on `branch_samples`."""
     by_name = {n: i for i, n in enumerate(result.names)}
+    grouped = {}
+    for name, x, f in samples:  # one model evaluation per curve, not per branch
+        grouped.setdefault(name, []).append((x, f))
     sq, n = 0.0, 0
-    for name, x, f in samples:
-        m = result.model_force(by_name[name], x)
-        sq += float(np.sum((m - f) ** 2))
+    for name, branches in grouped.items():
+        x = np.concatenate([b[0] for b in branches])
+        f = np.concatenate([b[1] for b in branches])
+        sq += float(np.sum((result.model_force(by_name[name], x) - f) ** 2))
         n += x.size
     return float(np.sqrt(sq / n))
 
