@@ -287,3 +287,48 @@ def test_overwrite_removes_only_what_a_run_wrote(tmp_path):
     args.overwrite = True
     cli._prepare(tmp_path, args, "simulate", "f", "", {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+AFM_DATA = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "afm" / "fodis"
+
+
+_NO_AFM_DATA = pytest.mark.skipif(
+    not (AFM_DATA / "CNGA1_104_selected.txt").exists(),
+    reason="real AFM curves not found in ../shared/data/afm/fodis (kept outside the repository)",
+)
+
+
+def _fit_cli(tmp_path, *extra):
+    out = tmp_path / "fit"
+    argv = ["fit", str(AFM_DATA / "CNGA1_104_selected.txt"), "--max-curves", "8", "--out", str(out)]
+    assert cli.main([*argv, "--quiet", *extra]) == 0
+    return json.loads((out / "report.json").read_text()), out
+
+
+@_NO_AFM_DATA
+def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, capsys):
+    """`sbhl fit` with the issue-15 flags on 8 CNGA1 curves: the report names the variant and
+    the uncertainty method, carries the bootstrap and the cross-validated PIT, and the
+    overlay is drawn; a 1-fold cross-validation is refused."""
+    rep, out = _fit_cli(
+        tmp_path, "--variant", "hierarchical+offset", "--uncertainty", "bootstrap",
+        "--n-bootstrap", "3", "--cv-folds", "3",
+    )  # fmt: skip
+    assert rep["variant"] == "hierarchical+offset" and rep["uncertainty_method"] == "bootstrap"
+    assert rep["bootstrap"]["n_resamples"] == 3
+    assert rep["cross_validation"]["folds"] == 3 and 0.0 <= rep["cross_validation"]["ks_pit"][1] <= 1.0
+    assert rep["persistence_length_spread_log"] > 0.0
+    assert (out / "overlay.png").exists()
+    assert "cross-validated PIT" in capsys.readouterr().out
+    assert cli.main(["fit", str(AFM_DATA / "CNGA1_104_selected.txt"), "--cv-folds", "1"]) == 2
+
+
+@pytest.mark.slow
+@_NO_AFM_DATA
+def test_fit_compare_variants_writes_the_table(tmp_path):
+    """`--compare-variants`: the four variants and the per-peak row, with AIC and BIC."""
+    rep, _ = _fit_cli(tmp_path, "--compare-variants", "--cv-folds", "0")
+    names = [r["variant"] for r in rep["variant_table"]]
+    assert names[:4] == ["shared", "offset", "hierarchical", "hierarchical+offset"]
+    assert all(r["aic"] is not None for r in rep["variant_table"][:4])
+    assert rep["variant_table"][-1]["n_parameters"] > rep["variant_table"][3]["n_parameters"]
