@@ -141,7 +141,7 @@ def information_criteria(result):
     2k and BIC = 2 NLL + k ln n compare variants as fits of fixed effects (conservative for
     the hierarchical ones, whose b_c are shrunk). n: force samples + ruptures.
     """
-    from .fit import GLOBAL_NAMES, curve_loss_terms
+    from .fit import GLOBAL_NAMES
 
     pr = result.problem
     b = result.batch

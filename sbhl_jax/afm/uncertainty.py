@@ -174,7 +174,7 @@ def cross_validate(result, folds=5, *, seed=0):
     """
     from scipy import stats
 
-    from .fit import solve
+    from .fit import _run_stage, solve
     from .newton import RESULTS
 
     pr = result.problem
@@ -200,8 +200,6 @@ def cross_validate(result, folds=5, *, seed=0):
         if pr.layout.hierarchical:
             iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset)
             theta_l[held, iu] = float(st.theta_g[0])
-        from .fit import _run_stage
-
         st_h = _run_stage(
             pr, st.theta_g, jnp.asarray(theta_l), held.astype(float), 0.0, [False] * 5, spread
         )
