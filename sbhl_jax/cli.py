@@ -69,6 +69,13 @@ FIGURES = {
 FIGURE_DIRS = {"11": "fig11_12", "12": "fig11_12", "A2.1": "figA21"}
 
 
+#: The choices of `sbhl fit` (`afm.fit.VARIANTS`, `afm.fit.UNCERTAINTY_METHODS`): here, so
+#: that the parser needs no JAX import.
+FIT_VARIANTS = ("shared", "offset", "hierarchical", "hierarchical+offset")
+FIT_UNCERTAINTY = ("sandwich", "hessian", "bootstrap")
+FIT_POINTS = ("curve", "branches")
+
+
 class EXIT(enum.IntEnum):
     """Exit statuses of `sbhl`: scripts can tell a bad call from a failed or unfinished run."""
 
@@ -192,13 +199,52 @@ def parser() -> argparse.ArgumentParser:
         default=500,
         help="optimiser iterations per stage (Newton trial steps)",
     )
+    # the choices are checked by `check_args`, not argparse: a one-line error, exit status 2
+    p.add_argument(
+        "--variant",
+        metavar="{" + ",".join(FIT_VARIANTS) + "}",
+        default="shared",
+        help="model: one b (shared), a force offset per curve, b per curve about a fitted "
+        "log-normal population (hierarchical), or both (default shared)",
+    )
+    p.add_argument(
+        "--uncertainty",
+        metavar="{" + ",".join(FIT_UNCERTAINTY) + "}",
+        default="sandwich",
+        help="covariance behind the ± (default sandwich: robust, clustered by curve)",
+    )
+    p.add_argument(
+        "--n-bootstrap", type=int, default=200, help="bootstrap resamples, >= 2 (default 200)"
+    )
+    p.add_argument(
+        "--cv-folds",
+        type=int,
+        default=5,
+        help="K-fold cross-validated PIT over curves in the report (default 5; 0: off; "
+        "at most one fold per curve)",
+    )
+    p.add_argument(
+        "--points",
+        metavar="{" + ",".join(FIT_POINTS) + "}",
+        default="curve",
+        help="samples of the force loss: the whole curve (default) or the rising branches",
+    )
+    p.add_argument(
+        "--compare-variants",
+        action="store_true",
+        help="also fit every variant and the per-peak WLC fits: residual ratio, parameters, "
+        "AIC, BIC in the report",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="folds and bootstrap resamples, >= 0 (default 0)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace what is already in --out")
     p.add_argument(
         "--strict",
         action="store_true",
         help="fail on an unreadable file in a folder (default: skip it with a warning)",
     )
-    p.add_argument("--quiet", action="store_true", help="no stage messages")
+    p.add_argument("--quiet", action="store_true", help="no stage messages, no progress bar")
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")
@@ -322,6 +368,19 @@ def check_args(args) -> None:
         raise CLIError(f"--max-iter must be >= 0, got {args.max_iter}")
     if a.get("max_curves") is not None and args.max_curves < 1:
         raise CLIError(f"--max-curves must be >= 1, got {args.max_curves}")
+    for name, choices in (
+        ("variant", FIT_VARIANTS),
+        ("uncertainty", FIT_UNCERTAINTY),
+        ("points", FIT_POINTS),
+    ):
+        if name in a and a[name] not in choices:
+            raise CLIError(f"--{name} must be one of {', '.join(choices)}, got {a[name]!r}")
+    if "n_bootstrap" in a and args.n_bootstrap < 2:
+        raise CLIError(f"--n-bootstrap must be >= 2, got {args.n_bootstrap}")
+    if "cv_folds" in a and (args.cv_folds == 1 or args.cv_folds < 0):
+        raise CLIError(f"--cv-folds must be 0 (off) or >= 2, got {args.cv_folds}")
+    if "seed" in a and args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
 
 
 def _refuse_unused_max_steps(config):
@@ -727,6 +786,8 @@ def _load_fit_curves(args):
 def cmd_fit(args, argv):
     import warnings
 
+    import numpy as np
+
     import sbhl_jax as sb
 
     from . import rundir
@@ -745,23 +806,57 @@ def cmd_fit(args, argv):
         "status": "running",
         **rundir.provenance(argv),
     }
+    options = dict(
+        speed=args.speed,
+        max_iter=args.max_iter,
+        points=args.points,
+        start=sb.PolymerParams(formation=False, persistence_length=0.4),
+    )
+    failed = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
+            _log(args, f"preprocessing {len(curves)} curves (contact point, baseline, peaks)")
+            prepared = sb.afm.prepare_curves(curves).curves
+            if not prepared:
+                raise CLIError(f"none of the {len(curves)} curves has peaks")
+            # at most one fold per curve; a single curve gets no cross-validation
+            cv_folds = min(args.cv_folds, len(prepared)) if args.cv_folds else 0
             fit = sb.fit_afm(
-                curves,
-                speed=args.speed,
-                max_iter=args.max_iter,
-                progress=(lambda msg: _log(args, msg)),
+                prepared,
+                variant=args.variant,
+                uncertainty=args.uncertainty,
+                n_bootstrap=args.n_bootstrap,
+                cv_folds=cv_folds if cv_folds >= 2 else 0,
+                seed=args.seed,
+                progress=False if args.quiet else (lambda msg: _log(args, msg)),
+                **options,
             )
+            report = dict(fit.report)
+            if args.compare_variants:
+                _log(
+                    args,
+                    "comparing variants: each of them fitted to the rising branches, and the "
+                    "per-peak WLC fits (AIC, BIC)",
+                )
+                table = sb.afm.compare_variants(prepared, **{**options, "points": "branches"})
+                report["variant_table"] = [
+                    {k: v for k, v in r.items() if k not in ("spread",)} for r in table["rows"]
+                ]
+            fit = dataclasses.replace(fit, report=report)
         except ValueError as err:  # curves the fit cannot use (no peaks, ...): bad input
-            raise CLIError(_first_line(err)) from None
+            if isinstance(err, np.linalg.LinAlgError):  # a ValueError too: a singular Hessian
+                failed = err
+            else:
+                raise CLIError(_first_line(err)) from None
         except KeyboardInterrupt:
             raise
         except Exception as err:  # noqa: BLE001 - a failed fit is reported, not traced
+            failed = err
+        if failed is not None:
             _prepare_fit_out(out, args, remove=True)
             out.mkdir(parents=True, exist_ok=True)
-            _failed(out, info, err, "Check the curves (sb.load_afm, afm.preprocess).")
+            _failed(out, info, failed, "Check the curves (sb.load_afm, afm.preprocess).")
     for w in caught:  # one line each, without the source line Python would print
         if "did not converge" not in str(w.message) and "max_iter" not in str(w.message):
             _warn(args, str(w.message))

@@ -230,6 +230,19 @@ def test_fit_bad_file_is_one_line_exit_2(tmp_path, capsys, name):
         (["--speed", "nan"], "--speed must be finite and > 0 nm/s, got nan"),
         (["--max-iter", "-1"], "--max-iter must be >= 0"),
         (["--max-curves", "0"], "--max-curves must be >= 1"),
+        # the issue-15 options, refused the same way (one line, exit 2, nothing on disk)
+        (["--n-bootstrap", "0"], "--n-bootstrap must be >= 2, got 0"),
+        (["--n-bootstrap", "1"], "--n-bootstrap must be >= 2, got 1"),
+        (["--cv-folds", "1"], "--cv-folds must be 0 (off) or >= 2, got 1"),
+        (["--cv-folds", "-3"], "--cv-folds must be 0 (off) or >= 2, got -3"),
+        (
+            ["--variant", "mixed"],
+            "--variant must be one of shared, offset, hierarchical, hierarchical+offset, "
+            "got 'mixed'",
+        ),
+        (["--uncertainty", "jackknife"], "--uncertainty must be one of sandwich, hessian, "),
+        (["--points", "peaks"], "--points must be one of curve, branches, got 'peaks'"),
+        (["--seed", "-1"], "--seed must be >= 0, got -1"),
     ],
 )
 def test_fit_bad_options(tmp_path, capsys, option, message):
@@ -238,6 +251,14 @@ def test_fit_bad_options(tmp_path, capsys, option, message):
     assert cli.main(["fit", str(path), *option, "--out", str(out)]) == 2
     assert message in one_error_line(capsys.readouterr().err, "fit")
     assert not out.exists()
+
+
+def test_fit_choices_are_the_library_ones():
+    """The parser keeps its own copies (no JAX import to build it): they must not drift."""
+    from sbhl_jax.afm import fit as afm_fit
+
+    assert cli.FIT_VARIANTS == tuple(afm_fit.VARIANTS)
+    assert cli.FIT_UNCERTAINTY == afm_fit.UNCERTAINTY_METHODS
 
 
 def test_fit_empty_folder_and_folder_of_unreadable_files(tmp_path, capsys):

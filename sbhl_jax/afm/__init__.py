@@ -3,6 +3,7 @@
 from .bundle import bundle_mean_force as bundle_mean_force
 from .bundle import bundle_mean_loss as bundle_mean_loss
 from .curves import AFMCurve as AFMCurve
+from .fit import VARIANTS as VARIANTS
 from .fit import AFMFitResult as AFMFitResult
 from .fit import fit_afm as fit_afm
 from .io import load_afm as load_afm
@@ -29,7 +30,12 @@ from .report import plot_overlay as plot_overlay
 from .report import report_markdown as report_markdown
 from .report import rupture_statistics as rupture_statistics
 from .report import save_report as save_report
+from .report import variant_table_markdown as variant_table_markdown
 from .synthetic import synthetic_curves as synthetic_curves
+from .synthetic import synthetic_sawtooth as synthetic_sawtooth
+from .uncertainty import bootstrap as bootstrap
+from .uncertainty import cross_validate as cross_validate
+from .variants import compare_variants as compare_variants
 from .wlc_fit import BranchFit as BranchFit
 from .wlc_fit import PerPeakWLCFit as PerPeakWLCFit
 from .wlc_fit import fit_branch as fit_branch
