@@ -133,7 +133,9 @@ def main(argv=None):
         for name in METRICS:
             d = m[name] / m_ref[name] - 1.0
             print(f"| {name} | {m[name]:.6g} | {m_ref[name]:.6g} | {d:+.2e} |")
-        print(f"energy balance / external work: default {balance(res):.2e}, reference {balance(ref):.2e}")
+        print(
+            f"energy balance / external work: default {balance(res):.2e}, reference {balance(ref):.2e}"
+        )
 
     if args.numpy:
         t0 = time.perf_counter()

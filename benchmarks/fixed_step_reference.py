@@ -20,9 +20,13 @@ import jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.chain import _evaluate, chain_tables, slots  # noqa: E402
+from sbhl_jax.chain import (  # noqa: E402
+    _evaluate,
+    chain_tables,
+    slots,
+    strains,  # noqa: E402
+)
 from sbhl_jax.fibril import init_history, update_history  # noqa: E402
-from sbhl_jax.chain import strains  # noqa: E402
 from sbhl_jax.kinetics import _gather_last, init_bonds, k_end, sacrificial_rate  # noqa: E402
 from sbhl_jax.wlc import wlc_force  # noqa: E402
 
@@ -59,7 +63,11 @@ def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: 
         ev_s = act & (b.n_intact > 0) & (i_s >= b.theta_now)
         ev_e = act & (i_e >= tables.theta_e)
         broken = tables.n_bonds - b.n_intact
-        la = jnp.where(ev_s, b.available_length + _gather_last(tables.hidden_lengths, broken), b.available_length)
+        la = jnp.where(
+            ev_s,
+            b.available_length + _gather_last(tables.hidden_lengths, broken),
+            b.available_length,
+        )
         nb = jnp.where(ev_s, b.n_intact - 1, b.n_intact)
         att = b.attached & ~ev_e
         f2 = jnp.where(att, wlc_force(x, la, pol), 0.0)
@@ -104,7 +112,9 @@ def summary(force, crack, times):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--dt", type=float, default=1e-5)
     ap.add_argument("--newton", type=int, default=6)
     ap.add_argument("--duration", type=float, default=0.2)
@@ -116,7 +126,9 @@ def main(argv=None):
     print(f"compile {time.perf_counter() - t0:.1f} s")
     t0 = time.perf_counter()
     force, crack = jax.block_until_ready(compiled())
-    print(f"run {time.perf_counter() - t0:.1f} s, {len(times)} steps:", summary(force, crack, times))
+    print(
+        f"run {time.perf_counter() - t0:.1f} s, {len(times)} steps:", summary(force, crack, times)
+    )
 
 
 if __name__ == "__main__":

@@ -201,7 +201,9 @@ class Ref:
             release = released / (sol["release_tol"] * abs(f1.sum()))
             bad = (over > sol["event_tol"]) and (release > 1.0)
             # predictive control: each allowance's used fraction, scaled to ~ dt
-            used = max(release if over > sol["event_tol"] else 0.0, np.sqrt(err / sol["integration_tol"]))
+            used = max(
+                release if over > sol["event_tol"] else 0.0, np.sqrt(err / sol["integration_tol"])
+            )
             fit = sol["safety"] / max(used, 1e-300)
             if (bad or double or err > sol["integration_tol"]) and not at_floor:
                 shrink = min(max(fit, 0.1), 0.5) if sol["predictive"] and used > 1.0 else 0.5

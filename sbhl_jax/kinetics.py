@@ -45,7 +45,6 @@ MAX_BELL_EXPONENT = 700.0
 MAX_BELL_EXPONENT_F32 = 80.0
 
 
-
 def _bell(rate0, force, distance, params: PolymerParams):
     # the parameters take the force's precision, so a float32 kernel stays float32
     dtype = jnp.result_type(force, float)
@@ -267,7 +266,11 @@ def trial_step(
     dtype = la.dtype
     kernel = jnp.float32 if precision == "mixed" else dtype
     x = jnp.broadcast_to(jnp.asarray(extension, dtype), la.shape)
-    x0 = x if extension_start is None else jnp.broadcast_to(jnp.asarray(extension_start, dtype), la.shape)
+    x0 = (
+        x
+        if extension_start is None
+        else jnp.broadcast_to(jnp.asarray(extension_start, dtype), la.shape)
+    )
     active = state.attached & jnp.broadcast_to(loading, la.shape)
 
     def rates(f, nb, att, lc_):

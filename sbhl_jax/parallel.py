@@ -117,7 +117,11 @@ def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000) -> 
                 "a Dask scheduler was given but Dask is not installed: "
                 'pip install "sbhl-jax[dask]" (or dask[distributed])'
             ) from e
-        client = scheduler if isinstance(scheduler, distributed.Client) else distributed.Client(scheduler)
+        client = (
+            scheduler
+            if isinstance(scheduler, distributed.Client)
+            else distributed.Client(scheduler)
+        )
         # each worker uses its own machine's cache folder
         futures = client.map(run_one, [config] * len(keys), keys, chunk_size=chunk_size, pure=False)
         try:

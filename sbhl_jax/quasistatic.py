@@ -25,13 +25,13 @@ import jax.numpy as jnp
 
 from .chain import (
     ChainConfig,
-    slots,
     attached_per_block,
     block_polymer_force,
     crack_length,
     energy_account,
     newton_equilibrium,
     reaction_force,
+    slots,
     spring_forces,
     strains,
 )
@@ -373,7 +373,14 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
 
     # kinetics at the new displacements; each polymer loads when its block moves forward
     kt = kinetics_trial(
-        state.bonds, tables, config, u1, dt, u1 > state.u, polymer_force=eq.polymer_force, u0=state.u
+        state.bonds,
+        tables,
+        config,
+        u1,
+        dt,
+        u1 > state.u,
+        polymer_force=eq.polymer_force,
+        u0=state.u,
     )
     trial, bad_event, too_coarse = kt.trial, kt.bad_event, kt.too_coarse
     at_floor = dt <= sol.dt_min * (1 + 1e-9)

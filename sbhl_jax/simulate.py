@@ -102,7 +102,9 @@ def _to_result(
     energy = {k: e[..., i] for i, k in enumerate(ENERGY_FIELDS)}
     energy["stored"] = energy["stored_springs"] + energy["stored_polymers"] + energy["kinetic"]
     energy["dissipated"] = (
-        energy["dissipated_polymers"] + energy["dissipated_fibril"] + energy["dissipated_relaxation"]
+        energy["dissipated_polymers"]
+        + energy["dissipated_fibril"]
+        + energy["dissipated_relaxation"]
     )
     energy["balance_error"] = energy["external_work"] - energy["stored"] - energy["dissipated"]
     f_int = o.interface_force
@@ -446,9 +448,7 @@ def _stack_results(results) -> SimulationResult:
             fields[name] = pad_rows(fields[name], n_rows)
         fields["energy"] = {k: pad_rows(v, n_rows) for k, v in r.energy.items()}
         fields["stats"] = {k: np.asarray(r.stats.get(k, 0)) for k in names}
-        padded.append(
-            dataclasses.replace(r, **fields)
-        )
+        padded.append(dataclasses.replace(r, **fields))
     stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *padded)
     return stacked
 
@@ -481,13 +481,17 @@ def simulate_ensemble(
     config = ChainConfig() if config is None else config
     _check_config(config)
     if parallel not in PARALLEL_MODES:
-        raise ValueError(f"simulate_ensemble: parallel must be one of {PARALLEL_MODES}, got {parallel!r}")
+        raise ValueError(
+            f"simulate_ensemble: parallel must be one of {PARALLEL_MODES}, got {parallel!r}"
+        )
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise ValueError(f"simulate_ensemble: workers must be a positive integer, got {workers!r}")
     config = config.resolved()
     keys = jnp.asarray(keys)
     if keys.ndim != 2:
-        raise ValueError(f"simulate_ensemble: keys must be a [runs, 2] array of PRNG keys, got shape {keys.shape}")
+        raise ValueError(
+            f"simulate_ensemble: keys must be a [runs, 2] array of PRNG keys, got shape {keys.shape}"
+        )
     if parallel == "auto":
         n_slots = config.fibril.n_blocks * config.slots_per_block
         if scheduler is not None:
@@ -509,8 +513,7 @@ def simulate_ensemble(
         return res
     if parallel == "sequential":
         runs = [
-            simulate(config, k, chunk_size=chunk_size, progress=progress, throw=throw)
-            for k in keys
+            simulate(config, k, chunk_size=chunk_size, progress=progress, throw=throw) for k in keys
         ]
         return _stack_results(runs)
     tables, state = jax.jit(jax.vmap(lambda k: _setup(k, config)))(keys)

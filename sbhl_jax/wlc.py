@@ -103,7 +103,9 @@ def wlc_force_tangent(x, available_length, params: PolymerParams):
     z, beyond, z_safe = _reduced(s * x, available_length, params)
     zr = params.z_reg
     k_reg = _tangent_reduced(zr, params)
-    f = jnp.where(beyond, _force_reduced(zr, params) + k_reg * (z - zr), _force_reduced(z_safe, params))
+    f = jnp.where(
+        beyond, _force_reduced(zr, params) + k_reg * (z - zr), _force_reduced(z_safe, params)
+    )
     k = jnp.where(beyond, k_reg, _tangent_reduced(z_safe, params))
     scale = params.kT / params.persistence_length
     return scale * s * f, scale / available_length * k

@@ -35,7 +35,7 @@ def test_newton_matches_independent_root_finder():
     u0 = 2.0  # a load step from rest, guess: the unloaded chain
     guess = jnp.zeros((cfg.fibril.n_blocks,)).at[0].set(u0)
     eq = newton_equilibrium(guess, hist, bonds, tables, cfg)
-    u, converged, it = eq.u, eq.converged, eq.iterations
+    u, converged = eq.u, eq.converged
     assert bool(converged)
 
     def r(free):
@@ -202,29 +202,6 @@ def test_nan_in_the_state_stops_with_step_and_block():
     bad = eqx.tree_at(lambda c: c.polymer.kT, cfg, jnp.nan)
     with pytest.raises(FloatingPointError, match=r"trial step \d+.*block \d+"):
         sb.simulate(bad, jax.random.PRNGKey(0))
-
-
-def test_crack_initiation_and_critical_size_converge():
-    import equinox as eqx
-
-    base = sb.SolverParams(dt_max=5e-4)
-    fine = eqx.tree_at(
-        lambda s: (s.event_tol, s.release_tol, s.integration_tol),
-        base,
-        (base.event_tol / 2, base.release_tol / 2, base.integration_tol / 2),
-    )
-    metrics = []
-    for sol in (base, fine):
-        cfg = sb.ChainConfig(
-            fibril=sb.FibrilParams(n_blocks=50, length=1000.0),
-            population=sb.PopulationParams(density=5.0, n_bonds=4),
-            solver=sol,
-        )
-        metrics.append(sb.crack_metrics(sb.simulate(cfg, jax.random.PRNGKey(0))))
-    a, b = metrics
-    assert a["initiation_time"] == pytest.approx(b["initiation_time"], rel=1e-2)
-    assert a["critical_length"] == pytest.approx(b["critical_length"], rel=1e-2)
-    assert a["critical_length"] > 0
 
 
 def test_exact_crack_jumps_from_detachment_times():

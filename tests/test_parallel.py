@@ -44,7 +44,9 @@ def reference():
 def assert_same_runs(batch, runs):
     for i, one in enumerate(runs):
         for name in FIELDS:
-            np.testing.assert_array_equal(np.asarray(getattr(batch, name))[i], np.asarray(getattr(one, name)))
+            np.testing.assert_array_equal(
+                np.asarray(getattr(batch, name))[i], np.asarray(getattr(one, name))
+            )
         np.testing.assert_array_equal(
             np.asarray(batch.energy["balance_error"])[i], np.asarray(one.energy["balance_error"])
         )
@@ -66,7 +68,9 @@ def test_sequential_mode_equals_single_runs(reference):
 
 
 def test_dask_local_cluster_equals_in_process_runs(reference):
-    distributed = pytest.importorskip("distributed", reason="Dask distributed (the dask extra) is not installed")
+    distributed = pytest.importorskip(
+        "distributed", reason="Dask distributed (the dask extra) is not installed"
+    )
     cfg, keys, runs = reference
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
