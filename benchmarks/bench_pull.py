@@ -1,11 +1,11 @@
-"""Throughput of the bundle pull (issue 2's figure): 10^5 polymers, N = 8,
+"""Throughput of the bundle pull (issue 12's figure): 10^5 polymers, N = 8,
 pulled at 10^3 nm/s to full detachment on this machine's CPU.
 
 Prints compile time, run time and polymer-steps per second, counted two ways:
 over every trial step (accepted and rejected: the work done) and over accepted
 steps only.
 
-    python benchmarks/bench_pull.py [--n-polymers 100000] [--n-bonds 8] [--repeat 2]
+    python benchmarks/bench_pull.py [--n-polymers 100000] [--n-bonds 8] [--repeat 3]
 """
 
 import argparse
@@ -26,7 +26,7 @@ def main(argv=None):
     ap.add_argument("--n-polymers", type=int, default=100_000)
     ap.add_argument("--n-bonds", type=int, default=8)
     ap.add_argument("--speed", type=float, default=1e3)
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
 
     params = sb.PolymerParams()
@@ -39,12 +39,13 @@ def main(argv=None):
     t0 = time.perf_counter()
     compiled = _pull_jit.lower(tables, params, proto, solver).compile()
     t_compile = time.perf_counter() - t0
-    best = float("inf")
+    runs = []
     for _ in range(args.repeat):
         t0 = time.perf_counter()
         res = compiled(tables, params, proto, solver)
         jax.block_until_ready(res.force)
-        best = min(best, time.perf_counter() - t0)
+        runs.append(time.perf_counter() - t0)
+    best = sorted(runs)[len(runs) // 2]  # the median
     trials, steps = int(res.n_trials), int(res.n_steps) - 1
     p = args.n_polymers
     print(f"devices: {jax.devices()}")
@@ -59,10 +60,10 @@ def main(argv=None):
         f"steps: {steps} accepted, {trials - steps} rejected, {int(res.n_forced)} forced at dt_min"
     )
     print(f"compile time: {t_compile:.2f} s")
-    print(f"run time (best of {args.repeat}): {best:.3f} s")
+    print(f"run time (median of {args.repeat}): {best:.3f} s ({', '.join(f'{r:.2f}' for r in runs)})")
     print(f"polymer-steps/s (trial steps):    {p * trials / best:.3e}")
     print(f"polymer-steps/s (accepted steps): {p * steps / best:.3e}")
-    print("target (issue 2): 2.0e+08 polymer-steps/s")
+    print("target (issue 12): 2.0e+08 polymer-steps/s")
 
 
 if __name__ == "__main__":

@@ -51,16 +51,8 @@ UNITS = {
 
 
 def branch_samples(prepared):
-    """Per curve and branch, the (x, F) samples the per-peak fit uses."""
-    out = []
-    for pc in prepared:
-        for j in range(len(pc.peaks)):
-            x, f = pc.branch(j)
-            keep = x > 0.0
-            if keep.sum() >= MIN_POINTS:
-                out.append((pc.name, x[keep], f[keep]))
-    return out
-
+    """Per curve and branch, the (x, F) samples the per-peak fit uses (the library's)."""
+    return sb.afm.variants.branch_samples(prepared, min_points=MIN_POINTS)
 
 def branch_rms(res, samples):
     """RMS (pN) of data minus the global model on the per-peak fit's samples."""
