@@ -27,13 +27,14 @@ def main(argv=None):
     ap.add_argument("--n-bonds", type=int, default=8)
     ap.add_argument("--speed", type=float, default=1e3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--precision", default="mixed", help='SolverParams.precision ("mixed" or "float64")')
     args = ap.parse_args(argv)
 
     params = sb.PolymerParams()
     pop = sb.sample_population(jax.random.PRNGKey(0), args.n_polymers, args.n_bonds)
     x_max = 1.05 * float(pop.contour_length.max())
     proto = sb.constant_speed(args.speed, x_max)
-    solver = sb.SolverParams(max_steps=200_000, max_trials=1_000_000)
+    solver = sb.SolverParams(max_steps=200_000, max_trials=1_000_000, precision=args.precision)
     tables = sb.make_tables(pop)
 
     t0 = time.perf_counter()
