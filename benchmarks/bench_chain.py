@@ -82,10 +82,12 @@ def main(argv=None):
         f"tolerances event {sol.event_tol:g} release {sol.release_tol:g} integration {sol.integration_tol:g}"
     )
 
-    runs = []
+    runs, compiles = [], []
     for _ in range(max(args.repeats, 1)):
-        t_compile, t_run, res = timed_run(cfg, key)
+        t_c, t_run, res = timed_run(cfg, key)
         runs.append(t_run)
+        compiles.append(t_c)
+    t_compile = compiles[0]  # later repeats find the program in this process's cache
     t_run = statistics.median(runs)
     m = sb.crack_metrics(res)
     trials = int(res.stats["trial_steps"])

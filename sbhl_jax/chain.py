@@ -130,9 +130,10 @@ def sample_chain_population(key, config: ChainConfig) -> Population:
 
 
 def event_block_size(width: int, largest: int = 32) -> int:
-    """Slots per event row for blocks of `width` polymers: the largest divisor of `width` up
-    to `largest` when one of at least 8 exists, so that every row lies in one fibril block
-    (per-block sums of a step's events are then sums of whole rows); else `largest`."""
+    """Slots per event block (the first level of the kinetics' event compaction) for fibril
+    blocks of `width` polymers: the largest divisor of `width` up to `largest` when one of
+    at least 8 exists, so that no event block spans two fibril blocks; else `largest`.
+    Only the granularity of that first level depends on it."""
     for c in range(min(largest, width), 7, -1):
         if width % c == 0:
             return c

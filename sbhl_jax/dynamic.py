@@ -354,7 +354,8 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     kt = kinetics_trial(
         state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
     )
-    trial, bad_event, coarse_integral = kt.trial, kt.bad_event, kt.coarse_integral
+    trial, v = kt.trial, kt.verdicts
+    bad_event, coarse_integral = v.bad_event, v.coarse_integral
     # a step that touches the non-smooth part of a spring's law, |ε| >= (1 - δ) ε_y
     # (yield, the saw-tooth with teeth of 0.02 above it, the reloading point ε_max
     # of a yielded spring, buckling at -ε_y), moves that spring's strain by at most
@@ -382,7 +383,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         used, jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol)
     )
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
-    too_coarse = kt.too_coarse | coarse_motion
+    too_coarse = v.too_coarse | coarse_motion
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
     accept = converged & finite & (~too_coarse | at_floor)

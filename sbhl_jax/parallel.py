@@ -65,14 +65,15 @@ def _init_worker(cache: bool = True):
         enable_compilation_cache()  # this machine's folder
 
 
-def run_one(config, key, chunk_size: int = 2000, cache: bool = True):
-    """One `simulate(config, key)` in this process, as numpy arrays (what a worker returns)."""
+def run_one(config, key, chunk_size: int = 2000, throw: bool = True, cache: bool = True):
+    """One `simulate(config, key)` in this process, as numpy arrays (what a worker returns).
+    With `throw`, a failed run raises here, and the pool or Dask re-raises it in the caller."""
     _init_worker(cache)
     import jax
 
     from .simulate import simulate
 
-    res = simulate(config, np.asarray(key), chunk_size=chunk_size, throw=False)
+    res = simulate(config, np.asarray(key), chunk_size=chunk_size, throw=throw)
     return jax.tree.map(np.asarray, res)
 
 
@@ -104,7 +105,7 @@ def default_workers() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
-def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000) -> list:
+def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000, throw=True) -> list:
     """`simulate(config, key)` for every key, in worker processes: a local pool of `workers`
     single-threaded processes, or the Dask cluster at `scheduler` (an address such as
     "tcp://10.0.0.5:8786", or a `distributed.Client`). Results in the order of `keys`."""
@@ -123,12 +124,14 @@ def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000) -> 
             else distributed.Client(scheduler)
         )
         # each worker uses its own machine's cache folder
-        futures = client.map(run_one, [config] * len(keys), keys, chunk_size=chunk_size, pure=False)
+        futures = client.map(
+            run_one, [config] * len(keys), keys, chunk_size=chunk_size, throw=throw, pure=False
+        )
         try:
             return client.gather(futures)
         finally:
             if client is not scheduler:
                 client.close()
     pool = _local_pool(workers or default_workers())
-    futures = [pool.submit(run_one, config, k, chunk_size) for k in keys]
+    futures = [pool.submit(run_one, config, k, chunk_size, throw) for k in keys]
     return [f.result() for f in futures]

@@ -37,7 +37,7 @@ from .chain import (
 )
 from .fibril import SpringHistory, init_history, update_history
 from .kinetics import BondState, BondTables, commit, init_bonds, trial_step
-from .step_control import judge, next_dt
+from .step_control import EventVerdicts, judge, next_dt
 
 
 class RESULTS(enum.IntEnum):
@@ -279,10 +279,7 @@ class KineticsTrial(eqx.Module):
     """The bond kinetics of a trial step at the solved displacements, and its verdicts."""
 
     trial: object  # kinetics.Trial
-    bad_event: jax.Array  # overshoot with a large force release (the 1 + ε rule)
-    coarse_integral: jax.Array  # trapezoid correction of a rate integral too large
-    too_coarse: jax.Array  # any event rule asks for a shorter step
-    used: jax.Array  # the tightest allowance's used fraction (step_control.judge)
+    verdicts: EventVerdicts  # what the kinetics rules say of it (step_control.judge)
 
 
 def kinetics_trial(
@@ -308,8 +305,7 @@ def kinetics_trial(
         extension_start=None if u0 is None else per_slot(u0),
         precision=config.solver.precision,
     )
-    v = judge(trial, tables.max_event_blocks, config.solver)
-    return KineticsTrial(trial, v.bad_event, v.coarse_integral, v.too_coarse, v.used)
+    return KineticsTrial(trial, judge(trial, tables.max_event_blocks, config.solver))
 
 
 def _per_fibril_block(trial, tables: BondTables, n_blocks: int, values, reduce: str):
@@ -382,7 +378,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         polymer_force=eq.polymer_force,
         u0=state.u,
     )
-    trial, bad_event, too_coarse = kt.trial, kt.bad_event, kt.too_coarse
+    trial, bad_event, too_coarse = kt.trial, kt.verdicts.bad_event, kt.verdicts.too_coarse
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
     finite = jnp.all(finite_blocks) & trial.finite
     if config.dynamic.mode == "auto":
@@ -453,7 +449,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         u=pick(u1, state.u),
         velocity=pick((u1 - state.u - state.settle) / dt, state.velocity),
         settle=pick(settle, state.settle),
-        dt=next_dt(dt, jnp.where(converged, kt.used, 0.0), accept, _dt_cap(config), sol),
+        dt=next_dt(dt, jnp.where(converged, kt.verdicts.used, 0.0), accept, _dt_cap(config), sol),
         bonds=bonds,
         history=pick(history, state.history),
         external_work=jnp.where(accept, work, state.external_work),
@@ -474,7 +470,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
                 bad_event,
                 trial.double_event,
                 trial.deferred,
-                kt.coarse_integral,
+                kt.verdicts.coarse_integral,
             ]
         ).astype(jnp.int32),
         result=result.astype(jnp.int32),

@@ -505,12 +505,17 @@ def simulate_ensemble(
     if parallel == "processes":
         from .parallel import map_runs
 
-        res = _stack_results(
-            map_runs(config, keys, workers=workers, scheduler=scheduler, chunk_size=chunk_size)
+        # each worker's `simulate` raises on failure, with its own message
+        return _stack_results(
+            map_runs(
+                config,
+                keys,
+                workers=workers,
+                scheduler=scheduler,
+                chunk_size=chunk_size,
+                throw=throw,
+            )
         )
-        if throw:
-            _raise_on_failure_codes(res)
-        return res
     if parallel == "sequential":
         runs = [
             simulate(config, k, chunk_size=chunk_size, progress=progress, throw=throw) for k in keys
@@ -532,18 +537,6 @@ def simulate_ensemble(
     if throw:
         _raise_on_failure(res, state, dyn)
     return res
-
-
-def _raise_on_failure_codes(res: SimulationResult):
-    """As `_raise_on_failure`, from a result alone (runs that came back from workers)."""
-    for i, code in enumerate(np.atleast_1d(np.asarray(res.result))):
-        if code in (RESULTS.nonfinite, RESULTS.max_trials_reached):
-            err = FloatingPointError if code == RESULTS.nonfinite else RuntimeError
-            raise err(f"run {i}: {RESULTS(int(code)).message}")
-    for i, code in enumerate(np.atleast_1d(np.asarray(res.dynamic_result))):
-        if code > 0:
-            err = FloatingPointError if code == DYN_RESULTS.nonfinite else RuntimeError
-            raise err(f"run {i}, dynamic phase: {DYN_RESULTS(int(code)).message}")
 
 
 def stack_configs(configs) -> ChainConfig:
