@@ -81,7 +81,7 @@ def main(argv=None):
         f"{args.n_blocks} blocks, {n_poly} polymers: quasistatic phase {t_qs:.1f} s incl. compile, "
         f"{int(state.n_trials)} trial steps, ended with result {int(state.result)} at t = {float(state.t):.5f} s"
     )
-    if int(state.result) not in (int(sb.QS_RESULTS.switched), int(sb.QS_RESULTS.qs_instability)):
+    if int(state.result) not in (int(sb.RESULTS.switched), int(sb.RESULTS.qs_instability)):
         print("no switch: the interface failed first")
         return
     dyn = _dyn_init_jit(state, tables, cfg)

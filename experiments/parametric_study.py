@@ -1,6 +1,9 @@
-"""The paper's parametric studies, Figs. 6-10 (SPEC 10, trends T1-T5), over seeds.
+"""The paper's parametric studies, Figs. 6-10 (SPEC 10, trends T1-T5), and the
+chain-length study, over seeds, at paper scale.
 
-    python experiments/parametric_study.py --fig 6 [--seeds 8] [--out results/fig6]
+    python experiments/parametric_study.py --all                 # every study, figure and table
+    python experiments/parametric_study.py --fig 6 [--seeds 8]   # one figure (runs what is missing)
+    python experiments/parametric_study.py --fig L               # the chain-length study
     python experiments/parametric_study.py --fig 6 --n-blocks 20 --seeds 2   # a quick, reduced look
 
 Fig. 6: crack length vs time and stable speed vs N (D = 25/nm, φ = 1)       T1
@@ -9,14 +12,19 @@ Fig. 8: f_avg vs edge displacement and peak f_avg vs D (N = 8, φ = 1)       T3
 Fig. 9: crack length vs time and crack speed vs D (N = 8, φ = 1)            T4
 Fig. 10: crack length vs time and speed vs φ (D = 10/nm, N = 8)             T5
 
-Writes figN.png, figN_runs.csv (one row per value and seed) and figN_metrics.json
-(mean ± std over seeds). Paper scale (100 blocks, up to 50 000 polymers) takes
-about a minute per run on 2 cores.
+Fig. L: crack length vs time and the crack metrics vs chain length (25-200 blocks of 20 nm)
+
+Every run is stored in a shared cache folder (`--cache`, default results/cache; one
+.npz per config and seed, `sbhl_jax.runcache`) the moment it finishes, by one
+single-threaded worker process per core: a figure is redrawn from the cache
+without re-running, and an interrupted study loses no finished run. Writes
+figN.png, figN_runs.csv (one row per value and seed) and figN_metrics.json (per
+seed, and mean, std and 95 % interval over seeds). A paper-scale run takes about
+10 s alone; the whole set (160 runs) about 35 min on 2 cores.
 """
 
 import argparse
 import csv
-import hashlib
 import json
 import pathlib
 import time
@@ -29,7 +37,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import plotting  # noqa: E402
+from sbhl_jax import plotting, runcache  # noqa: E402
 
 STUDIES = {
     6: dict(param="n_bonds", values=[0, 2, 4, 6, 8], density=25.0, mineralization=1.0),
@@ -37,6 +45,10 @@ STUDIES = {
     8: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     9: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     10: dict(param="mineralization", values=[0.0, 0.25, 0.5, 0.75, 1.0], density=10.0, n_bonds=8),
+    # the chain-length study (issue 14): block length fixed at 20 nm, the Fig. 6 case otherwise
+    "L": dict(
+        param="n_blocks", values=[25, 50, 100, 200], density=25.0, n_bonds=8, mineralization=1.0
+    ),
 }
 # the scalars of crack_metrics, less the times a study does not tabulate
 SCALARS = tuple(
@@ -44,59 +56,11 @@ SCALARS = tuple(
 )
 
 
-CURVE_FIELDS = (  # [T] per output row, kept up to n_outputs
-    "time",
-    "edge_displacement",
-    "crack_length",
-    "interface_force",
-    "f_avg",
-    "n_attached",
-)
-RUN_FIELDS = CURVE_FIELDS + ("block_detach_time", "n_outputs", "result", "instability_time")
-
-
-def _run_name(cfg, seed):
-    """A cache file name that changes whenever a setting the run depends on does."""
-    # what a quasistatic interface-failure run depends on (the dynamic solver's
-    # settings enter only through its mode: these studies do not switch)
-    key = (cfg.fibril, cfg.population, cfg.polymer, cfg.loading, cfg.solver, cfg.thresholds)
-    digest = hashlib.sha256((repr(key) + cfg.dynamic.mode).encode()).hexdigest()[:16]
-    return f"run_{digest}_seed{seed}.npz"
-
-
-def cached_run(cache, cfg, seed):
-    """Run (cfg, seed) or load it from `cache`; a cached run is a SimpleNamespace.
-
-    What is kept is what `sb.crack_metrics` and the figures read, so metrics can
-    be recomputed (new kappa or window) without re-running.
-    """
-    path = cache / _run_name(cfg, seed)
-    if not path.exists():
-        t0 = time.perf_counter()
-        res = sb.simulate(cfg, jax.random.PRNGKey(seed))
-        wall = time.perf_counter() - t0
-        k = int(res.n_outputs)
-        arrays = {f: np.asarray(getattr(res, f)) for f in RUN_FIELDS}
-        for f in CURVE_FIELDS:
-            arrays[f] = arrays[f][:k]
-        arrays["dissipated"] = np.asarray(res.energy["dissipated"])[:k]
-        arrays["block_length"] = np.asarray(res.block_length)
-        arrays["wall_s"] = np.asarray(wall)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **arrays)
-        tmp.replace(path)  # a killed run leaves no half-written cache entry
-    with np.load(path) as z:
-        d = {k: z[k] for k in z.files}
-    res = types.SimpleNamespace(**{f: d[f] for f in RUN_FIELDS})
-    res.energy = {"dissipated": d["dissipated"]}
-    res.block_length = float(d["block_length"])
-    return res, float(d["wall_s"])
-
-
 def config_for(study, value, n_blocks):
     s = dict(study)
     s[s.pop("param")] = value
     s.pop("values")
+    n_blocks = int(s.get("n_blocks", n_blocks))
     return sb.ChainConfig(
         fibril=sb.FibrilParams(
             n_blocks=n_blocks, length=20.0 * n_blocks, mineralization=float(s["mineralization"])
@@ -105,128 +69,254 @@ def config_for(study, value, n_blocks):
     )
 
 
+def study_runs(study, seeds, n_blocks, first_seed=0):
+    """(config, seed) of every run of a study."""
+    return [
+        (config_for(study, v, n_blocks), seed)
+        for v in study["values"]
+        for seed in range(first_seed, first_seed + seeds)
+    ]
+
+
+def t_quantile(n: int) -> float:
+    """The 97.5 % quantile of Student's t with n - 1 degrees of freedom (a 95 % interval)."""
+    table = {
+        1: 12.706,
+        2: 4.303,
+        3: 3.182,
+        4: 2.776,
+        5: 2.571,
+        6: 2.447,
+        7: 2.365,
+        8: 2.306,
+        9: 2.262,
+        10: 2.228,
+        12: 2.179,
+        15: 2.131,
+        20: 2.086,
+        30: 2.042,
+        60: 2.000,
+    }
+    df = n - 1
+    if df < 1:
+        return float("nan")
+    keys = sorted(table)
+    for k in keys:
+        if df <= k:
+            return table[k]
+    return 1.96
+
+
+def summary_of(values) -> dict:
+    """Mean, std, n and the half-width of a 95 % t-interval of the mean (NaN runs left out)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    n = len(v)
+    if n == 0:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0, "ci95": float("nan")}
+    std = float(np.std(v, ddof=1)) if n > 1 else float("nan")
+    return {"mean": float(np.mean(v)), "std": std, "n": n, "ci95": t_quantile(n) * std / np.sqrt(n)}
+
+
+def study_metrics(
+    cache, study, seeds, n_blocks, method="breakpoint", min_points=3, kappa=3.0, window=3
+):
+    """Per-run metric rows and seed-0 curves of a study, from the cache."""
+    rows, curves = [], {}
+    for value in study["values"]:
+        cfg = config_for(study, value, n_blocks)
+        for seed in range(seeds):
+            res = runcache.load_run(cache, cfg, seed)
+            m = sb.crack_metrics(
+                res, kappa=kappa, min_points=min_points, window=window, method=method
+            )
+            length = float(res.fibril_length)
+            rows.append(
+                {
+                    "value": value,
+                    "seed": seed,
+                    "wall_s": res.wall_s,
+                    "result": int(res.result),
+                    **{key: m[key] for key in SCALARS},
+                    "dissipated_per_length": m["energy_dissipated"] / length,
+                    "dynamic_onset": m["dynamic_onset"],
+                }
+            )
+            if seed == 0:
+                curves[value] = types.SimpleNamespace(
+                    time=res.time,
+                    u0=res.edge_displacement,
+                    f_avg=res.f_avg,
+                    dissipated=res.energy["dissipated"],
+                    jumps=sb.metrics.exact_crack_jumps(res.block_detach_time, res.block_length),
+                )
+    return rows, curves
+
+
+NUMERIC = SCALARS + ("dissipated_per_length",)
+
+
+def draw(fig_id, study, rows, curves, seeds, out):
+    summary = {
+        str(v): {k: summary_of([r[k] for r in rows if r["value"] == v]) for k in NUMERIC}
+        for v in study["values"]
+    }
+    vals = study["values"]
+    fig, axes = plotting.figure(
+        1, 2 if fig_id != "L" else 4, figsize=(10, 3.8) if fig_id != "L" else (18, 3.8)
+    )
+    ax_a = axes[0]
+    if fig_id == 8:
+        for v in vals:
+            ax_a.plot(curves[v].u0, curves[v].f_avg, lw=0.9, label=f"D = {v:g}/nm")
+        ax_a.set_xlabel("edge displacement (nm)")
+        ax_a.set_ylabel("f_avg (pN/nm)")
+        keys = [("peak_f_avg", "peak f_avg (pN/nm)")]
+    elif fig_id == 7:
+        for v in vals:
+            t_j, c_j = curves[v].jumps
+            diss = np.interp(t_j, curves[v].time, curves[v].dissipated)
+            ax_a.plot(c_j, diss * 1e-21, ".-", lw=0.9, label=f"N = {v}")
+        ax_a.set_xlabel("crack position (nm)")
+        ax_a.set_ylabel("dissipated energy (J)")
+        keys = [("energy_dissipated", "total dissipated (pN nm)")]
+    else:
+        for v in vals:
+            t_j, c_j = curves[v].jumps
+            ax_a.step(t_j, c_j, where="post", lw=0.9, label=f"{study['param']} = {v:g}")
+        ax_a.set_xlabel("time (s)")
+        ax_a.set_ylabel("crack length (nm)")
+        keys = [("stable_speed", "stable crack speed (nm/s)")]
+        if fig_id == "L":
+            keys += [
+                ("critical_length", "critical crack size (nm)"),
+                ("dissipated_per_length", "dissipated per length (pN nm / nm)"),
+            ]
+    ax_a.legend(frameon=False, fontsize=7)
+    ax_a.tick_params(axis="x", labelrotation=30)
+    for ax, (key, label) in zip(axes[1:], keys, strict=True):
+        means = [summary[str(v)][key]["mean"] for v in vals]
+        ci = [summary[str(v)][key]["ci95"] for v in vals]
+        ax.errorbar(vals, means, yerr=ci, color="tab:red", marker="o", capsize=3)
+        ax.set_xlabel(study["param"])
+        ax.set_ylabel(label)
+        ax.set_title(f"{seeds} seeds, mean ± 95 % interval", fontsize=8)
+        if fig_id == "L":
+            ax.set_xscale("log")
+    return summary, plotting.save(fig, out / f"fig{fig_id}.png")
+
+
+def figure(fig_id, args, cache):
+    study = dict(STUDIES[fig_id])
+    if args.values is not None:
+        cast = int if study["param"] in ("n_bonds", "n_blocks") else float
+        study["values"] = [cast(v) for v in args.values]
+    out = pathlib.Path(args.out or f"results/fig{fig_id}")
+    out.mkdir(parents=True, exist_ok=True)
+    wall = runcache.ensure_runs(
+        cache, study_runs(study, args.seeds, args.n_blocks), workers=args.workers
+    )
+    rows, curves = study_metrics(
+        cache,
+        study,
+        args.seeds,
+        args.n_blocks,
+        args.method,
+        args.min_points,
+        args.kappa,
+        args.window,
+    )
+    for r in rows:
+        print(
+            f"{study['param']} = {r['value']}, seed {r['seed']}: "
+            + ", ".join(
+                f"{k} = {r[k]:.4g}" for k in ("initiation_time", "stable_speed", "critical_length")
+            )
+            + f" ({r['wall_s']:.1f} s)"
+        )
+    with (out / f"fig{fig_id}_runs.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    summary, png = draw(fig_id, study, rows, curves, args.seeds, out)
+    meta = {
+        "figure": fig_id,
+        "param": study["param"],
+        "seeds": args.seeds,
+        "n_blocks": args.n_blocks,
+        "metric": {
+            "method": args.method,
+            "min_points": args.min_points,
+            "kappa": args.kappa,
+            "window": args.window,
+        },
+        "study": {k: v for k, v in study.items() if k != "values"},
+        "metrics": summary,
+        "per_seed": rows,
+        "compute_wall_s": wall,
+    }
+    (out / f"fig{fig_id}_metrics.json").write_text(json.dumps(meta, indent=2))
+    print(f"wrote {png}, {out / f'fig{fig_id}_runs.csv'}, {out / f'fig{fig_id}_metrics.json'}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--fig", type=int, required=True, choices=sorted(STUDIES))
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--fig", choices=[str(k) for k in STUDIES], help="one study")
+    which.add_argument("--all", action="store_true", help="every study, figure and the trend table")
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument(
         "--n-blocks", type=int, default=100, help="reduce for a quick look (paper: 100)"
     )
-    ap.add_argument("--out", default=None, help="output folder (default: results/figN)")
+    ap.add_argument(
+        "--out", default=None, help="output folder (default: results/figN; --all: results)"
+    )
     ap.add_argument(
         "--values", type=float, nargs="+", default=None, help="override the study's values"
     )
     ap.add_argument(
-        "--cache", default=None, help="folder of per-run results, reused (default: OUT/runs)"
+        "--cache", default=None, help="folder of stored runs (default: results/cache, beside --out)"
     )
+    ap.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: one per core)"
+    )
+    ap.add_argument(
+        "--method",
+        choices=sb.metrics.METHODS,
+        default="breakpoint",
+        help="crack-metric rule (SPEC 8)",
+    )
+    ap.add_argument("--min-points", type=int, default=3, help="fewest blocks per fitted segment")
     ap.add_argument("--kappa", type=float, default=3.0, help="runaway factor (SPEC 8)")
     ap.add_argument(
-        "--window", type=int, default=3, help="jumps in the running crack speed (SPEC 8)"
+        "--window", type=int, default=3, help="jumps in the running speed (--method runaway)"
     )
     args = ap.parse_args(argv)
-    study = dict(STUDIES[args.fig])
-    if args.values is not None:
-        cast = int if study["param"] == "n_bonds" else float
-        study["values"] = [cast(v) for v in args.values]
-    out = pathlib.Path(args.out or f"results/fig{args.fig}")
-    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if args.all:
+        root = pathlib.Path(args.out or "results")
+        cache = pathlib.Path(args.cache or root / "cache")
+        everything = [
+            r
+            for k, st in STUDIES.items()
+            if k != 9
+            for r in study_runs(st, args.seeds, args.n_blocks)
+        ]
+        wall = runcache.ensure_runs(cache, everything, workers=args.workers)
+        print(f"runs: {wall:.0f} s of compute for those not stored")
+        for k in STUDIES:
+            figure(k, argparse.Namespace(**{**vars(args), "out": str(root / f"fig{k}")}), cache)
+        import trend_table
 
-    runs, curves = [], {}
-    cache = pathlib.Path(args.cache or out / "runs")
-    cache.mkdir(parents=True, exist_ok=True)
-    for value in study["values"]:
-        cfg = config_for(study, value, args.n_blocks)
-        for seed in range(args.seeds):
-            res, wall = cached_run(cache, cfg, seed)
-            m = sb.crack_metrics(res, kappa=args.kappa, window=args.window)
-            k = int(res.n_outputs)
-            runs.append(
-                {
-                    "value": value,
-                    "seed": seed,
-                    "wall_s": wall,
-                    "result": int(res.result),
-                    **{key: m[key] for key in SCALARS},
-                }
-            )
-            if seed == 0:
-                curves[value] = {
-                    "time": np.asarray(res.time[:k]),
-                    "crack": np.asarray(res.crack_length[:k]),
-                    "u0": np.asarray(res.edge_displacement[:k]),
-                    "f_avg": np.asarray(res.f_avg[:k]),
-                    "dissipated": np.asarray(res.energy["dissipated"][:k]),
-                    "jumps": sb.metrics.exact_crack_jumps(res.block_detach_time, res.block_length),
-                }
-            print(
-                f"{study['param']} = {value}, seed {seed}: "
-                + ", ".join(
-                    f"{key} = {m[key]:.4g}"
-                    for key in ("initiation_time", "stable_speed", "critical_length")
-                )
-                + f" ({wall:.1f} s)",
-                flush=True,
-            )
-
-    with (out / f"fig{args.fig}_runs.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(runs[0]))
-        w.writeheader()
-        w.writerows(runs)
-    summary = {}
-    for value in study["values"]:
-        rows = [r for r in runs if r["value"] == value]
-        summary[str(value)] = {
-            key: {
-                "mean": float(np.nanmean([r[key] for r in rows])),
-                "std": float(np.nanstd([r[key] for r in rows])),
-            }
-            for key in SCALARS
-        }
-    meta = {
-        "figure": args.fig,
-        "param": study["param"],
-        "seeds": args.seeds,
-        "n_blocks": args.n_blocks,
-        "study": {k: v for k, v in study.items() if k != "values"},
-        "metrics": summary,
-    }
-    (out / f"fig{args.fig}_metrics.json").write_text(json.dumps(meta, indent=2))
-
-    fig, (ax_a, ax_b) = plotting.figure(1, 2, figsize=(10, 3.8))
-    vals = study["values"]
-    if args.fig in (8,):
-        for v in vals:
-            ax_a.plot(curves[v]["u0"], curves[v]["f_avg"], lw=0.9, label=f"D = {v:g}/nm")
-        ax_a.set_xlabel("edge displacement (nm)")
-        ax_a.set_ylabel("f_avg (pN/nm)")
-        key, label = "peak_f_avg", "peak f_avg (pN/nm)"
-    elif args.fig == 7:
-        for v in vals:
-            t_j, c_j = curves[v]["jumps"]
-            diss = np.interp(t_j, curves[v]["time"], curves[v]["dissipated"])
-            ax_a.plot(c_j, diss * 1e-21, ".-", lw=0.9, label=f"N = {v}")
-        ax_a.set_xlabel("crack position (nm)")
-        ax_a.set_ylabel("dissipated energy (J)")
-        key, label = "energy_dissipated", "total dissipated (pN nm)"
+        trend_table.main(["--results", str(root)])
     else:
-        for v in vals:
-            t_j, c_j = curves[v]["jumps"]
-            ax_a.step(t_j, c_j, where="post", lw=0.9, label=f"{study['param']} = {v:g}")
-        ax_a.set_xlabel("time (s)")
-        ax_a.set_ylabel("crack length (nm)")
-        key, label = "stable_speed", "stable crack speed (nm/s)"
-    ax_a.legend(frameon=False, fontsize=7)
-    ax_a.tick_params(axis="x", labelrotation=30)
-    means = [summary[str(v)][key]["mean"] for v in vals]
-    stds = [summary[str(v)][key]["std"] for v in vals]
-    ax_b.errorbar(vals, means, yerr=stds, color="tab:red", marker="o", capsize=3)
-    ax_b.set_xlabel(study["param"])
-    ax_b.set_ylabel(label)
-    ax_b.set_title(f"{args.seeds} seeds, mean ± std")
-    png = plotting.save(fig, out / f"fig{args.fig}.png")
-    print(f"wrote {png}, {out / f'fig{args.fig}_runs.csv'}, {out / f'fig{args.fig}_metrics.json'}")
+        fig_id = args.fig if args.fig == "L" else int(args.fig)
+        out = pathlib.Path(args.out or f"results/fig{fig_id}")
+        cache = pathlib.Path(args.cache or out.parent / "cache")
+        figure(fig_id, args, cache)
+    print(f"wall time: {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ from .kinetics import k_form as k_form
 from .kinetics import make_tables as make_tables
 from .kinetics import polymer_forces as polymer_forces
 from .kinetics import trial_step as trial_step
+from .outcome import ENDINGS as ENDINGS
+from .outcome import RESULTS as RESULTS
 from .params import DynamicParams as DynamicParams
 from .params import PolymerParams as PolymerParams
 from .params import PopulationParams as PopulationParams
@@ -26,7 +28,6 @@ from .population import sample_population as sample_population
 from .protocol import Protocol as Protocol
 from .protocol import constant_speed as constant_speed
 from .protocol import load_unload as load_unload
-from .pull import RESULTS as RESULTS
 from .pull import EventLog as EventLog
 from .pull import PullResult as PullResult
 from .pull import pull as pull
@@ -53,9 +54,7 @@ from .chain import ChainConfig as ChainConfig
 from .chain import LoadingParams as LoadingParams
 from .chain import sample_chain_population as sample_chain_population
 from .checkpoint import Checkpoint as Checkpoint
-from .dynamic import DYN_RESULTS as DYN_RESULTS
 from .metrics import crack_metrics as crack_metrics
-from .quasistatic import RESULTS as QS_RESULTS  # noqa: F401  (chain outcomes; pull has RESULTS)
 from .simulate import SimulationResult as SimulationResult
 from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch

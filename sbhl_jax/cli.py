@@ -1,4 +1,4 @@
-"""The `sbhl` command line: simulate, pull, sweep, figure, fit, report.
+"""The `sbhl` command line: simulate, pull, sweep, figure, cohesive, fit, report.
 
 Every run writes a run directory (`rundir.py`); `sbhl report` redraws it
 without re-running. `sbhl simulate` checkpoints every chunk and continues a
@@ -30,6 +30,10 @@ EXAMPLES = {
   sbhl pull --set pull.n_polymers=100 --set pull.speed=1e4 --seeds 3
   sbhl pull --set "pull.waypoints=[100, 40, 150, 70, 300]"  # load-unload (Fig. 5)
 """,
+    "cohesive": """examples:
+  sbhl cohesive --out results/cohesive                  # D = 5..25/nm, 8 seeds, paper scale (~15 min)
+  sbhl cohesive --densities 10 25 --seeds 2 --n-blocks 20 --out results/cohesive_quick
+""",
     "sweep": """examples:
   sbhl sweep --param population.density=5,10,15,20,25 --seeds 8 --out runs/density
   sbhl sweep --preset smoke --param population.n_bonds=0,2,4 --seeds 2
@@ -60,7 +64,7 @@ FIGURES = {
     "5": ("fig5_load_unload.py", [], []),
     **{
         str(n): ("parametric_study.py", ["--fig", str(n)], ["--n-blocks", "20", "--seeds", "2"])
-        for n in (6, 7, 8, 9, 10)
+        for n in (6, 7, 8, 9, 10, "L")
     },
     "11": ("fig11_12_fibril_breakage.py", [], ["--reduced"]),
     "12": ("fig11_12_fibril_breakage.py", [], ["--reduced"]),
@@ -122,9 +126,18 @@ def _config_args(p, kind):
 
 
 def _metric_args(p):
+    p.add_argument(
+        "--method",
+        choices=("breakpoint", "runaway"),
+        default="breakpoint",
+        help="end of the stable regime: a two-segment fit (default) or the running-speed rule",
+    )
     p.add_argument("--kappa", type=float, default=3.0, help="runaway factor of SPEC 8 (default: 3)")
     p.add_argument(
-        "--window", type=int, default=1, help="jumps in the running crack speed (default: 1)"
+        "--window",
+        type=int,
+        default=1,
+        help="jumps in the running crack speed (--method runaway; default: 1)",
     )
 
 
@@ -245,6 +258,27 @@ def parser() -> argparse.ArgumentParser:
         help="fail on an unreadable file in a folder (default: skip it with a warning)",
     )
     p.add_argument("--quiet", action="store_true", help="no stage messages, no progress bar")
+
+    p = add("cohesive", "the interface's traction-slip law per density, and a fitted bilinear law")
+    p.add_argument(
+        "--densities",
+        type=float,
+        nargs="+",
+        default=[5.0, 10.0, 15.0, 20.0, 25.0],
+        help="polymer densities D (1/nm; default: the paper's Fig. 8, 5 10 15 20 25)",
+    )
+    p.add_argument("--n-bonds", type=int, default=8, help="sacrificial bonds N (default: 8)")
+    p.add_argument("--mineralization", type=float, default=1.0, help="φ (default: 1)")
+    p.add_argument("--n-blocks", type=int, default=100, help="blocks of 20 nm (default: 100)")
+    p.add_argument("--seeds", type=int, default=8, help="seeds 0..n-1 per density (default: 8)")
+    p.add_argument("--out", default="results/cohesive", help="output folder")
+    p.add_argument(
+        "--cache",
+        default=None,
+        help="folder of stored runs, shared with the studies (default: OUT/../cache)",
+    )
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
 
     p = add("report", "recompute metrics and redraw the figures of a run directory")
     p.add_argument("run_dir")
@@ -445,7 +479,7 @@ def cmd_simulate(args, argv):
     old = _prepare(out, args, "simulate", fp, config_toml, {"seeds": seeds})
     if old is not None and old.get("status") == "complete":
         _log(args, f"{out}: already complete; redrawing")
-        rundir.report(out, args.kappa, args.window)
+        rundir.report(out, args.kappa, args.window, method=args.method)
         return EXIT.ok
 
     lengths = [float(config.fibril.length), float(config.fibril.block_length)]
@@ -460,7 +494,7 @@ def cmd_simulate(args, argv):
     except Exception as err:  # noqa: BLE001 - any failure of the run is reported, not traced
         # the checkpoint stays: it is where the run failed, for a look with sb.Checkpoint
         _failed(out, info, err, "Change the config and run again with --overwrite.")
-    rundir.report(out, args.kappa, args.window)
+    rundir.report(out, args.kappa, args.window, method=args.method)
     return EXIT.ok
 
 
@@ -644,7 +678,7 @@ def cmd_sweep(args, argv):
             "The values finished before are kept in values/; change the config and run again "
             "with --overwrite.",
         )
-    rundir.report(out, args.kappa, args.window)
+    rundir.report(out, args.kappa, args.window, method=args.method)
     return EXIT.ok
 
 
@@ -884,10 +918,111 @@ def cmd_fit(args, argv):
     return EXIT.ok
 
 
+def cmd_cohesive(args, argv):
+    bad = [d for d in args.densities if not (math.isfinite(d) and d > 0)]
+    if bad:
+        raise CLIError(f"--densities must be finite and > 0 (1/nm), got {bad[0]}")
+    if args.n_bonds < 0:
+        raise CLIError(f"--n-bonds must be >= 0, got {args.n_bonds}")
+    if not (math.isfinite(args.mineralization) and 0.0 <= args.mineralization <= 1.0):
+        raise CLIError(f"--mineralization must lie in [0, 1], got {args.mineralization}")
+    if args.n_blocks < 2:
+        raise CLIError(f"--n-blocks must be >= 2, got {args.n_blocks}")
+    if args.workers is not None and args.workers < 1:
+        raise CLIError(f"--workers must be a positive integer, got {args.workers}")
+    import csv
+    import json
+
+    from . import cohesive, plotting, runcache
+    from .parallel import enable_compilation_cache
+
+    enable_compilation_cache()
+    out = pathlib.Path(args.out)
+    cache = pathlib.Path(args.cache) if args.cache else out.parent / "cache"
+    configs = {
+        d: cohesive.study_config(d, args.n_bonds, args.mineralization, args.n_blocks)
+        for d in args.densities
+    }
+    runs = [(c, seed) for c in configs.values() for seed in range(args.seeds)]
+    runcache.ensure_runs(
+        cache, runs, workers=args.workers, log=(lambda m: None) if args.quiet else _stderr
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    curves, fits = {}, {}
+    for d, c in configs.items():
+        stored = [runcache.load_run(cache, c, seed) for seed in range(args.seeds)]
+        curves[d] = cohesive.traction_slip(stored)
+        fits[d] = cohesive.fit_bilinear(curves[d]["slip"], curves[d]["mean"])
+    with (out / "cohesive_curves.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(
+            [
+                "density_per_nm",
+                "slip_nm",
+                "traction_mean_pN_per_nm",
+                "traction_std",
+                "traction_min",
+                "traction_max",
+            ]
+        )
+        for d, cv in curves.items():
+            for row in zip(cv["slip"], cv["mean"], cv["std"], cv["min"], cv["max"], strict=True):
+                w.writerow([d, *(f"{x:.6g}" for x in row)])
+    with (out / "cohesive_fit.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(
+            ["density_per_nm", *(f"{k}_{cohesive.FIT_UNITS[k]}" for k in cohesive.FIT_FIELDS)]
+        )
+        for d, f in fits.items():
+            w.writerow([d, *(f"{f[k]:.6g}" for k in cohesive.FIT_FIELDS)])
+    (out / "cohesive.json").write_text(
+        json.dumps(
+            {
+                "law": "bilinear: T = T_max δ/δ_0 to δ_0, then linear to 0 at δ_f; G = T_max δ_f / 2",
+                "units": cohesive.FIT_UNITS,
+                "seeds": args.seeds,
+                "n_bonds": args.n_bonds,
+                "mineralization": args.mineralization,
+                "n_blocks": args.n_blocks,
+                "fits": {str(d): f for d, f in fits.items()},
+            },
+            indent=2,
+        )
+    )
+    fig, ax = plotting.figure(1, 1, figsize=(6, 4))
+    for d, cv in curves.items():
+        (line,) = ax.plot(cv["slip"], cv["mean"], lw=1.0, label=f"D = {d:g}/nm")
+        ax.fill_between(cv["slip"], cv["min"], cv["max"], color=line.get_color(), alpha=0.2)
+        f = fits[d]
+        law = cohesive.bilinear(
+            cv["slip"], f["peak_traction"], f["slip_at_peak"], f["slip_at_failure"]
+        )
+        ax.plot(cv["slip"], law, "--", lw=0.8, color=line.get_color())
+    ax.set_xlabel("slip: edge displacement u0 (nm)")
+    ax.set_ylabel("traction f_avg (pN/nm)")
+    ax.set_title(f"mean, seed range (band), bilinear fit (dashed); {args.seeds} seeds", fontsize=8)
+    ax.legend(frameon=False, fontsize=7)
+    png = plotting.save(fig, out / "cohesive.png")
+    if not args.quiet:
+        for d, f in fits.items():
+            _stderr(
+                f"D = {d:g}/nm: T_max {f['peak_traction']:.4g} pN/nm at {f['slip_at_peak']:.4g} nm, "
+                f"failure at {f['slip_at_failure']:.4g} nm, G {f['fracture_energy']:.4g} pN·nm/nm "
+                f"(curve {f['curve_energy']:.4g}), rms residual {f['rms_residual']:.3g} pN/nm"
+            )
+    print(f"wrote {out / 'cohesive_curves.csv'}, {out / 'cohesive_fit.csv'}, {png}")
+    return EXIT.ok
+
+
+def _stderr(msg):
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()
+
+
 def cmd_report(args, argv):
     from . import rundir
 
-    rundir.report(args.run_dir, args.kappa, args.window)
+    rundir.report(args.run_dir, args.kappa, args.window, method=args.method)
     return EXIT.ok
 
 
@@ -896,6 +1031,7 @@ COMMANDS = {
     "pull": cmd_pull,
     "sweep": cmd_sweep,
     "figure": cmd_figure,
+    "cohesive": cmd_cohesive,
     "fit": cmd_fit,
     "report": cmd_report,
 }

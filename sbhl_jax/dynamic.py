@@ -37,8 +37,6 @@ than 1e-4 of its value. A step that fails to converge is halved down to
 
 from __future__ import annotations
 
-import enum
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -50,6 +48,7 @@ from .chain import (
 )
 from .fibril import SpringHistory, spring_tangent
 from .kinetics import BondState, BondTables
+from .outcome import RESULTS
 from .params import DynamicParams
 from .quasistatic import (
     ENERGY_FIELDS,
@@ -60,24 +59,6 @@ from .quasistatic import (
     account_step,
     kinetics_trial,
 )
-from .quasistatic import RESULTS as QS_RESULTS
-
-
-class DYN_RESULTS(enum.IntEnum):
-    successful = 0
-    not_converged = 1  # the implicit step failed at dt_min
-    nonfinite = 2
-    max_steps_reached = 3
-
-    @property
-    def message(self) -> str:
-        return {
-            0: "completed",
-            1: "the Newmark step did not converge at the minimum time step",
-            2: "a displacement or force became NaN or inf",
-            3: "too many dynamic steps: raise DynamicParams.max_steps",
-        }[int(self)]
-
 
 # --------------------------------------------------------------------------
 # the Newmark step on free degrees of freedom (generic: tests drive it directly)
@@ -298,15 +279,17 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         t_break=jnp.asarray(jnp.nan, dtype),
         # a runaway crack is followed to full detachment (or the end of loading)
         t_end=jnp.where(
-            qs.result == QS_RESULTS.runaway,
+            qs.result == RESULTS.runaway,
             config.loading.duration,
-            jnp.minimum(qs.t + p.max_duration, config.loading.duration),
+            config.loading.duration
+            if p.max_duration is None
+            else jnp.minimum(qs.t + p.max_duration, config.loading.duration),
         ),
         n_trials=jnp.asarray(0, jnp.int32),
         n_accepted=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
         rejections=jnp.zeros((6,), jnp.int32),
-        result=jnp.asarray(int(DYN_RESULTS.successful), jnp.int32),
+        result=jnp.asarray(int(RESULTS.successful), jnp.int32),
         fail_time=jnp.asarray(jnp.nan, dtype),
         fail_block=jnp.asarray(-1, jnp.int32),
         n_out=jnp.asarray(0, jnp.int32),
@@ -316,9 +299,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
 
 
 def running(state: DynState, config):
-    return (
-        (state.t < state.t_end) & (state.n_attached > 0) & (state.result == DYN_RESULTS.successful)
-    )
+    return (state.t < state.t_end) & (state.n_attached > 0) & (state.result == RESULTS.successful)
 
 
 def step(state: DynState, tables: BondTables, config) -> DynState:
@@ -427,14 +408,14 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
 
     result = state.result
     # a diverging corrector ends in inf: that is a failure to converge, not a NaN
-    result = jnp.where(~converged & at_floor, DYN_RESULTS.not_converged, result)
-    result = jnp.where(converged & ~finite & at_floor, DYN_RESULTS.nonfinite, result)
+    result = jnp.where(~converged & at_floor, RESULTS.not_converged, result)
+    result = jnp.where(converged & ~finite & at_floor, RESULTS.nonfinite, result)
     result = jnp.where(
-        (result == DYN_RESULTS.successful) & (state.n_trials + 1 >= p.max_steps),
-        DYN_RESULTS.max_steps_reached,
+        (result == RESULTS.successful) & (state.n_trials + 1 >= p.max_steps),
+        RESULTS.max_trials_reached,
         result,
     )
-    failed_now = (result != DYN_RESULTS.successful) & (state.result == DYN_RESULTS.successful)
+    failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
     bad_block = jnp.where(
         jnp.all(jnp.isfinite(u1)), (worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
     ).astype(jnp.int32)

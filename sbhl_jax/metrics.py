@@ -1,12 +1,19 @@
 """Derived metrics of a chain run (SPEC 8), computed on the host with numpy.
 
-The crack grows in jumps of one block length a. The running crack speed is
-a / (time between successive jumps). The stable regime starts at initiation
-and ends at the first jump whose running speed (over the last `window` jumps)
-exceeds `kappa` times the
-stable speed fitted so far (a least-squares line of crack length vs time over
-the jumps of the regime), or at a quasistatic instability. The critical crack
-size is the crack length at that end.
+The crack grows in jumps of one block length a. Its stable regime is "the
+initial linear regime" of crack length against time, and the critical crack
+size the crack length at its end. Two ways to find that end:
+
+- "breakpoint" (the default): a continuous two-segment least-squares fit of the
+  crack tip's arrival time at each block against crack length, over the whole
+  history (initiation to the last detachment, or to an instability). The fitted
+  breakpoint is the critical size, the first segment's slope the stable speed.
+  Its one knob, the fewest blocks per segment (`min_points`, 3-10), moves
+  neither by more than a few percent (MODEL.md, docs/parametric.md).
+- "runaway" (the rule of earlier versions, kept for comparison): the regime ends
+  at the first jump whose running speed over the last `window` jumps exceeds
+  `kappa` times the least-squares speed of the jumps so far. Its answer swings
+  with `window` (2x in the critical size at paper scale).
 """
 
 from __future__ import annotations
@@ -87,21 +94,82 @@ def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3, window=1):
     return speed, end, False
 
 
+METHODS = ("breakpoint", "runaway")
+
+
+def block_arrivals(block_detach_time, block_length):
+    """(crack lengths a, 2a, ..., times the tip reached them): one point per block, so
+    that blocks detaching together are as many points as blocks, not one."""
+    td = np.asarray(block_detach_time, float)
+    if td.size == 0 or not np.isfinite(td[0]):
+        return np.array([]), np.array([])
+    finite = np.isfinite(td)
+    n_lead = int(np.argmin(finite)) if not finite.all() else td.size
+    return block_length * (np.arange(n_lead) + 1.0), np.maximum.accumulate(td[:n_lead])
+
+
+def two_segment_fit(c, t, min_points: int = 3, resolution: int = 8):
+    """Continuous two-segment least squares of arrival time t against crack length c.
+
+    t(c) = t_b + s1 (c - c_b) for c <= c_b, t_b + s2 (c - c_b) beyond, with the
+    breakpoint c_b scanned in steps of 1/`resolution` of the point spacing and at
+    least `min_points` points on each side. Fitting time against length weighs
+    every block once, whatever its speed; the time of a jump is what is random.
+    Returns (c_b nm, t_b s, 1/s1 stable speed nm/s, 1/s2 nm/s: inf for a segment
+    with no duration), or NaNs with fewer than 2 `min_points` points.
+    """
+    c, t = np.asarray(c, float), np.asarray(t, float)
+    n = len(c)
+    if n < 2 * min_points or min_points < 2:
+        return np.nan, np.nan, np.nan, np.nan
+    lo, hi = c[min_points - 1], c[n - min_points]
+    step = np.min(np.diff(c)) / resolution if n > 1 else 1.0
+    cand = np.arange(lo, hi + 0.5 * step, step)
+    # design [1, min(c - cb, 0), max(c - cb, 0)] for every candidate at once
+    d = c[None, :] - cand[:, None]
+    x = np.stack([np.ones_like(d), np.minimum(d, 0.0), np.maximum(d, 0.0)], axis=-1)
+    xtx = np.einsum("kni,knj->kij", x, x)
+    xty = np.einsum("kni,n->ki", x, t)
+    # a candidate with all points on one side has a singular normal matrix: skip it
+    ok = np.abs(np.linalg.det(xtx)) > 1e-12 * np.max(np.abs(xtx)) ** 3
+    coef = np.full((len(cand), 3), np.nan)
+    coef[ok] = np.linalg.solve(xtx[ok], xty[ok][..., None])[..., 0]
+    sse = np.where(
+        ok, np.sum((np.einsum("kni,ki->kn", x, np.nan_to_num(coef)) - t) ** 2, 1), np.inf
+    )
+    k = int(np.argmin(sse))
+    t_b, s1, s2 = coef[k]
+    inv = lambda s: 1.0 / s if s > 0 else np.inf  # noqa: E731
+    return float(cand[k]), float(t_b), inv(s1), inv(s2)
+
+
 def _speed(t, c):
     """Least-squares slope of crack length vs time (nm/s); NaN with fewer than 2 jumps."""
     return float(np.polyfit(t, c, 1)[0]) if len(t) >= 2 else np.nan
 
 
-def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int = 1) -> dict:
+def crack_metrics(
+    result,
+    kappa: float = 3.0,
+    min_points: int = 3,
+    window: int = 1,
+    method: str = "breakpoint",
+) -> dict:
     """Metrics of one run (or a list per run for a batched result), SPEC 8.
+
+    `method` finds the end of the stable regime (module docstring): "breakpoint"
+    (`min_points` blocks at least per segment; the regime ended by a runaway when
+    the second segment is faster than `kappa` times the first) or "runaway"
+    (`kappa`, `window`, and `min_points` jumps before a speed is fitted).
 
     Returns initiation_time (s), stable_speed (nm/s), critical_length (nm),
     critical_time (s), dynamic_onset ('runaway', 'instability' or 'none'),
     peak_f_avg (pN/nm), edge_displacement_at_peak (nm), edge_displacement_at_failure
     (nm), energy_dissipated (pN·nm, total), energy_dissipated_critical (pN·nm, up to
     the critical size), initiation_toughness (pN·nm dissipated at initiation),
-    instability_time (s, NaN if none), runaway_speed (nm/s, least-squares speed of the
-    jumps from the critical size to the end), dynamic_speed (nm/s, the same over the
+    instability_time (s, NaN if none), runaway_speed (nm/s, the speed past the critical
+    size: the second segment's, or with "runaway" the least-squares speed of the jumps
+    from the critical size to the end), dynamic_speed (nm/s, the same over the
     jumps of a dynamic phase, from the crack length at the switch; NaN without one), and
     the curves dissipated_vs_time and dissipated_vs_crack (arrays).
     """
@@ -110,7 +178,9 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
         import jax
 
         return [
-            crack_metrics(jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points, window)
+            crack_metrics(
+                jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points, window, method
+            )
             for i in range(n_out.shape[0])
         ]
     t = _valid(result, "time")
@@ -122,14 +192,38 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
     diss = np.asarray(result.energy["dissipated"])[:k]
     inst = float(np.asarray(result.instability_time))
 
+    if method not in METHODS:
+        raise ValueError(f"crack_metrics: method must be one of {METHODS}, got {method!r}")
     if getattr(result, "block_detach_time", None) is not None:
         t_j, c_j = exact_crack_jumps(result.block_detach_time, result.block_length)
+        c_b, t_b = block_arrivals(result.block_detach_time, result.block_length)
     else:
         t_j, c_j = crack_jumps(t, c)
+        c_b, t_b = c_j, t_j
     initiation = float(t_j[0]) if len(t_j) else np.nan
-    speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points, window)
-    if len(t_j):
-        crit_len, crit_time = float(c_j[last]), float(t_j[last])
+    runaway_speed = crit_len = crit_time = np.nan
+    if method == "runaway":
+        speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points, window)
+        if len(t_j):
+            crit_len, crit_time = float(c_j[last]), float(t_j[last])
+            runaway_speed = _speed(t_j[last:], c_j[last:])
+    else:
+        # the history up to an instability: what follows it is another solver's
+        before = t_b <= inst if np.isfinite(inst) else np.ones(len(t_b), bool)
+        crit_len, crit_time, speed, runaway_speed = two_segment_fit(
+            c_b[before], t_b[before], min_points
+        )
+        runaway = bool(runaway_speed > kappa * speed)
+        if runaway:
+            # a crack length the crack had: that of the last block before the breakpoint
+            crit_len = float(c_b[before][c_b[before] <= crit_len + 1e-9][-1])
+        elif before.any():
+            # no acceleration: the regime lasts to the end of the history
+            crit_len, crit_time = float(c_b[before][-1]), float(t_b[before][-1])
+            speed = _speed(t_b[before], c_b[before])
+            runaway_speed = np.nan
+        last = max(int(np.searchsorted(c_j, crit_len + 1e-9)) - 1, 0)
+    if len(t_j) and np.isfinite(crit_len):
         onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")
         if np.isfinite(inst) and inst < crit_time:
             crit_time = inst
@@ -140,7 +234,6 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
         crit_len, crit_time, onset = np.nan, np.nan, "instability" if np.isfinite(inst) else "none"
     switch = getattr(result, "switch_time", None)
     switch = np.nan if switch is None else float(np.asarray(switch))
-    runaway_speed = _speed(t_j[last:], c_j[last:]) if len(t_j) else np.nan
     if np.isfinite(switch) and len(t_j):
         # from the crack before the switch's step: its last jump before the switch, and
         # at a runaway switch (whose own jump falls inside that step) the critical size
@@ -176,4 +269,5 @@ def crack_metrics(result, kappa: float = 3.0, min_points: int = 3, window: int =
         "dynamic_speed": dynamic_speed,
         "dissipated_vs_time": (t, diss),
         "dissipated_vs_crack": (c, diss),
+        "method": method,
     }

@@ -20,6 +20,7 @@ import concurrent.futures
 import multiprocessing
 import os
 import pathlib
+import time
 
 import numpy as np
 
@@ -73,8 +74,11 @@ def run_one(config, key, chunk_size: int = 2000, throw: bool = True, cache: bool
 
     from .simulate import simulate
 
+    t0 = time.perf_counter()
     res = simulate(config, np.asarray(key), chunk_size=chunk_size, throw=throw)
-    return jax.tree.map(np.asarray, res)
+    res = jax.tree.map(np.asarray, res)
+    res.stats["wall_s"] = np.asarray(time.perf_counter() - t0)  # this run in this worker, s
+    return res
 
 
 def _local_pool(workers: int):
@@ -110,6 +114,26 @@ def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000, thr
     single-threaded processes, or the Dask cluster at `scheduler` (an address such as
     "tcp://10.0.0.5:8786", or a `distributed.Client`). Results in the order of `keys`."""
     keys = [np.asarray(k) for k in np.asarray(keys)]
+    out = [None] * len(keys)
+    runs = iter_runs(
+        [(config, k) for k in keys],
+        workers=workers,
+        scheduler=scheduler,
+        chunk_size=chunk_size,
+        throw=throw,
+    )
+    for i, res in runs:
+        out[i] = res
+    return out
+
+
+def iter_runs(runs, *, workers=None, scheduler=None, chunk_size=2000, throw=True):
+    """`simulate(config, key)` for each (config, key) pair of `runs`, in worker processes
+    (as `map_runs`), yielding (index, result) as each run finishes: a study can store
+    every run the moment it is done, so that an interrupted study loses none of them."""
+    runs = [(c, np.asarray(k)) for c, k in runs]
+    if not runs:
+        return
     if scheduler is not None:
         try:
             import distributed
@@ -123,15 +147,28 @@ def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000, thr
             if isinstance(scheduler, distributed.Client)
             else distributed.Client(scheduler)
         )
-        # each worker uses its own machine's cache folder
-        futures = client.map(
-            run_one, [config] * len(keys), keys, chunk_size=chunk_size, throw=throw, pure=False
-        )
         try:
-            return client.gather(futures)
+            # each worker uses its own machine's cache folder
+            futures = client.map(
+                run_one,
+                [c for c, _ in runs],
+                [k for _, k in runs],
+                chunk_size=chunk_size,
+                throw=throw,
+                pure=False,
+            )
+            index = {f.key: i for i, f in enumerate(futures)}
+            for f in distributed.as_completed(futures):
+                yield index[f.key], f.result()
         finally:
             if client is not scheduler:
                 client.close()
+        return
     pool = _local_pool(workers or default_workers())
-    futures = [pool.submit(run_one, config, k, chunk_size, throw) for k in keys]
-    return [f.result() for f in futures]
+    futures = {pool.submit(run_one, c, k, chunk_size, throw): i for i, (c, k) in enumerate(runs)}
+    try:
+        for f in concurrent.futures.as_completed(futures):
+            yield futures[f], f.result()
+    finally:
+        for f in futures:
+            f.cancel()  # a caller that stops early leaves no queued runs behind

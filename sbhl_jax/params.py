@@ -184,7 +184,8 @@ class DynamicParams(eqx.Module):
     spring strain reaches (1 - switch_margin) ε_y or at a quasistatic
     instability; "quasistatic" never switches; "dynamic" integrates from t = 0.
     The dynamic phase ends `settle_time` after the first spring failure, when
-    every polymer has detached, after `max_duration`, or at the end of loading.
+    every polymer has detached, after `max_duration` (default None: no limit), or at
+    the end of loading; `SimulationResult.ending` says which.
 
     `follow_runaway` (mode "auto"): also switch when the interface crack runs away,
     by SPEC 8's rule evaluated as the run goes (the running speed over the last
@@ -216,7 +217,9 @@ class DynamicParams(eqx.Module):
     unload_hysteresis: float = 0.01  # nm a block must retreat before its polymers unload
     switch_margin: float = 0.02  # δ: switch at (1 - δ) ε_y
     settle_time: float = 1e-9  # s simulated after the first spring failure
-    max_duration: float = 1e-3  # s, longest dynamic phase
+    # s, longest dynamic phase; None: no limit but the loading's duration, so that every
+    # case of the paper runs to its end (the fibril breaks, or the interface detaches)
+    max_duration: float | None = None
     follow_runaway: bool = eqx.field(default=False, static=True)
     stop_at_detachment: bool = eqx.field(default=False, static=True)  # end at the first block lost
     runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)
@@ -242,10 +245,11 @@ class DynamicParams(eqx.Module):
             "displacement_step",
             "unload_hysteresis",
             "settle_time",
-            "max_duration",
             "output_interval",
         ):
             check_positive("DynamicParams", name, getattr(self, name))
+        if self.max_duration is not None:
+            check_positive("DynamicParams", "max_duration", self.max_duration)
         if is_concrete(self.local_error_tol) and not float(self.local_error_tol) > 0.0:
             raise ValueError(
                 f"DynamicParams.local_error_tol must be > 0 (inf: off), got {show(self.local_error_tol)}"

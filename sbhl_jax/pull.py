@@ -9,8 +9,6 @@ with `n_steps` valid entries; called eagerly, `pull` trims them).
 
 from __future__ import annotations
 
-import enum
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -26,29 +24,12 @@ from .kinetics import (
     polymer_forces,
     trial_step,
 )
+from .outcome import RESULTS
 from .params import PolymerParams, SolverParams, check_thresholds
 from .population import Population
 from .protocol import Protocol, constant_speed
 from .step_control import judge, next_dt
 from .wlc import wlc_force
-
-
-class RESULTS(enum.IntEnum):
-    """Outcome of a run; the first failure sticks."""
-
-    successful = 0
-    max_steps_reached = 1
-    max_trials_reached = 2
-    nonfinite = 3
-
-    @property
-    def message(self) -> str:
-        return {
-            0: "completed",
-            1: "output buffer full: raise SolverParams.max_steps",
-            2: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
-            3: "a force or rate integral became NaN or inf",
-        }[int(self)]
 
 
 class EventLog(eqx.Module):
@@ -191,7 +172,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         running = (t_new < t_end) & (att_new > 0)
         result = jnp.where(
             (result == RESULTS.successful) & (n_out >= n) & running,
-            RESULTS.max_steps_reached,
+            RESULTS.output_full,
             result,
         )
         result = jnp.where(

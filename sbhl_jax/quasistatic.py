@@ -17,8 +17,6 @@ chunks whose results do not depend on the chunk size.
 
 from __future__ import annotations
 
-import enum
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -37,30 +35,8 @@ from .chain import (
 )
 from .fibril import SpringHistory, init_history, update_history
 from .kinetics import BondState, BondTables, commit, init_bonds, trial_step
+from .outcome import RESULTS
 from .step_control import EventVerdicts, judge, next_dt
-
-
-class RESULTS(enum.IntEnum):
-    """Outcome of a chain run; the first failure sticks."""
-
-    successful = 0
-    qs_instability = 1
-    nonfinite = 2
-    max_trials_reached = 3
-    switched = 4  # handed over to the dynamic solver (DynamicParams.mode = "auto")
-    runaway = 5  # handed over at a crack runaway (DynamicParams.follow_runaway)
-
-    @property
-    def message(self) -> str:
-        return {
-            0: "completed",
-            1: "quasistatic instability: equilibrium lost at the minimum step",
-            2: "a displacement or force became NaN or inf",
-            3: "too many trial steps: raise SolverParams.max_trials or loosen tolerances",
-            4: "switched to the dynamic solver near yield",
-            5: "switched to the dynamic solver at a crack runaway",
-        }[int(self)]
-
 
 MODE_QUASISTATIC = 0
 MODE_DYNAMIC = 1

@@ -27,6 +27,7 @@ import numpy as np
 from . import plotting
 from .metrics import SCALAR_METRICS as SCALARS
 from .metrics import crack_metrics, exact_crack_jumps
+from .outcome import ENDINGS
 from .pull import EventLog, PullResult
 from .simulate import SimulationResult
 
@@ -200,10 +201,13 @@ def index(tree, i):
     return jax.tree.map(lambda a: a[i], tree)
 
 
-def scalar_metrics(res, kappa=3.0, window=1) -> dict:
-    m = crack_metrics(res, kappa=kappa, window=window)
+def scalar_metrics(res, kappa=3.0, window=1, method="breakpoint") -> dict:
+    m = crack_metrics(res, kappa=kappa, window=window, method=method)
     out = {k: m[k] for k in SCALARS}
     out["dynamic_onset"] = m["dynamic_onset"]
+    ending = getattr(res, "ending", None)
+    # how the run ended (ENDINGS); run folders written before it existed have none
+    out["ending"] = None if ending is None else ENDINGS(int(np.asarray(ending))).name
     return out
 
 
@@ -385,9 +389,10 @@ def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
 # ---------------------------------------------------------------------------- report
 
 
-def metrics_of_simulation(res, seeds, kappa, window) -> dict:
-    rows = [scalar_metrics(index(res, i), kappa, window) for i in range(len(seeds))]
+def metrics_of_simulation(res, seeds, kappa, window, method="breakpoint") -> dict:
+    rows = [scalar_metrics(index(res, i), kappa, window, method) for i in range(len(seeds))]
     return {
+        "method": method,
         "kappa": kappa,
         "window": window,
         "per_seed": dict(zip(map(str, seeds), rows, strict=True)),
@@ -416,31 +421,35 @@ def metrics_of_pull(res, seeds) -> dict:
     return {"units": {"force": "pN", "dissipated": "pN·nm", "extension": "nm"}, "per_seed": rows}
 
 
-def sweep_rows(run_dir, meta, kappa, window):
+def sweep_rows(run_dir, meta, kappa, window, method="breakpoint"):
     rows_by_value = []
     for i, _ in enumerate(meta["values"]):
         arrays = load_npz(pathlib.Path(run_dir) / "values" / f"{i}.npz")
         res = simulation_result(arrays, *meta["lengths"][i])
         rows_by_value.append(
-            [scalar_metrics(index(res, j), kappa, window) for j in range(len(meta["seeds"]))]
+            [
+                scalar_metrics(index(res, j), kappa, window, method)
+                for j in range(len(meta["seeds"]))
+            ]
         )
     return rows_by_value
 
 
-def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window):
+def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window, method="breakpoint"):
     import csv
 
     run_dir = pathlib.Path(run_dir)
     with (run_dir / "sweep.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow([meta["param"], "seed", *SCALARS, "dynamic_onset"])
+        w.writerow([meta["param"], "seed", *SCALARS, "dynamic_onset", "ending"])
         for v, rows in zip(meta["values"], rows_by_value, strict=True):
             for seed, r in zip(meta["seeds"], rows, strict=True):
-                w.writerow([v, seed, *[r[k] for k in SCALARS], r["dynamic_onset"]])
+                w.writerow([v, seed, *[r[k] for k in SCALARS], r["dynamic_onset"], r["ending"]])
     write_json(
         run_dir / "metrics.json",
         {
             "param": meta["param"],
+            "method": method,
             "kappa": kappa,
             "window": window,
             "values": {
@@ -451,7 +460,7 @@ def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window):
     )
 
 
-def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
+def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> list[pathlib.Path]:
     """Recompute metrics and redraw the figures of a finished run directory (no re-run)."""
     stream = sys.stdout if stream is None else stream
     run_dir = pathlib.Path(run_dir)
@@ -477,7 +486,7 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
     seeds = info["seeds"]
     if kind == "simulate":
         res = simulation_result(load_npz(run_dir / "results.npz"), *info["lengths"])
-        metrics = metrics_of_simulation(res, seeds, kappa, window)
+        metrics = metrics_of_simulation(res, seeds, kappa, window, method)
         write_json(run_dir / "metrics.json", metrics)
         pngs = draw_simulation(run_dir, res, seeds, case_title(run_dir, info))
         for k in (
@@ -491,6 +500,9 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
             stream.write(
                 f"{k:>28}: {_fmt(s['mean'])} ± {_fmt(s['std'])} {UNITS[k]}  (n = {s['n']})\n"
             )
+        for seed, row in metrics["per_seed"].items():
+            if row["ending"] is not None:
+                stream.write(f"seed {seed} ended: {ENDINGS[row['ending']].message}\n")
     elif kind == "pull":
         res = pull_result(load_npz(run_dir / "results.npz"))
         metrics = metrics_of_pull(res, seeds)
@@ -502,8 +514,8 @@ def report(run_dir, kappa=3.0, window=1, stream=None) -> list[pathlib.Path]:
                 f"{r['n_end_ruptures']} end ruptures\n"
             )
     elif kind == "sweep":
-        rows_by_value = sweep_rows(run_dir, info, kappa, window)
-        write_sweep_tables(run_dir, info, rows_by_value, kappa, window)
+        rows_by_value = sweep_rows(run_dir, info, kappa, window, method)
+        write_sweep_tables(run_dir, info, rows_by_value, kappa, window, method)
         pngs = draw_sweep(run_dir, info["param"], info["values"], rows_by_value)
         for v, rows in zip(info["values"], rows_by_value, strict=True):
             s = summarise(rows)

@@ -21,8 +21,9 @@ from . import dynamic
 from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
 from .checkpoint import open_checkpoint
-from .dynamic import DYN_RESULTS, DynState
-from .quasistatic import ENERGY_FIELDS, RESULTS, QSState, init_state, run_chunk
+from .dynamic import DynState
+from .outcome import ENDINGS, RESULTS
+from .quasistatic import ENERGY_FIELDS, QSState, init_state, run_chunk
 
 
 class SimulationResult(eqx.Module):
@@ -46,7 +47,8 @@ class SimulationResult(eqx.Module):
     stats: dict  # trial / accepted / forced steps, Newton iterations
     switch_time: jax.Array = None  # s, start of the dynamic phase (NaN: none)
     break_time: jax.Array = None  # s, first spring failure in the dynamic phase (NaN: none)
-    dynamic_result: jax.Array = None  # DYN_RESULTS code of the dynamic phase (-1: none)
+    dynamic_result: jax.Array = None  # RESULTS code of the dynamic phase (-1: none)
+    ending: jax.Array = None  # ENDINGS code: how the run ended
     # every polymer's events (SPEC 3): [M, N+1] slots (blocks × polymers, padded),
     # column k < N the k-th loop release, column N the end bond; NaN: not (yet)
     event_time: jax.Array = None  # s
@@ -137,6 +139,7 @@ def _to_result(
             }
         )
     active = None if dyn is None else _dyn_active(dyn)
+    ending = _ending(state, config, dyn, active)
     return SimulationResult(
         time=o.time,
         edge_displacement=o.edge_displacement,
@@ -161,11 +164,61 @@ def _to_result(
         dynamic_result=jnp.full_like(state.result, -1)
         if dyn is None
         else jnp.where(active, dyn.result, -1),
+        ending=ending,
         event_time=(state.bonds if dyn is None else dyn.bonds).event_time,
         event_extension=(state.bonds if dyn is None else dyn.bonds).event_extension,
         fibril_length=float(np.ravel(np.asarray(config.fibril.length))[0]),
         block_length=float(np.ravel(np.asarray(config.fibril.block_length))[0]),
     )
+
+
+def _code(c):
+    return jnp.asarray(int(c), jnp.int32)
+
+
+def _ending(state: QSState, config, dyn: DynState | None, active) -> jax.Array:
+    """ENDINGS code of each run, from the phase it ended in (jnp: batches too)."""
+
+    def failed(r):
+        return (
+            (r == RESULTS.nonfinite)
+            | (r == RESULTS.max_trials_reached)
+            | (r == RESULTS.not_converged)
+        )
+
+    qs_end = jnp.where(
+        state.n_attached == 0,
+        _code(ENDINGS.detached),
+        jnp.where(
+            state.result == RESULTS.qs_instability,
+            _code(ENDINGS.instability),
+            _code(ENDINGS.loading_ended),
+        ),
+    )
+    qs_end = jnp.where(failed(state.result), _code(ENDINGS.solver_failed), qs_end)
+    if dyn is None:
+        return qs_end
+    duration = jnp.asarray(config.loading.duration)
+    dyn_end = jnp.where(
+        jnp.isfinite(dyn.t_break),
+        _code(ENDINGS.fibril_failed),
+        jnp.where(
+            dyn.n_attached == 0,
+            _code(ENDINGS.detached),
+            jnp.where(
+                dyn.t >= duration * (1 - 1e-12),
+                _code(ENDINGS.loading_ended),
+                jnp.where(
+                    config.dynamic.stop_at_detachment
+                    & jnp.any(dyn.block_detach_time >= dyn.t_switch[..., None], axis=-1),
+                    _code(ENDINGS.first_detachment),
+                    _code(ENDINGS.time_limit),
+                ),
+            ),
+        ),
+    )
+    dyn_end = jnp.where(failed(dyn.result), _code(ENDINGS.solver_failed), dyn_end)
+    return jnp.where(active & ~failed(state.result), dyn_end, qs_end)
 
 
 @jax.jit
@@ -353,9 +406,9 @@ def _raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | 
     trials = np.atleast_1d(np.asarray(dyn.n_trials))
     for i, code in enumerate(codes):
         if code > 0:
-            err = FloatingPointError if code == DYN_RESULTS.nonfinite else RuntimeError
+            err = FloatingPointError if code == RESULTS.nonfinite else RuntimeError
             raise err(
-                f"run {i}, dynamic phase: {DYN_RESULTS(code).message} at dynamic step "
+                f"run {i}, dynamic phase: {RESULTS(code).message} at dynamic step "
                 f"{int(trials[i])}, t = {times[i]:.9g} s, block {int(blocks[i])}"
             )
 

@@ -77,6 +77,7 @@ def test_run_is_complete_and_monotone(small_run):
     assert np.all(np.diff(np.asarray(small_run.crack_length[:k])) >= 0)
     assert float(small_run.crack_length[k - 1]) == pytest.approx(160.0)
     np.testing.assert_allclose(small_run.f_avg, small_run.interface_force / 160.0)
+    assert int(small_run.ending) == sb.ENDINGS.detached
 
 
 def test_results_identical_for_any_chunk_size():
@@ -165,14 +166,60 @@ def test_crack_metrics_on_a_known_history():
         c[t >= tj] = 20.0 * (j + 1)
     c[t >= 0.0065] = 140.0
     c[t >= 0.0070] = 200.0
-    m = sb.crack_metrics(synthetic(t, c))
+    m = sb.crack_metrics(synthetic(t, c), method="runaway")
     assert m["initiation_time"] == pytest.approx(0.002)
     assert m["stable_speed"] == pytest.approx(2e4, rel=1e-9)
     assert m["critical_length"] == pytest.approx(100.0)
     assert m["dynamic_onset"] == "runaway"
     # a quasistatic instability before the runaway ends the stable regime there
-    m2 = sb.crack_metrics(synthetic(t, c, inst=0.0045))
+    m2 = sb.crack_metrics(synthetic(t, c, inst=0.0045), method="runaway")
     assert m2["critical_length"] == pytest.approx(60.0) and m2["dynamic_onset"] == "instability"
+    for method in ("breakpoint", "runaway"):
+        m3 = sb.crack_metrics(synthetic(t, c, inst=0.0045), method=method)
+        assert m3["critical_length"] == pytest.approx(60.0), method
+    with pytest.raises(ValueError, match="method must be one of"):
+        sb.crack_metrics(synthetic(t, c), method="knee")
+
+
+def _diverging_history(rng, breakpoint, speed=5e4, jump=10.0, decay=200.0, jitter=0.05):
+    """Arrival times of a crack at blocks of 20 nm: linear growth at `speed` (nm/s) up to
+    `breakpoint` (nm), then a runaway `jump` times faster that keeps accelerating (e-fold
+    every `decay` nm), each block's interval jittered by `jitter` (relative)."""
+    c = 20.0 * np.arange(1, 101)
+    v = np.where(c <= breakpoint, speed, jump * speed * np.exp((c - breakpoint) / decay))
+    dt = 20.0 / v * np.clip(1.0 + jitter * rng.standard_normal(c.size), 0.05, None)
+    return c, 0.17 + np.cumsum(dt)
+
+
+@pytest.mark.parametrize("breakpoint", [300.0, 500.0, 700.0])
+def test_breakpoint_metric_recovers_a_known_critical_size_and_speed(breakpoint):
+    # issue 14 item 1(a): within one block and 5 %, for every documented min_points
+    rng = np.random.default_rng(int(breakpoint))
+    for _ in range(10):
+        c, t = _diverging_history(rng, breakpoint)
+        res = synthetic(t, c)
+        res.block_detach_time, res.block_length = t, 20.0
+        for min_points in (3, 5, 10):
+            m = sb.crack_metrics(res, min_points=min_points)
+            assert abs(m["critical_length"] - breakpoint) <= 20.0, (min_points, m)
+            assert m["stable_speed"] == pytest.approx(5e4, rel=0.05), (min_points, m)
+            assert m["dynamic_onset"] == "runaway" and m["runaway_speed"] > 3 * m["stable_speed"]
+            # the fitted breakpoint itself lies between the last slow and the first fast block
+            c_b = sb.metrics.two_segment_fit(c, t, min_points)[0]
+            assert breakpoint - 20.0 <= c_b <= breakpoint + 40.0
+
+
+def test_breakpoint_metric_without_acceleration_keeps_the_whole_history():
+    # a crack that never speeds up has no breakpoint: the regime is the whole history
+    c = 20.0 * np.arange(1, 41)
+    t = 0.1 + c / 4e4
+    c_b, _, speed, after = sb.metrics.two_segment_fit(c, t)
+    assert speed == pytest.approx(4e4, rel=1e-9) and after == pytest.approx(4e4, rel=1e-6)
+    res = synthetic(t, c)
+    res.block_detach_time, res.block_length = t, 20.0
+    m = sb.crack_metrics(res)
+    assert m["critical_length"] == 800.0 and m["dynamic_onset"] == "none"
+    assert m["stable_speed"] == pytest.approx(4e4, rel=1e-9)
 
 
 def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
@@ -186,7 +233,8 @@ def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
     )
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)
-    assert int(res.result) == sb.QS_RESULTS.qs_instability
+    assert int(res.result) == sb.RESULTS.qs_instability
+    assert int(res.ending) == sb.ENDINGS.instability
     t_inst = float(res.instability_time)
     assert 0.0 < t_inst < 0.25
     assert np.all(np.isfinite(np.asarray(res.block_displacement[:k])))

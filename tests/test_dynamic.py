@@ -1,6 +1,8 @@
 """Dynamic Newmark-beta solver (issue 4): closed forms, convergence order, energy,
 switching from the quasistatic solver, and agreement of the two solvers (T7)."""
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -177,14 +179,19 @@ def test_switch_near_yield_fibril_breaks_first():
     cfg = _small_chain(
         fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
         population=dict(density=10.0, n_bonds=2),
-        dynamic=DynamicParams(
-            settle_time=2e-10, max_duration=5e-3, output_interval=1e-11, output_rows=4000
-        ),
+        # no max_duration: the default dynamic phase runs until the fibril has failed
+        dynamic=DynamicParams(settle_time=2e-10, output_interval=1e-11, output_rows=4000),
     )
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)
-    assert int(res.result) == int(sb.QS_RESULTS.switched)
+    assert int(res.result) == int(sb.RESULTS.switched)
     assert int(res.dynamic_result) == 0
+    assert int(res.ending) == sb.ENDINGS.fibril_failed
+    # a capped dynamic phase says so instead
+    capped = sb.simulate(
+        dataclasses.replace(cfg, dynamic=DynamicParams(max_duration=1e-9)), jax.random.PRNGKey(0)
+    )
+    assert int(capped.ending) == sb.ENDINGS.time_limit and np.isnan(float(capped.break_time))
     t_switch, t_break = float(res.switch_time), float(res.break_time)
     assert np.isfinite(t_switch) and np.isfinite(t_break) and t_break > t_switch
     mode = np.asarray(res.mode[:k])
@@ -257,12 +264,12 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     key = jax.random.PRNGKey(2)
     qs = sb.simulate(_runaway_config(False), key)
     dy = sb.simulate(_runaway_config(True), key)
-    m_qs = sb.crack_metrics(qs, window=1)
+    m_qs = sb.crack_metrics(qs, window=1, method="runaway")
     assert m_qs["dynamic_onset"] == "runaway"
     # the online rule switches at the very jump the offline metric says ends the regime
     t_j, _ = sb.metrics.exact_crack_jumps(qs.block_detach_time, qs.block_length)
     i_run = np.searchsorted(t_j, m_qs["critical_time"]) + 1
-    assert int(dy.result) == sb.QS_RESULTS.runaway
+    assert int(dy.result) == sb.RESULTS.runaway
     # the switch comes at the end of the step holding that jump (jump times are
     # interpolated within steps), before the next one
     assert t_j[i_run] <= float(dy.switch_time)
@@ -276,7 +283,7 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     )
     # at mm/s against km/s waves inertia changes nothing: the dynamic crack speed is the
     # quasistatic one (to the event tolerance, 1e-3 per event)
-    m_dy = sb.crack_metrics(dy, window=1)
+    m_dy = sb.crack_metrics(dy, window=1, method="runaway")
     assert np.isfinite(m_dy["dynamic_speed"]) and np.isnan(m_qs["dynamic_speed"])
     assert m_dy["dynamic_speed"] == pytest.approx(m_qs["runaway_speed"], rel=1e-2)
     assert m_dy["critical_length"] == m_qs["critical_length"]

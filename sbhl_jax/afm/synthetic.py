@@ -143,7 +143,9 @@ def synthetic_sawtooth(
     while todo.any():
         if attempt > 100:
             raise RuntimeError("synthetic_sawtooth: end bond first in 100 draws; check params")
-        th = np.asarray(jax.random.exponential(jax.random.fold_in(k_th, attempt), (n_curves, n_bonds + 1)))
+        th = np.asarray(
+            jax.random.exponential(jax.random.fold_in(k_th, attempt), (n_curves, n_bonds + 1))
+        )
         _, xs, h_before = _sample_batch(
             params, jnp.asarray(b_c), jnp.asarray(table), jnp.asarray(th[:, :-1]),
             jnp.asarray(th[:, -1]), jnp.asarray(v),
@@ -180,4 +182,8 @@ def synthetic_sawtooth(
             )
         )  # fmt: skip
         peaks.append(p.copy())
-    return curves, peaks, {"persistence_lengths": b_c, "redrawn": redrawn, "available_lengths": table}
+    return (
+        curves,
+        peaks,
+        {"persistence_lengths": b_c, "redrawn": redrawn, "available_lengths": table},
+    )

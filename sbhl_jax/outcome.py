@@ -1,0 +1,67 @@
+"""How a run came out: one code for every solver (pull, quasistatic, dynamic) and one for
+how a chain run ended.
+
+`RESULTS` says whether the solver did its job (the first failure sticks); `ENDINGS`
+says what the physics did by the end of a successful chain run.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class RESULTS(enum.IntEnum):
+    """Solver outcome of a pull, or of one phase of a chain run; the first failure sticks."""
+
+    successful = 0
+    qs_instability = 1  # quasistatic: equilibrium lost at the minimum step (a result, not an error)
+    nonfinite = 2
+    max_trials_reached = 3
+    switched = 4  # quasistatic: handed over to the dynamic solver (DynamicParams.mode = "auto")
+    runaway = 5  # quasistatic: handed over at a crack runaway (DynamicParams.follow_runaway)
+    not_converged = 6  # dynamic: the Newmark step failed at dt_min
+    output_full = 7  # pull: the output buffer filled before the end
+
+    @property
+    def message(self) -> str:
+        return {
+            0: "completed",
+            1: "quasistatic instability: equilibrium lost at the minimum step",
+            2: "a displacement, force or rate integral became NaN or inf",
+            3: "too many trial steps: raise SolverParams.max_trials (quasistatic, pull) or "
+            "DynamicParams.max_steps (dynamic), or loosen tolerances",
+            4: "switched to the dynamic solver near yield",
+            5: "switched to the dynamic solver at a crack runaway",
+            6: "the Newmark step did not converge at the minimum time step",
+            7: "output buffer full: raise SolverParams.max_steps",
+        }[int(self)]
+
+    @property
+    def failed(self) -> bool:
+        """A solver failure (the run's numbers past it are not to be used)."""
+        return self in (RESULTS.nonfinite, RESULTS.max_trials_reached, RESULTS.not_converged)
+
+
+class ENDINGS(enum.IntEnum):
+    """How a chain run ended (`SimulationResult.ending`)."""
+
+    detached = 0  # every polymer let go: the interface failed along the whole fibril
+    fibril_failed = 1  # a spring broke, and the chain was followed settle_time beyond
+    loading_ended = 2  # LoadingParams.duration reached before either
+    time_limit = 3  # DynamicParams.max_duration reached before either
+    first_detachment = 4  # DynamicParams.stop_at_detachment: the first block let go
+    solver_failed = 5  # see `result` / `dynamic_result`
+    instability = 6  # DynamicParams.mode = "quasistatic": stopped at a quasistatic instability
+
+    @property
+    def message(self) -> str:
+        return {
+            0: "interface detached: every polymer let go",
+            1: "fibril failed: a spring broke, and the chain settled after it",
+            2: "loading ended (LoadingParams.duration) before the interface or the fibril failed",
+            3: "dynamic phase stopped at DynamicParams.max_duration before the interface or the "
+            "fibril failed",
+            4: "stopped at the first detached block (DynamicParams.stop_at_detachment)",
+            5: "the solver failed (see result and dynamic_result)",
+            6: "stopped at a quasistatic instability (DynamicParams.mode = 'quasistatic')",
+        }[int(self)]
