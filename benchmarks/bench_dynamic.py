@@ -114,11 +114,7 @@ def main(argv=None):
         f"({(float(res.break_time) - float(res.switch_time)) * 1e3:.3f} ms later)"
     )
     k = int(res.n_outputs)
-    dropped = int(res.stats["dynamic_outputs_dropped"])
-    if dropped:
-        print(
-            f"WARNING: {dropped} dynamic outputs dropped (raise --output-rows): figures below are partial"
-        )
+    print(f"dynamic outputs every {float(res.stats['dynamic_output_interval']):.3g} s at the end")
     s = np.asarray(res.spring_force[:k])
     print(f"detached blocks: {int(np.sum(np.isfinite(np.asarray(res.block_detach_time))))}")
     print(

@@ -20,7 +20,6 @@ import time
 import warnings
 
 import jax
-import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
@@ -42,7 +41,9 @@ def run(name, curves):
     print(sb.afm.variant_table_markdown(table["rows"]))
     folds = min(5, len(prepared))
     print(f"\n{folds}-fold cross-validated PIT of the held-out ruptures:\n")
-    print("| variant | KS D | KS p | mean PIT by force tercile (low, mid, high) | b (nm) | spread |")
+    print(
+        "| variant | KS D | KS p | mean PIT by force tercile (low, mid, high) | b (nm) | spread |"
+    )
     print("|---|---|---|---|---|---|")
     cvs = {}
     for v, res in table["fits"].items():
@@ -63,7 +64,9 @@ def run(name, curves):
             f"{100 * r['below_0.1']:.0f} % < 0.1, {100 * r['above_0.9']:.0f} % > 0.9: {r['reading']}"
         )
     for v, res in table["fits"].items():
-        print(f"- {v}: Bell correlations {res.report['bell_correlation']}, notes {res.report['notes']}")
+        print(
+            f"- {v}: Bell correlations {res.report['bell_correlation']}, notes {res.report['notes']}"
+        )
     OUT.mkdir(parents=True, exist_ok=True)
     res = table["fits"][best]
     rep = dict(res.report)

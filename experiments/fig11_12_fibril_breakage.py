@@ -45,7 +45,6 @@ def config(reduced: bool) -> sb.ChainConfig:
         dynamic=DynamicParams(
             # a few periods of the recoil after the failure (2π sqrt(m/k) ≈ 0.1-1 ns)
             settle_time=5e-9,
-            max_duration=5e-3,
             output_interval=1e-11,
             output_rows=8000,
         ),
@@ -122,6 +121,7 @@ def main(argv=None):
         "seed": args.seed,
         "result": int(res.result),
         "dynamic_result": int(res.dynamic_result),
+        "ending": sb.ENDINGS(int(res.ending)).name,
         "switch_time_s": t_switch,
         "break_time_s": t_break,
         "largest_spring_force_pN": [float(v) for v in s.max(axis=0)[:10]],
@@ -132,7 +132,7 @@ def main(argv=None):
         "detached_blocks": int(np.sum(np.isfinite(np.asarray(res.block_detach_time)))),
         "energy_final_pN_nm": e,
         "balance_error_relative": e["balance_error"] / e["external_work"],
-        "stats": {key: int(v) for key, v in res.stats.items()},
+        "stats": {key: np.asarray(v).item() for key, v in res.stats.items()},
         "wall_s": wall,
     }
     (out / "fig11_12.json").write_text(json.dumps(summary, indent=2))

@@ -46,8 +46,17 @@ STUDIES = {
     9: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     10: dict(param="mineralization", values=[0.0, 0.25, 0.5, 0.75, 1.0], density=10.0, n_bonds=8),
     # the chain-length study (issue 14): block length fixed at 20 nm, the Fig. 6 case otherwise
+    # quasistatic throughout: at 200 blocks F_int reaches the fibril's yield force (0.107 s)
+    # before the crack starts, and the default dynamic phase would follow a yielding,
+    # undamped mineralized fibril at ~1e-12 s steps (MODEL.md, failure map); below 200
+    # blocks no spring nears yield, so the mode changes nothing there
     "L": dict(
-        param="n_blocks", values=[25, 50, 100, 200], density=25.0, n_bonds=8, mineralization=1.0
+        param="n_blocks",
+        values=[25, 50, 100, 200],
+        density=25.0,
+        n_bonds=8,
+        mineralization=1.0,
+        mode="quasistatic",
     ),
 }
 # the scalars of crack_metrics, less the times a study does not tabulate
@@ -66,6 +75,7 @@ def config_for(study, value, n_blocks):
             n_blocks=n_blocks, length=20.0 * n_blocks, mineralization=float(s["mineralization"])
         ),
         population=sb.PopulationParams(density=float(s["density"]), n_bonds=int(s["n_bonds"])),
+        **({"dynamic": sb.DynamicParams(mode=s["mode"])} if "mode" in s else {}),
     )
 
 
@@ -163,7 +173,7 @@ def draw(fig_id, study, rows, curves, seeds, out):
     }
     vals = study["values"]
     fig, axes = plotting.figure(
-        1, 2 if fig_id != "L" else 4, figsize=(10, 3.8) if fig_id != "L" else (18, 3.8)
+        1, 2 if fig_id != "L" else 4, figsize=(10, 3.8) if fig_id != "L" else (20, 4.2)
     )
     ax_a = axes[0]
     if fig_id == 8:
@@ -203,6 +213,11 @@ def draw(fig_id, study, rows, curves, seeds, out):
         ax.set_title(f"{seeds} seeds, mean ± 95 % interval", fontsize=8)
         if fig_id == "L":
             ax.set_xscale("log")
+            ax.set_xticks(vals, [str(v) for v in vals])
+            ax.minorticks_off()
+            if key == "stable_speed":
+                ax.set_yscale("log")
+    fig.tight_layout()
     return summary, plotting.save(fig, out / f"fig{fig_id}.png")
 
 

@@ -8,7 +8,8 @@ crack near 0.17 s. For each parameter p, paper-scale runs at p·(1 + step) and
 p/(1 + step) give the elasticities e = d ln y / d ln p (central differences, mean
 over seeds) of the initiation time and the peak interface force, and the factor
 on p alone that the linearised elasticity says would move the initiation time to
-0.106 s: exp(ln(0.106 / t0) / e). Runs are stored in the shared cache
+0.106 s: exp(ln(0.106 / t0) / e); readings within a factor 2 are then run to check
+the linearisation. Runs are stored in the shared cache
 (`sbhl_jax.runcache`), one worker per core.
 """
 
@@ -98,6 +99,24 @@ def main(argv=None):
                 "factor_for_0.106_s": factor,
             }
         )
+    # the readings the linearisation calls plausible (within a factor 2), run to check it
+    checks = [r for r in table if 0.5 <= r["factor_for_0.106_s"] <= 2.0]
+    for r in checks:
+        group, field = r["parameter"].split(".")
+        # quasistatic: a reading that makes the interface stronger than the fibril's yield
+        # force would otherwise hand over to a dynamic phase following a yielding, undamped
+        # mineralized fibril at ~1e-12 s steps (MODEL.md); the initiation time is the question
+        cfg = scaled(base, group, field, r["factor_for_0.106_s"])
+        cfg = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
+        runcache.ensure_runs(cache, [(cfg, s) for s in range(args.seeds)], workers=args.workers)
+        got = measure(cfg)
+        r["checked_value"] = r["default"] * r["factor_for_0.106_s"]
+        r["checked_initiation_s"] = float(np.mean(got[:, 0]))
+        r["checked_peak_f_avg"] = float(np.mean(got[:, 1]))
+        springs = [runcache.load_run(cache, cfg, s) for s in range(args.seeds)]
+        peak_spring = max(float(np.max(x.interface_force)) for x in springs)
+        r["checked_peak_interface_force_over_yield"] = peak_spring / float(cfg.fibril.yield_force)
+    wall = time.perf_counter() - t0
     result = {
         "target_s": TARGET,
         "base_initiation_s": float(np.mean(ref[:, 0])),
@@ -121,6 +140,12 @@ def main(argv=None):
         print(
             f"| {r['parameter']} | {r['default']:.4g} | {r['elasticity_initiation']:+.3f} | "
             f"{r['elasticity_peak_force']:+.3f} | {r['factor_for_0.106_s']:.3g} |"
+        )
+    for r in checks:
+        print(
+            f"\nchecked: {r['parameter']} = {r['checked_value']:.4g} gives initiation at "
+            f"{r['checked_initiation_s']:.5f} s (peak f_avg {r['checked_peak_f_avg']:.1f} pN/nm; "
+            f"peak F_int {r['checked_peak_interface_force_over_yield']:.2f} of the fibril's yield force)"
         )
     print(f"\nwall time {wall:.0f} s")
 

@@ -195,7 +195,11 @@ def parser() -> argparse.ArgumentParser:
     _metric_args(p)
 
     p = add("figure", "reproduce a paper figure by running its script in experiments/")
-    p.add_argument("name", choices=[*FIGURES, "all"], help="figure number, A2.1, or all")
+    p.add_argument(
+        "name",
+        choices=[*FIGURES, "all"],
+        help="figure number (4-12), L (chain-length study), A2.1, or all",
+    )
     p.add_argument("--out", default="results", help="parent folder (default: results)")
     p.add_argument("--quick", action="store_true", help="reduced sizes where the script has them")
 

@@ -190,6 +190,7 @@ class DynState(eqx.Module):
     fail_block: jax.Array
     n_out: jax.Array
     t_out: jax.Array  # s, time of the last output row
+    dt_out: jax.Array  # s, the output interval now (doubled each time the buffer fills)
     out: Outputs
 
 
@@ -294,6 +295,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         fail_block=jnp.asarray(-1, jnp.int32),
         n_out=jnp.asarray(0, jnp.int32),
         t_out=qs.t - 2 * p.output_interval,  # the first accepted step is recorded
+        dt_out=jnp.asarray(p.output_interval, dtype),
         out=_empty_outputs(config, dtype, n),
     )
 
@@ -383,7 +385,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         t_end = jnp.where(detached_now, jnp.minimum(t_end, t1), t_end)
 
     # one row per output_interval at most, and one per step where steps are longer
-    t_next = state.t_out + p.output_interval
+    t_next = state.t_out + state.dt_out
     ended = (t1 >= t_end) | (n_att == 0)
     write = accept & ((t1 >= t_next * (1 - 1e-15)) | ended)
 
@@ -463,10 +465,28 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         result=result.astype(jnp.int32),
         fail_time=jnp.where(failed_now, t1, state.fail_time),
         fail_block=jnp.where(failed_now, bad_block, state.fail_block),
-        n_out=state.n_out + write,
+        **_thin_when_full(out, state.n_out + write, state.dt_out, p.output_rows),
         t_out=jnp.where(write, t1, state.t_out),
-        out=out,
     )
+
+
+def _thin_when_full(out, n_out, dt_out, rows: int) -> dict:
+    """A full output buffer keeps its first row and every other later one, ending at the
+    newest, and the output interval doubles: a long dynamic phase (the fibril's failure
+    comes milliseconds after the switch) keeps its whole history, its end included, at a
+    coarser spacing, instead of losing its last rows."""
+    newest = rows - 1 - 2 * jnp.arange(rows // 2 - 1)[::-1]  # ..., rows - 3, rows - 1
+    keep = jnp.concatenate([jnp.zeros((1,), newest.dtype), newest])
+
+    def thin(o):
+        return jax.tree.map(lambda a: jnp.zeros_like(a).at[: keep.size].set(a[keep]), o)
+
+    full = n_out >= rows
+    return {
+        "out": jax.lax.cond(full, thin, lambda o: o, out),
+        "n_out": jnp.where(full, keep.size, n_out).astype(n_out.dtype),
+        "dt_out": jnp.where(full, 2 * dt_out, dt_out),
+    }
 
 
 def run_chunk(state: DynState, tables: BondTables, config, n_trials: int) -> DynState:

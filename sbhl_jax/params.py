@@ -271,6 +271,11 @@ class DynamicParams(eqx.Module):
         ):
             check_count("DynamicParams", name, getattr(self, name))
             check_int("DynamicParams", name, getattr(self, name), 0)
+        if self.output_rows < 4:
+            raise ValueError(
+                f"DynamicParams.output_rows must be >= 4 (a full buffer is thinned to half), "
+                f"got {show(self.output_rows)}"
+            )
         check_positive("DynamicParams", "runaway_kappa", self.runaway_kappa)
         if self.runaway_window < 1:
             raise ValueError(

@@ -9,6 +9,7 @@ what `crack_metrics`, the figures and the cohesive law read (`CachedRun`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import pathlib
 import time
@@ -29,13 +30,37 @@ CURVE_FIELDS = (
     "n_attached",
     "mode",
 )
-SCALAR_FIELDS = ("n_outputs", "result", "instability_time", "switch_time", "break_time")
+SCALAR_FIELDS = (
+    "n_outputs",
+    "result",
+    "ending",
+    "instability_time",
+    "switch_time",
+    "break_time",
+)
 RUN_FIELDS = CURVE_FIELDS + SCALAR_FIELDS + ("block_detach_time",)
+
+
+def _spelled(obj) -> str:
+    """Every field of a config, defaults included (equinox's repr leaves defaults out, so a
+    changed default would otherwise keep its old runs' name)."""
+    if dataclasses.is_dataclass(obj):
+        inner = ", ".join(
+            f"{f.name}={_spelled(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
+        )
+        return f"{type(obj).__name__}({inner})"
+    if (
+        isinstance(obj, (np.ndarray, np.generic))
+        or hasattr(obj, "__jax_array__")
+        or (hasattr(obj, "shape") and hasattr(obj, "dtype"))
+    ):
+        return repr(np.asarray(obj).tolist())
+    return repr(obj)
 
 
 def run_name(config, seed: int) -> str:
     """File name of (config, seed): it changes whenever any setting of the config does."""
-    digest = hashlib.sha256(f"v{CACHE_VERSION} {config!r}".encode()).hexdigest()[:16]
+    digest = hashlib.sha256(f"v{CACHE_VERSION} {_spelled(config)}".encode()).hexdigest()[:16]
     return f"run_{digest}_seed{int(seed)}.npz"
 
 
@@ -72,7 +97,8 @@ def load_run(cache, config, seed: int):
         return None
     with np.load(path) as z:
         d = {k: z[k] for k in z.files}
-    res = types.SimpleNamespace(**{f: d[f] for f in RUN_FIELDS})
+    # entries stored before a field existed read it as NaN
+    res = types.SimpleNamespace(**{f: d.get(f, np.asarray(np.nan)) for f in RUN_FIELDS})
     res.energy = {"dissipated": d["dissipated"], "external_work": d["external_work"]}
     res.block_length = float(d["block_length"])
     res.fibril_length = float(d["fibril_length"])

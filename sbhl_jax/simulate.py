@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time as _time
-import warnings
 
 import equinox as eqx
 import jax
@@ -83,7 +82,7 @@ def _to_result(
     o = state.out
     n_valid = state.n_out
     if dyn is not None:
-        n_dyn = jnp.minimum(dyn.n_out, config.dynamic.output_rows)  # the rest were dropped
+        n_dyn = jnp.minimum(dyn.n_out, config.dynamic.output_rows)
         o = _merge_rows(o, state.n_out, dyn.out, n_dyn)
         n_valid = state.n_out + n_dyn
     else:
@@ -135,7 +134,9 @@ def _to_result(
                 + dyn.rejections[..., 3]
                 + dyn.rejections[..., 4],
                 "dynamic_rejected_motion": dyn.rejections[..., 5],
-                "dynamic_outputs_dropped": jnp.maximum(dyn.n_out - config.dynamic.output_rows, 0),
+                # s between dynamic outputs at the end (output_interval, doubled each time
+                # the buffer filled: DynamicParams.output_rows)
+                "dynamic_output_interval": dyn.dt_out,
             }
         )
     active = None if dyn is None else _dyn_active(dyn)
@@ -393,13 +394,6 @@ def _raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | 
             raise RuntimeError(f"run {i}: {RESULTS(code).message}")
     if dyn is None:
         return
-    dropped = int(np.max(np.asarray(result.stats["dynamic_outputs_dropped"])))
-    if dropped:
-        warnings.warn(
-            f"{dropped} dynamic outputs did not fit in DynamicParams.output_rows: raise it "
-            "or output_interval (the run itself is complete; its last rows are missing)",
-            stacklevel=3,
-        )
     codes = np.atleast_1d(np.asarray(result.dynamic_result))
     blocks = np.atleast_1d(np.asarray(dyn.fail_block))
     times = np.atleast_1d(np.asarray(dyn.fail_time))

@@ -212,10 +212,16 @@ def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, caps
     assert cli.main(["report", str(run)]) == 0
     assert (run / "simulation.png").stat().st_size > 0
     assert json.loads((run / "metrics.json").read_text()) == before
-    assert "initiation_time" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "initiation_time" in out
+    # the summary says how each seed's run ended (issue 14 item 6)
+    assert "ended: interface detached: every polymer let go" in out
+    assert before["per_seed"]["0"]["ending"] == "detached" and before["method"] == "breakpoint"
     # another κ recomputes the metrics from the stored results, still without a run
     assert cli.main(["report", str(run), "--kappa", "1.5"]) == 0
     assert json.loads((run / "metrics.json").read_text())["kappa"] == 1.5
+    assert cli.main(["report", str(run), "--method", "runaway", "--window", "3"]) == 0
+    assert json.loads((run / "metrics.json").read_text())["method"] == "runaway"
 
 
 def test_killed_run_resumes_to_identical_results(reference, tmp_path, env, capsys):

@@ -188,10 +188,20 @@ def test_switch_near_yield_fibril_breaks_first():
     assert int(res.dynamic_result) == 0
     assert int(res.ending) == sb.ENDINGS.fibril_failed
     # a capped dynamic phase says so instead
+    # (and with a buffer of 8 rows for some 10⁴ output times it keeps its whole history,
+    # thinned, the last step included)
     capped = sb.simulate(
-        dataclasses.replace(cfg, dynamic=DynamicParams(max_duration=1e-9)), jax.random.PRNGKey(0)
+        dataclasses.replace(
+            cfg, dynamic=DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8)
+        ),
+        jax.random.PRNGKey(0),
     )
     assert int(capped.ending) == sb.ENDINGS.time_limit and np.isnan(float(capped.break_time))
+    kc = int(capped.n_outputs)
+    t_c, mode_c = np.asarray(capped.time[:kc]), np.asarray(capped.mode[:kc])
+    assert np.all(np.diff(t_c) > 0) and 4 <= np.sum(mode_c == 1) <= 8
+    assert t_c[-1] == pytest.approx(float(capped.switch_time) + 1e-9, rel=1e-12)
+    assert float(capped.stats["dynamic_output_interval"]) >= 2e-13
     t_switch, t_break = float(res.switch_time), float(res.break_time)
     assert np.isfinite(t_switch) and np.isfinite(t_break) and t_break > t_switch
     mode = np.asarray(res.mode[:k])
@@ -287,3 +297,18 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     assert np.isfinite(m_dy["dynamic_speed"]) and np.isnan(m_qs["dynamic_speed"])
     assert m_dy["dynamic_speed"] == pytest.approx(m_qs["runaway_speed"], rel=1e-2)
     assert m_dy["critical_length"] == m_qs["critical_length"]
+
+
+def test_a_full_dynamic_output_buffer_keeps_its_first_and_newest_rows():
+    from sbhl_jax.dynamic import _thin_when_full
+
+    rows = 10
+    out = {"time": jnp.arange(rows, dtype=float), "u": jnp.arange(2 * rows).reshape(rows, 2)}
+    thinned = _thin_when_full(out, jnp.asarray(rows), jnp.asarray(1e-11), rows)
+    assert int(thinned["n_out"]) == 5 and float(thinned["dt_out"]) == 2e-11
+    np.testing.assert_array_equal(thinned["out"]["time"][:5], [0, 3, 5, 7, 9])
+    np.testing.assert_array_equal(thinned["out"]["u"][4], [18, 19])
+    odd = _thin_when_full({"time": jnp.arange(9.0)}, jnp.asarray(9), jnp.asarray(1.0), 9)
+    np.testing.assert_array_equal(odd["out"]["time"][: int(odd["n_out"])], [0, 4, 6, 8])
+    same = _thin_when_full(out, jnp.asarray(rows - 1), jnp.asarray(1e-11), rows)
+    assert int(same["n_out"]) == rows - 1 and float(same["dt_out"]) == 1e-11

@@ -4,6 +4,8 @@ A run's numbers must not depend on where it ran: every way of running an ensembl
 gives the arrays of `simulate(config, key)` for each key, bit for bit.
 """
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -88,3 +90,27 @@ def test_bad_ensemble_arguments_are_refused_before_work():
         sb.simulate_ensemble(cfg, keys, parallel="processes", workers=0)
     with pytest.raises(ValueError, match="keys"):
         sb.simulate_ensemble(cfg, jax.random.PRNGKey(0))
+
+
+def test_study_cache_stores_each_run_once_and_keys_every_setting(tmp_path):
+    from sbhl_jax import runcache
+
+    cfg = small_config()
+    runs = [(cfg, 0), (cfg, 1), (cfg, 0)]  # a repeated run is computed once
+    logged = []
+    wall = runcache.ensure_runs(tmp_path, runs, workers=2, log=logged.append)
+    assert wall > 0 and logged[0].startswith("2 runs to compute")
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    one = sb.simulate(cfg, jax.random.PRNGKey(1))
+    stored = runcache.load_run(tmp_path, cfg, 1)
+    k = int(one.n_outputs)
+    np.testing.assert_array_equal(stored.time, np.asarray(one.time)[:k])
+    np.testing.assert_array_equal(stored.block_detach_time, np.asarray(one.block_detach_time))
+    assert int(stored.ending) == int(one.ending) and stored.wall_s > 0
+    assert sb.crack_metrics(stored)["critical_length"] == sb.crack_metrics(one)["critical_length"]
+    # stored runs are not run again
+    assert runcache.ensure_runs(tmp_path, runs, workers=2, log=logged.append) == 0.0
+    # a changed default is a changed name (equinox's repr leaves defaults out)
+    capped = dataclasses.replace(cfg, dynamic=sb.DynamicParams(max_duration=1e-3))
+    assert runcache.run_name(capped, 0) != runcache.run_name(cfg, 0)
+    assert runcache.load_run(tmp_path, capped, 0) is None
