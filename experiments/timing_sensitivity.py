@@ -105,17 +105,19 @@ def main(argv=None):
         group, field = r["parameter"].split(".")
         # quasistatic: a reading that makes the interface stronger than the fibril's yield
         # force would otherwise hand over to a dynamic phase following a yielding, undamped
-        # mineralized fibril at ~1e-12 s steps (MODEL.md); the initiation time is the question
+        # mineralized fibril at ~1e-12 s steps (MODEL.md); the initiation time is the
+        # question, so a run that then runs out of trial steps still answers it (throw=False)
         cfg = scaled(base, group, field, r["factor_for_0.106_s"])
         cfg = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
-        runcache.ensure_runs(cache, [(cfg, s) for s in range(args.seeds)], workers=args.workers)
-        got = measure(cfg)
+        got = [sb.simulate(cfg, jax.random.PRNGKey(s), throw=False) for s in range(args.seeds)]
         r["checked_value"] = r["default"] * r["factor_for_0.106_s"]
-        r["checked_initiation_s"] = float(np.mean(got[:, 0]))
-        r["checked_peak_f_avg"] = float(np.mean(got[:, 1]))
-        springs = [runcache.load_run(cache, cfg, s) for s in range(args.seeds)]
-        peak_spring = max(float(np.max(x.interface_force)) for x in springs)
-        r["checked_peak_interface_force_over_yield"] = peak_spring / float(cfg.fibril.yield_force)
+        r["checked_initiation_s"] = float(
+            np.mean([sb.crack_metrics(g)["initiation_time"] for g in got])
+        )
+        r["checked_peak_interface_force_over_yield"] = max(
+            float(np.max(g.interface_force)) / float(cfg.fibril.yield_force) for g in got
+        )
+        r["checked_results"] = [sb.RESULTS(int(g.result)).name for g in got]
     wall = time.perf_counter() - t0
     result = {
         "target_s": TARGET,
@@ -144,8 +146,9 @@ def main(argv=None):
     for r in checks:
         print(
             f"\nchecked: {r['parameter']} = {r['checked_value']:.4g} gives initiation at "
-            f"{r['checked_initiation_s']:.5f} s (peak f_avg {r['checked_peak_f_avg']:.1f} pN/nm; "
-            f"peak F_int {r['checked_peak_interface_force_over_yield']:.2f} of the fibril's yield force)"
+            f"{r['checked_initiation_s']:.5f} s (peak F_int "
+            f"{r['checked_peak_interface_force_over_yield']:.2f} of the fibril's yield force; "
+            f"runs: {', '.join(r['checked_results'])})"
         )
     print(f"\nwall time {wall:.0f} s")
 

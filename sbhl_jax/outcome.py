@@ -39,7 +39,11 @@ class RESULTS(enum.IntEnum):
     @property
     def failed(self) -> bool:
         """A solver failure (the run's numbers past it are not to be used)."""
-        return self in (RESULTS.nonfinite, RESULTS.max_trials_reached, RESULTS.not_converged)
+        return int(self) in FAILURES
+
+
+#: the RESULTS codes that are solver failures (the others are outcomes)
+FAILURES = (int(RESULTS.nonfinite), int(RESULTS.max_trials_reached), int(RESULTS.not_converged))
 
 
 class ENDINGS(enum.IntEnum):

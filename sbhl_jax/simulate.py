@@ -21,7 +21,7 @@ from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
 from .checkpoint import open_checkpoint
 from .dynamic import DynState
-from .outcome import ENDINGS, RESULTS
+from .outcome import ENDINGS, FAILURES, RESULTS
 from .quasistatic import ENERGY_FIELDS, QSState, init_state, run_chunk
 
 
@@ -181,11 +181,7 @@ def _ending(state: QSState, config, dyn: DynState | None, active) -> jax.Array:
     """ENDINGS code of each run, from the phase it ended in (jnp: batches too)."""
 
     def failed(r):
-        return (
-            (r == RESULTS.nonfinite)
-            | (r == RESULTS.max_trials_reached)
-            | (r == RESULTS.not_converged)
-        )
+        return jnp.isin(r, jnp.asarray(FAILURES))
 
     qs_end = jnp.where(
         state.n_attached == 0,
