@@ -20,7 +20,7 @@ single-threaded worker process per core: a figure is redrawn from the cache
 without re-running, and an interrupted study loses no finished run. Writes
 figN.png, figN_runs.csv (one row per value and seed) and figN_metrics.json (per
 seed, and mean, std and 95 % interval over seeds). A paper-scale run takes about
-10 s alone; the whole set (160 runs) about 35 min on 2 cores.
+10 s alone; the whole set (--all, 168 runs) 853 s on 2 cores from an empty cache.
 """
 
 import argparse
