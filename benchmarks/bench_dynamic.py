@@ -96,7 +96,7 @@ def main(argv=None):
         lambda s, t: _dyn_chunk_jit(s, t, cfg, n_trials=2000),
         True,
         done=_dyn_done,
-        show=lambda s, c, started, stream: stream.write(
+        show=lambda s, c, started, stream, final=False: stream.write(
             f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, {int(s.n_trials)} steps"
         ),
     )
