@@ -88,44 +88,13 @@ def study_runs(study, seeds, n_blocks, first_seed=0):
     ]
 
 
-def t_quantile(n: int) -> float:
-    """The 97.5 % quantile of Student's t with n - 1 degrees of freedom (a 95 % interval)."""
-    table = {
-        1: 12.706,
-        2: 4.303,
-        3: 3.182,
-        4: 2.776,
-        5: 2.571,
-        6: 2.447,
-        7: 2.365,
-        8: 2.306,
-        9: 2.262,
-        10: 2.228,
-        12: 2.179,
-        15: 2.131,
-        20: 2.086,
-        30: 2.042,
-        60: 2.000,
-    }
-    df = n - 1
-    if df < 1:
-        return float("nan")
-    keys = sorted(table)
-    for k in keys:
-        if df <= k:
-            return table[k]
-    return 1.96
-
-
 def summary_of(values) -> dict:
     """Mean, std, n and the half-width of a 95 % t-interval of the mean (NaN runs left out)."""
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
-    n = len(v)
-    if n == 0:
-        return {"mean": float("nan"), "std": float("nan"), "n": 0, "ci95": float("nan")}
+    mean, ci95, n = sb.metrics.mean_interval(v)
     std = float(np.std(v, ddof=1)) if n > 1 else float("nan")
-    return {"mean": float(np.mean(v)), "std": std, "n": n, "ci95": t_quantile(n) * std / np.sqrt(n)}
+    return {"mean": mean, "std": std, "n": n, "ci95": ci95}
 
 
 def study_metrics(

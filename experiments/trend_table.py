@@ -19,35 +19,14 @@ import pathlib
 
 import numpy as np
 
+from sbhl_jax.metrics import mean_interval, t_quantile_975
+
 Z = 1.96 + 0.84  # two-sided 5 %, power 80 %
 
 
 def load(root, name):
     path = pathlib.Path(root) / name
     return json.loads(path.read_text()) if path.exists() else None
-
-
-def t975(df):
-    table = [
-        (1, 12.706),
-        (2, 4.303),
-        (3, 3.182),
-        (4, 2.776),
-        (5, 2.571),
-        (6, 2.447),
-        (7, 2.365),
-        (8, 2.306),
-        (9, 2.262),
-        (10, 2.228),
-        (12, 2.179),
-        (15, 2.131),
-        (20, 2.086),
-        (30, 2.042),
-    ]
-    for k, v in table:
-        if df <= k:
-            return v
-    return 1.96
 
 
 def values_of(m, value, key):
@@ -62,7 +41,7 @@ def effect(m, a, b, key, relative=True):
     va, vb = xa.var(ddof=1) / len(xa), xb.var(ddof=1) / len(xb)
     se = math.sqrt(va + vb)
     df = (va + vb) ** 2 / (va**2 / (len(xa) - 1) + vb**2 / (len(xb) - 1)) if se > 0 else 1e9
-    d, hw = xb.mean() - xa.mean(), t975(df) * se
+    d, hw = xb.mean() - xa.mean(), t_quantile_975(df) * se
     sd = math.sqrt(0.5 * (xa.var(ddof=1) + xb.var(ddof=1)))
     scale = abs(xa.mean()) if relative else 1.0
     return d / scale, hw / scale, sd / scale, xa.mean()
@@ -91,7 +70,7 @@ def mean_ci(m, value, key, scale=1.0, digits=3):
     v = values_of(m, value, key) * scale
     if len(v) == 0:
         return "n/a"
-    hw = t975(len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)) if len(v) > 1 else float("nan")
+    _, hw, _ = mean_interval(v)
     return f"{v.mean():.{digits}g} ± {hw:.2g}"
 
 

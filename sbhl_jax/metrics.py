@@ -96,6 +96,34 @@ def stable_regime(t_jump, c_jump, kappa=3.0, min_points=3, window=1):
 
 METHODS = ("breakpoint", "runaway")
 
+# Student's t, 97.5 % quantiles for 1-30 degrees of freedom (two-sided 95 % intervals)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def t_quantile_975(df: float) -> float:
+    """97.5 % quantile of Student's t with `df` degrees of freedom (a fractional Welch df is
+    rounded down: the wider interval); past 30 the Cornish-Fisher series, within 1e-3."""
+    if not df >= 1:
+        return float("nan")
+    if df < 31:
+        return _T975[int(df) - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def mean_interval(values) -> tuple[float, float, int]:
+    """(mean, half-width of its 95 % t-interval, n) over the finite entries of `values`."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return float("nan"), float("nan"), 0
+    if len(v) == 1:
+        return float(v[0]), float("nan"), 1
+    hw = t_quantile_975(len(v) - 1) * float(np.std(v, ddof=1)) / np.sqrt(len(v))
+    return float(np.mean(v)), float(hw), len(v)
+
 
 def block_arrivals(block_detach_time, block_length):
     """(crack lengths a, 2a, ..., times the tip reached them): one point per block, so
