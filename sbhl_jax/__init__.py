@@ -39,11 +39,14 @@ from .wlc import wlc_tangent as wlc_tangent
 
 __version__ = "0.1.0"
 
-# `sb.rundir`, `sb.runfile` (and `sb.cli`, below): the command line's modules are attributes
+# `sb.rundir`, `sb.runfile`, `sb.cohesive`, `sb.runcache` (and `sb.cli`, below): the command
+# line's and the studies' modules are attributes
 # after `import sbhl_jax as sb`, as the README's API table says
 from . import afm as afm
+from . import cohesive as cohesive
 from . import metrics as metrics
 from . import parallel as parallel
+from . import runcache as runcache
 from . import rundir as rundir
 from . import runfile as runfile
 from .afm import AFMCurve as AFMCurve
