@@ -74,203 +74,64 @@ def mean_ci(m, value, key, scale=1.0, digits=3):
     return f"{v.mean():.{digits}g} ± {hw:.2g}"
 
 
-def rows(res):
-    out = []
-
-    def add(trend, what, paper_text, m, a, b, key, sign, size=None, scale=1.0, unit=""):
-        if m is None:
-            out.append([trend, what, paper_text, "(not run)", "", "not run"])
-            return
-        d, hw, sd, _ = effect(m, a, b, key)
-        v, need = verdict(d, hw, sign, size, sd)
-        if need is not None:
-            v += f": {need} seeds per value would resolve the paper's size"
-        ends = f"{mean_ci(m, a, key, scale)} → {mean_ci(m, b, key, scale)} {unit}".strip()
-        out.append(
-            [trend, what, paper_text, f"{ends}; {pct(d)} ± {100 * hw:.1f} %", f"{m['seeds']}", v]
-        )
-
-    def saturation(trend, what, paper_text, m, key, scale, unit):
-        if m is None:
-            out.append([trend, what, paper_text, "(not run)", "", "not run"])
-            return
-        late, hw, _, _ = effect(m, 4, 8, key)
-        total, _, _, _ = effect(m, 0, 8, key)
-        frac = late / total if total else float("nan")
-        if abs(late) <= hw:
-            v = "not resolved (the N 4 → 8 change holds zero)"
-        elif frac < 0.25:
-            v = f"reproduced: N 4 → 8 is {100 * frac:.0f} % of the N 0 → 8 change"
-        else:
-            v = f"not reproduced: N 4 → 8 is {100 * frac:.0f} % of the N 0 → 8 change"
-        ends = f"{mean_ci(m, 4, key, scale)} → {mean_ci(m, 8, key, scale)} {unit}"
-        out.append(
-            [trend, what, paper_text, f"{ends}; {pct(late)} ± {100 * hw:.1f} %", f"{m['seeds']}", v]
-        )
-
-    f6, f7, f8, f9, f10 = (res.get(k) for k in (6, 7, 8, 9, 10))
-    add(
-        "T1",
-        "critical size, N 0 → 8 (D = 25)",
-        "510 → 600 nm (+18 %)",
-        f6,
-        0,
-        8,
-        "critical_length",
-        +1,
-        0.18,
-        unit="nm",
-    )
-    add("T1", "stable speed, N 0 → 8", "−4-5 %", f6, 0, 8, "stable_speed", -1, -0.045, 1e-3, "µm/s")
-    saturation("T1", "stable speed saturates for N ≥ 4", "yes", f6, "stable_speed", 1e-3, "µm/s")
-    add(
-        "T2",
-        "dissipated energy, N 0 → 8 (D = 15)",
-        "+8.5 %",
-        f7,
-        0,
-        8,
-        "energy_dissipated",
-        +1,
-        0.085,
-        1e-8,
-        "1e8 pN·nm",
-    )
-    saturation(
-        "T2", "dissipation saturates past N ≈ 4", "yes", f7, "energy_dissipated", 1e-8, "1e8 pN·nm"
-    )
-    add(
-        "T2",
-        "initiation toughness, N 0 → 8",
-        "grows",
-        f7,
-        0,
-        8,
-        "initiation_toughness",
-        +1,
-        None,
-        1e-8,
-        "1e8 pN·nm",
-    )
-    add(
-        "T3",
-        "peak f_avg, D 5 → 25",
-        "linear in D (+400 %)",
-        f8,
-        5.0,
-        25.0,
-        "peak_f_avg",
-        +1,
-        4.0,
-        1.0,
-        "pN/nm",
-    )
-    add(
-        "T3",
-        "edge displacement at failure, D 5 → 25",
-        "grows weakly",
-        f8,
-        5.0,
-        25.0,
-        "edge_displacement_at_failure",
-        +1,
-        None,
-        1.0,
-        "nm",
-    )
-    add(
-        "T4",
-        "initiation time, D 5 → 25",
-        "delayed",
-        f9,
-        5.0,
-        25.0,
-        "initiation_time",
-        +1,
-        None,
-        1.0,
-        "s",
-    )
-    add(
-        "T4",
-        "critical size, D 10 → 25",
-        "larger",
-        f9,
-        10.0,
-        25.0,
-        "critical_length",
-        +1,
-        None,
-        1.0,
-        "nm",
-    )
-    add(
-        "T4",
-        "stable speed, D 10 → 15",
-        "−20-30 % per +5/nm",
-        f9,
-        10.0,
-        15.0,
-        "stable_speed",
-        -1,
-        -0.25,
-        1e-3,
-        "µm/s",
-    )
-    add(
-        "T4",
-        "stable speed, D 20 → 25",
-        "−20-30 % per +5/nm",
-        f9,
-        20.0,
-        25.0,
-        "stable_speed",
-        -1,
-        -0.25,
-        1e-3,
-        "µm/s",
-    )
-    add(
-        "T5",
-        "stable speed, φ 0 → 1 (D = 10)",
-        "+23 %",
-        f10,
-        0.0,
-        1.0,
-        "stable_speed",
-        +1,
-        0.23,
-        1e-3,
-        "µm/s",
-    )
-    add(
-        "T5",
-        "critical size, φ 0 → 1",
-        "slightly smaller",
-        f10,
-        0.0,
-        1.0,
-        "critical_length",
-        -1,
-        None,
-        1.0,
-        "nm",
-    )
+#: (trend, effect, the paper's words, study, from, to, metric, paper's sign, paper's relative
+#: size or None, display scale, unit); study "6x"/"9x": the reruns with more seeds
+TRENDS = (
+    ("T1", "critical size, N 0 → 8 (D = 25)", "510 → 600 nm (+18 %)", 6, 0, 8, "critical_length", +1, 0.18, 1.0, "nm"),
+    ("T1", "stable speed, N 0 → 8", "−4-5 %", 6, 0, 8, "stable_speed", -1, -0.045, 1e-3, "µm/s"),
+    ("T1", "stable speed saturates for N ≥ 4", "yes", 6, None, None, "stable_speed", 0, None, 1e-3, "µm/s"),
+    ("T2", "dissipated energy, N 0 → 8 (D = 15)", "+8.5 %", 7, 0, 8, "energy_dissipated", +1, 0.085, 1e-8, "1e8 pN·nm"),
+    ("T2", "dissipation saturates past N ≈ 4", "yes", 7, None, None, "energy_dissipated", 0, None, 1e-8, "1e8 pN·nm"),
+    ("T2", "initiation toughness, N 0 → 8", "grows", 7, 0, 8, "initiation_toughness", +1, None, 1e-8, "1e8 pN·nm"),
+    ("T3", "peak f_avg, D 5 → 25", "linear in D (+400 %)", 8, 5.0, 25.0, "peak_f_avg", +1, 4.0, 1.0, "pN/nm"),
+    ("T3", "edge displacement at failure, D 5 → 25", "grows weakly", 8, 5.0, 25.0, "edge_displacement_at_failure", +1, None, 1.0, "nm"),
+    ("T4", "initiation time, D 5 → 25", "delayed", 9, 5.0, 25.0, "initiation_time", +1, None, 1.0, "s"),
+    ("T4", "critical size, D 10 → 25", "larger", 9, 10.0, 25.0, "critical_length", +1, None, 1.0, "nm"),
+    ("T4", "stable speed, D 10 → 15", "−20-30 % per +5/nm", 9, 10.0, 15.0, "stable_speed", -1, -0.25, 1e-3, "µm/s"),
+    ("T4", "stable speed, D 20 → 25", "−20-30 % per +5/nm", 9, 20.0, 25.0, "stable_speed", -1, -0.25, 1e-3, "µm/s"),
+    ("T5", "stable speed, φ 0 → 1 (D = 10)", "+23 %", 10, 0.0, 1.0, "stable_speed", +1, 0.23, 1e-3, "µm/s"),
+    ("T5", "critical size, φ 0 → 1", "slightly smaller", 10, 0.0, 1.0, "critical_length", -1, None, 1.0, "nm"),
     # the effects 8 seeds did not resolve, rerun with as many seeds as resolve them
     # (parametric_study.py --fig 6 --values 0 4 8 --seeds 24 --out results/fig6_24seeds, and
     # --fig 9 --values 5 25 --seeds 36 --out results/fig9_36seeds)
-    f6x, f9x = res.get("6x"), res.get("9x")
-    if f6x is not None:
-        speed = ("stable_speed", -1, -0.045, 1e-3, "µm/s")
-        add("T1", "stable speed, N 0 → 8", "−4-5 %", f6x, 0, 8, *speed)
-        saturation(
-            "T1", "stable speed saturates for N ≥ 4", "yes", f6x, "stable_speed", 1e-3, "µm/s"
-        )
-        crit = ("critical_length", +1, 0.18, 1.0, "nm")
-        add("T1", "critical size, N 0 → 8", "510 → 600 nm (+18 %)", f6x, 0, 8, *crit)
-    if f9x is not None:
-        init = ("initiation_time", +1, None, 1.0, "s")
-        add("T4", "initiation time, D 5 → 25", "delayed", f9x, 5.0, 25.0, *init)
+    ("T1", "stable speed, N 0 → 8", "−4-5 %", "6x", 0, 8, "stable_speed", -1, -0.045, 1e-3, "µm/s"),
+    ("T1", "stable speed saturates for N ≥ 4", "yes", "6x", None, None, "stable_speed", 0, None, 1e-3, "µm/s"),
+    ("T1", "critical size, N 0 → 8", "510 → 600 nm (+18 %)", "6x", 0, 8, "critical_length", +1, 0.18, 1.0, "nm"),
+    ("T4", "initiation time, D 5 → 25", "delayed", "9x", 5.0, 25.0, "initiation_time", +1, None, 1.0, "s"),
+)  # fmt: skip
+
+
+def _saturation(m, key):
+    """(verdict, N 4 → 8 change, its half-width): saturated when N 4 → 8 holds under a
+    quarter of the N 0 → 8 change."""
+    late, hw, _, _ = effect(m, 4, 8, key)
+    total, _, _, _ = effect(m, 0, 8, key)
+    frac = late / total if total else float("nan")
+    if abs(late) <= hw:
+        return "not resolved (the N 4 → 8 change holds zero)", late, hw
+    word = "reproduced" if frac < 0.25 else "not reproduced"
+    return f"{word}: N 4 → 8 is {100 * frac:.0f} % of the N 0 → 8 change", late, hw
+
+
+def rows(res):
+    out = []
+    for trend, what, paper_text, study, a, b, key, sign, size, scale, unit in TRENDS:
+        m = res.get(study)
+        if m is None:
+            if study in (6, 7, 8, 9, 10):  # the reruns are optional rows
+                out.append([trend, what, paper_text, "(not run)", "", "not run"])
+            continue
+        if sign == 0:
+            a, b = 4, 8
+            v, d, hw = _saturation(m, key)
+        else:
+            d, hw, sd, _ = effect(m, a, b, key)
+            v, need = verdict(d, hw, sign, size, sd)
+            if need is not None:
+                v += f": {need} seeds per value would resolve the paper's size"
+        ends = f"{mean_ci(m, a, key, scale)} → {mean_ci(m, b, key, scale)} {unit}".strip()
+        shown = f"{ends}; {pct(d)} ± {100 * hw:.1f} %"
+        out.append([trend, what, paper_text, shown, f"{m['seeds']}", v])
     return out
 
 
