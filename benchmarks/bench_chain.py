@@ -27,7 +27,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.simulate import _chunk_jit, _drive, _setup, _to_result  # noqa: E402
+from sbhl_jax.quasistatic import column_levels  # noqa: E402
+from sbhl_jax.simulate import _chunk_jit, _drive, _narrowing_chunk, _setup, _to_result  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from fixed_step_reference import fixed_step_run, summary  # noqa: E402
@@ -39,14 +40,19 @@ METRICS = ("peak_f_avg", "initiation_time", "critical_length", "stable_speed", "
 
 
 def timed_run(cfg, key, chunk=4000):
-    """(compile s, run s, result) of one quasistatic run through the library's driver."""
+    """(compile s, run s, result) of one quasistatic run through the library's driver;
+    the compile time is the setup and every column level's program."""
     t0 = time.perf_counter()
     tables, state = _setup(key, cfg)
     jax.block_until_ready(state)
-    compiled = _chunk_jit.lower(state, tables, cfg, n_trials=chunk).compile()
+    compiled = {
+        k: _chunk_jit.lower(state, tables, cfg, n_trials=chunk, level=k).compile()
+        for k in range(len(column_levels(tables, cfg)))
+    }
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    state = _drive(state, tables, cfg, lambda s, t: compiled(s, t, cfg), progress=False)
+    drive = _narrowing_chunk(cfg, chunk, compiled)
+    state = _drive(state, tables, cfg, drive, progress=False)
     jax.block_until_ready(state)
     return t_compile, time.perf_counter() - t0, _to_result(state, cfg)
 

@@ -22,9 +22,10 @@ jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.chain import (  # noqa: E402
     _evaluate,
+    attached_per_block,
     chain_tables,
-    slots,
-    strains,  # noqa: E402
+    per_slot,
+    strains,
 )
 from sbhl_jax.fibril import init_history, update_history  # noqa: E402
 from sbhl_jax.kinetics import _gather_last, init_bonds, k_end, sacrificial_rate  # noqa: E402
@@ -36,7 +37,7 @@ def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: 
     config = config.resolved()
     tables = chain_tables(key, config)
     fib, pol = config.fibril, config.polymer
-    n, width = fib.n_blocks, config.slots_per_block
+    n = fib.n_blocks
     n_steps = int(round(float(config.loading.duration) / dt))
     bonds0 = init_bonds(tables, pol, 0.0)
     lc = tables.contour_length
@@ -53,8 +54,8 @@ def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: 
         u, history, b = carry
         t1 = (i + 1) * dt
         u1 = newton((u + 0.0).at[0].set(config.loading.speed * t1), history, b)
-        x = slots(jnp.repeat(u1[:, None], width, axis=1), tables)
-        act = b.attached & (x > slots(jnp.repeat(u[:, None], width, axis=1), tables))
+        x = per_slot(u1, tables)
+        act = b.attached & (x > per_slot(u, tables))
         f1 = jnp.where(b.attached, wlc_force(x, b.available_length, pol), 0.0)
         g_s = jnp.where(b.attached, sacrificial_rate(f1, b.n_intact, lc, pol), 0.0)
         g_e = jnp.where(b.attached, k_end(f1, pol), 0.0)
@@ -83,7 +84,7 @@ def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: 
             theta_now=jnp.where(ev_s, _gather_last(tables.theta_s, broken + 1), b.theta_now),
         )
         history = update_history(strains(u1, fib), history, fib)
-        att_block = jnp.sum(b.attached[: n * width].reshape(n, width), axis=1)
+        att_block = attached_per_block(b, tables)
         crack = fib.block_length * jnp.sum(jnp.cumprod(att_block == 0))
         return (u1, history, b), (jnp.sum(f2), crack)
 

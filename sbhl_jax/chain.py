@@ -129,67 +129,97 @@ def sample_chain_population(key, config: ChainConfig) -> Population:
     )(keys)
 
 
-def event_block_size(width: int, largest: int = 32) -> int:
-    """Slots per event block (the first level of the kinetics' event compaction) for fibril
-    blocks of `width` polymers: the largest divisor of `width` up to `largest` when one of
-    at least 8 exists, so that no event block spans two fibril blocks; else `largest`.
+def event_block_size(n_blocks: int, largest: int = 32) -> int:
+    """Slots per event block (the first level of the kinetics' event compaction): the
+    largest divisor of `n_blocks` up to `largest`. Slots run column by column (slot
+    j·n + b, `chain_tables`), so every prefix of whole columns is whole event blocks.
     Only the granularity of that first level depends on it."""
-    for c in range(min(largest, width), 7, -1):
-        if width % c == 0:
-            return c
-    return largest
+    return max(c for c in range(1, min(largest, n_blocks) + 1) if n_blocks % c == 0)
+
+
+def _longest_first(pop: Population) -> Population:
+    """Each block's polymers in decreasing contour length (padding last), stable."""
+    key = jnp.where(pop.exists, -pop.contour_length, jnp.inf)
+    order = jnp.argsort(key, axis=1, stable=True)
+
+    def take(a):
+        idx = order.reshape(order.shape + (1,) * (a.ndim - 2))
+        return jnp.take_along_axis(a, idx, axis=1)
+
+    return jax.tree.map(take, pop)
 
 
 def chain_tables(key, config: ChainConfig) -> BondTables:
+    """The chain's bond tables. Slot layout (MODEL.md, "Slot layout"): slot j·n + b is
+    the j-th longest polymer of block b, so the polymers are laid out column by column
+    and, as polymers detach roughly shortest first, the attached ones gather in a
+    prefix of whole columns that the step program can restrict its work to."""
     k_pop, k_theta = jax.random.split(key)
-    pop = sample_chain_population(k_pop, config)
+    pop = _longest_first(sample_chain_population(k_pop, config))
+    pop = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), pop)  # [width, n, ...]
     return make_tables(
         pop,
         config.thresholds,
         k_theta if config.thresholds == "stochastic" else None,
-        block_size=event_block_size(config.slots_per_block),
+        block_size=event_block_size(config.fibril.n_blocks),
         max_event_blocks=config.solver.max_event_blocks,
     )
 
 
-def _per_block(a, tables: BondTables):
-    n, width = tables.shape
-    return a[: n * width].reshape(n, width)
+def _columns(a, tables: BondTables, width: int | None = None):
+    """[M, ...] slot values -> [w, n, ...]: the first w polymers (columns) of every block;
+    w = the full width when `width` is None."""
+    w_all, n = tables.shape
+    w = w_all if width is None else width
+    return a[: w * n].reshape((w, n) + a.shape[1:])
 
 
-def polymer_force_tangent(u, bonds: BondState, tables: BondTables, params: PolymerParams):
-    """Every polymer's force (pN) and tangent (pN/nm), [n, width], at block displacements u [n]."""
-    la = _per_block(bonds.available_length, tables)
-    att = _per_block(bonds.attached, tables)
-    f, k = wlc_force_tangent(u[:, None], la, params)
+def active_slots(tables: BondTables, width: int | None = None) -> int:
+    """Slots in the first `width` columns (all slots when None)."""
+    w_all, n = tables.shape
+    return (w_all if width is None else width) * n
+
+
+def per_slot(per_block, tables: BondTables, width: int | None = None):
+    """[n] per-block values -> [w·n] slot values of the first w columns."""
+    w_all, n = tables.shape
+    w = w_all if width is None else width
+    return jnp.broadcast_to(per_block, (w, n)).reshape(-1)
+
+
+def per_block(slot_values, tables: BondTables, width: int | None = None):
+    """[M] (or a prefix of whole columns) slot values -> [n, w] by block (the results' layout)."""
+    return jnp.swapaxes(_columns(slot_values, tables, width), 0, 1)
+
+
+def polymer_force_tangent(u, bonds: BondState, tables: BondTables, params, width=None):
+    """Force (pN) and tangent (pN/nm) of the polymers of the first `width` columns,
+    [w, n], at block displacements u [n]."""
+    la = _columns(bonds.available_length, tables, width)
+    att = _columns(bonds.attached, tables, width)
+    f, k = wlc_force_tangent(u[None, :], la, params)
     return jnp.where(att, f, 0.0), jnp.where(att, k, 0.0)
 
 
-def block_polymer_force(u, bonds: BondState, tables: BondTables, params: PolymerParams):
+def block_polymer_force(u, bonds: BondState, tables: BondTables, params, width=None):
     """F_p,i (pN) and dF_p,i/du_i (pN/nm) of every block at displacements u [n]."""
-    f, k = polymer_force_tangent(u, bonds, tables, params)
-    return jnp.sum(f, axis=1), jnp.sum(k, axis=1)
+    f, k = polymer_force_tangent(u, bonds, tables, params, width)
+    return jnp.sum(f, axis=0), jnp.sum(k, axis=0)
 
 
-def slots(per_block, tables: BondTables):
-    """[n, width] per-block polymer values -> the flat, padded slot axis [M]."""
-    flat = per_block.reshape(-1)
-    return jnp.pad(flat, (0, tables.n_slots - flat.shape[0]))
+def block_polymer_energy(u, bonds: BondState, tables: BondTables, params, width=None):
+    la = _columns(bonds.available_length, tables, width)
+    att = _columns(bonds.attached, tables, width)
+    return jnp.sum(jnp.where(att, wlc_energy(u[None, :], la, params), 0.0))
 
 
-def block_polymer_energy(u, bonds: BondState, tables: BondTables, params: PolymerParams):
-    la = _per_block(bonds.available_length, tables)
-    att = _per_block(bonds.attached, tables)
-    return jnp.sum(jnp.where(att, wlc_energy(u[:, None], la, params), 0.0))
+def attached_per_block(bonds: BondState, tables: BondTables, width=None):
+    return jnp.sum(_columns(bonds.attached, tables, width), axis=0, dtype=jnp.int32)
 
 
-def attached_per_block(bonds: BondState, tables: BondTables):
-    return jnp.sum(_per_block(bonds.attached, tables), axis=1, dtype=jnp.int32)
-
-
-def crack_length(bonds: BondState, tables: BondTables, fibril: FibrilParams):
+def crack_length(bonds: BondState, tables: BondTables, fibril: FibrilParams, width=None):
     """a·(j+1) for the farthest block j with blocks 0..j all detached; 0 if block 0 holds (SPEC 5)."""
-    detached = attached_per_block(bonds, tables) == 0
+    detached = attached_per_block(bonds, tables, width) == 0
     leading = jnp.cumprod(detached.astype(jnp.int32))
     return fibril.block_length * jnp.sum(leading)
 
@@ -208,14 +238,15 @@ def _spring_stiffness(u, history, fibril):
     return fibril.area * spring_tangent(strains(u, fibril), history, fibril) / fibril.block_length
 
 
-def _evaluate(u, history, bonds, tables, config: ChainConfig):
-    """Residual R_i (i = 1..n-1), its force scale, the tridiagonal tangent, and every
-    polymer's force [n, width] (for the kinetics of the step), in one pass."""
+def _evaluate(u, history, bonds, tables, config: ChainConfig, width=None):
+    """Residual R_i (i = 1..n-1), its force scale, the tridiagonal tangent, and the
+    force [w, n] of every polymer of the first `width` columns (for the kinetics of the
+    step; all polymers past them must be detached), in one pass."""
     fib = config.fibril
     s = spring_forces(u, history, fib)
     s_k = _spring_stiffness(u, history, fib)
-    f_poly, k_poly = polymer_force_tangent(u, bonds, tables, config.polymer)
-    f, f_k = jnp.sum(f_poly, axis=1), jnp.sum(k_poly, axis=1)
+    f_poly, k_poly = polymer_force_tangent(u, bonds, tables, config.polymer, width)
+    f, f_k = jnp.sum(f_poly, axis=0), jnp.sum(k_poly, axis=0)
     zero = jnp.zeros((1,), s.dtype)
     s_ext = jnp.concatenate([s, zero])
     r = s_ext[:-1] - s_ext[1:] - f[1:]
@@ -229,9 +260,9 @@ def _evaluate(u, history, bonds, tables, config: ChainConfig):
     return r, scale, (lower, diag, upper), f_poly
 
 
-def residual(u, history, bonds, tables, config: ChainConfig):
+def residual(u, history, bonds, tables, config: ChainConfig, width=None):
     """R_i for the free blocks i = 1..n-1 (pN), and the force scale it is judged against."""
-    r, scale, _, _ = _evaluate(u, history, bonds, tables, config)
+    r, scale, _, _ = _evaluate(u, history, bonds, tables, config, width)
     return r, scale
 
 
@@ -242,15 +273,19 @@ class Equilibrium(eqx.Module):
     converged: jax.Array  # bool
     iterations: jax.Array
     finite: jax.Array  # [n] bool: displacement and residual finite (block 0: the edge)
-    polymer_force: jax.Array  # [n, width] pN, every polymer's force at u
+    polymer_force: jax.Array  # [w, n] pN, the force of every polymer of the evaluated columns at u
     tangent: tuple  # (lower, diag, upper) of dR/du at u, [n-1] each
 
 
-def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig) -> Equilibrium:
+def newton_equilibrium(
+    u_guess, history, bonds, tables, config: ChainConfig, width=None
+) -> Equilibrium:
     """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
 
     Each iteration evaluates residual and tangent once; the last evaluation's polymer
     forces and tangent come back with the answer (the step's kinetics and energy use them).
+    `width`: only the first `width` columns of polymers are evaluated (the caller
+    guarantees that every polymer past them is detached).
     """
     fib, sol = config.fibril, config.solver
 
@@ -271,10 +306,10 @@ def newton_equilibrium(u_guess, history, bonds, tables, config: ChainConfig) -> 
         d_eps = jnp.max(jnp.abs(d_full[:-1] - d_full[1:])) / fib.block_length
         shrink = jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
         u = u.at[1:].add(shrink * delta)
-        r, scale, tangent, f_poly = _evaluate(u, history, bonds, tables, config)
+        r, scale, tangent, f_poly = _evaluate(u, history, bonds, tables, config, width)
         return u, r, scale, tangent, f_poly, it + 1
 
-    init = _evaluate(u_guess, history, bonds, tables, config)
+    init = _evaluate(u_guess, history, bonds, tables, config, width)
     u, r, scale, tangent, f_poly, it = jax.lax.while_loop(
         cond, body, (u_guess, *init, jnp.asarray(0))
     )
@@ -320,6 +355,7 @@ def energy_account(
     dissipated_polymers,
     kinetic=0.0,
     dissipated_relaxation=0.0,
+    width=None,
 ):
     fib = config.fibril
     volume = fib.area * fib.block_length
@@ -327,7 +363,7 @@ def energy_account(
     return Energy(
         external_work=external_work,
         stored_springs=volume * jnp.sum(stored_energy(eps, history, fib)),
-        stored_polymers=block_polymer_energy(u, bonds, tables, config.polymer),
+        stored_polymers=block_polymer_energy(u, bonds, tables, config.polymer, width),
         kinetic=jnp.asarray(kinetic, u.dtype),
         dissipated_polymers=dissipated_polymers,
         dissipated_fibril=volume * jnp.sum(dissipated_energy(history, fib)),
@@ -335,10 +371,10 @@ def energy_account(
     )
 
 
-def reaction_force(u, history, bonds, tables, config: ChainConfig):
+def reaction_force(u, history, bonds, tables, config: ChainConfig, width=None):
     """R = s_0 + F_p,0 (pN): what holds the edge block where the loading puts it."""
     s = spring_forces(u[:2], jax.tree.map(lambda a: a[:1], history), config.fibril)
-    la = _per_block(bonds.available_length, tables)[0]
-    att = _per_block(bonds.attached, tables)[0]
+    la = _columns(bonds.available_length, tables, width)[:, 0]
+    att = _columns(bonds.attached, tables, width)[:, 0]
     f0 = jnp.sum(jnp.where(att, wlc_force(u[0], la, config.polymer), 0.0))
     return s[0] + f0

@@ -244,8 +244,9 @@ def trial_step(
     force=None,
     extension_start=None,
     precision: str = "float64",
+    n_active: int | None = None,
 ) -> Trial:
-    """Advance the rate integrals over one step ending at `extension` (nm; scalar or [M]).
+    """Advance the rate integrals over one step ending at `extension` (nm; scalar or [P]).
 
     `loading` (bool, scalar or [M]) says where the extension grew during the
     step; elsewhere the integrals are frozen. `force` [M] (pN), if given, is
@@ -253,15 +254,24 @@ def trial_step(
     the caller (the last Newton evaluation): the kernel then evaluates no WLC.
     `extension_start` (nm) is the extension at the step's start, for the event
     log's interpolation. `precision` ("float64" or "mixed") is the arithmetic of
-    the Bell factors; the rate integrals are float64 either way. The candidate
-    is accepted with `commit` or dropped by the caller.
+    the Bell factors; the rate integrals are float64 either way. `n_active`
+    (static, a multiple of the event block size): only the first P = n_active
+    slots are advanced, the caller guaranteeing that every slot past them is
+    detached (whose integrals and rates are frozen anyway, so the result is the
+    same); per-slot arguments and the candidate's dense fields are then [P]. The
+    candidate is accepted with `commit` or dropped by the caller.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"trial_step: precision must be one of {PRECISIONS}, got {precision!r}")
-    m, c = tables.n_slots, tables.block_size
+    c = tables.block_size
+    m = tables.n_slots if n_active is None else n_active
+    if m % c or not 0 < m <= tables.n_slots:
+        raise ValueError(f"trial_step: n_active ({m}) must be whole event blocks of {c} slots")
     n_blocks = m // c
-    k_rows = tables.max_event_blocks
-    lc = tables.contour_length
+    k_rows = tables.max_event_blocks  # the same budget whatever P: the same step control
+    lc = tables.contour_length[:m]
+    state_full = state
+    state = jax.tree.map(lambda a: a[:m], state)
     la = state.available_length
     dtype = la.dtype
     kernel = jnp.float32 if precision == "mixed" else dtype
@@ -292,7 +302,7 @@ def trial_step(
     i_s = jnp.where(active, state.integral_s + 0.5 * (state.rate_s + g1_s) * dt, state.integral_s)
     i_e = jnp.where(active, state.integral_e + 0.5 * (state.rate_e + g1_e) * dt, state.integral_e)
     ev_s = active & (state.n_intact > 0) & (i_s >= state.theta_now)
-    ev_e = active & (i_e >= tables.theta_e)
+    ev_e = active & (i_e >= tables.theta_e[:m])
     ev = ev_s | ev_e
     corr = jnp.maximum(jnp.abs(g1_s - state.rate_s), jnp.abs(g1_e - state.rate_e)) * (0.5 * dt)
     integration_error = jnp.max(jnp.where(active & ~ev, corr, 0.0), initial=0.0)
@@ -323,7 +333,7 @@ def trial_step(
     e_la, e_nb, e_att = take(la), take(state.n_intact), take(state.attached)
     e_lc, e_x, e_x0, e_f1 = take(lc), take(x), take(x0), take(f1)
     e_is0, e_ie0, e_is, e_ie = take(state.integral_s), take(state.integral_e), take(i_s), take(i_e)
-    e_theta, e_theta_e = take(state.theta_now), take(tables.theta_e)
+    e_theta, e_theta_e = take(state.theta_now), take(tables.theta_e[:m])
     e_broken = take(tables.n_bonds) - e_nb
     e_loop = _gather_last(take(tables.hidden_lengths), e_broken)
     e_theta_next = _gather_last(take(tables.theta_s), e_broken + 1)
@@ -355,17 +365,18 @@ def trial_step(
     frac_s = crossing(e_is0, e_is, e_theta)
     frac_e = crossing(e_ie0, e_ie, e_theta_e)
 
+    # the dense fields (integrals and rates) are the P advanced slots; the rest is the state's
     cand = BondState(
-        available_length=la,
-        n_intact=state.n_intact,
-        attached=state.attached,
+        available_length=state_full.available_length,
+        n_intact=state_full.n_intact,
+        attached=state_full.attached,
         integral_s=i_s,
         integral_e=i_e,
         rate_s=g1_s,
         rate_e=g1_e,
-        theta_now=state.theta_now,
-        event_time=state.event_time,
-        event_extension=state.event_extension,
+        theta_now=state_full.theta_now,
+        event_time=state_full.event_time,
+        event_extension=state_full.event_extension,
     )
     event_values = BondState(
         available_length=la_new,
@@ -396,7 +407,7 @@ def trial_step(
         n_events=jnp.sum(e_ev_s, dtype=jnp.int32) + jnp.sum(e_ev_e, dtype=jnp.int32),
         n_regularised=n_reg,
         finite=finite,
-        slots=jnp.where(valid, slot, m),
+        slots=jnp.where(valid, slot, tables.n_slots),
         hit_s=e_ev_s,
         hit_e=e_ev_e,
         broken_before=e_broken,
@@ -408,15 +419,17 @@ def trial_step(
 def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0):
     """The new state: the trial's candidate with its events applied and logged, if `accept`.
 
-    Dense arrays are selected by masking; each event slot's new values are scattered in
-    place, one scatter of at most max_event_blocks entries per array (a rejected step
-    scatters to no slot). `time` (s) is the step's end and `dt` its length: the log holds
-    each event's interpolated crossing time and extension.
+    Dense arrays are selected by masking (over the trial's P advanced slots, in place);
+    each event slot's new values are scattered in place, one scatter of at most
+    max_event_blocks entries per array (a rejected step scatters to no slot). `time` (s)
+    is the step's end and `dt` its length: the log holds each event's interpolated
+    crossing time and extension.
     """
     m = tables.n_slots
     k = state.event_time.shape[-1]
     ev = trial.event_values
     cand = trial.state
+    p = cand.integral_s.shape[0]
     slot = jnp.where(accept, trial.slots, m)  # m: dropped
 
     def put(dense, values, where=None):
@@ -428,7 +441,10 @@ def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=
 
     frac, x_ev = ev.event_time, ev.event_extension
     t_s, t_e = time - (1.0 - frac[:, 0]) * dt, time - (1.0 - frac[:, 1]) * dt
-    keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+
+    def keep(new, old):  # the P advanced slots take the candidate's values
+        return old.at[:p].set(jnp.where(accept, new, old[:p]))
+
     event_time = put_log(state.event_time, trial.broken_before, t_s, trial.hit_s)
     event_time = put_log(event_time, k - 1, t_e, trial.hit_e)
     event_ext = put_log(state.event_extension, trial.broken_before, x_ev[:, 0], trial.hit_s)

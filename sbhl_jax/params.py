@@ -137,6 +137,10 @@ class SolverParams(eqx.Module):
     # event rows per step: blocks of 32 polymer slots holding an event (more wait a step)
     max_event_blocks: int = eqx.field(default=256, static=True)
     precision: str = eqx.field(default="mixed", static=True)  # or "float64" (for checking)
+    # steps compiled for every polymer and for halvings of the polymer set (the chain's
+    # columns, a pull's slots, longest polymers first), each step working on the fewest
+    # that hold every attached polymer (MODEL.md, "Slot layout"); 1: always every polymer
+    column_levels: int = eqx.field(default=4, static=True)
 
     def __check_init__(self):
         check_choice("SolverParams", "step_control", self.step_control, STEP_CONTROLS)
@@ -163,6 +167,7 @@ class SolverParams(eqx.Module):
         check_int("SolverParams", "max_trials", self.max_trials, 1)
         check_int("SolverParams", "newton_max_iter", self.newton_max_iter, 1)
         check_int("SolverParams", "max_event_blocks", self.max_event_blocks, 1)
+        check_int("SolverParams", "column_levels", self.column_levels, 1)
         if self.max_steps < 2:
             raise ValueError(f"SolverParams.max_steps must be >= 2, got {self.max_steps}")
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):

@@ -98,12 +98,50 @@ class _Carry(eqx.Module):
     out_force: jax.Array
     out_attached: jax.Array
     out_dissipated: jax.Array
+    level: jax.Array  # index into the slot prefixes that hold every attached polymer
+
+
+def _longest_first(tables: BondTables):
+    """(the tables with their slots in decreasing contour length, padding last; the
+    inverse permutation). Polymers detach roughly shortest first, so the attached
+    ones gather in a prefix of slots that the steps can restrict their work to."""
+    key = jnp.where(tables.exists, -tables.contour_length, jnp.inf)
+    order = jnp.argsort(key, stable=True)
+
+    def fields(t):
+        return t.contour_length, t.hidden_lengths, t.n_bonds, t.exists, t.theta_s, t.theta_e
+
+    return eqx.tree_at(fields, tables, tuple(a[order] for a in fields(tables))), jnp.argsort(order)
+
+
+def slot_prefixes(tables: BondTables, levels: int) -> tuple:
+    """The slot counts the steps are compiled for: all slots, then halvings rounded up to
+    whole event blocks, `levels` in all (fewer where halving stops paying)."""
+    m, c = tables.n_slots, tables.block_size
+    out = [m]
+    while len(out) < levels and out[-1] >= 16 * c:
+        out.append(-(-out[-1] // (2 * c)) * c)
+    return tuple(out)
+
+
+def _level(bonds: BondState, prefixes: tuple, n_active: int):
+    """Index of the shortest prefix holding every attached polymer (all of them lie in
+    the first `n_active` slots)."""
+    att = bonds.attached[:n_active]
+    last = jnp.max(jnp.where(att, jnp.arange(n_active), -1))
+    return jnp.sum(jnp.asarray(prefixes) > last, dtype=jnp.int32) - 1
 
 
 def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
     dtype = tables.contour_length.dtype
     t0 = protocol.times[0]
     x0 = protocol(t0)
+    # the run works on the slots sorted longest first, in a sequence of loops over
+    # shorter and shorter prefixes of them (each ends when the attached polymers fit
+    # the next); the event log comes back in the population's own order
+    by_length, inverse = _longest_first(tables)
+    original, tables = tables, by_length
+    prefixes = slot_prefixes(tables, solver.column_levels)
     bonds0 = init_bonds(tables, params, x0)
     n = solver.max_steps
     f0 = jnp.sum(polymer_forces(x0, bonds0, params))
@@ -132,13 +170,14 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         out_force=buf(f0),
         out_attached=buf(n_att0, jnp.int32),
         out_dissipated=buf(0.0),
+        level=_level(bonds0, prefixes, tables.n_slots),
     )
     t_end = protocol.end_time
 
     def cond(c: _Carry):
         return (c.t < t_end) & (c.n_attached > 0) & (c.result == RESULTS.successful)
 
-    def body(c: _Carry):
+    def body(c: _Carry, n_active: int):
         t1 = jnp.minimum(c.t + c.dt, protocol.next_breakpoint(c.t))
         dt = t1 - c.t
         x1 = protocol(t1)
@@ -151,6 +190,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             params,
             extension_start=c.x,
             precision=solver.precision,
+            n_active=n_active,
         )
         v = judge(trial, tables.max_event_blocks, solver)
         too_coarse = v.too_coarse
@@ -197,9 +237,14 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             out_force=rec(c.out_force, trial.force_after),
             out_attached=rec(c.out_attached, n_att),
             out_dissipated=rec(c.out_dissipated, diss),
+            level=_level(bonds, prefixes, n_active),
         )
 
-    c = jax.lax.while_loop(cond, body, carry)
+    c = carry
+    for k, p in enumerate(prefixes):
+        c = jax.lax.while_loop(
+            lambda c, k=k: cond(c) & (c.level == k), lambda c, p=p: body(c, p), c
+        )
     # pad with the last valid value, so padded outputs plot and reduce sanely
     valid = jnp.arange(n) < c.n_out
     last = c.n_out - 1
@@ -213,7 +258,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         force=pad(c.out_force),
         n_attached=pad(c.out_attached),
         dissipated=pad(c.out_dissipated),
-        events=_event_log(c.bonds, tables, params),
+        events=_event_log(jax.tree.map(lambda a: a[inverse], c.bonds), original, params),
         n_steps=c.n_out,
         n_trials=c.n_trials,
         n_forced=c.n_forced,

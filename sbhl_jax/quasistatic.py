@@ -23,13 +23,14 @@ import jax.numpy as jnp
 
 from .chain import (
     ChainConfig,
+    active_slots,
     attached_per_block,
     block_polymer_force,
     crack_length,
     energy_account,
     newton_equilibrium,
+    per_slot,
     reaction_force,
-    slots,
     spring_forces,
     strains,
 )
@@ -96,6 +97,9 @@ class QSState(eqx.Module):
     n_out: jax.Array
     out: Outputs
     jumps: CrackJumps
+    # the narrowest of `column_levels` whose leading columns of polymer slots hold every
+    # attached polymer: the step program's work is restricted to them (an index)
+    level: jax.Array
 
 
 class CrackJumps(eqx.Module):
@@ -161,9 +165,9 @@ def n_outputs(config: ChainConfig) -> int:
     return config.output_rows
 
 
-def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode):
+def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, width=None):
     fib = config.fibril
-    f, _ = block_polymer_force(u, bonds, tables, config.polymer)
+    f, _ = block_polymer_force(u, bonds, tables, config.polymer, width)
     e = jnp.stack([getattr(energy, k) for k in ENERGY_FIELDS])
 
     def put(buf, v):
@@ -172,9 +176,11 @@ def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode)
     return Outputs(
         time=put(out.time, t),
         edge_displacement=put(out.edge_displacement, u[0]),
-        crack_length=put(out.crack_length, crack_length(bonds, tables, fib)),
+        crack_length=put(out.crack_length, crack_length(bonds, tables, fib, width)),
         interface_force=put(out.interface_force, jnp.sum(f)),
-        n_attached=put(out.n_attached, jnp.sum(attached_per_block(bonds, tables), dtype=jnp.int32)),
+        n_attached=put(
+            out.n_attached, jnp.sum(attached_per_block(bonds, tables, width), dtype=jnp.int32)
+        ),
         block_displacement=put(out.block_displacement, u),
         spring_force=put(out.spring_force, spring_forces(u, history, fib)),
         polymer_force=put(out.polymer_force, f),
@@ -232,7 +238,29 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         n_out=jnp.asarray(1, jnp.int32),
         out=out,
         jumps=_init_jumps(config.dynamic.runaway_window, dtype),
+        level=_level(bonds, tables, config),
     )
+
+
+def column_levels(tables: BondTables, config: ChainConfig) -> tuple:
+    """The widths (polymer columns per block) the step program is compiled for: the full
+    width, then halved, `SolverParams.column_levels` widths in all, none below 8
+    (MODEL.md, "Slot layout"). One compiled chunk program each."""
+    width = tables.shape[0]
+    levels = [width]
+    while len(levels) < config.solver.column_levels and levels[-1] >= 16:
+        levels.append(-(-levels[-1] // 2))
+    return tuple(levels)
+
+
+def _level(bonds: BondState, tables: BondTables, config: ChainConfig, width=None):
+    """Index of the narrowest column level holding every attached polymer (of the first
+    `width` columns, where all the attached ones are)."""
+    n = tables.shape[1]
+    att = bonds.attached[: (tables.shape[0] if width is None else width) * n]
+    last_column = jnp.max(jnp.where(att, jnp.arange(att.shape[0]) // n, -1))
+    levels = jnp.asarray(column_levels(tables, config))
+    return jnp.sum(levels > last_column, dtype=jnp.int32) - 1
 
 
 def _dt_cap(config: ChainConfig):
@@ -259,27 +287,28 @@ class KineticsTrial(eqx.Module):
 
 
 def kinetics_trial(
-    bonds, tables, config, u1, dt, loading_block, *, polymer_force=None, u0=None
+    bonds, tables, config, u1, dt, loading_block, *, polymer_force=None, u0=None, width=None
 ) -> KineticsTrial:
     """Advance every polymer's rate integrals to its block's displacement u1 [n] (shared by
     the quasistatic and the dynamic stepper); `loading_block` [n] says which blocks load.
-    `polymer_force` [n, width] (pN): the forces at u1 from the last Newton evaluation,
-    reused so the kinetics evaluate no WLC; `u0` [n]: the step's start, for the log."""
-    width = tables.shape[1]
+    `polymer_force` [w, n] (pN): the forces at u1 from the last Newton evaluation,
+    reused so the kinetics evaluate no WLC; `u0` [n]: the step's start, for the log.
+    `width`: only the first `width` columns of polymers (all the attached ones) advance."""
 
-    def per_slot(a):
-        return slots(jnp.repeat(a[:, None], width, axis=1), tables)
+    def per_block(a):
+        return per_slot(a, tables, width)
 
     trial = trial_step(
         bonds,
         tables,
-        per_slot(u1),
+        per_block(u1),
         dt,
-        per_slot(loading_block),
+        per_block(loading_block),
         config.polymer,
-        force=None if polymer_force is None else slots(polymer_force, tables),
-        extension_start=None if u0 is None else per_slot(u0),
+        force=None if polymer_force is None else polymer_force.reshape(-1),
+        extension_start=None if u0 is None else per_block(u0),
         precision=config.solver.precision,
+        n_active=active_slots(tables, width),
     )
     return KineticsTrial(trial, judge(trial, tables.max_event_blocks, config.solver))
 
@@ -289,7 +318,9 @@ def _per_fibril_block(trial, tables: BondTables, n_blocks: int, values, reduce: 
     "max"), through a one-hot [E, n]: a few thousand operations, where a scatter would be
     a serial loop on a CPU."""
     empty = 0.0 if reduce == "sum" else -jnp.inf
-    block = trial.slots // tables.shape[1]  # padding and unused slots fall past n - 1
+    block = jnp.where(
+        trial.slots < tables.n_slots, trial.slots % n_blocks, n_blocks
+    )  # slot j·n + b
     picked = jnp.where(block[:, None] == jnp.arange(n_blocks), values[:, None], empty)
     return jnp.sum(picked, axis=0) if reduce == "sum" else jnp.max(picked, axis=0)
 
@@ -318,29 +349,32 @@ def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
     return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), settle
 
 
-def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept):
+def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept, width=None):
     """Commit the events (where accepted) and advance the spring history and the energy
     account over the step: (bonds, history, work, dissipated, reaction after the events,
     attached per block)."""
     fib = config.fibril
     bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
-    r_pre = reaction_force(u1, state.history, state.bonds, tables, config)
+    r_pre = reaction_force(u1, state.history, state.bonds, tables, config, width)
     history = update_history(strains(u1, fib), state.history, fib)
-    r_post = reaction_force(u1, history, bonds, tables, config)
+    r_post = reaction_force(u1, history, bonds, tables, config, width)
     work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
     diss = state.dissipated_polymers + kt.trial.dissipated
-    return bonds, history, work, diss, r_post, attached_per_block(bonds, tables)
+    return bonds, history, work, diss, r_post, attached_per_block(bonds, tables, width)
 
 
-def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
-    """One trial step: accepted (and recorded when an output time is due) or rejected."""
+def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) -> QSState:
+    """One trial step: accepted (and recorded when an output time is due) or rejected.
+
+    `width` (static): the polymer columns the step works on; every attached polymer must
+    lie in them (`run_chunk` picks the narrowest of `column_levels` that holds them)."""
     sol, load, fib = config.solver, config.loading, config.fibril
     t1 = jnp.minimum(state.t + state.dt, load.duration)
     dt = t1 - state.t
     # the last step's ruptures move the equilibrium by `settle`; the loading by v·dt
     guess = state.u + state.settle + state.velocity * dt
     guess = guess.at[0].set(load.speed * t1)
-    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config)
+    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config, width)
     u1, converged, iters, finite_blocks = eq.u, eq.converged, eq.iterations, eq.finite
 
     # kinetics at the new displacements; each polymer loads when its block moves forward
@@ -353,6 +387,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         u1 > state.u,
         polymer_force=eq.polymer_force,
         u0=state.u,
+        width=width,
     )
     trial, bad_event, too_coarse = kt.trial, kt.verdicts.bad_event, kt.verdicts.too_coarse
     at_floor = dt <= sol.dt_min * (1 + 1e-9)
@@ -373,7 +408,7 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
     unstable = ~converged & at_floor
 
     bonds, history, work, diss, r_post, att_block = account_step(
-        state, kt, tables, config, u1, t1, accept
+        state, kt, tables, config, u1, t1, accept, width
     )
     relax_energy, settle = relaxation(trial, tables, eq.tangent, fib.n_blocks)
     relax = state.dissipated_relaxation + relax_energy
@@ -395,10 +430,18 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
 
     def record(o):  # the energy account is only needed where it is recorded
         energy = energy_account(
-            u1, history, bonds, tables, config, work, diss, dissipated_relaxation=relax
+            u1,
+            history,
+            bonds,
+            tables,
+            config,
+            work,
+            diss,
+            dissipated_relaxation=relax,
+            width=width,
         )
         return _record(
-            o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC
+            o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC, width
         )
 
     out = jax.lax.cond(write, record, lambda o: o, state.out)
@@ -457,14 +500,26 @@ def step(state: QSState, tables: BondTables, config: ChainConfig) -> QSState:
         n_out=state.n_out + write,
         out=out,
         jumps=jumps,
+        level=_level(bonds, tables, config, width),
     )
 
 
-def run_chunk(state: QSState, tables: BondTables, config: ChainConfig, n_trials: int) -> QSState:
-    """Advance at most `n_trials` trial steps, or to the end of the run."""
+def run_chunk(
+    state: QSState, tables: BondTables, config: ChainConfig, n_trials: int, level=None
+) -> QSState:
+    """Advance at most `n_trials` trial steps, or to the end of the run.
+
+    `level` (static): the steps work on the first `column_levels(...)[level]` polymer
+    columns only, and the chunk also ends as soon as the attached polymers fit a
+    narrower level (the caller goes on with that level's program, from the same step
+    whatever the chunk size, so the numbers do not depend on it). None: every column,
+    never ending early (batches under vmap, whose runs narrow at different steps).
+    """
     stop_at = state.n_trials + n_trials
+    width = None if level is None else column_levels(tables, config)[level]
 
     def cond(s):
-        return running(s, config) & (s.n_trials < stop_at)
+        go = running(s, config) & (s.n_trials < stop_at)
+        return go if level is None else go & (s.level == level)
 
-    return jax.lax.while_loop(cond, lambda s: step(s, tables, config), state)
+    return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width), state)

@@ -18,7 +18,7 @@ import types
 import numpy as np
 
 #: bump when the solver's numbers change, so that old entries are not mistaken for new ones
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 #: per output row, kept up to n_outputs
 CURVE_FIELDS = (

@@ -48,8 +48,9 @@ class SimulationResult(eqx.Module):
     break_time: jax.Array = None  # s, first spring failure in the dynamic phase (NaN: none)
     dynamic_result: jax.Array = None  # RESULTS code of the dynamic phase (-1: none)
     ending: jax.Array = None  # ENDINGS code: how the run ended
-    # every polymer's events (SPEC 3): [M, N+1] slots (blocks × polymers, padded),
-    # column k < N the k-th loop release, column N the end bond; NaN: not (yet)
+    # every polymer's events (SPEC 3): [n·width, N+1], row b·width + j the j-th longest
+    # polymer of block b (padding last), column k < N the k-th loop release, column N
+    # the end bond; NaN: not (yet)
     event_time: jax.Array = None  # s
     event_extension: jax.Array = None  # nm, the block's displacement at the event
     fibril_length: float = eqx.field(static=True, default=2000.0)
@@ -166,11 +167,21 @@ def _to_result(
         if dyn is None
         else jnp.where(active, dyn.result, -1),
         ending=ending,
-        event_time=(state.bonds if dyn is None else dyn.bonds).event_time,
-        event_extension=(state.bonds if dyn is None else dyn.bonds).event_extension,
+        event_time=_block_major((state.bonds if dyn is None else dyn.bonds).event_time, config),
+        event_extension=_block_major(
+            (state.bonds if dyn is None else dyn.bonds).event_extension, config
+        ),
         fibril_length=float(np.ravel(np.asarray(config.fibril.length))[0]),
         block_length=float(np.ravel(np.asarray(config.fibril.block_length))[0]),
     )
+
+
+def _block_major(log, config: ChainConfig):
+    """[..., width·n, K] slot log (slot j·n + b, `chain_tables`) -> [..., n·width, K] by
+    block: row b·width + j is block b's j-th longest polymer."""
+    n, w = config.fibril.n_blocks, config.slots_per_block
+    lead, k = log.shape[:-2], log.shape[-1]
+    return jnp.swapaxes(log.reshape(lead + (w, n, k)), -3, -2).reshape(lead + (n * w, k))
 
 
 def _code(c):
@@ -224,11 +235,24 @@ def _setup(key, config):
     return tables, init_state(tables, config)
 
 
-def _chunk(state, tables, config, n_trials):
-    return run_chunk(state, tables, config, n_trials)
+def _chunk(state, tables, config, n_trials, level=None):
+    return run_chunk(state, tables, config, n_trials, level)
 
 
-_chunk_jit = jax.jit(_chunk, static_argnames=("n_trials",))
+_chunk_jit = jax.jit(_chunk, static_argnames=("n_trials", "level"))
+
+
+def _narrowing_chunk(config, chunk_size, compiled=None):
+    """chunk(state, tables) for one run: the program of the state's column level
+    (`quasistatic.run_chunk`), from `compiled` {level: program} where given."""
+
+    def chunk(s, t):
+        level = int(s.level)
+        if compiled is not None and level in compiled:
+            return compiled[level](s, t, config)
+        return _chunk_jit(s, t, config, n_trials=chunk_size, level=level)
+
+    return chunk
 
 
 def _done(state, config) -> bool:
@@ -431,7 +455,7 @@ def simulate(
         state,
         tables,
         config,
-        lambda s, t: _chunk_jit(s, t, config, n_trials=chunk_size),
+        _narrowing_chunk(config, chunk_size),
         lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
         progress,
         lambda s, t: _dyn_init_jit(s, t, config),
