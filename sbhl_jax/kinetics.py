@@ -416,6 +416,19 @@ def trial_step(
     )
 
 
+def after_reads(accept, trial: Trial, *more):
+    """`accept`, unchanged, made to depend on every value the trial read from the old
+    bond state and that the accept flag does not already depend on (the event slots'
+    log and energy; `more`: the caller's own reads). `commit` writes the bond arrays in place under this flag; XLA
+    copies an array (400 kB a step at paper scale) unless every read of its old values
+    provably comes first, and only a data dependency proves it. Nothing exceeds inf,
+    so the flag's value never changes (not even for a NaN)."""
+    ev = trial.event_values
+    reads = (ev.event_time, ev.event_extension, trial.dissipated, trial.n_regularised, *more)
+    total = sum(jnp.sum(jnp.asarray(r, jnp.float64)) for r in reads)
+    return accept & ~(total > jnp.inf)
+
+
 def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0):
     """The new state: the trial's candidate with its events applied and logged, if `accept`.
 

@@ -18,6 +18,7 @@ from ._validation import is_concrete, require_x64
 from .kinetics import (
     BondState,
     BondTables,
+    after_reads,
     commit,
     init_bonds,
     make_tables,
@@ -195,7 +196,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         v = judge(trial, tables.max_event_blocks, solver)
         too_coarse = v.too_coarse
         at_floor = dt <= solver.dt_min
-        accept = (~too_coarse | at_floor) & trial.finite
+        accept = after_reads((~too_coarse | at_floor) & trial.finite, trial)
         bonds = commit(c.bonds, trial, tables, t1, accept, dt)
         n_att = c.n_attached - jnp.sum(trial.hit_e, dtype=jnp.int32)
         diss = c.dissipated + trial.dissipated

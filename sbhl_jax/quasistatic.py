@@ -35,7 +35,7 @@ from .chain import (
     strains,
 )
 from .fibril import SpringHistory, init_history, update_history
-from .kinetics import BondState, BondTables, commit, init_bonds, trial_step
+from .kinetics import BondState, BondTables, after_reads, commit, init_bonds, trial_step
 from .outcome import RESULTS
 from .step_control import EventVerdicts, judge, next_dt
 
@@ -354,8 +354,9 @@ def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept, width
     account over the step: (bonds, history, work, dissipated, reaction after the events,
     attached per block)."""
     fib = config.fibril
-    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
     r_pre = reaction_force(u1, state.history, state.bonds, tables, config, width)
+    accept = after_reads(accept, kt.trial, r_pre)  # the same flag, after the reads
+    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
     history = update_history(strains(u1, fib), state.history, fib)
     r_post = reaction_force(u1, history, bonds, tables, config, width)
     work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
