@@ -12,7 +12,10 @@ Prints, all timed in this process on this machine:
   worker process per core), cold (workers start and load or compile) and warm;
 - with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
+- with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout").
+
     python benchmarks/bench_chain.py [--repeats 3] [--baseline-repeats 1] [--seeds 8] [--numpy]
+        [--full-width]
 """
 
 import argparse
@@ -74,6 +77,11 @@ def main(argv=None):
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--numpy", action="store_true", help="also time the NumPy baseline")
     ap.add_argument("--seeds", type=int, default=0, help="also time an ensemble of this many seeds")
+    ap.add_argument(
+        "--full-width",
+        action="store_true",
+        help="also time the run stepping every polymer (SolverParams.column_levels = 1)",
+    )
     args = ap.parse_args(argv)
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=args.n_blocks, length=20.0 * args.n_blocks),
@@ -104,6 +112,14 @@ def main(argv=None):
         f"(target <= 5 s); {1e6 * t_run / trials:.0f} us per trial step"
     )
     print(f"polymer-steps/s (trial steps): {n_poly * trials / t_run:.3e}")
+
+    if args.full_width:
+        wide = dataclasses.replace(cfg, solver=dataclasses.replace(sol, column_levels=1))
+        t_wide = statistics.median(timed_run(wide, key)[1] for _ in range(max(args.repeats, 1)))
+        print(
+            f"stepping every polymer (column_levels 1): {t_wide:.2f} s (median of "
+            f"{max(args.repeats, 1)}); narrowing gives {t_wide / t_run:.2f}x"
+        )
 
     if args.baseline_repeats:
         full = dataclasses.replace(cfg, loading=sb.LoadingParams(duration=0.2))

@@ -1,5 +1,6 @@
 """The chain, its quasistatic solver, energy account and drivers (SPEC 5-8)."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -87,6 +88,36 @@ def test_results_identical_for_any_chunk_size():
     for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
+
+
+def test_narrowing_to_the_attached_columns_changes_no_number():
+    """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
+    "Slot layout") give the numbers of steps on every polymer."""
+    from sbhl_jax.simulate import _done, _narrowing_chunk, _setup
+
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+        population=sb.PopulationParams(density=2.0, n_bonds=3),
+        loading=sb.LoadingParams(duration=0.25),
+        solver=sb.SolverParams(dt_max=5e-4),
+    ).resolved()  # 40 polymers a block: levels of 40, 20 and 10 columns
+    full_solver = dataclasses.replace(cfg.solver, column_levels=1)
+    key = jax.random.PRNGKey(4)
+    tables, state = _setup(key, cfg)
+    levels, chunk = [], _narrowing_chunk(cfg, 50)
+    while not _done(state, cfg):
+        levels.append(int(state.level))
+        state = chunk(state, tables)
+    assert levels[0] == 0 and max(levels) == 2  # it did narrow, to the last level
+    narrow = sb.simulate(cfg, key, chunk_size=50)  # the programs compiled above
+    full = sb.simulate(dataclasses.replace(cfg, solver=full_solver), key, chunk_size=50)
+    assert int(narrow.stats["trial_steps"]) == int(full.stats["trial_steps"])
+    for name in ("time", "crack_length", "interface_force", "block_detach_time"):
+        np.testing.assert_allclose(getattr(narrow, name), getattr(full, name), rtol=1e-12)
+    np.testing.assert_allclose(narrow.event_time, full.event_time, rtol=1e-12)
+    np.testing.assert_allclose(
+        narrow.energy["dissipated_polymers"], full.energy["dissipated_polymers"], rtol=1e-12
+    )
 
 
 def test_ensemble_matches_single_runs():

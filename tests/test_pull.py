@@ -1,5 +1,7 @@
 """The pulling driver: adaptivity, convergence, vectorisation, bad input."""
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -157,3 +159,23 @@ def test_bad_input_is_named(params):
         sb.Protocol([0.0, 1.0, 1.0], [0.0, 1.0, 2.0])
     with pytest.raises(RuntimeError, match="max_steps"):
         sb.pull(pop, params, 1e3, 300.0, solver=sb.SolverParams(max_steps=10))
+
+
+def test_pull_on_shrinking_prefixes_changes_no_number(params):
+    """A bundle pull works on the slots (longest first) that hold every attached polymer
+    (MODEL.md, "Slot layout"): the same forces and event log, in the population's order,
+    as a pull that steps every polymer."""
+    from sbhl_jax.kinetics import make_tables
+    from sbhl_jax.pull import slot_prefixes
+
+    pop = sb.sample_population(jax.random.PRNGKey(5), 2000, 4)
+    solver = sb.SolverParams(max_steps=60_000)
+    assert len(slot_prefixes(make_tables(pop), solver.column_levels)) == 4  # 2000, 1008, ...
+    narrow = sb.pull(pop, params, 1e3, 400.0, solver=solver)
+    full = sb.pull(pop, params, 1e3, 400.0, solver=dataclasses.replace(solver, column_levels=1))
+    assert int(narrow.n_trials) == int(full.n_trials)
+    np.testing.assert_allclose(narrow.force, full.force, rtol=1e-12, atol=1e-9)
+    for name in ("time", "extension", "force"):
+        a, b = getattr(narrow.events, name), getattr(full.events, name)
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b))
+        np.testing.assert_allclose(a, b, rtol=1e-12)
