@@ -187,11 +187,6 @@ def per_slot(per_block, tables: BondTables, width: int | None = None):
     return jnp.broadcast_to(per_block, (w, n)).reshape(-1)
 
 
-def per_block(slot_values, tables: BondTables, width: int | None = None):
-    """[M] (or a prefix of whole columns) slot values -> [n, w] by block (the results' layout)."""
-    return jnp.swapaxes(_columns(slot_values, tables, width), 0, 1)
-
-
 def polymer_force_tangent(u, bonds: BondState, tables: BondTables, params, width=None):
     """Force (pN) and tangent (pN/nm) of the polymers of the first `width` columns,
     [w, n], at block displacements u [n]."""

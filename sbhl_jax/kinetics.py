@@ -416,13 +416,21 @@ def trial_step(
     )
 
 
+def narrowest(attached, bounds: tuple):
+    """Index of the last of `bounds` (slot counts, decreasing) that still holds every
+    attached slot of `attached` (a prefix of the slots: all attached ones lie in it)."""
+    last = jnp.max(jnp.where(attached, jnp.arange(attached.shape[0]), -1))
+    return jnp.sum(jnp.asarray(bounds) > last, dtype=jnp.int32) - 1
+
+
 def after_reads(accept, trial: Trial, *more):
     """`accept`, unchanged, made to depend on every value the trial read from the old
     bond state and that the accept flag does not already depend on (the event slots'
-    log and energy; `more`: the caller's own reads). `commit` writes the bond arrays in place under this flag; XLA
-    copies an array (400 kB a step at paper scale) unless every read of its old values
-    provably comes first, and only a data dependency proves it. Nothing exceeds inf,
-    so the flag's value never changes (not even for a NaN)."""
+    log and energy; `more`: the caller's own reads). `commit` writes the bond arrays
+    in place under this flag; XLA copies an array (400 kB a step at paper scale)
+    unless every read of its old values provably comes first, and only a data
+    dependency proves it. Nothing exceeds inf, so the flag's value never changes (not
+    even for a NaN)."""
     ev = trial.event_values
     reads = (ev.event_time, ev.event_extension, trial.dissipated, trial.n_regularised, *more)
     total = sum(jnp.sum(jnp.asarray(r, jnp.float64)) for r in reads)

@@ -22,6 +22,7 @@ from .kinetics import (
     commit,
     init_bonds,
     make_tables,
+    narrowest,
     polymer_forces,
     trial_step,
 )
@@ -125,14 +126,6 @@ def slot_prefixes(tables: BondTables, levels: int) -> tuple:
     return tuple(out)
 
 
-def _level(bonds: BondState, prefixes: tuple, n_active: int):
-    """Index of the shortest prefix holding every attached polymer (all of them lie in
-    the first `n_active` slots)."""
-    att = bonds.attached[:n_active]
-    last = jnp.max(jnp.where(att, jnp.arange(n_active), -1))
-    return jnp.sum(jnp.asarray(prefixes) > last, dtype=jnp.int32) - 1
-
-
 def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
     dtype = tables.contour_length.dtype
     t0 = protocol.times[0]
@@ -171,7 +164,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         out_force=buf(f0),
         out_attached=buf(n_att0, jnp.int32),
         out_dissipated=buf(0.0),
-        level=_level(bonds0, prefixes, tables.n_slots),
+        level=narrowest(bonds0.attached, prefixes),
     )
     t_end = protocol.end_time
 
@@ -238,7 +231,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             out_force=rec(c.out_force, trial.force_after),
             out_attached=rec(c.out_attached, n_att),
             out_dissipated=rec(c.out_dissipated, diss),
-            level=_level(bonds, prefixes, n_active),
+            level=narrowest(bonds.attached[:n_active], prefixes),
         )
 
     c = carry

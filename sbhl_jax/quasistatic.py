@@ -35,7 +35,15 @@ from .chain import (
     strains,
 )
 from .fibril import SpringHistory, init_history, update_history
-from .kinetics import BondState, BondTables, after_reads, commit, init_bonds, trial_step
+from .kinetics import (
+    BondState,
+    BondTables,
+    after_reads,
+    commit,
+    init_bonds,
+    narrowest,
+    trial_step,
+)
 from .outcome import RESULTS
 from .step_control import EventVerdicts, judge, next_dt
 
@@ -256,11 +264,8 @@ def column_levels(tables: BondTables, config: ChainConfig) -> tuple:
 def _level(bonds: BondState, tables: BondTables, config: ChainConfig, width=None):
     """Index of the narrowest column level holding every attached polymer (of the first
     `width` columns, where all the attached ones are)."""
-    n = tables.shape[1]
-    att = bonds.attached[: (tables.shape[0] if width is None else width) * n]
-    last_column = jnp.max(jnp.where(att, jnp.arange(att.shape[0]) // n, -1))
-    levels = jnp.asarray(column_levels(tables, config))
-    return jnp.sum(levels > last_column, dtype=jnp.int32) - 1
+    bounds = tuple(active_slots(tables, w) for w in column_levels(tables, config))
+    return narrowest(bonds.attached[: active_slots(tables, width)], bounds)
 
 
 def _dt_cap(config: ChainConfig):
@@ -295,18 +300,18 @@ def kinetics_trial(
     reused so the kinetics evaluate no WLC; `u0` [n]: the step's start, for the log.
     `width`: only the first `width` columns of polymers (all the attached ones) advance."""
 
-    def per_block(a):
+    def to_slots(a):
         return per_slot(a, tables, width)
 
     trial = trial_step(
         bonds,
         tables,
-        per_block(u1),
+        to_slots(u1),
         dt,
-        per_block(loading_block),
+        to_slots(loading_block),
         config.polymer,
         force=None if polymer_force is None else polymer_force.reshape(-1),
-        extension_start=None if u0 is None else per_block(u0),
+        extension_start=None if u0 is None else to_slots(u0),
         precision=config.solver.precision,
         n_active=active_slots(tables, width),
     )
@@ -318,9 +323,8 @@ def _per_fibril_block(trial, tables: BondTables, n_blocks: int, values, reduce: 
     "max"), through a one-hot [E, n]: a few thousand operations, where a scatter would be
     a serial loop on a CPU."""
     empty = 0.0 if reduce == "sum" else -jnp.inf
-    block = jnp.where(
-        trial.slots < tables.n_slots, trial.slots % n_blocks, n_blocks
-    )  # slot j·n + b
+    # slot j·n + b is in block b; unused event slots (n_slots) fall past n - 1
+    block = jnp.where(trial.slots < tables.n_slots, trial.slots % n_blocks, n_blocks)
     picked = jnp.where(block[:, None] == jnp.arange(n_blocks), values[:, None], empty)
     return jnp.sum(picked, axis=0) if reduce == "sum" else jnp.max(picked, axis=0)
 
