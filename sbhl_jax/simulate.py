@@ -339,8 +339,9 @@ def _drive(state, tables, config, chunk, progress, done=_done, show=_progress, s
     """Call the jitted `chunk(state, tables)` until every run has ended (`save(state)` after each)."""
     started = _time.perf_counter()
     if progress:
-        # the first chunk compiles the program (seconds, silent otherwise); later calls reuse it
-        sys.stderr.write("compiling (first chunk; later chunks and seeds reuse it) ...")
+        # the first chunk compiles the program (seconds, silent otherwise); later calls reuse
+        # it, and each narrower column level compiles when the run first reaches it
+        sys.stderr.write("compiling (first chunk; narrower column levels when reached) ...")
         sys.stderr.flush()
     first = True
     while not done(state, config):
