@@ -141,6 +141,9 @@ class SolverParams(eqx.Module):
     # columns, a pull's slots, longest polymers first), each step working on the fewest
     # that hold every attached polymer (MODEL.md, "Slot layout"); 1: always every polymer
     column_levels: int = eqx.field(default=4, static=True)
+    # no level narrower than this many polymer slots: below it a step's fixed cost
+    # dominates and another compiled program costs more than it saves (tests lower it)
+    min_level_slots: int = eqx.field(default=4096, static=True)
 
     def __check_init__(self):
         check_choice("SolverParams", "step_control", self.step_control, STEP_CONTROLS)
@@ -168,6 +171,7 @@ class SolverParams(eqx.Module):
         check_int("SolverParams", "newton_max_iter", self.newton_max_iter, 1)
         check_int("SolverParams", "max_event_blocks", self.max_event_blocks, 1)
         check_int("SolverParams", "column_levels", self.column_levels, 1)
+        check_int("SolverParams", "min_level_slots", self.min_level_slots, 1)
         if self.max_steps < 2:
             raise ValueError(f"SolverParams.max_steps must be >= 2, got {self.max_steps}")
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):

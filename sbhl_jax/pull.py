@@ -116,13 +116,16 @@ def _longest_first(tables: BondTables):
     return eqx.tree_at(fields, tables, tuple(a[order] for a in fields(tables))), jnp.argsort(order)
 
 
-def slot_prefixes(tables: BondTables, levels: int) -> tuple:
+def slot_prefixes(tables: BondTables, solver: SolverParams) -> tuple:
     """The slot counts the steps are compiled for: all slots, then halvings rounded up to
-    whole event blocks, `levels` in all (fewer where halving stops paying)."""
+    whole event blocks, `solver.column_levels` in all, none below `min_level_slots`."""
     m, c = tables.n_slots, tables.block_size
     out = [m]
-    while len(out) < levels and out[-1] >= 16 * c:
-        out.append(-(-out[-1] // (2 * c)) * c)
+    while len(out) < solver.column_levels and out[-1] >= 2 * c:
+        half = -(-out[-1] // (2 * c)) * c
+        if half < solver.min_level_slots:
+            break
+        out.append(half)
     return tuple(out)
 
 
@@ -135,7 +138,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
     # the next); the event log comes back in the population's own order
     by_length, inverse = _longest_first(tables)
     original, tables = tables, by_length
-    prefixes = slot_prefixes(tables, solver.column_levels)
+    prefixes = slot_prefixes(tables, solver)
     bonds0 = init_bonds(tables, params, x0)
     n = solver.max_steps
     f0 = jnp.sum(polymer_forces(x0, bonds0, params))

@@ -252,12 +252,15 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
 
 def column_levels(tables: BondTables, config: ChainConfig) -> tuple:
     """The widths (polymer columns per block) the step program is compiled for: the full
-    width, then halved, `SolverParams.column_levels` widths in all, none below 8
-    (MODEL.md, "Slot layout"). One compiled chunk program each."""
-    width = tables.shape[0]
+    width, then halved, `SolverParams.column_levels` widths in all, none below 8 columns
+    or `min_level_slots` slots (MODEL.md, "Slot layout"). One compiled chunk program each."""
+    (width, n), sol = tables.shape, config.solver
     levels = [width]
-    while len(levels) < config.solver.column_levels and levels[-1] >= 16:
-        levels.append(-(-levels[-1] // 2))
+    while len(levels) < sol.column_levels and levels[-1] >= 16:
+        half = -(-levels[-1] // 2)
+        if half * n < sol.min_level_slots:
+            break
+        levels.append(half)
     return tuple(levels)
 
 

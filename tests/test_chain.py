@@ -99,7 +99,7 @@ def test_narrowing_to_the_attached_columns_changes_no_number():
         fibril=sb.FibrilParams(n_blocks=8, length=160.0),
         population=sb.PopulationParams(density=2.0, n_bonds=3),
         loading=sb.LoadingParams(duration=0.25),
-        solver=sb.SolverParams(dt_max=5e-4),
+        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),  # narrow even this chain
     ).resolved()  # 40 polymers a block: levels of 40, 20 and 10 columns
     full_solver = dataclasses.replace(cfg.solver, column_levels=1)
     key = jax.random.PRNGKey(4)
@@ -109,7 +109,10 @@ def test_narrowing_to_the_attached_columns_changes_no_number():
         levels.append(int(state.level))
         state = chunk(state, tables)
     assert levels[0] == 0 and max(levels) == 2  # it did narrow, to the last level
-    narrow = sb.simulate(cfg, key, chunk_size=50)  # the programs compiled above
+    # other chunk boundaries, the same steps: each level is left at the same step
+    narrow = sb.simulate(cfg, key, chunk_size=37)
+    assert int(narrow.stats["trial_steps"]) == int(state.n_trials)
+    np.testing.assert_array_equal(narrow.block_detach_time, state.block_detach_time)
     full = sb.simulate(dataclasses.replace(cfg, solver=full_solver), key, chunk_size=50)
     assert int(narrow.stats["trial_steps"]) == int(full.stats["trial_steps"])
     for name in ("time", "crack_length", "interface_force", "block_detach_time"):

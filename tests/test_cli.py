@@ -353,7 +353,9 @@ def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, caps
     )  # fmt: skip
     assert rep["variant"] == "hierarchical+offset" and rep["uncertainty_method"] == "bootstrap"
     assert rep["bootstrap"]["n_resamples"] == 3
-    assert rep["cross_validation"]["folds"] == 3 and 0.0 <= rep["cross_validation"]["ks_pit"][1] <= 1.0
+    assert (
+        rep["cross_validation"]["folds"] == 3 and 0.0 <= rep["cross_validation"]["ks_pit"][1] <= 1.0
+    )
     assert rep["persistence_length_spread_log"] > 0.0
     assert (out / "overlay.png").exists()
     assert "cross-validated PIT" in capsys.readouterr().out

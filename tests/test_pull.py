@@ -169,8 +169,8 @@ def test_pull_on_shrinking_prefixes_changes_no_number(params):
     from sbhl_jax.pull import slot_prefixes
 
     pop = sb.sample_population(jax.random.PRNGKey(5), 2000, 4)
-    solver = sb.SolverParams(max_steps=60_000)
-    assert len(slot_prefixes(make_tables(pop), solver.column_levels)) == 4  # 2000, 1008, ...
+    solver = sb.SolverParams(max_steps=60_000, min_level_slots=1)  # narrow even this bundle
+    assert len(slot_prefixes(make_tables(pop), solver)) == 4  # 2016, 1024, 512, 256
     narrow = sb.pull(pop, params, 1e3, 400.0, solver=solver)
     full = sb.pull(pop, params, 1e3, 400.0, solver=dataclasses.replace(solver, column_levels=1))
     assert int(narrow.n_trials) == int(full.n_trials)
