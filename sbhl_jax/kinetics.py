@@ -113,8 +113,11 @@ class BondState(eqx.Module):
     attached: jax.Array  # [M] bool, end bond intact (and slot exists)
     integral_s: jax.Array  # [M] I_s, Eq. (A1.7)
     integral_e: jax.Array  # [M] I_e, Eq. (A1.8)
-    rate_s: jax.Array  # [M] 1/s, integrand of I_s at the current state
-    rate_e: jax.Array  # [M] 1/s, integrand of I_e at the current state
+    # [M] 1/s, integrands of I_s and I_e at the current state, in the Bell kernel's
+    # precision (float32 under "mixed": they are float32 values, and half the bytes
+    # of four of a step's polymer-sized passes); the integrals add them in float64
+    rate_s: jax.Array
+    rate_e: jax.Array
     theta_now: jax.Array  # [M] threshold of the next sacrificial event
     event_time: jax.Array  # [M, N+1] s: k-th loop release, last column the end bond; NaN: none
     event_extension: jax.Array  # [M, N+1] nm, extension at those events
@@ -203,24 +206,39 @@ def _gather_last(table, index):
     return jnp.take_along_axis(table, idx, axis=-1)[..., 0]
 
 
-def init_bonds(tables: BondTables, params: PolymerParams, extension=0.0) -> BondState:
-    """All bonds intact, integrals zero, at `extension` (nm; scalar or [M])."""
+def rate_dtype(precision: str):
+    """The dtype of the stored Bell integrands (`BondState.rate_s`, `rate_e`) under
+    `precision` ("float64" or "mixed"): the kernel's own."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return jnp.float32 if precision == "mixed" else jnp.float64
+
+
+def init_bonds(
+    tables: BondTables, params: PolymerParams, extension=0.0, precision: str = "float64"
+) -> BondState:
+    """All bonds intact, integrals zero, at `extension` (nm; scalar or [M]).
+
+    `precision` ("float64" or "mixed") is the kinetics kernel's (`SolverParams.precision`):
+    the integrands are evaluated and stored in it, as every step does."""
+    kernel = rate_dtype(precision)
     lc = tables.contour_length
     la = lc - jnp.sum(tables.hidden_lengths, axis=-1)
     n_intact = tables.n_bonds
     attached = tables.exists
     x = jnp.broadcast_to(jnp.asarray(extension, dtype=lc.dtype), lc.shape)
-    force = jnp.where(attached, wlc_force(x, la, params), 0.0)
+    force = jnp.where(attached, wlc_force(x, la, params), 0.0).astype(kernel)
     k = tables.hidden_lengths.shape[-1] + 1
     nan = jnp.full(lc.shape + (k,), jnp.nan)
+    g_s = sacrificial_rate(force, n_intact, lc.astype(kernel), params)
     return BondState(
         available_length=la,
         n_intact=n_intact,
         attached=attached,
         integral_s=jnp.zeros_like(lc),
         integral_e=jnp.zeros_like(lc),
-        rate_s=jnp.where(attached, sacrificial_rate(force, n_intact, lc, params), 0.0),
-        rate_e=jnp.where(attached, k_end(force, params), 0.0),
+        rate_s=jnp.where(attached, g_s, 0.0).astype(kernel),
+        rate_e=jnp.where(attached, k_end(force, params), 0.0).astype(kernel),
         theta_now=_gather_last(tables.theta_s, jnp.zeros_like(n_intact)),
         event_time=nan,
         event_extension=nan,
@@ -254,7 +272,8 @@ def trial_step(
     the caller (the last Newton evaluation): the kernel then evaluates no WLC.
     `extension_start` (nm) is the extension at the step's start, for the event
     log's interpolation. `precision` ("float64" or "mixed") is the arithmetic of
-    the Bell factors; the rate integrals are float64 either way. `n_active`
+    the Bell factors, and the dtype the state's integrands are kept in (`init_bonds`
+    with the same `precision` makes the state); the rate integrals are float64 either way. `n_active`
     (static, a multiple of the event block size): only the first P = n_active
     slots are advanced, the caller guaranteeing that every slot past them is
     detached (whose integrals and rates are frozen anyway, so the result is the
@@ -274,7 +293,13 @@ def trial_step(
     state = jax.tree.map(lambda a: a[:m], state)
     la = state.available_length
     dtype = la.dtype
-    kernel = jnp.float32 if precision == "mixed" else dtype
+    kernel = rate_dtype(precision)
+    if state.rate_s.dtype != kernel or state.rate_e.dtype != kernel:
+        raise ValueError(
+            f"trial_step: the state's integrands are {state.rate_s.dtype}, precision "
+            f"{precision!r} keeps them {jnp.dtype(kernel)} (make the state with "
+            f"init_bonds(..., precision={precision!r}))"
+        )
     x = jnp.broadcast_to(jnp.asarray(extension, dtype), la.shape)
     x0 = (
         x
@@ -284,11 +309,11 @@ def trial_step(
     active = state.attached & jnp.broadcast_to(loading, la.shape)
 
     def rates(f, nb, att, lc_):
-        """(g_s, g_e) in float64 from forces f: the Bell factors in the kernel's precision."""
+        """(g_s, g_e) in the kernel's precision from forces f."""
         fk = f.astype(kernel)
-        g_s = sacrificial_rate(fk, nb, lc_.astype(kernel), params).astype(dtype)
-        g_e = k_end(fk, params).astype(dtype)
-        return jnp.where(att, g_s, 0.0), jnp.where(att, g_e, 0.0)
+        g_s = sacrificial_rate(fk, nb, lc_.astype(kernel), params)
+        g_e = k_end(fk, params)
+        return jnp.where(att, g_s, 0.0).astype(kernel), jnp.where(att, g_e, 0.0).astype(kernel)
 
     # dense part: every slot, every step (kept lean: it sets the throughput)
     if force is None:
@@ -299,12 +324,15 @@ def trial_step(
     else:
         f1 = jnp.broadcast_to(jnp.asarray(force, dtype), la.shape)
     g1_s, g1_e = rates(f1, state.n_intact, state.attached, lc)
-    i_s = jnp.where(active, state.integral_s + 0.5 * (state.rate_s + g1_s) * dt, state.integral_s)
-    i_e = jnp.where(active, state.integral_e + 0.5 * (state.rate_e + g1_e) * dt, state.integral_e)
+    # the trapezoids in float64 (a float32 sum of the two integrands would round)
+    g0_s, g0_e = state.rate_s.astype(dtype), state.rate_e.astype(dtype)
+    g1_s64, g1_e64 = g1_s.astype(dtype), g1_e.astype(dtype)
+    i_s = jnp.where(active, state.integral_s + 0.5 * (g0_s + g1_s64) * dt, state.integral_s)
+    i_e = jnp.where(active, state.integral_e + 0.5 * (g0_e + g1_e64) * dt, state.integral_e)
     # one dense event flag: which of the two it is gets worked out on the event slots
     # alone (a flag per kind would be two more polymer-sized passes)
     ev = active & (((state.n_intact > 0) & (i_s >= state.theta_now)) | (i_e >= tables.theta_e[:m]))
-    corr = jnp.maximum(jnp.abs(g1_s - state.rate_s), jnp.abs(g1_e - state.rate_e)) * (0.5 * dt)
+    corr = jnp.maximum(jnp.abs(g1_s64 - g0_s), jnp.abs(g1_e64 - g0_e)) * (0.5 * dt)
     corr = jnp.where(active & ~ev, corr, 0.0)
     # a non-finite integral makes the error infinite, and a non-finite force the total
     # force: two reductions the step needs anyway say whether everything is finite (a

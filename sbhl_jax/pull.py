@@ -139,7 +139,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
     by_length, inverse = _longest_first(tables)
     original, tables = tables, by_length
     prefixes = slot_prefixes(tables, solver)
-    bonds0 = init_bonds(tables, params, x0)
+    bonds0 = init_bonds(tables, params, x0, solver.precision)
     n = solver.max_steps
     f0 = jnp.sum(polymer_forces(x0, bonds0, params))
     n_att0 = jnp.sum(bonds0.attached, dtype=jnp.int32)

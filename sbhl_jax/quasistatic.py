@@ -202,7 +202,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
     n = config.fibril.n_blocks
     dtype = tables.contour_length.dtype
     u = jnp.zeros((n,), dtype)
-    bonds = init_bonds(tables, config.polymer, 0.0)
+    bonds = init_bonds(tables, config.polymer, 0.0, config.solver.precision)
     history = init_history(n - 1, dtype)
     t_out = n_outputs(config)
     out = Outputs(

@@ -143,14 +143,38 @@ def test_trial_reports_any_non_finite_integral_or_force(field):
     pop = sb.sample_population(jax.random.PRNGKey(1), 64, 4)
     tables = sb.make_tables(pop)
     params = sb.PolymerParams()
-    bonds = sb.init_bonds(tables, params, 30.0)
-    assert bool(sb.trial_step(bonds, tables, 30.5, 1e-4, True, params).finite)
-    extension = 30.5
-    if field is None:  # a non-finite extension for one slot: a non-finite force
-        extension = jnp.full(tables.n_slots, 30.5).at[5].set(jnp.nan)
-    else:
-        bad = getattr(bonds, field).at[5].set(jnp.inf if field.startswith("rate") else jnp.nan)
-        bonds = eqx.tree_at(lambda b: getattr(b, field), bonds, bad)
     for precision in ("float64", "mixed"):
+        bonds = sb.init_bonds(tables, params, 30.0, precision)
+        ok = sb.trial_step(bonds, tables, 30.5, 1e-4, True, params, precision=precision)
+        assert bool(ok.finite), precision
+        extension = 30.5
+        if field is None:  # a non-finite extension for one slot: a non-finite force
+            extension = jnp.full(tables.n_slots, 30.5).at[5].set(jnp.nan)
+        else:
+            bad = getattr(bonds, field).at[5].set(jnp.inf if field.startswith("rate") else jnp.nan)
+            bonds = eqx.tree_at(lambda b: getattr(b, field), bonds, bad)
         trial = sb.trial_step(bonds, tables, extension, 1e-4, True, params, precision=precision)
         assert not bool(trial.finite), (field, precision)
+
+
+def test_integrands_are_kept_in_the_kernels_precision():
+    # "mixed" keeps the Bell integrands in float32 (the values its float32 kernel makes),
+    # the integrals in float64; a state made for the other precision is refused by name
+    pop = sb.sample_population(jax.random.PRNGKey(2), 64, 4)
+    tables = sb.make_tables(pop)
+    params = sb.PolymerParams()
+    b64 = sb.init_bonds(tables, params, 30.0, "float64")
+    b32 = sb.init_bonds(tables, params, 30.0, "mixed")
+    assert b64.rate_s.dtype == b64.rate_e.dtype == jnp.float64
+    assert b32.rate_s.dtype == b32.rate_e.dtype == jnp.float32
+    assert b32.integral_s.dtype == b32.integral_e.dtype == jnp.float64
+    for precision, bonds in (("float64", b64), ("mixed", b32)):
+        # the state's integrands are what the step's kernel gives from the same forces
+        f = sb.polymer_forces(30.0, bonds, params)
+        same = sb.trial_step(bonds, tables, 30.0, 1e-4, True, params, force=f, precision=precision)
+        np.testing.assert_array_equal(same.state.rate_s, bonds.rate_s)
+        np.testing.assert_array_equal(same.state.rate_e, bonds.rate_e)
+        assert same.state.rate_s.dtype == bonds.rate_s.dtype
+        assert same.state.integral_s.dtype == jnp.float64
+    with pytest.raises(ValueError, match=r"integrands are float64.*precision='mixed'"):
+        sb.trial_step(b64, tables, 30.5, 1e-4, True, params, precision="mixed")
