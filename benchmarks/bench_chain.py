@@ -19,6 +19,7 @@ Prints, all timed in this process on this machine:
 """
 
 import argparse
+import concurrent.futures
 import dataclasses
 import pathlib
 import statistics
@@ -32,7 +33,13 @@ jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.quasistatic import column_levels  # noqa: E402
-from sbhl_jax.simulate import _chunk_jit, _drive, _narrowing_chunk, _setup, _to_result  # noqa: E402
+from sbhl_jax.simulate import (  # noqa: E402
+    _drive,
+    _narrowing_chunk,
+    _setup,
+    _to_result,
+    compile_levels,
+)
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from fixed_step_reference import fixed_step_run, summary  # noqa: E402
@@ -45,14 +52,15 @@ METRICS = ("peak_f_avg", "initiation_time", "critical_length", "stable_speed", "
 
 def timed_run(cfg, key, chunk=4000):
     """(compile s, run s, result) of one quasistatic run through the library's driver;
-    the compile time is the setup and every column level's program."""
+    the compile time is the setup and every column level's program, compiled as
+    `simulate` compiles them (side by side, a thread per core: `compile_levels`)."""
     t0 = time.perf_counter()
     tables, state = _setup(key, cfg)
     jax.block_until_ready(state)
-    compiled = {
-        k: _chunk_jit.lower(state, tables, cfg, n_trials=chunk, level=k).compile()
-        for k in range(len(column_levels(tables, cfg)))
-    }
+    n_threads = min(len(parallel._usable_cores()), len(column_levels(tables, cfg)))
+    with concurrent.futures.ThreadPoolExecutor(n_threads) as pool:
+        futures = compile_levels(state, tables, cfg, chunk, pool)
+        compiled = {k: f.result() for k, f in futures.items()}
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     drive = _narrowing_chunk(cfg, chunk, compiled)

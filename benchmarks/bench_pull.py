@@ -27,7 +27,9 @@ def main(argv=None):
     ap.add_argument("--n-bonds", type=int, default=8)
     ap.add_argument("--speed", type=float, default=1e3)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--precision", default="mixed", help='SolverParams.precision ("mixed" or "float64")')
+    ap.add_argument(
+        "--precision", default="mixed", help='SolverParams.precision ("mixed" or "float64")'
+    )
     args = ap.parse_args(argv)
 
     params = sb.PolymerParams()
@@ -61,7 +63,9 @@ def main(argv=None):
         f"steps: {steps} accepted, {trials - steps} rejected, {int(res.n_forced)} forced at dt_min"
     )
     print(f"compile time: {t_compile:.2f} s")
-    print(f"run time (median of {args.repeat}): {best:.3f} s ({', '.join(f'{r:.2f}' for r in runs)})")
+    print(
+        f"run time (median of {args.repeat}): {best:.3f} s ({', '.join(f'{r:.2f}' for r in runs)})"
+    )
     print(f"polymer-steps/s (trial steps):    {p * trials / best:.3e}")
     print(f"polymer-steps/s (accepted steps): {p * steps / best:.3e}")
     print("target (issue 12): 2.0e+08 polymer-steps/s")

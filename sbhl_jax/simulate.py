@@ -7,6 +7,7 @@ often control comes back to Python: the step sequence is the same.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import sys
 import time as _time
@@ -16,13 +17,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import dynamic
+from . import dynamic, parallel
 from ._validation import require_x64
 from .chain import ChainConfig, chain_tables
 from .checkpoint import open_checkpoint
 from .dynamic import DynState
 from .outcome import ENDINGS, FAILURES, RESULTS
-from .quasistatic import ENERGY_FIELDS, QSState, init_state, run_chunk
+from .quasistatic import ENERGY_FIELDS, QSState, column_levels, init_state, run_chunk
 
 
 class SimulationResult(eqx.Module):
@@ -244,15 +245,36 @@ _chunk_jit = jax.jit(_chunk, static_argnames=("n_trials", "level"))
 
 def _narrowing_chunk(config, chunk_size, compiled=None):
     """chunk(state, tables) for one run: the program of the state's column level
-    (`quasistatic.run_chunk`), from `compiled` {level: program} where given."""
+    (`quasistatic.run_chunk`), from `compiled` {level: program, or a future of one}
+    where given."""
 
     def chunk(s, t):
         level = int(s.level)
         if compiled is not None and level in compiled:
-            return compiled[level](s, t, config)
+            program = compiled[level]
+            if isinstance(program, concurrent.futures.Future):
+                program = program.result()
+            return program(s, t, config)
         return _chunk_jit(s, t, config, n_trials=chunk_size, level=level)
 
     return chunk
+
+
+def compile_levels(state, tables, config, chunk_size, executor):
+    """{level: future of its compiled chunk program} for the state's column level and
+    every narrower one, compiled on `executor`'s threads, the state's own first.
+
+    A run to full detachment passes through every level, and compiling them one by one
+    as it reaches them kept one core idle: XLA compiles a program on about 1.2 cores.
+    Submitted together, on a pool of one thread per core, they compile side by side
+    and beside the run's first chunks (README, "Performance")."""
+    first = int(state.level)
+    n_levels = len(column_levels(tables, config))
+
+    def build(k):
+        return _chunk_jit.lower(state, tables, config, n_trials=chunk_size, level=k).compile()
+
+    return {k: executor.submit(build, k) for k in range(first, n_levels)}
 
 
 def _done(state, config) -> bool:
@@ -340,8 +362,9 @@ def _drive(state, tables, config, chunk, progress, done=_done, show=_progress, s
     started = _time.perf_counter()
     if progress:
         # the first chunk compiles the program (seconds, silent otherwise); later calls reuse
-        # it, and each narrower column level compiles when the run first reaches it
-        sys.stderr.write("compiling (first chunk; narrower column levels when reached) ...")
+        # it, and the narrower column levels compile beside the run (`compile_levels`) or,
+        # in a one-core process, when the run first reaches them
+        sys.stderr.write("compiling (first chunk) ...")
         sys.stderr.flush()
     first = True
     while not done(state, config):
@@ -375,11 +398,10 @@ def _run(state, tables, config, qs_chunk, dyn_chunk, progress, dyn_init, ckpt=No
     """The quasistatic phase, then the dynamic one where it is wanted (SPEC 7);
     `dyn_init(state, tables)` starts the dynamic phase from the quasistatic state.
 
-    With a `Checkpoint`, each phase starts from its saved state, if any, and saves after
-    every chunk; the dynamic phase's start is recomputed from the final quasistatic state."""
+    With a `Checkpoint`, each phase saves after every chunk; `state` is the quasistatic
+    phase's start (the caller has restored it), the dynamic phase starts from its saved
+    state, if any, or is recomputed from the final quasistatic state."""
     save = {} if ckpt is None else {p: ckpt.saver(p) for p in ("quasistatic", "dynamic")}
-    if ckpt is not None:
-        state = ckpt.restore("quasistatic", state)
     if config.dynamic.mode != "dynamic":
         state = _drive(state, tables, config, qs_chunk, progress, save=save.get("quasistatic"))
     if not _wants_dynamic(state, config):
@@ -452,16 +474,32 @@ def simulate(
     key = jax.random.PRNGKey(0) if key is None else key
     ckpt = None if checkpoint is None else open_checkpoint(checkpoint, config, key)
     tables, state = _setup(key, config)
-    state, dyn = _run(
-        state,
-        tables,
-        config,
-        _narrowing_chunk(config, chunk_size),
-        lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
-        progress,
-        lambda s, t: _dyn_init_jit(s, t, config),
-        ckpt=ckpt,
+    if ckpt is not None:
+        state = ckpt.restore("quasistatic", state)
+    n_cores = len(parallel._usable_cores())
+    levels = len(column_levels(tables, config)) - int(state.level)
+    # narrower levels compile on spare cores while the run starts (`compile_levels`);
+    # a one-core process (an ensemble worker) compiles each when it reaches it
+    pool = (
+        concurrent.futures.ThreadPoolExecutor(min(n_cores, levels), "sbhl-compile")
+        if n_cores > 1 and levels > 1
+        else None
     )
+    programs = None if pool is None else compile_levels(state, tables, config, chunk_size, pool)
+    try:
+        state, dyn = _run(
+            state,
+            tables,
+            config,
+            _narrowing_chunk(config, chunk_size, programs),
+            lambda s, t: _dyn_chunk_jit(s, t, config, n_trials=chunk_size),
+            progress,
+            lambda s, t: _dyn_init_jit(s, t, config),
+            ckpt=ckpt,
+        )
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
     res = _to_result(state, config, dyn)
     if throw:
         _raise_on_failure(res, state, dyn)

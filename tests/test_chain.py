@@ -383,3 +383,30 @@ def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
         k = int(run.n_outputs)
         w = float(run.energy["external_work"][k - 1])
         assert abs(float(run.energy["balance_error"][k - 1])) <= 1e-3 * w
+
+
+def test_levels_compile_side_by_side_from_the_states_own():
+    """`simulate` compiles the state's column level and every narrower one on a thread
+    pool (`compile_levels`); a state already narrowed (a resumed run) skips the wider."""
+    import concurrent.futures
+
+    import equinox as eqx
+
+    from sbhl_jax.simulate import _chunk_jit, _setup, compile_levels
+
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
+        population=sb.PopulationParams(density=2.0, n_bonds=3),
+        loading=sb.LoadingParams(duration=0.25),
+        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),
+    ).resolved()  # levels of 40, 20 and 10 columns
+    tables, state = _setup(jax.random.PRNGKey(4), cfg)
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        assert sorted(compile_levels(state, tables, cfg, 50, pool)) == [0, 1, 2]
+        narrowed = eqx.tree_at(lambda s: s.level, state, jnp.asarray(1, state.level.dtype))
+        programs = compile_levels(narrowed, tables, cfg, 50, pool)
+        assert sorted(programs) == [1, 2]
+        out = programs[1].result()(narrowed, tables, cfg)
+    ref = _chunk_jit(narrowed, tables, cfg, n_trials=50, level=1)
+    np.testing.assert_array_equal(out.block_detach_time, ref.block_detach_time)
+    assert int(out.n_trials) == int(ref.n_trials)
