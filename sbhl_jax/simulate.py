@@ -479,10 +479,12 @@ def simulate(
     n_cores = len(parallel._usable_cores())
     levels = len(column_levels(tables, config)) - int(state.level)
     # narrower levels compile on spare cores while the run starts (`compile_levels`);
-    # a one-core process (an ensemble worker) compiles each when it reaches it
+    # a one-core process (an ensemble worker) compiles each when it reaches it, and a
+    # run with no quasistatic steps left (mode "dynamic", a finished checkpoint) none
+    steps_left = config.dynamic.mode != "dynamic" and not _done(state, config)
     pool = (
         concurrent.futures.ThreadPoolExecutor(min(n_cores, levels), "sbhl-compile")
-        if n_cores > 1 and levels > 1
+        if n_cores > 1 and levels > 1 and steps_left
         else None
     )
     programs = None if pool is None else compile_levels(state, tables, config, chunk_size, pool)

@@ -410,3 +410,33 @@ def test_levels_compile_side_by_side_from_the_states_own():
     ref = _chunk_jit(narrowed, tables, cfg, n_trials=50, level=1)
     np.testing.assert_array_equal(out.block_detach_time, ref.block_detach_time)
     assert int(out.n_trials) == int(ref.n_trials)
+
+
+def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypatch):
+    """Mode "dynamic" takes no quasistatic step: `simulate` must not compile the
+    quasistatic level programs beside it (they would only compete with the run)."""
+    import importlib
+
+    simulate_module = importlib.import_module("sbhl_jax.simulate")  # the module, not sb.simulate
+    calls = []
+    real = simulate_module.compile_levels
+
+    def spy(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(simulate_module, "compile_levels", spy)
+    monkeypatch.setattr(simulate_module.parallel, "_usable_cores", lambda: [0, 1])
+    solver = sb.SolverParams(dt_max=5e-4, min_level_slots=1)  # narrow even this chain
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
+        population=sb.PopulationParams(density=1.5, n_bonds=2),
+        loading=sb.LoadingParams(speed=1e5, duration=1e-4),
+        solver=solver,
+        dynamic=sb.DynamicParams(mode="dynamic", max_duration=1e-4, output_rows=50),
+    )
+    sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=200)
+    assert calls == []
+    quasistatic = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
+    sb.simulate(quasistatic, jax.random.PRNGKey(1), chunk_size=200)
+    assert calls == [1]
