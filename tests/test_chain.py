@@ -419,11 +419,10 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
 
     simulate_module = importlib.import_module("sbhl_jax.simulate")  # the module, not sb.simulate
     calls = []
-    real = simulate_module.compile_levels
 
-    def spy(*args, **kwargs):
+    def spy(*args, **kwargs):  # records the call; no programs, so the run compiles lazily
         calls.append(1)
-        return real(*args, **kwargs)
+        return {}
 
     monkeypatch.setattr(simulate_module, "compile_levels", spy)
     monkeypatch.setattr(simulate_module.parallel, "_usable_cores", lambda: [0, 1])
@@ -439,4 +438,4 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
     assert calls == []
     quasistatic = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
     sb.simulate(quasistatic, jax.random.PRNGKey(1), chunk_size=200)
-    assert calls == [1]
+    assert calls == [1]  # the same chain stepped quasistatically does compile its levels
