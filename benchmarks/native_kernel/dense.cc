@@ -78,13 +78,19 @@ static void dense_loop(int64_t m, float xf, double hdt, int ld, float scale, flo
   out[0] = err; out[1] = fsum; out[2] = nreg;
 }
 
-static ffi::Error DenseImpl(ffi::Buffer<ffi::F64> sc, ffi::Buffer<ffi::F64> la, ffi::Buffer<ffi::S32> nb,
-    ffi::Buffer<ffi::PRED> att, ffi::Buffer<ffi::F64> is0, ffi::Buffer<ffi::F64> ie0,
-    ffi::Buffer<ffi::F32> rs0, ffi::Buffer<ffi::F32> re0, ffi::Buffer<ffi::F64> th, ffi::Buffer<ffi::F64> the,
-    ffi::Buffer<ffi::F64> lc,
-    ffi::ResultBuffer<ffi::F64> is1, ffi::ResultBuffer<ffi::F64> ie1, ffi::ResultBuffer<ffi::F32> rs1,
-    ffi::ResultBuffer<ffi::F32> re1, ffi::ResultBuffer<ffi::PRED> evb, ffi::ResultBuffer<ffi::F64> red) {
-  const unsigned csr = _mm_getcsr(); _mm_setcsr(csr | 0x8040);  // FTZ | DAZ, as XLA runs
+// the buffers of one call, in the order of the binding below
+#define DENSE_PARAMS                                                                              \
+  ffi::Buffer<ffi::F64> sc, ffi::Buffer<ffi::F64> la, ffi::Buffer<ffi::S32> nb,                  \
+      ffi::Buffer<ffi::PRED> att, ffi::Buffer<ffi::F64> is0, ffi::Buffer<ffi::F64> ie0,          \
+      ffi::Buffer<ffi::F32> rs0, ffi::Buffer<ffi::F32> re0, ffi::Buffer<ffi::F64> th,            \
+      ffi::Buffer<ffi::F64> the, ffi::Buffer<ffi::F64> lc, ffi::ResultBuffer<ffi::F64> is1,      \
+      ffi::ResultBuffer<ffi::F64> ie1, ffi::ResultBuffer<ffi::F32> rs1,                          \
+      ffi::ResultBuffer<ffi::F32> re1, ffi::ResultBuffer<ffi::PRED> evb,                         \
+      ffi::ResultBuffer<ffi::F64> red
+#define DENSE_ARGS sc, la, nb, att, is0, ie0, rs0, re0, th, the, lc, is1, ie1, rs1, re1, evb, red
+
+// one call: on this thread alone (pool == nullptr), or half the slots on XLA's pool
+static ffi::Error Run(ffi::ThreadPool* pool, DENSE_PARAMS) {
   const double* s = sc.typed_data();
   const double x = s[0], dt = s[1]; const bool loading = s[2] != 0.0;
   const float scale = (float)s[3], zr = (float)s[4], a0 = (float)s[5], b0 = (float)s[6], ae = (float)s[7];
@@ -92,71 +98,47 @@ static ffi::Error DenseImpl(ffi::Buffer<ffi::F64> sc, ffi::Buffer<ffi::F64> la, 
   const float fr = 0.25f / ((1.0f - zr) * (1.0f - zr)) - 0.25f + zr, kr = 0.5f / ((1.0f - zr) * (1.0f - zr) * (1.0f - zr)) + 1.0f;
   const int64_t m = la.element_count();
   const float xf = (float)x;
-  const double* __restrict LA = la.typed_data(); const int32_t* NB = nb.typed_data(); const bool* AT = att.typed_data();
+  const double* LA = la.typed_data(); const int32_t* NB = nb.typed_data();
+  const uint8_t* AT = reinterpret_cast<const uint8_t*>(att.typed_data());
   const double *IS = is0.typed_data(), *IE = ie0.typed_data();
   const float *RS = rs0.typed_data(), *RE = re0.typed_data();
   const double *TH = th.typed_data(), *THE = the.typed_data(), *LC = lc.typed_data();
   double *IS1 = is1->typed_data(), *IE1 = ie1->typed_data();
   float *RS1 = rs1->typed_data(), *RE1 = re1->typed_data();
-  bool* EV = evb->typed_data();
+  uint8_t* EV = reinterpret_cast<uint8_t*>(evb->typed_data());
   const double hdt = 0.5 * dt;
-  dense_loop(m, xf, hdt, loading ? 1 : 0, scale, zr, a0, b0, ae, bb, bf, be, inv_b, fr, kr, LA, NB,
-      reinterpret_cast<const uint8_t*>(AT), IS, IE, RS, RE, TH, THE, LC, IS1, IE1, RS1, RE1, reinterpret_cast<uint8_t*>(EV), red->typed_data());
-  _mm_setcsr(csr);
-  return ffi::Error::Success();
-}
-static ffi::Error Dense2Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F64> sc, ffi::Buffer<ffi::F64> la, ffi::Buffer<ffi::S32> nb,
-    ffi::Buffer<ffi::PRED> att, ffi::Buffer<ffi::F64> is0, ffi::Buffer<ffi::F64> ie0,
-    ffi::Buffer<ffi::F32> rs0, ffi::Buffer<ffi::F32> re0, ffi::Buffer<ffi::F64> th, ffi::Buffer<ffi::F64> the,
-    ffi::Buffer<ffi::F64> lc,
-    ffi::ResultBuffer<ffi::F64> is1, ffi::ResultBuffer<ffi::F64> ie1, ffi::ResultBuffer<ffi::F32> rs1,
-    ffi::ResultBuffer<ffi::F32> re1, ffi::ResultBuffer<ffi::PRED> evb, ffi::ResultBuffer<ffi::F64> red) {
-  const unsigned csr = _mm_getcsr(); _mm_setcsr(csr | 0x8040);  // FTZ | DAZ, as XLA runs
-  const double* s = sc.typed_data();
-  const double x = s[0], dt = s[1]; const bool loading = s[2] != 0.0;
-  const float scale = (float)s[3], zr = (float)s[4], a0 = (float)s[5], b0 = (float)s[6], ae = (float)s[7];
-  const float bb = (float)s[8], bf = (float)s[9], be = (float)s[10], inv_b = (float)s[11];
-  const float fr = 0.25f / ((1.0f - zr) * (1.0f - zr)) - 0.25f + zr, kr = 0.5f / ((1.0f - zr) * (1.0f - zr) * (1.0f - zr)) + 1.0f;
-  const int64_t m = la.element_count();
-  const float xf = (float)x;
-  const double* __restrict LA = la.typed_data(); const int32_t* NB = nb.typed_data(); const bool* AT = att.typed_data();
-  const double *IS = is0.typed_data(), *IE = ie0.typed_data();
-  const float *RS = rs0.typed_data(), *RE = re0.typed_data();
-  const double *TH = th.typed_data(), *THE = the.typed_data(), *LC = lc.typed_data();
-  double *IS1 = is1->typed_data(), *IE1 = ie1->typed_data();
-  float *RS1 = rs1->typed_data(), *RE1 = re1->typed_data();
-  bool* EV = evb->typed_data();
-  const double hdt = 0.5 * dt;
+  auto part = [&](int64_t lo, int64_t hi, double* r) {
+    const unsigned csr = _mm_getcsr(); _mm_setcsr(csr | 0x8040);  // FTZ | DAZ, as XLA runs
+    dense_loop(hi - lo, xf, hdt, loading ? 1 : 0, scale, zr, a0, b0, ae, bb, bf, be, inv_b, fr, kr, LA + lo, NB + lo,
+        AT + lo, IS + lo, IE + lo, RS + lo, RE + lo, TH + lo, THE + lo, LC + lo,
+        IS1 + lo, IE1 + lo, RS1 + lo, RE1 + lo, EV + lo, r);
+    _mm_setcsr(csr);
+  };
+  double* R = red->typed_data();
+  if (pool == nullptr) {
+    part(0, m, R);
+    return ffi::Error::Success();
+  }
   const int64_t half = (m / 2 / 64) * 64;
   double r0[3], r1[3];
   std::atomic<int> done{0};
-  auto part = [&](int64_t lo, int64_t hi, double* r) {
-    const unsigned c2 = _mm_getcsr(); _mm_setcsr(c2 | 0x8040);
-    dense_loop(hi - lo, xf, hdt, loading ? 1 : 0, scale, zr, a0, b0, ae, bb, bf, be, inv_b, fr, kr, LA + lo, NB + lo,
-        reinterpret_cast<const uint8_t*>(AT) + lo, IS + lo, IE + lo, RS + lo, RE + lo, TH + lo, THE + lo, LC + lo,
-        IS1 + lo, IE1 + lo, RS1 + lo, RE1 + lo, reinterpret_cast<uint8_t*>(EV) + lo, r);
-    _mm_setcsr(c2);
-  };
-  pool.Schedule([&]() { part(half, m, r1); done.store(1, std::memory_order_release); });
+  pool->Schedule([&]() { part(half, m, r1); done.store(1, std::memory_order_release); });
   part(0, half, r0);
   while (!done.load(std::memory_order_acquire)) _mm_pause();
-  double* R = red->typed_data();
   R[0] = r0[0] > r1[0] ? r0[0] : r1[0]; R[1] = r0[1] + r1[1]; R[2] = r0[2] + r1[2];
-  _mm_setcsr(csr);
   return ffi::Error::Success();
 }
-XLA_FFI_DEFINE_HANDLER_SYMBOL(Dense, DenseImpl,
-    ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::S32>>()
-    .Arg<ffi::Buffer<ffi::PRED>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()
-    .Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()
-    .Arg<ffi::Buffer<ffi::F64>>()
-    .Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
-    .Ret<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::F64>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(Dense2, Dense2Impl,
-    ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::S32>>()
-    .Arg<ffi::Buffer<ffi::PRED>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()
-    .Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()
-    .Arg<ffi::Buffer<ffi::F64>>()
-    .Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::F32>>()
-    .Ret<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::F64>>());
+static ffi::Error DenseImpl(DENSE_PARAMS) { return Run(nullptr, DENSE_ARGS); }
+static ffi::Error Dense2Impl(ffi::ThreadPool pool, DENSE_PARAMS) { return Run(&pool, DENSE_ARGS); }
+
+#define DENSE_BINDING                                                                             \
+  Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::S32>>()          \
+      .Arg<ffi::Buffer<ffi::PRED>>().Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()   \
+      .Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F32>>().Arg<ffi::Buffer<ffi::F64>>()    \
+      .Arg<ffi::Buffer<ffi::F64>>().Arg<ffi::Buffer<ffi::F64>>()                                 \
+      .Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F32>>()    \
+      .Ret<ffi::Buffer<ffi::F32>>().Ret<ffi::Buffer<ffi::PRED>>().Ret<ffi::Buffer<ffi::F64>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(Dense, DenseImpl, ffi::Ffi::Bind().DENSE_BINDING);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(Dense2, Dense2Impl, ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().DENSE_BINDING);
