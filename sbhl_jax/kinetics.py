@@ -34,6 +34,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._validation import check_int
 from .params import PRECISIONS, PolymerParams, check_thresholds
 from .population import Population
 from .wlc import wlc_energy, wlc_force, wlc_regularised
@@ -158,6 +159,13 @@ def make_tables(
 ) -> BondTables:
     """Flatten a population, pad it to whole blocks and draw every threshold it will need."""
     check_thresholds("bond kinetics", thresholds)
+    check_int("make_tables", "block_size", block_size, 1)
+    if block_size > WORD_BITS:
+        raise ValueError(
+            f"make_tables.block_size must be <= {WORD_BITS} (a block's event flags are "
+            f"the bits of one word), got {block_size}"
+        )
+    check_int("make_tables", "max_event_blocks", max_event_blocks, 1)
     if thresholds == "stochastic" and key is None:
         raise ValueError("thresholds='stochastic' needs a PRNG key (key=...)")
     shape = tuple(population.contour_length.shape)
@@ -243,6 +251,54 @@ def init_bonds(
         event_time=nan,
         event_extension=nan,
     )
+
+
+WORD_BITS = 32  # flags per uint32 word of the event compaction (the largest block_size)
+
+
+def _pack_bits(flags):
+    """[n] bool -> [ceil(n / 32)] uint32: flag i is bit i % 32 of word i // 32."""
+    n = flags.shape[0]
+    w = -(-n // WORD_BITS)
+    padded = jnp.zeros((w * WORD_BITS,), jnp.uint32).at[:n].set(flags.astype(jnp.uint32))
+    shifts = jnp.arange(WORD_BITS, dtype=jnp.uint32)
+    return jnp.sum(padded.reshape(w, WORD_BITS) << shifts, axis=1, dtype=jnp.uint32)
+
+
+def _first_set_bits(words, size: int, fill: int, bits: int = WORD_BITS):
+    """(the flat indices r·bits + i of the first `size` set bits of `words` ([W] uint32;
+    bit i of word r, i < bits), in order, `fill` past the last one; their total count).
+
+    `jnp.nonzero(flags, size=size)` without its cumulative sum and scatter over every
+    flag (on CPU, 60 us a step for the 8 192 flags of 256 event rows): a prefix sum over
+    the W word counts, then, for each output, its word by counting the sums not above
+    it and its bit by a five-step popcount bisection."""
+    n_words = words.shape[0]
+    count = jax.lax.population_count(words).astype(jnp.int32)
+    upto = jnp.cumsum(count, dtype=jnp.int32)  # set bits in words 0..r
+    j = jnp.arange(size, dtype=jnp.int32)
+    # the word holding the j-th set bit: how many prefix sums are <= j, counted over
+    # groups of 16 sums, then within the group (two short reductions: XLA rewrites a
+    # long one through reduce-window, slow on CPU)
+    g = 16
+    n_groups = -(-n_words // g)
+    upto_g = jnp.concatenate(
+        [upto, jnp.full((n_groups * g - n_words,), jnp.iinfo(jnp.int32).max, jnp.int32)]
+    ).reshape(n_groups, g)
+    hi = jnp.sum(upto_g[None, :, -1] <= j[:, None], axis=1, dtype=jnp.int32)
+    hi = jnp.minimum(hi, n_groups - 1)
+    lo = jnp.sum(upto_g[hi] <= j[:, None], axis=1, dtype=jnp.int32)
+    r = jnp.minimum(hi * g + lo, n_words - 1)
+    rank = j - (upto[r] - count[r])  # the wanted bit is the rank-th set bit of word r
+    word = words[r]
+    pos = jnp.zeros((size,), jnp.uint32)
+    for width in (16, 8, 4, 2, 1):  # bisect: set bits in the lower half of the window
+        low = jax.lax.population_count((word >> pos) & jnp.uint32((1 << width) - 1))
+        upper = rank >= low.astype(jnp.int32)
+        pos = pos + jnp.where(upper, jnp.uint32(width), jnp.uint32(0))
+        rank = rank - jnp.where(upper, low.astype(jnp.int32), 0)
+    total = upto[-1]
+    return jnp.where(j < total, r * bits + pos.astype(jnp.int32), fill), total
 
 
 def polymer_forces(extension, state: BondState, params: PolymerParams):
@@ -348,14 +404,23 @@ def trial_step(
     # the events in those rows (at most max_event_blocks); only these get the work of a
     # rupture (next loop, new force and rates, dissipated energy, the log)
     n_events_max = k_rows
-    block_ev = ev.reshape(n_blocks, c).any(axis=1)
-    n_ev_blocks = jnp.sum(block_ev, dtype=jnp.int32)
-    rows = jnp.nonzero(block_ev, size=k_rows, fill_value=n_blocks)[0].astype(jnp.int32)
-    row_slots = rows[:, None] * c + jnp.arange(c, dtype=jnp.int32)  # [K, C], >= m: none
-    in_rows = (rows < n_blocks)[:, None] & jnp.take(ev, jnp.minimum(row_slots, m - 1))
-    n_ev_slots = jnp.sum(in_rows, dtype=jnp.int32)
-    pick = jnp.nonzero(in_rows.reshape(-1), size=n_events_max, fill_value=k_rows * c)[0]
-    slot = jnp.concatenate([row_slots.reshape(-1), jnp.full((1,), m, jnp.int32)])[pick]
+    # each block's event flags as the bits of one word (a reduction the dense pass
+    # fuses); the blocks with events, then the events in them, are the first set bits
+    # of those words (`_first_set_bits`: no cumulative sum or scatter over slots)
+    block_words = jnp.sum(
+        ev.reshape(n_blocks, c).astype(jnp.uint32) << jnp.arange(c, dtype=jnp.uint32),
+        axis=1,
+        dtype=jnp.uint32,
+    )
+    rows, n_ev_blocks = _first_set_bits(_pack_bits(block_words != 0), k_rows, n_blocks)
+    row_words = jnp.where(rows < n_blocks, block_words[jnp.minimum(rows, n_blocks - 1)], 0)
+    pick, n_ev_slots = _first_set_bits(row_words, n_events_max, k_rows * c, bits=c)
+    row = jnp.minimum(pick // c, k_rows - 1)
+    slot = jnp.where(pick < k_rows * c, rows[row] * c + pick % c, m)
+    # materialised once (a scatter is not fused into its consumers): fused into each
+    # gather below, XLA would redo the search per array (an optimization barrier is
+    # removed before fusion on CPU)
+    slot = jnp.zeros_like(slot).at[jnp.arange(n_events_max)].set(slot, unique_indices=True)
     valid = slot < m
 
     def take(a):

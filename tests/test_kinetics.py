@@ -178,3 +178,57 @@ def test_integrands_are_kept_in_the_kernels_precision():
         assert same.state.integral_s.dtype == jnp.float64
     with pytest.raises(ValueError, match=r"integrands are float64.*precision='mixed'"):
         sb.trial_step(b64, tables, 30.5, 1e-4, True, params, precision="mixed")
+
+
+def test_first_set_bits_is_nonzero_with_a_size():
+    # the event compaction's search: the first `size` set flags in order, as jnp.nonzero
+    from sbhl_jax.kinetics import _first_set_bits, _pack_bits
+
+    rng = np.random.default_rng(3)
+    for n in (1, 31, 32, 33, 700):
+        find = jax.jit(lambda f: _first_set_bits(_pack_bits(f), 40, f.shape[0]))
+        for p in (0.0, 0.01, 0.1, 0.5, 1.0):
+            flags = rng.random(n) < p
+            index, count = find(jnp.asarray(flags))
+            expected = jnp.nonzero(jnp.asarray(flags), size=40, fill_value=n)[0]
+            np.testing.assert_array_equal(index, expected)
+            assert int(count) == flags.sum()
+
+
+@pytest.mark.parametrize("block_size", [7, 25, 32])
+def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
+    # two-level budget: the first max_event_blocks blocks holding an event, then the
+    # first max_event_blocks events in them, in slot order; more of either is deferred
+    import equinox as eqx
+
+    pop = sb.sample_population(jax.random.PRNGKey(4), 700, 4)
+    params = sb.PolymerParams()
+    rng = np.random.default_rng(5)
+    for budget, p in ((3, 0.004), (3, 0.02), (16, 0.01), (16, 0.3)):
+        tables = sb.make_tables(pop, block_size=block_size, max_event_blocks=budget)
+        bonds = sb.init_bonds(tables, params, 1.0)  # forces far below rupture
+        armed = (rng.random(tables.n_slots) < p) & np.asarray(bonds.attached)
+        armed &= np.asarray(bonds.n_intact) > 0
+        bonds = eqx.tree_at(lambda b: b.integral_s, bonds, jnp.where(armed, 2.0, 0.0))
+        trial = sb.trial_step(bonds, tables, 1.01, 1e-9, True, params)
+        c = block_size
+        blocks = np.nonzero(armed.reshape(-1, c).any(axis=1))[0][:budget]
+        in_rows = (
+            np.concatenate([np.arange(b * c, (b + 1) * c) for b in blocks]) if blocks.size else []
+        )
+        expected = [s for s in in_rows if armed[s]][:budget]
+        slots = np.asarray(trial.slots)
+        np.testing.assert_array_equal(slots[slots < tables.n_slots], expected)
+        assert np.all(np.asarray(trial.hit_s)[: len(expected)])
+        n_blocks_hit = armed.reshape(-1, c).any(axis=1).sum()
+        n_in_rows = sum(armed[s] for s in in_rows)
+        assert bool(trial.deferred) == (n_blocks_hit > budget or n_in_rows > budget)
+        assert int(trial.n_event_blocks) == max(n_blocks_hit, n_in_rows)
+
+
+def test_tables_refuse_blocks_wider_than_a_word():
+    pop = sb.sample_population(jax.random.PRNGKey(4), 70, 4)
+    with pytest.raises(ValueError, match=r"block_size must be <= 32"):
+        sb.make_tables(pop, block_size=33)
+    with pytest.raises(ValueError, match=r"max_event_blocks must be >= 1"):
+        sb.make_tables(pop, max_event_blocks=0)
