@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from ._validation import check_int
 from .params import PRECISIONS, PolymerParams, check_thresholds
 from .population import Population
-from .wlc import wlc_energy, wlc_force, wlc_regularised
+from .wlc import wlc_energy, wlc_force
 
 #: Exponents of the Bell factors are clipped here (exp(700) ~ 1e304 in float64,
 #: exp(80) ~ 5.5e34 in float32, SPEC 0): a force this far past any rupture force
@@ -396,7 +396,12 @@ def trial_step(
     corr = jnp.where(jnp.isfinite(i_s) & jnp.isfinite(i_e), corr, jnp.inf)
     integration_error = jnp.max(corr, initial=0.0)
     force_before = jnp.sum(f1)
-    n_reg = jnp.sum(state.attached & wlc_regularised(x, la, params), dtype=jnp.int32)
+    # past z_reg <=> |F| > F(z_reg): the WLC force depends on z = x/La alone and grows
+    # with it, so the count reads the step's forces (counted from x/La it was a pass of
+    # its own, with a division per slot and an integer reduction)
+    f_reg = wlc_force(params.z_reg, 1.0, params)
+    past = state.attached & (jnp.abs(f1) > f_reg)
+    n_reg = jnp.sum(jnp.where(past, 1.0, 0.0)).astype(jnp.int32)  # exact in float64
     finite = jnp.isfinite(force_before) & jnp.isfinite(integration_error)
 
     # sparse part, compacted in two levels so that no pass scans every slot serially:
@@ -561,6 +566,11 @@ def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=
     ev = trial.event_values
     cand = trial.state
     p = cand.integral_s.shape[0]
+    # the flag materialised once, as a scatter's output (which XLA does not fuse into its
+    # consumers): fused into the in-place updates below, its whole scalar computation
+    # (the step controller's verdict) was redone for every slot, the loads not hoisted
+    # past the aliased writes (200 us a step at 12 512 slots)
+    accept = jnp.zeros((2,), bool).at[jnp.arange(2)].set(accept, unique_indices=True)[0]
     slot = jnp.where(accept, trial.slots, m)  # m: dropped
 
     def put(dense, values, where=None):

@@ -234,14 +234,23 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             out_force=rec(c.out_force, trial.force_after),
             out_attached=rec(c.out_attached, n_att),
             out_dissipated=rec(c.out_dissipated, diss),
-            level=narrowest(bonds.attached[:n_active], prefixes),
+            level=narrowest(bonds.attached, prefixes),
         )
 
+    # each level's loop carries the bond state of its prefix alone (the slots past it are
+    # detached and never change), so its in-place updates and selects span the prefix;
+    # the prefix is written back into the whole state when the level ends
     c = carry
+    bonds = c.bonds
     for k, p in enumerate(prefixes):
+        c = eqx.tree_at(lambda c: c.bonds, c, jax.tree.map(lambda a, p=p: a[:p], bonds))
         c = jax.lax.while_loop(
             lambda c, k=k: cond(c) & (c.level == k), lambda c, p=p: body(c, p), c
         )
+        bonds = jax.tree.map(
+            lambda whole, part: whole.at[: part.shape[0]].set(part), bonds, c.bonds
+        )
+    c = eqx.tree_at(lambda c: c.bonds, c, bonds)
     # pad with the last valid value, so padded outputs plot and reduce sanely
     valid = jnp.arange(n) < c.n_out
     last = c.n_out - 1
