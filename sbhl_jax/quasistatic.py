@@ -530,4 +530,16 @@ def run_chunk(
         go = running(s, config) & (s.n_trials < stop_at)
         return go if level is None else go & (s.level == level)
 
-    return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width), state)
+    def loop(s):
+        return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width), s)
+
+    if level is None:
+        return loop(state)
+    # the loop carries the bond state of the level's slots alone (the slots past them are
+    # detached and never change), so a step's in-place updates span them and no more
+    # (kept whole, each step's selects went through slow in-place slice updates)
+    p = active_slots(tables, width)
+    whole = state.bonds
+    out = loop(eqx.tree_at(lambda s: s.bonds, state, jax.tree.map(lambda a: a[:p], whole)))
+    bonds = jax.tree.map(lambda w, part: w.at[:p].set(part), whole, out.bonds)
+    return eqx.tree_at(lambda s: s.bonds, out, bonds)
