@@ -6,6 +6,11 @@ over every trial step (accepted and rejected: the work done) and over accepted
 steps only.
 
     python benchmarks/bench_pull.py [--n-polymers 100000] [--n-bonds 8] [--repeat 3]
+                                    [--max-event-blocks 256]
+
+The tables are made as `sb.pull` makes them, with the solver's event budget
+(`SolverParams.max_event_blocks`, 256); sessions 8-11 timed make_tables' own default
+of 64 (more rejected steps, each a little cheaper), which `--max-event-blocks 64` gives.
 """
 
 import argparse
@@ -30,14 +35,25 @@ def main(argv=None):
     ap.add_argument(
         "--precision", default="mixed", help='SolverParams.precision ("mixed" or "float64")'
     )
+    ap.add_argument(
+        "--max-event-blocks",
+        type=int,
+        default=sb.SolverParams().max_event_blocks,
+        help="event budget per step (default: the solver's, as sb.pull uses)",
+    )
     args = ap.parse_args(argv)
 
     params = sb.PolymerParams()
     pop = sb.sample_population(jax.random.PRNGKey(0), args.n_polymers, args.n_bonds)
     x_max = 1.05 * float(pop.contour_length.max())
     proto = sb.constant_speed(args.speed, x_max)
-    solver = sb.SolverParams(max_steps=200_000, max_trials=1_000_000, precision=args.precision)
-    tables = sb.make_tables(pop)
+    solver = sb.SolverParams(
+        max_steps=200_000,
+        max_trials=1_000_000,
+        precision=args.precision,
+        max_event_blocks=args.max_event_blocks,
+    )
+    tables = sb.make_tables(pop, max_event_blocks=solver.max_event_blocks)
 
     t0 = time.perf_counter()
     compiled = _pull_jit.lower(tables, params, proto, solver).compile()
@@ -53,7 +69,8 @@ def main(argv=None):
     p = args.n_polymers
     print(f"devices: {jax.devices()}")
     print(
-        f"bundle: {p} polymers, N = {args.n_bonds}, v = {args.speed:g} nm/s, result = {sb.RESULTS(int(res.result)).name}"
+        f"bundle: {p} polymers, N = {args.n_bonds}, v = {args.speed:g} nm/s, "
+        f"event budget {solver.max_event_blocks}, result = {sb.RESULTS(int(res.result)).name}"
     )
     print(
         f"detached at x = {float(res.extension[int(res.n_steps) - 1]):.1f} nm; "
