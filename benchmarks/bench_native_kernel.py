@@ -44,7 +44,8 @@ def build(out_dir: pathlib.Path) -> pathlib.Path:
 
 
 def dense_xla(st, tables, params, x, dt):
-    """The dense part of `trial_step` (mixed precision, every slot loading), as there."""
+    """The dense part of `trial_step` as session 11 had it (mixed precision, every slot
+    loading; the regularised count still from x/La, as the native kernel does)."""
     la, f32 = st.available_length, jnp.float32
     xx = jnp.broadcast_to(x, la.shape)
     f1 = jnp.where(st.attached, wlc_force(xx.astype(f32), la.astype(f32), params), 0.0)

@@ -157,7 +157,10 @@ def make_tables(
     block_size: int = 32,
     max_event_blocks: int = 64,
 ) -> BondTables:
-    """Flatten a population, pad it to whole blocks and draw every threshold it will need."""
+    """Flatten a population, pad it to whole blocks and draw every threshold it will need.
+
+    `block_size` (slots per event block) is at most 32: a block's event flags are one
+    uint32 word of the event search."""
     check_thresholds("bond kinetics", thresholds)
     check_int("make_tables", "block_size", block_size, 1)
     if block_size > WORD_BITS:
