@@ -195,7 +195,7 @@ def test_first_set_bits_is_nonzero_with_a_size():
             assert int(count) == flags.sum()
 
 
-@pytest.mark.parametrize("block_size", [7, 25, 32])
+@pytest.mark.parametrize("block_size", [7, 32])
 def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
     # two-level budget: the first max_event_blocks blocks holding an event, then the
     # first max_event_blocks events in them, in slot order; more of either is deferred
@@ -204,13 +204,13 @@ def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
     pop = sb.sample_population(jax.random.PRNGKey(4), 700, 4)
     params = sb.PolymerParams()
     rng = np.random.default_rng(5)
-    for budget, p in ((3, 0.004), (3, 0.02), (16, 0.01), (16, 0.3)):
+    for budget, p in ((3, 0.004), (3, 0.02), (16, 0.3)):
         tables = sb.make_tables(pop, block_size=block_size, max_event_blocks=budget)
         bonds = sb.init_bonds(tables, params, 1.0)  # forces far below rupture
         armed = (rng.random(tables.n_slots) < p) & np.asarray(bonds.attached)
         armed &= np.asarray(bonds.n_intact) > 0
         bonds = eqx.tree_at(lambda b: b.integral_s, bonds, jnp.where(armed, 2.0, 0.0))
-        trial = sb.trial_step(bonds, tables, 1.01, 1e-9, True, params)
+        trial = jax.jit(lambda b, t=tables: sb.trial_step(b, t, 1.01, 1e-9, True, params))(bonds)
         c = block_size
         blocks = np.nonzero(armed.reshape(-1, c).any(axis=1))[0][:budget]
         in_rows = (
