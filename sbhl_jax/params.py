@@ -142,8 +142,11 @@ class SolverParams(eqx.Module):
     # that hold every attached polymer (MODEL.md, "Slot layout"); 1: always every polymer
     column_levels: int = eqx.field(default=4, static=True)
     # no level narrower than this many polymer slots: below it a step's fixed cost
-    # dominates and another compiled program costs more than it saves (tests lower it)
-    min_level_slots: int = eqx.field(default=4096, static=True)
+    # dominates and another compiled program (about 5 s of compile) costs more than it
+    # saves a run (0.13 s for the paper chain's 63-column level; MODEL.md, "Slot
+    # layout"). 4096 gives that chain a fourth level, worth it only for dozens of runs
+    # sharing one compile (a study with the compilation cache); tests lower it
+    min_level_slots: int = eqx.field(default=8192, static=True)
 
     def __check_init__(self):
         check_choice("SolverParams", "step_control", self.step_control, STEP_CONTROLS)

@@ -264,10 +264,11 @@ def compile_levels(state, tables, config, chunk_size, executor):
     """{level: future of its compiled chunk program} for the state's column level and
     every narrower one, compiled on `executor`'s threads, the state's own first.
 
-    A run to full detachment passes through every level, and compiling them one by one
-    as it reaches them kept one core idle: XLA compiles a program on about 1.2 cores.
-    Submitted together, on a pool of one thread per core, they compile side by side
-    and beside the run's first chunks (README, "Performance")."""
+    A run to full detachment passes through every level. Submitted together, on a pool
+    of one thread per core, they compile beside the run's first chunks instead of
+    stalling it at each level change. (Side by side they compile no faster than one
+    after another with XLA 0.10, whose compile of one program keeps 1.7 cores busy;
+    MODEL.md, "Slot layout".)"""
     first = int(state.level)
     n_levels = len(column_levels(tables, config))
 
