@@ -10,6 +10,9 @@ Prints, all timed in this process on this machine:
   tolerance 4x tighter, and both runs' energy balance (--no-accuracy to skip);
 - with --seeds K an ensemble of K seeds (`simulate_ensemble`: one single-threaded
   worker process per core), cold (workers start and load or compile) and warm;
+- both ratios (baseline over run, ensemble over run) also as medians of pairs timed
+  back to back, a run right after each baseline or ensemble: this host's speed
+  drifts up to 2x within minutes, and a pair drifts least;
 - with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
 - with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout").
@@ -134,11 +137,14 @@ def main(argv=None):
         full = dataclasses.replace(cfg, loading=sb.LoadingParams(duration=0.2))
         run, times = fixed_step_run(full, key, dt=1e-5, newton_iters=6)
         compiled = run.lower().compile()
-        base = []
+        base, paired = [], []
         for _ in range(args.baseline_repeats):
             t0 = time.perf_counter()
             force, crack = jax.block_until_ready(compiled())
             base.append(time.perf_counter() - t0)
+            # the run again, right after: this host's speed drifts up to 2x within
+            # minutes, and a ratio of two timings taken back to back drifts least
+            paired.append(base[-1] / timed_run(cfg, key)[1])
         t_base = statistics.median(base)
         s = summary(force, crack, times)
         print(
@@ -147,6 +153,10 @@ def main(argv=None):
             f"{s['crack_start']:.5f} s, all detached {s['all_detached']:.5f} s"
         )
         print(f"speed-up over the baseline: {t_base / t_run:.1f}x (target >= 6x)")
+        print(
+            f"speed-up, each baseline over a run timed right after it: median "
+            f"{statistics.median(paired):.1f}x ({', '.join(f'{r:.1f}' for r in paired)})"
+        )
 
     if not args.no_accuracy:
         tight = dataclasses.replace(
@@ -180,13 +190,14 @@ def main(argv=None):
         )
     if args.seeds:
         keys = jax.random.split(key, args.seeds)
-        warm = []
+        warm, paired = [], []
         for label in ["cold"] + ["warm"] * max(args.repeats, 1):
             t0 = time.perf_counter()
             ens = sb.simulate_ensemble(cfg, keys, parallel="processes")
             t_ens = time.perf_counter() - t0
             if label == "warm":
                 warm.append(t_ens)
+                paired.append(t_ens / timed_run(cfg, key)[1])  # a single run right after
             per_run = np.asarray(ens.stats["wall_s"])
             print(
                 f"ensemble of {args.seeds} ({label}, {parallel.default_workers()} pinned workers): "
@@ -197,6 +208,10 @@ def main(argv=None):
         print(
             f"ensemble of {args.seeds}, warm: {t_warm:.1f} s (median of {len(warm)}) = "
             f"{t_warm / t_run:.2f}x the single run (target <= 4.5x)"
+        )
+        print(
+            f"ensemble of {args.seeds} over a single run timed right after it: median "
+            f"{statistics.median(paired):.2f}x ({', '.join(f'{r:.2f}' for r in paired)})"
         )
         one = sb.simulate(cfg, keys[0])
         rel = {
