@@ -10,9 +10,9 @@ Prints, all timed in this process on this machine:
   tolerance 4x tighter, and both runs' energy balance (--no-accuracy to skip);
 - with --seeds K an ensemble of K seeds (`simulate_ensemble`: one single-threaded
   worker process per core), cold (workers start and load or compile) and warm;
-- both ratios (baseline over run, ensemble over run) also as medians of pairs timed
-  back to back, a run right after each baseline or ensemble: this host's speed
-  drifts up to 2x within minutes, and a pair drifts least;
+- the speed-up also as the median of pairs timed back to back (a run right after
+  each baseline): this host's speed drifts up to 2x within minutes, and a pair drifts
+  least (an ensemble takes five runs' time, too long for a pair to share a phase);
 - with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
 - with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout").
@@ -190,14 +190,13 @@ def main(argv=None):
         )
     if args.seeds:
         keys = jax.random.split(key, args.seeds)
-        warm, paired = [], []
+        warm = []
         for label in ["cold"] + ["warm"] * max(args.repeats, 1):
             t0 = time.perf_counter()
             ens = sb.simulate_ensemble(cfg, keys, parallel="processes")
             t_ens = time.perf_counter() - t0
             if label == "warm":
                 warm.append(t_ens)
-                paired.append(t_ens / timed_run(cfg, key)[1])  # a single run right after
             per_run = np.asarray(ens.stats["wall_s"])
             print(
                 f"ensemble of {args.seeds} ({label}, {parallel.default_workers()} pinned workers): "
@@ -208,10 +207,6 @@ def main(argv=None):
         print(
             f"ensemble of {args.seeds}, warm: {t_warm:.1f} s (median of {len(warm)}) = "
             f"{t_warm / t_run:.2f}x the single run (target <= 4.5x)"
-        )
-        print(
-            f"ensemble of {args.seeds} over a single run timed right after it: median "
-            f"{statistics.median(paired):.2f}x ({', '.join(f'{r:.2f}' for r in paired)})"
         )
         one = sb.simulate(cfg, keys[0])
         rel = {
