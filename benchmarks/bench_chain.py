@@ -6,13 +6,14 @@ Prints, all timed in this process on this machine:
   trial steps and polymer-steps/s, and where its trial steps went;
 - the plain fixed-step float64 scan (benchmarks/fixed_step_reference.py: dt = 1e-5 s,
   6 Newton iterations) and the speed-up over it (--baseline-repeats, 0 to skip);
+  the speed-up also as the median of pairs timed back to back (a run right after
+  each baseline; one pair at the default of 1): this host's speed drifts up to 2x
+  within minutes, and a pair drifts least (an ensemble lasts five runs, too long for
+  a pair to share a phase);
 - the accuracy table: the crack metrics against a float64 run with every step
   tolerance 4x tighter, and both runs' energy balance (--no-accuracy to skip);
 - with --seeds K an ensemble of K seeds (`simulate_ensemble`: one single-threaded
   worker process per core), cold (workers start and load or compile) and warm;
-- the speed-up also as the median of pairs timed back to back (a run right after
-  each baseline): this host's speed drifts up to 2x within minutes, and a pair drifts
-  least (an ensemble takes five runs' time, too long for a pair to share a phase);
 - with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
 - with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout").

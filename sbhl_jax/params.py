@@ -143,7 +143,7 @@ class SolverParams(eqx.Module):
     column_levels: int = eqx.field(default=4, static=True)
     # no level narrower than this many polymer slots: below it a step's fixed cost
     # dominates and another compiled program (about 5 s of compile) costs more than it
-    # saves a run (0.13 s for the paper chain's 63-column level; MODEL.md, "Slot
+    # saves a run (the paper chain's 63-column level: 0.14 s on one core, about 0.25 s on two; MODEL.md, "Slot
     # layout"). 4096 gives that chain a fourth level, worth it only for dozens of runs
     # sharing one compile (a study with the compilation cache); tests lower it
     min_level_slots: int = eqx.field(default=8192, static=True)

@@ -267,7 +267,7 @@ def compile_levels(state, tables, config, chunk_size, executor):
     A run to full detachment passes through every level. Submitted together, on a pool
     of one thread per core, they compile beside the run's first chunks instead of
     stalling it at each level change. (Side by side they compile no faster than one
-    after another with XLA 0.10, whose compile of one program keeps 1.7 cores busy;
+    after another with jaxlib 0.10, whose compile of one program keeps 1.7 cores busy;
     MODEL.md, "Slot layout".)"""
     first = int(state.level)
     n_levels = len(column_levels(tables, config))
