@@ -523,6 +523,20 @@ def trial_step(
     )
 
 
+def bond_prefix(bonds: BondState, p: int) -> BondState:
+    """The first `p` slots of every bond array: the carry of a loop at a narrow level.
+
+    The slots past a level's prefix are detached and never change, and a loop that
+    carries the prefix alone keeps its in-place updates and selects to it (carried
+    whole, each step's selects went through slow in-place slice updates)."""
+    return jax.tree.map(lambda a: a[:p], bonds)
+
+
+def with_prefix(whole: BondState, part: BondState) -> BondState:
+    """`whole` with its leading slots replaced by `part` (a narrow loop's carry written back)."""
+    return jax.tree.map(lambda w, q: w.at[: q.shape[0]].set(q), whole, part)
+
+
 def narrowest(attached, bounds: tuple):
     """Index of the last of `bounds` (slot counts, decreasing, static) that still holds
     every attached slot of `attached` (a prefix of the slots: all attached ones lie in it).

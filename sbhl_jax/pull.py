@@ -19,12 +19,14 @@ from .kinetics import (
     BondState,
     BondTables,
     after_reads,
+    bond_prefix,
     commit,
     init_bonds,
     make_tables,
     narrowest,
     polymer_forces,
     trial_step,
+    with_prefix,
 )
 from .outcome import RESULTS
 from .params import PolymerParams, SolverParams, check_thresholds
@@ -237,19 +239,16 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             level=narrowest(bonds.attached, prefixes),
         )
 
-    # each level's loop carries the bond state of its prefix alone (the slots past it are
-    # detached and never change), so its in-place updates and selects span the prefix;
-    # the prefix is written back into the whole state when the level ends
+    # each level's loop carries the bond state of its prefix alone (`bond_prefix`),
+    # written back into the whole state when the level ends
     c = carry
     bonds = c.bonds
     for k, p in enumerate(prefixes):
-        c = eqx.tree_at(lambda c: c.bonds, c, jax.tree.map(lambda a, p=p: a[:p], bonds))
+        c = eqx.tree_at(lambda c: c.bonds, c, bond_prefix(bonds, p))
         c = jax.lax.while_loop(
             lambda c, k=k: cond(c) & (c.level == k), lambda c, p=p: body(c, p), c
         )
-        bonds = jax.tree.map(
-            lambda whole, part: whole.at[: part.shape[0]].set(part), bonds, c.bonds
-        )
+        bonds = with_prefix(bonds, c.bonds)
     c = eqx.tree_at(lambda c: c.bonds, c, bonds)
     # pad with the last valid value, so padded outputs plot and reduce sanely
     valid = jnp.arange(n) < c.n_out

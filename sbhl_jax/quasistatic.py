@@ -39,10 +39,12 @@ from .kinetics import (
     BondState,
     BondTables,
     after_reads,
+    bond_prefix,
     commit,
     init_bonds,
     narrowest,
     trial_step,
+    with_prefix,
 )
 from .outcome import RESULTS
 from .step_control import EventVerdicts, judge, next_dt
@@ -535,11 +537,7 @@ def run_chunk(
 
     if level is None:
         return loop(state)
-    # the loop carries the bond state of the level's slots alone (the slots past them are
-    # detached and never change), so a step's in-place updates span them and no more
-    # (kept whole, each step's selects went through slow in-place slice updates)
+    # the loop carries the bond state of the level's slots alone (`bond_prefix`)
     p = active_slots(tables, width)
-    whole = state.bonds
-    out = loop(eqx.tree_at(lambda s: s.bonds, state, jax.tree.map(lambda a: a[:p], whole)))
-    bonds = jax.tree.map(lambda w, part: w.at[:p].set(part), whole, out.bonds)
-    return eqx.tree_at(lambda s: s.bonds, out, bonds)
+    out = loop(eqx.tree_at(lambda s: s.bonds, state, bond_prefix(state.bonds, p)))
+    return eqx.tree_at(lambda s: s.bonds, out, with_prefix(state.bonds, out.bonds))
