@@ -16,17 +16,25 @@ Prints, all timed in this process on this machine:
   worker process per core), cold (workers start and load or compile) and warm;
 - with --numpy the NumPy/SciPy baseline on the same population and tolerances.
 
-- with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout").
+- with --full-width the same run stepping every polymer (no narrowing, MODEL.md "Slot layout");
+- with --levels each column level's trial steps and time, in this process and in a
+  one-thread process pinned to a core (an ensemble worker's setup), and the floor they
+  set on an ensemble: K seeds on P one-thread workers take at least ceil(K / P) one-thread
+  runs, so ceil(K / P) x (one-thread run / this run) of this process's runs.
 
     python benchmarks/bench_chain.py [--repeats 3] [--baseline-repeats 1] [--seeds 8] [--numpy]
-        [--full-width]
+        [--full-width] [--levels]
 """
 
 import argparse
 import concurrent.futures
 import dataclasses
+import json
+import math
+import os
 import pathlib
 import statistics
+import subprocess
 import sys
 import time
 
@@ -38,6 +46,7 @@ jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.quasistatic import column_levels  # noqa: E402
 from sbhl_jax.simulate import (  # noqa: E402
+    _done,
     _drive,
     _narrowing_chunk,
     _setup,
@@ -73,6 +82,45 @@ def timed_run(cfg, key, chunk=4000):
     return t_compile, time.perf_counter() - t0, _to_result(state, cfg)
 
 
+def level_timer(cfg, key, chunk=4000):
+    """timer() -> (run s, {level: (columns, trial steps, s)}): one run through the
+    library's chunk programs (compiled on the first call), each chunk timed."""
+    tables, state0 = _setup(key, cfg)
+    widths = column_levels(tables, cfg)
+    drive = _narrowing_chunk(cfg, chunk)
+
+    def timer():
+        state, spent = state0, {k: [w, 0, 0.0] for k, w in enumerate(widths)}
+        t_run = time.perf_counter()
+        while not _done(state, cfg):
+            level, n0 = int(state.level), int(state.n_trials)
+            t0 = time.perf_counter()
+            state = jax.block_until_ready(drive(state, tables))
+            spent[level][1] += int(state.n_trials) - n0
+            spent[level][2] += time.perf_counter() - t0
+        return time.perf_counter() - t_run, spent
+
+    return timer
+
+
+def median_levels(samples):
+    """(median run s, [(columns, trial steps, median s)]) of timer() samples."""
+    levels = samples[0][1]
+    rows = [
+        (levels[k][0], levels[k][1], statistics.median(s[1][k][2] for s in samples))
+        for k in sorted(levels)
+    ]
+    return statistics.median(s[0] for s in samples), rows
+
+
+def print_levels(label, t_run, rows):
+    print(f"per column level, {label}: run {t_run:.2f} s")
+    for w, n, t in rows:
+        print(
+            f"  {w:4d} columns: {n:5d} trial steps, {t:6.2f} s, {1e6 * t / max(n, 1):5.0f} us a step"
+        )
+
+
 def balance(res):
     k = int(res.n_outputs) - 1
     return float(res.energy["balance_error"][k] / res.energy["external_work"][k])
@@ -91,11 +139,21 @@ def main(argv=None):
     ap.add_argument("--numpy", action="store_true", help="also time the NumPy baseline")
     ap.add_argument("--seeds", type=int, default=0, help="also time an ensemble of this many seeds")
     ap.add_argument(
+        "--levels",
+        action="store_true",
+        help="also time each column level, here and in a one-thread pinned process",
+    )
+    ap.add_argument("--levels-one-thread", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument(
         "--full-width",
         action="store_true",
         help="also time the run stepping every polymer (SolverParams.column_levels = 1)",
     )
     args = ap.parse_args(argv)
+    if args.levels_one_thread:
+        # the child --levels starts: pinned before XLA starts, so its pool is one thread
+        # (XLA_FLAGS, set by the parent, make it single-threaded as a worker is)
+        parallel.pin_to_core(parallel._usable_cores()[0])
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=args.n_blocks, length=20.0 * args.n_blocks),
         population=sb.PopulationParams(density=args.density, n_bonds=args.n_bonds),
@@ -108,6 +166,16 @@ def main(argv=None):
         f"step program: precision {sol.precision}, step control {sol.step_control}, "
         f"tolerances event {sol.event_tol:g} release {sol.release_tol:g} integration {sol.integration_tol:g}"
     )
+
+    if args.levels_one_thread:
+        # the compilation cache of one-thread workers: each of the parent's calls loads
+        # the level programs rather than compiling them again
+        parallel.enable_compilation_cache(parallel.default_cache_dir() / "threads-1")
+        timer = level_timer(cfg, key)
+        timer()  # compiles (or loads) the level programs
+        samples = [timer() for _ in range(max(args.repeats, 1))]
+        print(json.dumps(samples))
+        return
 
     runs, compiles = [], []
     for _ in range(max(args.repeats, 1)):
@@ -132,6 +200,40 @@ def main(argv=None):
         print(
             f"stepping every polymer (column_levels 1): {t_wide:.2f} s (median of "
             f"{max(args.repeats, 1)}); narrowing gives {t_wide / t_run:.2f}x"
+        )
+
+    if args.levels:
+        # timed in pairs, this process then a one-thread child (a worker's setup), so a
+        # pair shares the host's phase (its speed drifts up to 2x within minutes)
+        timer = level_timer(cfg, key)
+        timer()  # compiles the level programs
+        env = dict(os.environ)
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + parallel.WORKER_XLA_FLAGS).strip()
+        child = [sys.executable, __file__, "--levels-one-thread", "--repeats", "1"]
+        child += ["--n-blocks", str(args.n_blocks), "--density", str(args.density)]
+        child += ["--n-bonds", str(args.n_bonds)]
+        two, one = [], []
+        for _ in range(max(args.repeats, 1)):
+            two.append(timer())
+            out = subprocess.run(child, env=env, capture_output=True, text=True, check=True)
+            one.append(json.loads(out.stdout.strip().splitlines()[-1])[0])
+            one[-1][1] = {int(k): v for k, v in one[-1][1].items()}
+        n = len(two)
+        print_levels(
+            f"this process ({len(parallel._usable_cores())} cores, medians of {n})",
+            *median_levels(two),
+        )
+        print_levels(f"one pinned thread (a worker; medians of {n})", *median_levels(one))
+        ratios = [o[0] / t[0] for o, t in zip(one, two, strict=True)]
+        ratio = statistics.median(ratios)
+        k = args.seeds or 8
+        per_worker = math.ceil(k / parallel.default_workers())
+        print(
+            f"one-thread run / this run, pairs: median {ratio:.2f}x "
+            f"({', '.join(f'{r:.2f}' for r in ratios)}), so {k} seeds on "
+            f"{parallel.default_workers()} one-thread workers take at least {per_worker} x "
+            f"{ratio:.2f} = {per_worker * ratio:.2f} of this process's runs (before the "
+            "workers' contention; issue 12 item 3: 4.5 for 8 seeds)"
         )
 
     if args.baseline_repeats:
