@@ -46,7 +46,6 @@ jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.quasistatic import column_levels  # noqa: E402
 from sbhl_jax.simulate import (  # noqa: E402
-    _done,
     _drive,
     _narrowing_chunk,
     _setup,
@@ -90,14 +89,18 @@ def level_timer(cfg, key, chunk=4000):
     drive = _narrowing_chunk(cfg, chunk)
 
     def timer():
-        state, spent = state0, {k: [w, 0, 0.0] for k, w in enumerate(widths)}
-        t_run = time.perf_counter()
-        while not _done(state, cfg):
+        spent = {k: [w, 0, 0.0] for k, w in enumerate(widths)}
+
+        def timed(state, tables):
             level, n0 = int(state.level), int(state.n_trials)
             t0 = time.perf_counter()
             state = jax.block_until_ready(drive(state, tables))
             spent[level][1] += int(state.n_trials) - n0
             spent[level][2] += time.perf_counter() - t0
+            return state
+
+        t_run = time.perf_counter()
+        _drive(state0, tables, cfg, timed, progress=False)
         return time.perf_counter() - t_run, spent
 
     return timer
