@@ -31,7 +31,6 @@ import concurrent.futures
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import statistics
 import subprocess
@@ -82,7 +81,7 @@ def timed_run(cfg, key, chunk=4000):
 
 
 def level_timer(cfg, key, chunk=4000):
-    """timer() -> (run s, {level: (columns, trial steps, s)}): one run through the
+    """timer() -> (run s, {level: [columns, trial steps, s]}): one run through the
     library's chunk programs (compiled on the first call), each chunk timed."""
     tables, state0 = _setup(key, cfg)
     widths = column_levels(tables, cfg)
@@ -154,9 +153,11 @@ def main(argv=None):
     )
     args = ap.parse_args(argv)
     if args.levels_one_thread:
-        # the child --levels starts: pinned before XLA starts, so its pool is one thread
-        # (XLA_FLAGS, set by the parent, make it single-threaded as a worker is)
+        # the child --levels starts, set up as an ensemble worker is before XLA starts:
+        # pinned to one core, the workers' XLA flags and their compilation cache (so each
+        # of the parent's calls loads the level programs rather than compiling them)
         parallel.pin_to_core(parallel._usable_cores()[0])
+        parallel._init_worker()
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=args.n_blocks, length=20.0 * args.n_blocks),
         population=sb.PopulationParams(density=args.density, n_bonds=args.n_bonds),
@@ -171,9 +172,6 @@ def main(argv=None):
     )
 
     if args.levels_one_thread:
-        # the compilation cache of one-thread workers: each of the parent's calls loads
-        # the level programs rather than compiling them again
-        parallel.enable_compilation_cache(parallel.default_cache_dir() / "threads-1")
         timer = level_timer(cfg, key)
         timer()  # compiles (or loads) the level programs
         samples = [timer() for _ in range(max(args.repeats, 1))]
@@ -210,15 +208,13 @@ def main(argv=None):
         # pair shares the host's phase (its speed drifts up to 2x within minutes)
         timer = level_timer(cfg, key)
         timer()  # compiles the level programs
-        env = dict(os.environ)
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + parallel.WORKER_XLA_FLAGS).strip()
         child = [sys.executable, __file__, "--levels-one-thread", "--repeats", "1"]
         child += ["--n-blocks", str(args.n_blocks), "--density", str(args.density)]
         child += ["--n-bonds", str(args.n_bonds)]
         two, one = [], []
         for _ in range(max(args.repeats, 1)):
             two.append(timer())
-            out = subprocess.run(child, env=env, capture_output=True, text=True, check=True)
+            out = subprocess.run(child, capture_output=True, text=True, check=True)
             one.append(json.loads(out.stdout.strip().splitlines()[-1])[0])
             one[-1][1] = {int(k): v for k, v in one[-1][1].items()}
         n = len(two)
