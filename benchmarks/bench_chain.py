@@ -43,20 +43,14 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.quasistatic import column_levels  # noqa: E402
-from sbhl_jax.simulate import (  # noqa: E402
-    _drive,
-    _narrowing_chunk,
-    _setup,
-    _to_result,
-    compile_levels,
-)
+from sbhl_jax.chain.quasistatic import column_levels  # noqa: E402
+from sbhl_jax.runs.simulate import _drive, _narrowing_chunk, _setup, _to_result, compile_levels  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from fixed_step_reference import fixed_step_run, summary  # noqa: E402
 from numpy_reference import run_reference  # noqa: E402
 
-from sbhl_jax import parallel  # noqa: E402
+from sbhl_jax.runs import host, parallel  # noqa: E402
 
 METRICS = ("peak_f_avg", "initiation_time", "critical_length", "stable_speed", "energy_dissipated")
 
@@ -68,7 +62,7 @@ def timed_run(cfg, key, chunk=4000):
     t0 = time.perf_counter()
     tables, state = _setup(key, cfg)
     jax.block_until_ready(state)
-    n_threads = min(len(parallel._usable_cores()), len(column_levels(tables, cfg)))
+    n_threads = min(len(host.usable_cores()), len(column_levels(tables, cfg)))
     with concurrent.futures.ThreadPoolExecutor(n_threads) as pool:
         futures = compile_levels(state, tables, cfg, chunk, pool)
         compiled = {k: f.result() for k, f in futures.items()}
@@ -156,7 +150,7 @@ def main(argv=None):
         # the child --levels starts, set up as an ensemble worker is before XLA starts:
         # pinned to one core, the workers' XLA flags and their compilation cache (so each
         # of the parent's calls loads the level programs rather than compiling them)
-        parallel.pin_to_core(parallel._usable_cores()[0])
+        host.pin_to_core(host.usable_cores()[0])
         parallel._init_worker()
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=args.n_blocks, length=20.0 * args.n_blocks),
@@ -219,7 +213,7 @@ def main(argv=None):
             one[-1][1] = {int(k): v for k, v in one[-1][1].items()}
         n = len(two)
         print_levels(
-            f"this process ({len(parallel._usable_cores())} cores, medians of {n})",
+            f"this process ({len(host.usable_cores())} cores, medians of {n})",
             *median_levels(two),
         )
         print_levels(f"one pinned thread (a worker; medians of {n})", *median_levels(one))

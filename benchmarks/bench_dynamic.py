@@ -17,7 +17,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.simulate import (  # noqa: E402
+from sbhl_jax.runs.simulate import (  # noqa: E402
     _chunk_jit,
     _drive,
     _dyn_chunk_jit,

@@ -29,8 +29,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.kinetics import k_end, sacrificial_rate  # noqa: E402
-from sbhl_jax.wlc import wlc_force, wlc_regularised  # noqa: E402
+from sbhl_jax.polymer.kinetics import k_end, sacrificial_rate  # noqa: E402
+from sbhl_jax.polymer.wlc import wlc_force, wlc_regularised  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"]

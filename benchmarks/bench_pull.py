@@ -21,7 +21,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.pull import _pull_jit  # noqa: E402
+from sbhl_jax.polymer.pull import _pull_jit  # noqa: E402
 
 
 def main(argv=None):

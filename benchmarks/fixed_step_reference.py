@@ -20,16 +20,11 @@ import jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.chain import (  # noqa: E402
-    _evaluate,
-    attached_per_block,
-    chain_tables,
-    per_slot,
-    strains,
-)
-from sbhl_jax.fibril import init_history, update_history  # noqa: E402
-from sbhl_jax.kinetics import _gather_last, init_bonds, k_end, sacrificial_rate  # noqa: E402
-from sbhl_jax.wlc import wlc_force  # noqa: E402
+from sbhl_jax.chain.equilibrium import evaluate, strains  # noqa: E402
+from sbhl_jax.chain.fibril import init_history, update_history  # noqa: E402
+from sbhl_jax.chain.layout import attached_per_block, chain_tables, per_slot  # noqa: E402
+from sbhl_jax.polymer.kinetics import _gather_last, init_bonds, k_end, sacrificial_rate  # noqa: E402
+from sbhl_jax.polymer.wlc import wlc_force  # noqa: E402
 
 
 def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: int = 6):
@@ -44,7 +39,7 @@ def fixed_step_run(config: sb.ChainConfig, key, dt: float = 1e-5, newton_iters: 
 
     def newton(u, history, bonds):
         def body(_, u):
-            r, _, (lo, di, up), _ = _evaluate(u, history, bonds, tables, config)
+            r, _, (lo, di, up), _ = evaluate(u, history, bonds, tables, config)
             d = jax.lax.linalg.tridiagonal_solve(lo, di, up, -r[:, None])[:, 0]
             return u.at[1:].add(d)
 

@@ -259,7 +259,7 @@ def run_reference(config, key):
     """Run the NumPy model on the population sbhl_jax draws for (config, key)."""
     import jax
 
-    from sbhl_jax.chain import sample_chain_population
+    from sbhl_jax.chain.config import sample_chain_population
 
     config = config.resolved()
     if config.thresholds != "deterministic":

@@ -36,7 +36,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import plotting  # noqa: E402
+from sbhl_jax.study import plotting  # noqa: E402
 
 MODES = ("interface sliding", "fibril rupture", "fibril yielding (neither within the window)")
 WINDOW = 2e-2  # s of dynamic phase after the switch (20 nm of edge travel at 1000 nm/s)

@@ -16,7 +16,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import plotting  # noqa: E402
+from sbhl_jax.study import plotting  # noqa: E402
 
 SPEEDS = (1e2, 1e3, 1e4)
 

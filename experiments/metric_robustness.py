@@ -23,7 +23,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import metrics, runcache  # noqa: E402
+from sbhl_jax.runs import runcache  # noqa: E402
+from sbhl_jax.study import metrics  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import parametric_study as ps  # noqa: E402

@@ -37,7 +37,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import plotting, runcache  # noqa: E402
+from sbhl_jax.runs import runcache  # noqa: E402
+from sbhl_jax.study import metrics, plotting  # noqa: E402
 
 STUDIES = {
     6: dict(param="n_bonds", values=[0, 2, 4, 6, 8], density=25.0, mineralization=1.0),
@@ -61,7 +62,7 @@ STUDIES = {
 }
 # the scalars of crack_metrics, less the times a study does not tabulate
 SCALARS = tuple(
-    k for k in sb.metrics.SCALAR_METRICS if k not in ("critical_time", "instability_time")
+    k for k in metrics.SCALAR_METRICS if k not in ("critical_time", "instability_time")
 )
 
 
@@ -92,7 +93,7 @@ def summary_of(values) -> dict:
     """Mean, std, n and the half-width of a 95 % t-interval of the mean (NaN runs left out)."""
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
-    mean, ci95, n = sb.metrics.mean_interval(v)
+    mean, ci95, n = metrics.mean_interval(v)
     std = float(np.std(v, ddof=1)) if n > 1 else float("nan")
     return {"mean": mean, "std": std, "n": n, "ci95": ci95}
 
@@ -127,7 +128,7 @@ def study_metrics(
                     u0=res.edge_displacement,
                     f_avg=res.f_avg,
                     dissipated=res.energy["dissipated"],
-                    jumps=sb.metrics.exact_crack_jumps(res.block_detach_time, res.block_length),
+                    jumps=metrics.exact_crack_jumps(res.block_detach_time, res.block_length),
                 )
     return rows, curves
 
@@ -268,7 +269,7 @@ def main(argv=None):
     )
     ap.add_argument(
         "--method",
-        choices=sb.metrics.METHODS,
+        choices=metrics.METHODS,
         default="breakpoint",
         help="crack-metric rule (SPEC 8)",
     )

@@ -26,7 +26,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax import runcache  # noqa: E402
+from sbhl_jax.runs import runcache  # noqa: E402
 
 TARGET = 0.106  # s, the paper's time to instability
 

@@ -19,7 +19,7 @@ import pathlib
 
 import numpy as np
 
-from sbhl_jax.metrics import mean_interval, t_quantile_975
+from sbhl_jax.study.metrics import mean_interval, t_quantile_975
 
 Z = 1.96 + 0.84  # two-sided 5 %, power 80 %
 

@@ -14,9 +14,11 @@ import pytest
 from scipy import optimize
 
 import sbhl_jax as sb
-from sbhl_jax.chain import chain_tables, newton_equilibrium, residual
-from sbhl_jax.fibril import init_history
-from sbhl_jax.kinetics import init_bonds
+from sbhl_jax.chain.equilibrium import newton_equilibrium, residual
+from sbhl_jax.chain.fibril import init_history
+from sbhl_jax.chain.layout import chain_tables
+from sbhl_jax.polymer.kinetics import init_bonds
+from sbhl_jax.study import metrics
 
 
 def small_config(**solver):
@@ -93,7 +95,7 @@ def test_results_identical_for_any_chunk_size():
 def test_narrowing_to_the_attached_columns_changes_no_number():
     """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
     "Slot layout") give the numbers of steps on every polymer."""
-    from sbhl_jax.simulate import _done, _narrowing_chunk, _setup
+    from sbhl_jax.runs.simulate import _done, _narrowing_chunk, _setup
 
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=8, length=160.0),
@@ -239,7 +241,7 @@ def test_breakpoint_metric_recovers_a_known_critical_size_and_speed(breakpoint):
             assert m["stable_speed"] == pytest.approx(5e4, rel=0.05), (min_points, m)
             assert m["dynamic_onset"] == "runaway" and m["runaway_speed"] > 3 * m["stable_speed"]
             # the fitted breakpoint itself lies between the last slow and the first fast block
-            c_b = sb.metrics.two_segment_fit(c, t, min_points)[0]
+            c_b = metrics.two_segment_fit(c, t, min_points)[0]
             assert breakpoint - 20.0 <= c_b <= breakpoint + 40.0
 
 
@@ -247,7 +249,7 @@ def test_breakpoint_metric_without_acceleration_keeps_the_whole_history():
     # a crack that never speeds up has no breakpoint: the regime is the whole history
     c = 20.0 * np.arange(1, 41)
     t = 0.1 + c / 4e4
-    c_b, _, speed, after = sb.metrics.two_segment_fit(c, t)
+    c_b, _, speed, after = metrics.two_segment_fit(c, t)
     assert speed == pytest.approx(4e4, rel=1e-9) and after == pytest.approx(4e4, rel=1e-6)
     res = synthetic(t, c)
     res.block_detach_time, res.block_length = t, 20.0
@@ -287,7 +289,7 @@ def test_nan_in_the_state_stops_with_step_and_block():
 
 
 def test_exact_crack_jumps_from_detachment_times():
-    from sbhl_jax.metrics import exact_crack_jumps
+    from sbhl_jax.study.metrics import exact_crack_jumps
 
     t, c = exact_crack_jumps(np.array([0.3, 0.1, 0.35, 0.35, np.nan, 0.2]), 20.0)
     # block 1 went first but the tip needs block 0: it arrives at 0.3 over 40 nm
@@ -392,7 +394,7 @@ def test_levels_compile_side_by_side_from_the_states_own():
 
     import equinox as eqx
 
-    from sbhl_jax.simulate import _chunk_jit, _setup, compile_levels
+    from sbhl_jax.runs.simulate import _chunk_jit, _setup, compile_levels
 
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=8, length=160.0),
@@ -417,7 +419,7 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
     quasistatic level programs beside it (they would only compete with the run)."""
     import importlib
 
-    simulate_module = importlib.import_module("sbhl_jax.simulate")  # the module, not sb.simulate
+    simulate_module = importlib.import_module("sbhl_jax.runs.simulate")
     calls = []
 
     def spy(*args, **kwargs):  # records the call; no programs, so the run compiles lazily
@@ -425,7 +427,7 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
         return {}
 
     monkeypatch.setattr(simulate_module, "compile_levels", spy)
-    monkeypatch.setattr(simulate_module.parallel, "_usable_cores", lambda: [0, 1])
+    monkeypatch.setattr(simulate_module.host, "usable_cores", lambda: [0, 1])
     solver = sb.SolverParams(dt_max=5e-4, min_level_slots=1)  # narrow even this chain
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=6, length=120.0),

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax import rundir
-from sbhl_jax.checkpoint import Checkpoint, CheckpointMismatch
+from sbhl_jax.runs.checkpoint import Checkpoint, CheckpointMismatch
+from sbhl_jax.study import rundir
 
 
 class Stopped(Exception):

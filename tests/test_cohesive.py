@@ -5,8 +5,8 @@ import types
 import numpy as np
 import pytest
 
-from sbhl_jax import cohesive
 from sbhl_jax.cli import main
+from sbhl_jax.study import cohesive
 
 
 def test_bilinear_fit_recovers_a_known_law():

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax.dynamic import kinetic_energy, newmark_step
+from sbhl_jax.chain.dynamic import kinetic_energy, newmark_step
 from sbhl_jax.params import DynamicParams
+from sbhl_jax.study import metrics
 
 SCHEMES = ("newton", "predictor_corrector")
 
@@ -277,7 +278,7 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     m_qs = sb.crack_metrics(qs, window=1, method="runaway")
     assert m_qs["dynamic_onset"] == "runaway"
     # the online rule switches at the very jump the offline metric says ends the regime
-    t_j, _ = sb.metrics.exact_crack_jumps(qs.block_detach_time, qs.block_length)
+    t_j, _ = metrics.exact_crack_jumps(qs.block_detach_time, qs.block_length)
     i_run = np.searchsorted(t_j, m_qs["critical_time"]) + 1
     assert int(dy.result) == sb.RESULTS.runaway
     # the switch comes at the end of the step holding that jump (jump times are
@@ -300,7 +301,7 @@ def test_runaway_crack_is_followed_dynamically_to_full_detachment():
 
 
 def test_a_full_dynamic_output_buffer_keeps_its_first_and_newest_rows():
-    from sbhl_jax.dynamic import _thin_when_full
+    from sbhl_jax.chain.dynamic import _thin_when_full
 
     rows = 10
     out = {"time": jnp.arange(rows, dtype=float), "u": jnp.arange(2 * rows).reshape(rows, 2)}

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax.fibril import GPA, init_history, spring_stress, update_history
+from sbhl_jax.chain.fibril import GPA, init_history, spring_stress, update_history
 
 
 def drive(strains, p):
@@ -113,7 +113,7 @@ def test_bad_fibril_params():
 
 
 def test_closed_form_virgin_work_matches_quadrature():
-    from sbhl_jax.fibril import virgin_work
+    from sbhl_jax.chain.fibril import virgin_work
 
     for phi in (0.0, 0.4, 1.0):
         p = sb.FibrilParams(mineralization=phi)

@@ -121,7 +121,7 @@ def test_detached_polymer_carries_no_force(params):
 def test_narrowest_is_the_last_bound_past_every_attached_slot():
     # the level a step runs at: the last of the (decreasing) slot bounds that still holds
     # the last attached slot, for arrays shorter than some bounds too
-    from sbhl_jax.kinetics import narrowest
+    from sbhl_jax.polymer.kinetics import narrowest
 
     rng = np.random.default_rng(0)
     bounds = (96, 48, 24, 12)
@@ -182,7 +182,7 @@ def test_integrands_are_kept_in_the_kernels_precision():
 
 def test_first_set_bits_is_nonzero_with_a_size():
     # the event compaction's search: the first `size` set flags in order, as jnp.nonzero
-    from sbhl_jax.kinetics import _first_set_bits, _pack_bits
+    from sbhl_jax.polymer.kinetics import _first_set_bits, _pack_bits
 
     rng = np.random.default_rng(3)
     for n in (1, 31, 32, 33, 700):

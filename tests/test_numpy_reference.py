@@ -7,6 +7,7 @@ import jax
 import numpy as np
 
 import sbhl_jax as sb
+from sbhl_jax.study import metrics
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 from numpy_reference import run_reference  # noqa: E402
@@ -25,8 +26,8 @@ def test_same_population_same_crack_history():
     res = sb.simulate(cfg, key)
     k = int(res.n_outputs)
     assert ref["result"] == "successful" and len(ref["time"]) == k
-    t_j, c_j = sb.metrics.crack_jumps(np.asarray(res.time[:k]), np.asarray(res.crack_length[:k]))
-    t_r, c_r = sb.metrics.crack_jumps(ref["time"], ref["crack_length"])
+    t_j, c_j = metrics.crack_jumps(np.asarray(res.time[:k]), np.asarray(res.crack_length[:k]))
+    t_r, c_r = metrics.crack_jumps(ref["time"], ref["crack_length"])
     np.testing.assert_array_equal(c_j, c_r)
     np.testing.assert_allclose(t_j, t_r, rtol=1e-6)
     scale = ref["interface_force"].max()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax import parallel
+from sbhl_jax.runs import host, parallel
 
 FIELDS = ("time", "crack_length", "interface_force", "block_displacement", "block_detach_time")
 
@@ -81,7 +81,7 @@ def test_dask_local_cluster_equals_in_process_runs(reference):
     ) as cluster:
         batch = sb.simulate_ensemble(cfg, keys, scheduler=cluster.scheduler_address)
         with distributed.Client(cluster) as client:
-            masks = client.run(parallel._usable_cores)
+            masks = client.run(host.usable_cores)
     assert_same_runs(batch, runs)
     if _two_cores():
         # each single-threaded worker was pinned to its own core before it computed
@@ -93,13 +93,13 @@ def _affinity_at(barrier):
     import os
 
     barrier.wait(timeout=120)  # both tasks run at once, so on two distinct workers
-    return os.getpid(), parallel._usable_cores()
+    return os.getpid(), host.usable_cores()
 
 
 def _two_cores():
     import os
 
-    return hasattr(os, "sched_getaffinity") and len(parallel._usable_cores()) >= 2
+    return hasattr(os, "sched_getaffinity") and len(host.usable_cores()) >= 2
 
 
 def test_pool_workers_are_pinned_one_per_core():
@@ -123,7 +123,7 @@ def test_a_worker_that_computed_unpinned_is_left_alone():
     if not _two_cores():
         pytest.skip("needs CPU affinity control and at least 2 usable cores")
     code = (
-        "import os, jax.numpy as jnp; from sbhl_jax import parallel; "
+        "import os, jax.numpy as jnp; from sbhl_jax.runs import parallel; "
         "before = os.sched_getaffinity(0); fresh = parallel._xla_started(); "
         "jnp.zeros(3).block_until_ready(); "
         "print(fresh, parallel._xla_started(), parallel._pin_dask_worker(0), "
@@ -145,7 +145,7 @@ def test_bad_ensemble_arguments_are_refused_before_work():
 
 
 def test_study_cache_stores_each_run_once_and_keys_every_setting(tmp_path):
-    from sbhl_jax import runcache
+    from sbhl_jax.runs import runcache
 
     cfg = small_config()
     runs = [(cfg, 0), (cfg, 1), (cfg, 0)]  # a repeated run is computed once

@@ -200,7 +200,7 @@ def test_constructors_check_types_and_name_field_and_value(build, error, message
     ],
 )
 def test_pull_waypoints_checked(waypoints, message):
-    from sbhl_jax.runfile import PullParams
+    from sbhl_jax.runs.runfile import PullParams
 
     with pytest.raises(ValueError) as err:
         PullParams(waypoints=waypoints)

@@ -34,7 +34,7 @@ def test_rupture_forces_converge_when_tolerance_halved(n_polymers, params):
 
 def reference_ruptures(lc, loops, params, speed):
     """Independent reference: scipy quadrature and root finding on A1.7-A1.8 at x = v t."""
-    from sbhl_jax.kinetics import k_break, k_end, k_form
+    from sbhl_jax.polymer.kinetics import k_break, k_end, k_form
 
     kT, b = params.kT, params.persistence_length
 
@@ -165,8 +165,8 @@ def test_pull_on_shrinking_prefixes_changes_no_number(params):
     """A bundle pull works on the slots (longest first) that hold every attached polymer
     (MODEL.md, "Slot layout"): the same forces and event log, in the population's order,
     as a pull that steps every polymer."""
-    from sbhl_jax.kinetics import make_tables
-    from sbhl_jax.pull import slot_prefixes
+    from sbhl_jax.polymer.kinetics import make_tables
+    from sbhl_jax.polymer.pull import slot_prefixes
 
     pop = sb.sample_population(jax.random.PRNGKey(5), 2000, 4)
     solver = sb.SolverParams(max_steps=60_000, min_level_slots=1)  # narrow even this bundle

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .params import PolymerParams
+from ..params import PolymerParams
 
 
 def _odd(fn, x):

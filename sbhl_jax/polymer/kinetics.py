@@ -34,8 +34,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._validation import check_int
-from .params import PRECISIONS, PolymerParams, check_thresholds
+from .._validation import check_int
+from ..params import PRECISIONS, PolymerParams, check_thresholds
 from .population import Population
 from .wlc import wlc_energy, wlc_force
 

@@ -14,7 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import is_concrete, require_x64
+from .._validation import is_concrete, require_x64
+from ..outcome import RESULTS
+from ..params import PolymerParams, SolverParams, check_thresholds
 from .kinetics import (
     BondState,
     BondTables,
@@ -28,8 +30,6 @@ from .kinetics import (
     trial_step,
     with_prefix,
 )
-from .outcome import RESULTS
-from .params import PolymerParams, SolverParams, check_thresholds
 from .population import Population
 from .protocol import Protocol, constant_speed
 from .step_control import judge, next_dt

@@ -41,15 +41,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .chain import (
-    _evaluate,
-    energy_account,
-    strains,
-)
+from ..outcome import RESULTS
+from ..params import DynamicParams
+from ..polymer.kinetics import BondState, BondTables
+from .equilibrium import energy_account, evaluate, strains
 from .fibril import SpringHistory, spring_tangent
-from .kinetics import BondState, BondTables
-from .outcome import RESULTS
-from .params import DynamicParams
 from .quasistatic import (
     ENERGY_FIELDS,
     MODE_DYNAMIC,
@@ -199,7 +195,7 @@ def _chain_dofs(u0_next, history, bonds, tables, config):
 
     def evaluate(u_free):
         u = jnp.concatenate([u0_next[None], u_free])
-        return _evaluate(u, history, bonds, tables, config)[:3]
+        return evaluate(u, history, bonds, tables, config)[:3]
 
     fib = config.fibril
 
@@ -248,7 +244,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
     n = config.fibril.n_blocks
     dtype = qs.u.dtype
     p = config.dynamic
-    r, _, (lower, diag, upper), _ = _evaluate(qs.u, qs.history, qs.bonds, tables, config)
+    r, _, (lower, diag, upper), _ = evaluate(qs.u, qs.history, qs.bonds, tables, config)
     acc = jnp.concatenate([jnp.zeros((1,), dtype), r / config.fibril.block_mass])
     velocity = qs.velocity.at[0].set(config.loading.speed)
     if p.mode == "dynamic":

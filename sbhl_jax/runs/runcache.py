@@ -17,6 +17,8 @@ import types
 
 import numpy as np
 
+from .parallel import iter_runs
+
 #: bump when the solver's numbers change, so that old entries are not mistaken for new ones
 CACHE_VERSION = 3
 
@@ -112,7 +114,6 @@ def ensure_runs(cache, runs, *, workers=None, scheduler=None, log=print) -> floa
     each as it finishes. Returns the wall time (s). Seed s means `PRNGKey(s)`."""
     import jax
 
-    from .parallel import iter_runs
 
     cache = pathlib.Path(cache)
     todo, seen = [], set()

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_count, check_positive, is_concrete, require_x64, show
-from .params import PopulationParams
+from .._validation import check_count, check_positive, is_concrete, require_x64, show
+from ..params import PopulationParams
 
 
 class Population(eqx.Module):

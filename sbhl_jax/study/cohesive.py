@@ -17,6 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..chain.config import ChainConfig
+from ..chain.fibril import FibrilParams
+from ..params import PopulationParams
+
 #: columns of the fitted-law table (units in FIT_UNITS)
 FIT_FIELDS = (
     "peak_traction",
@@ -79,9 +83,6 @@ def study_config(
 ):
     """The chain of a cohesive-law run: the paper's Fig. 8 case at one density (blocks of
     20 nm), built as `experiments/parametric_study.py` builds it, so the two share stored runs."""
-    from .chain import ChainConfig
-    from .fibril import FibrilParams
-    from .params import PopulationParams
 
     return ChainConfig(
         fibril=FibrilParams(

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import (
+from .._validation import (
     check_closed_interval,
     check_int,
     check_number,

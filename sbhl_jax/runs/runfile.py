@@ -25,10 +25,10 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10 (the `tomli` dependency)
     import tomli as tomllib
 
-from ._validation import check_choice, check_int, check_positive, show
-from .chain import ChainConfig, LoadingParams
-from .fibril import FibrilParams
-from .params import THRESHOLD_MODES, DynamicParams, PolymerParams, PopulationParams, SolverParams
+from .._validation import check_choice, check_int, check_positive, show
+from ..chain.config import ChainConfig, LoadingParams
+from ..chain.fibril import FibrilParams
+from ..params import THRESHOLD_MODES, DynamicParams, PolymerParams, PopulationParams, SolverParams
 
 
 class ConfigError(ValueError):

@@ -25,10 +25,12 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 import os
-import pathlib
 import time
 
 import numpy as np
+
+from .host import default_cache_dir, enable_compilation_cache, pin_to_core, usable_cores
+from .simulate import simulate
 
 #: XLA flags of a worker process. They keep Eigen's own kernels on one thread, but they
 #: do not size XLA's CPU thread pool (measured: a worker with only these flags used 1.8
@@ -37,53 +39,6 @@ WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thre
 
 _POOL: dict = {}  # (workers, cache dir) -> ProcessPoolExecutor, kept for later calls
 _WORKER_READY = False  # this process has been set up as a worker (`_init_worker`)
-
-
-def default_cache_dir() -> pathlib.Path:
-    """Where compiled programs are kept: $SBHL_CACHE_DIR, else ~/.cache/sbhl-jax/xla."""
-    env = os.environ.get("SBHL_CACHE_DIR")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "sbhl-jax" / "xla"
-
-
-def enable_compilation_cache(path=None) -> pathlib.Path | None:
-    """Turn on JAX's persistent compilation cache (for entry points and workers; the library
-    never sets it at import). `SBHL_CACHE_DIR=off` disables it. Returns the folder used."""
-    import jax
-
-    if os.environ.get("SBHL_CACHE_DIR", "").lower() == "off":
-        return None
-    folder = pathlib.Path(path) if path is not None else default_cache_dir()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return None  # a read-only home: run without the cache rather than fail
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    # the chain programs take seconds to compile; tiny helpers are not worth a file
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return folder
-
-
-def pin_to_core(core: int) -> bool:
-    """Pin this process, every thread it has now and every thread it starts later, to one
-    CPU core. Called before JAX first computes, it makes XLA's CPU thread pool one thread
-    (JAX sizes the pool from the affinity mask). Returns False where affinity cannot be set
-    (not Linux, or the core is not this process's to use)."""
-    if not hasattr(os, "sched_setaffinity"):
-        return False
-    try:
-        os.sched_setaffinity(0, {core})
-        for tid in os.listdir("/proc/self/task"):  # threads Python or a library already started
-            os.sched_setaffinity(int(tid), {core})
-    except (OSError, ValueError):
-        return False
-    return True
-
-
-def _usable_cores() -> list:
-    """The cores this process may run on (all of them where affinity is not known)."""
-    if hasattr(os, "sched_getaffinity"):
-        return sorted(os.sched_getaffinity(0))
-    return list(range(os.cpu_count() or 1))
 
 
 def _init_worker(cache: bool = True, cores=None):
@@ -108,7 +63,7 @@ def _init_worker(cache: bool = True, cores=None):
         # XLA splits loops for the thread pool it compiles for, and the cache key does
         # not record the pool's size: a worker keeps its programs apart from those of
         # processes with another number of threads
-        enable_compilation_cache(default_cache_dir() / f"threads-{len(_usable_cores())}")
+        enable_compilation_cache(default_cache_dir() / f"threads-{len(usable_cores())}")
 
 
 def _xla_started() -> bool:
@@ -124,7 +79,7 @@ def _xla_started() -> bool:
 
 def _pin_dask_worker(index: int) -> bool:
     # runs inside a Dask worker process: its index among its host's workers picks its core
-    usable = _usable_cores()
+    usable = usable_cores()
     if _xla_started() and len(usable) > 1:
         # its thread pool already has a thread per core: pinned now, they would share one
         # core (measured: 2.1x slower); such a worker is left as it is
@@ -155,8 +110,6 @@ def run_one(config, key, chunk_size: int = 2000, throw: bool = True, cache: bool
     _init_worker(cache)
     import jax
 
-    from .simulate import simulate
-
     t0 = time.perf_counter()
     res = simulate(config, np.asarray(key), chunk_size=chunk_size, throw=throw)
     res = jax.tree.map(np.asarray, res)
@@ -174,7 +127,7 @@ def _local_pool(workers: int):
         # there are more workers than cores). Unpinned, each worker's XLA starts a thread
         # per core, and two workers on two cores slowed each other 2.3x (session 8).
         cores = ctx.Queue()
-        usable = _usable_cores()
+        usable = usable_cores()
         for i in range(workers):
             cores.put(usable[i % len(usable)])
         pool = concurrent.futures.ProcessPoolExecutor(
@@ -193,7 +146,7 @@ def shutdown_pools() -> None:
 
 def default_workers() -> int:
     """One worker per core this process may use."""
-    return len(_usable_cores())
+    return len(usable_cores())
 
 
 def map_runs(config, keys, *, workers=None, scheduler=None, chunk_size=2000, throw=True) -> list:

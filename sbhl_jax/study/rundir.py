@@ -24,12 +24,14 @@ import time
 
 import numpy as np
 
+from .._version import __version__
+from ..outcome import ENDINGS
+from ..polymer.pull import EventLog, PullResult
+from ..runs.runfile import tomllib
+from ..runs.simulate import SimulationResult
 from . import plotting
 from .metrics import SCALAR_METRICS as SCALARS
 from .metrics import crack_metrics, exact_crack_jumps
-from .outcome import ENDINGS
-from .pull import EventLog, PullResult
-from .simulate import SimulationResult
 
 UNITS = {
     "initiation_time": "s",
@@ -122,7 +124,6 @@ def git_commit() -> dict:
 def provenance(argv) -> dict:
     import jax
 
-    from . import __version__
 
     return {
         "package_version": __version__,
@@ -281,8 +282,6 @@ def case_title(run_dir, info) -> str:
     """What a chain run computed, for its figure's title: preset, chain, layer, seeds."""
     path = pathlib.Path(run_dir) / "config.toml"
     try:
-        from .runfile import tomllib
-
         c = tomllib.loads(path.read_text())
     except (OSError, ValueError):
         c = {}

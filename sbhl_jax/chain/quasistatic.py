@@ -21,21 +21,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .chain import (
-    ChainConfig,
-    active_slots,
-    attached_per_block,
-    block_polymer_force,
-    crack_length,
-    energy_account,
-    newton_equilibrium,
-    per_slot,
-    reaction_force,
-    spring_forces,
-    strains,
-)
-from .fibril import SpringHistory, init_history, update_history
-from .kinetics import (
+from ..outcome import RESULTS
+from ..polymer.kinetics import (
     BondState,
     BondTables,
     after_reads,
@@ -46,8 +33,18 @@ from .kinetics import (
     trial_step,
     with_prefix,
 )
-from .outcome import RESULTS
-from .step_control import EventVerdicts, judge, next_dt
+from ..polymer.step_control import EventVerdicts, judge, next_dt
+from .config import ChainConfig
+from .equilibrium import (
+    block_polymer_force,
+    energy_account,
+    newton_equilibrium,
+    reaction_force,
+    spring_forces,
+    strains,
+)
+from .fibril import SpringHistory, init_history, update_history
+from .layout import active_slots, attached_per_block, crack_length, per_slot
 
 MODE_QUASISTATIC = 0
 MODE_DYNAMIC = 1

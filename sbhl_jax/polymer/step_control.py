@@ -16,8 +16,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..params import SolverParams
 from .kinetics import Trial
-from .params import SolverParams
 
 
 class EventVerdicts(eqx.Module):

@@ -20,6 +20,9 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .._version import __version__
+from . import runfile
+
 PHASES = ("quasistatic", "dynamic")
 
 
@@ -60,7 +63,6 @@ class Checkpoint:
         return self.directory / f"{phase}.eqx"
 
     def open(self, config, key) -> Checkpoint:
-        from . import __version__, runfile
 
         config_toml = runfile.to_toml(config)
         kd = key_data(key)
@@ -120,7 +122,6 @@ class Checkpoint:
 
 
 def _differences(old: dict, new: dict) -> list[str]:
-    from . import runfile
 
     out = []
     if old["version"] != new["version"]:

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._validation import check_positive, is_concrete, show
+from .._validation import check_positive, is_concrete, show
 
 
 class Protocol(eqx.Module):

@@ -1,0 +1,1 @@
+"""Studying runs: crack metrics, cohesive laws, run folders and figures."""
