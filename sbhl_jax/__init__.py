@@ -66,8 +66,7 @@ from .simulate import stack_configs as stack_configs
 
 
 def __getattr__(name):
-    # `sb.cli` on first use: imported here eagerly, `python -m sbhl_jax.cli` would find the
-    # module already loaded and warn (runpy's RuntimeWarning) on every run
+    # `sb.cli` on first use: the command line sits above the library, which never imports it
     if name == "cli":
         import importlib
 

@@ -17,6 +17,7 @@ import pytest
 
 import sbhl_jax as sb
 from sbhl_jax import cli, rundir, runfile
+from sbhl_jax.cli import lifecycle
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CHUNK = "500"  # the smoke run takes ~12 000 trial steps: ~24 checkpoints
@@ -281,7 +282,7 @@ def test_figure_forwards_out_and_quick(tmp_path, monkeypatch):
     exp.mkdir()
     log = tmp_path / "argv.json"
     fake = f"import json, sys; json.dump(sys.argv[1:], open({str(log)!r}, 'w'))\n"
-    for script in {s for s, _, _ in cli.FIGURES.values()}:
+    for script in {s for s, _, _ in cli.figure.FIGURES.values()}:
         (exp / script).write_text(fake)
     monkeypatch.setenv("SBHL_EXPERIMENTS", str(exp))
     assert cli.main(["figure", "9", "--quick", "--out", str(tmp_path / "res")]) == 0
@@ -318,11 +319,11 @@ def test_overwrite_removes_only_what_a_run_wrote(tmp_path):
     for name in ("run.json", "config.toml", "results.npz", "simulation.png", "notes.txt"):
         (tmp_path / name).write_text("x")
     (tmp_path / "checkpoint").mkdir()
-    args = argparse.Namespace(resume=False, overwrite=False)
+    args = argparse.Namespace(resume=False, overwrite=False, out=str(tmp_path))
     with pytest.raises(cli.CLIError, match="already holds a run"):
-        cli._prepare(tmp_path, args, "simulate", "f", "", {})
+        lifecycle.RunFolder.checked(args, "simulate")
     args.overwrite = True
-    cli._prepare(tmp_path, args, "simulate", "f", "", {})
+    lifecycle.RunFolder.checked(args, "simulate").prepare("f", "", {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 

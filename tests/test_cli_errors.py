@@ -254,11 +254,11 @@ def test_fit_bad_options(tmp_path, capsys, option, message):
 
 
 def test_fit_choices_are_the_library_ones():
-    """The parser keeps its own copies (no JAX import to build it): they must not drift."""
+    """The choices of `sbhl fit` are the library's own."""
     from sbhl_jax.afm import fit as afm_fit
 
-    assert cli.FIT_VARIANTS == tuple(afm_fit.VARIANTS)
-    assert cli.FIT_UNCERTAINTY == afm_fit.UNCERTAINTY_METHODS
+    assert cli.fit.FIT_VARIANTS == tuple(afm_fit.VARIANTS)
+    assert cli.fit.FIT_UNCERTAINTY == afm_fit.UNCERTAINTY_METHODS
 
 
 def test_fit_empty_folder_and_folder_of_unreadable_files(tmp_path, capsys):

@@ -1,0 +1,269 @@
+"""`sbhl fit`: polymer parameters fitted to AFM force curves, with a report in --out."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import warnings
+
+import numpy as np
+
+from .. import rundir
+from ..afm import VARIANTS, compare_variants, fit_afm, load_afm, prepare_curves
+from ..afm import report as afm_report  # through the module: tests replace plot_overlay there
+from ..afm.fit import UNCERTAINTY_METHODS
+from ..afm.io import TEXT_SUFFIXES, VENDOR_SUFFIXES, curve_files
+from ..params import PolymerParams
+from .common import EXIT, CLIError, add_command, first_line
+from .lifecycle import RUN_FILES, RunFolder, clear, log, warn
+
+EXAMPLES = """examples (public curves: git clone https://github.com/galvanetto/Fodis ../Fodis,
+Apache-2.0; the README's "AFM force curves" says more):
+  sbhl fit "../Fodis/Datasets/TXT universal import files/104_CNGA1_selected.txt" --max-curves 8 --out runs/fit
+  sbhl fit "../Fodis/Datasets/JPK example files/jpk-force" --out runs/jpk   # a folder (--strict)
+  sbhl fit my_curve.csv --speed 1000 --out runs/mine --overwrite
+
+exit status: 0 converged, 2 bad input, 3 not converged (uncertainties unavailable), 1 failed
+"""
+
+#: The choices of --variant, --uncertainty and --points (the library's own).
+FIT_VARIANTS = tuple(VARIANTS)
+FIT_UNCERTAINTY = tuple(UNCERTAINTY_METHODS)
+FIT_POINTS = ("curve", "branches")
+
+#: What a fit writes into --out, besides `RUN_FILES`.
+FIT_FILES = ("run.json", "report.json", "report.md", "overlay.png")
+
+
+def add_parser(sub):
+    p = add_command(sub, "fit", "fit polymer parameters to AFM force curves", EXAMPLES)
+    p.add_argument("files", nargs="+", help="AFM curve files or folders (sb.load_afm)")
+    p.add_argument("--out", default=None, help="run directory (default: runs/fit-<time>)")
+    p.add_argument(
+        "--speed", type=float, default=500.0, help="nm/s where a file does not say (default 500)"
+    )
+    p.add_argument("--max-curves", type=int, default=None, help="fit the first N curves only")
+    p.add_argument(
+        "--max-iter",
+        type=int,
+        default=500,
+        help="optimiser iterations per stage (Newton trial steps)",
+    )
+    _add_model_args(p)
+    p.add_argument("--overwrite", action="store_true", help="replace what is already in --out")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail on an unreadable file in a folder (default: skip it with a warning)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no stage messages, no progress bar")
+
+
+def _add_model_args(p):
+    # the choices are checked by `check_args`, not argparse: a one-line error, exit status 2
+    p.add_argument(
+        "--variant",
+        metavar="{" + ",".join(FIT_VARIANTS) + "}",
+        default="shared",
+        help="model: one b (shared), a force offset per curve, b per curve about a fitted "
+        "log-normal population (hierarchical), or both (default shared)",
+    )
+    p.add_argument(
+        "--uncertainty",
+        metavar="{" + ",".join(FIT_UNCERTAINTY) + "}",
+        default="sandwich",
+        help="covariance behind the ± (default sandwich: robust, clustered by curve)",
+    )
+    p.add_argument(
+        "--n-bootstrap", type=int, default=200, help="bootstrap resamples, >= 2 (default 200)"
+    )
+    p.add_argument(
+        "--cv-folds",
+        type=int,
+        default=5,
+        help="K-fold cross-validated PIT over curves in the report (default 5; 0: off; "
+        "at most one fold per curve)",
+    )
+    p.add_argument(
+        "--points",
+        metavar="{" + ",".join(FIT_POINTS) + "}",
+        default="curve",
+        help="samples of the force loss: the whole curve (default) or the rising branches",
+    )
+    p.add_argument(
+        "--compare-variants",
+        action="store_true",
+        help="also fit every variant and the per-peak WLC fits: residual ratio, parameters, "
+        "AIC, BIC in the report",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="folds and bootstrap resamples, >= 0 (default 0)"
+    )
+
+
+def check_args(args) -> None:
+    """The options of `sbhl fit`, checked before any work (CLIError: exit status 2)."""
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise CLIError(f"--speed must be finite and > 0 nm/s, got {args.speed}")
+    if args.max_iter < 0:
+        raise CLIError(f"--max-iter must be >= 0, got {args.max_iter}")
+    if args.max_curves is not None and args.max_curves < 1:
+        raise CLIError(f"--max-curves must be >= 1, got {args.max_curves}")
+    a = vars(args)
+    for name, choices in (
+        ("variant", FIT_VARIANTS),
+        ("uncertainty", FIT_UNCERTAINTY),
+        ("points", FIT_POINTS),
+    ):
+        if a[name] not in choices:
+            raise CLIError(f"--{name} must be one of {', '.join(choices)}, got {a[name]!r}")
+    if args.n_bootstrap < 2:
+        raise CLIError(f"--n-bootstrap must be >= 2, got {args.n_bootstrap}")
+    if args.cv_folds == 1 or args.cv_folds < 0:
+        raise CLIError(f"--cv-folds must be 0 (off) or >= 2, got {args.cv_folds}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
+
+
+def _load_curves(args):
+    """The curves of every file and folder named; a folder's unreadable files are skipped with a
+    warning each (or refused with --strict), a named file that cannot be read is refused."""
+    readable = (ValueError, ImportError, OSError)  # the loaders wrap everything else into these
+    curves, unreadable = [], []
+    for f in args.files:
+        p = pathlib.Path(f)
+        if not p.exists():
+            raise CLIError(f"no such AFM file or folder: {f}")
+        if not p.is_dir():
+            try:
+                curves += load_afm(p)
+            except readable as err:
+                raise CLIError(first_line(err)) from None
+            continue
+        files = curve_files(p)
+        if not files:
+            raise CLIError(
+                f"{p}: folder holds no curve files (suffixes "
+                f"{', '.join(TEXT_SUFFIXES + VENDOR_SUFFIXES)})"
+            )
+        for g in files:
+            try:
+                curves += load_afm(g)
+            except readable as err:
+                if args.strict:
+                    raise CLIError(f"{first_line(err)} (--strict: no file is skipped)") from None
+                warn(args, f"skipped unreadable file: {first_line(err)}")
+                unreadable.append({"file": str(g), "error": first_line(err)})
+    if not curves:
+        raise CLIError(
+            f"no readable curves in {', '.join(args.files)} ({len(unreadable)} file(s) skipped)"
+        )
+    return curves, unreadable
+
+
+def _fit(args, curves):
+    """The fit of `curves` with the options of `args` (and the variant table with
+    --compare-variants). ValueError: curves the fit cannot use."""
+    options = dict(
+        speed=args.speed,
+        max_iter=args.max_iter,
+        points=args.points,
+        start=PolymerParams(formation=False, persistence_length=0.4),
+    )
+    log(args, f"preprocessing {len(curves)} curves (contact point, baseline, peaks)")
+    prepared = prepare_curves(curves).curves
+    if not prepared:
+        raise CLIError(f"none of the {len(curves)} curves has peaks")
+    # at most one fold per curve; a single curve gets no cross-validation
+    cv_folds = min(args.cv_folds, len(prepared)) if args.cv_folds else 0
+    fit = fit_afm(
+        prepared,
+        variant=args.variant,
+        uncertainty=args.uncertainty,
+        n_bootstrap=args.n_bootstrap,
+        cv_folds=cv_folds if cv_folds >= 2 else 0,
+        seed=args.seed,
+        progress=False if args.quiet else (lambda msg: log(args, msg)),
+        **options,
+    )
+    report = dict(fit.report)
+    if args.compare_variants:
+        log(
+            args,
+            "comparing variants: each of them fitted to the rising branches, and the "
+            "per-peak WLC fits (AIC, BIC)",
+        )
+        table = compare_variants(prepared, **{**options, "points": "branches"})
+        report["variant_table"] = [
+            {k: v for k, v in r.items() if k not in ("spread",)} for r in table["rows"]
+        ]
+    return dataclasses.replace(fit, report=report)
+
+
+def _fit_recorded(args, curves, folder: RunFolder):
+    """`_fit`, its warnings shown one line each; a failed fit marks the folder failed
+    (RunFailed), curves it cannot use are bad input (CLIError)."""
+    failed = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            fit = _fit(args, curves)
+        except ValueError as err:  # curves the fit cannot use (no peaks, ...): bad input
+            if isinstance(err, np.linalg.LinAlgError):  # a ValueError too: a singular Hessian
+                failed = err
+            else:
+                raise CLIError(first_line(err)) from None
+        except KeyboardInterrupt:
+            raise
+        except Exception as err:  # noqa: BLE001 - a failed fit is reported, not traced
+            failed = err
+        if failed is not None:
+            _replace_contents(folder)
+            folder.fail(failed, "Check the curves (sb.load_afm, afm.preprocess).")
+    for w in caught:  # one line each, without the source line Python would print
+        if "did not converge" not in str(w.message) and "max_iter" not in str(w.message):
+            warn(args, str(w.message))
+    return fit
+
+
+def _replace_contents(folder: RunFolder):
+    """Only once the fit has ended: bad input must leave an older run's files in place."""
+    clear(folder.out, (*RUN_FILES, *FIT_FILES))
+    folder.out.mkdir(parents=True, exist_ok=True)
+
+
+def run(args, argv):
+    folder = RunFolder.checked(args, "fit", describe_run=False)
+    out = folder.out
+    curves, unreadable = _load_curves(args)
+    if args.max_curves is not None:
+        curves = curves[: args.max_curves]
+    folder.info = {
+        "kind": "fit",
+        "files": args.files,
+        "n_curves": len(curves),
+        "unreadable_files": unreadable,
+        "status": "running",
+        **rundir.provenance(argv),
+    }
+    fit = _fit_recorded(args, curves, folder)
+    report = fit.report
+    report["n_unreadable"] = len(unreadable)
+    report["unreadable_files"] = unreadable
+    _replace_contents(folder)
+    afm_report.save_report(report, out)
+    afm_report.plot_overlay(fit, path=out / "overlay.png")
+    folder.info["converged"] = bool(report["converged"])
+    folder.finish("complete" if report["converged"] else "not_converged")
+    print(afm_report.report_markdown(report))
+    log(args, f"sbhl fit -> {out} (report.md, report.json, overlay.png, run.json)")
+    if not report["converged"]:
+        warn(
+            args,
+            f"the fit did not converge ({report.get('result', 'max_iter reached')}; --max-iter "
+            f"{args.max_iter}): the values are where it stopped, uncertainties unavailable; "
+            f"exit status {int(EXIT.not_converged)}",
+        )
+        return EXIT.not_converged
+    return EXIT.ok
