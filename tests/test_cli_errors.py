@@ -8,6 +8,7 @@ with the reason, and `sbhl report` saying what failed.
 """
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -166,6 +167,134 @@ def test_failed_sweep_marks_run_json(tmp_path, capsys, monkeypatch):
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "failed" and "max_trials" in info["error"]
     assert not list((out / "values").iterdir())
+
+
+# ---------------------------------------------------------------- --out refused before any work
+
+
+def _out_argv(command, tmp_path):
+    """A call of `command` that would run (tiny sizes) but for its --out."""
+    if command == "fit":
+        return ["fit", str(_flat_csv(tmp_path / "c.csv")), "--quiet", "--out"]
+    if command == "sweep":
+        return ["sweep", "--preset", "smoke", "--param", "population.density=2,3", "--out"]
+    return [command, "--preset", "smoke", "--quiet", "--out"]
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Building a config or loading a curve (the first work of a run) fails the test."""
+    from sbhl_jax import runfile
+
+    def work(*a, **k):
+        raise AssertionError("work started before --out was checked")
+
+    monkeypatch.setattr(runfile, "build", work)
+    monkeypatch.setattr(cli.fit, "_load_curves", work)
+
+
+def _refused(capsys, command, argv, message):
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys.readouterr().err, command)
+    assert line == f"sbhl {command}: error: {message}"
+
+
+OUT_COMMANDS = ["simulate", "pull", "sweep", "fit"]
+
+
+@pytest.mark.parametrize("command", OUT_COMMANDS)
+def test_out_that_is_a_file_is_refused(tmp_path, capsys, no_work, command):
+    argv = _out_argv(command, tmp_path)
+    target = tmp_path / "runs"
+    target.write_text("keep")
+    _refused(
+        capsys,
+        command,
+        [*argv, str(target)],
+        f"--out {target}: exists and is a file; give a folder path",
+    )
+    below = target / "x"
+    _refused(
+        capsys, command, [*argv, str(below)],
+        f"--out {below}: {target} is a file, not a folder; give a folder path",
+    )  # fmt: skip
+    assert target.read_text() == "keep"
+    _refused(
+        capsys,
+        command,
+        [*argv, str(target), "--overwrite"],
+        f"--out {target}: exists and is a file; give a folder path",
+    )
+
+
+@pytest.mark.parametrize("command", OUT_COMMANDS)
+def test_out_that_is_not_empty_needs_overwrite(tmp_path, capsys, no_work, command):
+    out = tmp_path / "runs"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep")
+    _refused(
+        capsys, command, [*_out_argv(command, tmp_path), str(out)],
+        f"{out} is not empty (it holds notes.txt); pass --overwrite to replace what a run "
+        "wrote there, or choose another --out",
+    )  # fmt: skip
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]
+    assert (out / "notes.txt").read_text() == "keep"
+
+
+@pytest.mark.skipif(
+    not pathlib.Path("/proc/self").is_dir() or os.access("/proc/self", os.W_OK),
+    reason="needs Linux's /proc/self, a folder where nobody (root included) creates anything",
+)
+@pytest.mark.parametrize("command", OUT_COMMANDS)
+def test_out_that_cannot_be_written_is_refused(tmp_path, capsys, no_work, command):
+    out = pathlib.Path("/proc/self/sbhl-run")
+    _refused(
+        capsys, command, [*_out_argv(command, tmp_path), str(out)],
+        f"--out {out}: /proc/self, where it would be created, is not writable; give a folder "
+        "you can write to",
+    )  # fmt: skip
+    assert not out.exists()
+
+
+@pytest.mark.skipif(
+    hasattr(os, "geteuid") and os.geteuid() == 0,
+    reason="root writes into a folder whatever its mode (the /proc/self test runs for root)",
+)
+@pytest.mark.parametrize("command", OUT_COMMANDS)
+def test_out_in_a_read_only_folder_is_refused(tmp_path, capsys, no_work, command):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        argv = _out_argv(command, tmp_path)
+        _refused(
+            capsys, command, [*argv, str(ro / "run")],
+            f"--out {ro / 'run'}: {ro}, where it would be created, is not writable; give a "
+            "folder you can write to",
+        )  # fmt: skip
+        _refused(
+            capsys, command, [*argv, str(ro)],
+            f"--out {ro}: the folder is not writable; give a folder you can write to",
+        )  # fmt: skip
+        assert not list(ro.iterdir())
+    finally:
+        ro.chmod(0o700)
+
+
+def test_cohesive_and_figure_refuse_a_file_as_out(tmp_path, capsys, monkeypatch):
+    from sbhl_jax import runcache
+
+    def work(*a, **k):
+        raise AssertionError("work started before --out was checked")
+
+    monkeypatch.setattr(runcache, "ensure_runs", work)
+    monkeypatch.setenv("SBHL_EXPERIMENTS", str(tmp_path / "nowhere"))
+    target = tmp_path / "results"
+    target.write_text("keep")
+    message = f"--out {target}: exists and is a file; give a folder path"
+    _refused(capsys, "cohesive", ["cohesive", "--out", str(target)], message)
+    _refused(capsys, "figure", ["figure", "4", "--out", str(target)], message)
+    assert target.read_text() == "keep"
 
 
 # ---------------------------------------------------------------- fit

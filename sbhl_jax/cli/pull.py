@@ -34,7 +34,9 @@ def run(args, argv):
     old = folder.prepare(fp, config_toml, {"seeds": seeds})
     folder.open(argv, fp, config_toml, old, {"seeds": seeds})
     log(args, f"sbhl pull -> {folder.out}")
-    with folder.recording(resumable=False, advice="Change the config and run again with --overwrite."):
+    with folder.recording(
+        resumable=False, advice="Change the config and run again with --overwrite."
+    ):
         _pull_seeds(args, config, seeds, folder)
     rundir.report(folder.out)
     return EXIT.ok

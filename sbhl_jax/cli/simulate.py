@@ -10,8 +10,15 @@ import jax
 
 from .. import rundir, runfile
 from ..checkpoint import Checkpoint
-from .common import EXIT, add_command, add_config_args, add_metric_args, refuse_unused_max_steps
-from .common import seed_list, version
+from .common import (
+    EXIT,
+    add_command,
+    add_config_args,
+    add_metric_args,
+    refuse_unused_max_steps,
+    seed_list,
+    version,
+)
 from .lifecycle import RunFolder, log
 
 # the module, called through its attribute: `sbhl_jax.simulate` names the function
@@ -56,7 +63,9 @@ def run(args, argv):
     folder.open(argv, fp, config_toml, old, {"seeds": seeds, "lengths": lengths})
     log(args, f"sbhl simulate -> {out}")
     # a failure keeps the checkpoint: it is where the run failed, for a look with sb.Checkpoint
-    with folder.recording(resumable=True, advice="Change the config and run again with --overwrite."):
+    with folder.recording(
+        resumable=True, advice="Change the config and run again with --overwrite."
+    ):
         _simulate_seeds(args, config, seeds, folder)
     rundir.report(out, args.kappa, args.window, method=args.method)
     return EXIT.ok

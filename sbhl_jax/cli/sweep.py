@@ -9,8 +9,16 @@ import time
 import jax
 
 from .. import rundir, runfile
-from .common import EXIT, CLIError, add_command, add_config_args, add_metric_args
-from .common import refuse_unused_max_steps, seed_list, version
+from .common import (
+    EXIT,
+    CLIError,
+    add_command,
+    add_config_args,
+    add_metric_args,
+    refuse_unused_max_steps,
+    seed_list,
+    version,
+)
 from .lifecycle import RunFolder, log
 
 # the module, called through its attribute: `sbhl_jax.simulate` names the function
