@@ -62,8 +62,8 @@ from .study.metrics import crack_metrics as crack_metrics
 
 def __getattr__(name):
     # the 0.1 module attributes (`sb.rundir`, `sb.metrics`, `sb.cli`, ...): the modules at
-    # their homes, with a DeprecationWarning naming the home; `sb.cli` is imported on first
-    # use (imported here eagerly, `python -m sbhl_jax.cli` would warn that it is loaded)
+    # their homes, with a DeprecationWarning naming the home; the command line sits above
+    # the library, which never imports it, so `sb.cli` is imported on first use
     import importlib
 
     if name == "cli":
