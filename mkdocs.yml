@@ -23,6 +23,9 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.superfences
   - pymdownx.details
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true
 
 plugins:
   - search
