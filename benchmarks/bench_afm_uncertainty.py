@@ -1,4 +1,4 @@
-"""Benchmark (issue 15): `sbhl fit` on all 104 CNGA1 curves, as a user runs it.
+"""Benchmark: `sbhl fit` on all 104 CNGA1 curves, as a user runs it.
 
 1. the default (shared b, sandwich ±, 5-fold cross-validated PIT): target <= 2 minutes;
 2. `--uncertainty bootstrap --n-bootstrap 200 --cv-folds 0`: target <= 10 minutes.

@@ -1,4 +1,4 @@
-"""The dynamic phase of the fibril-breakage run (issue 4's benchmark): paper scale,
+"""The dynamic phase of the fibril-breakage run: paper scale,
 unmineralized (φ = 0), D = 25/nm, N = 8. The quasistatic phase runs to the switch
 at (1 - δ) ε_y; then the Newmark solver runs through yield and failure to
 `settle_time` after it. Prints each phase's wall time (compile apart) and the

@@ -44,7 +44,7 @@ def build(out_dir: pathlib.Path) -> pathlib.Path:
 
 
 def dense_xla(st, tables, params, x, dt):
-    """The dense part of `trial_step` as session 11 had it (mixed precision, every slot
+    """The dense part of `trial_step` (mixed precision, every slot
     loading; the regularised count still from x/La, as the native kernel does)."""
     la, f32 = st.available_length, jnp.float32
     xx = jnp.broadcast_to(x, la.shape)

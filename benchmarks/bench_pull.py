@@ -1,4 +1,4 @@
-"""Throughput of the bundle pull (issue 12's figure): 10^5 polymers, N = 8,
+"""Throughput of the bundle pull: 10^5 polymers, N = 8,
 pulled at 10^3 nm/s to full detachment on this machine's CPU.
 
 Prints compile time, run time and polymer-steps per second, counted two ways:
@@ -9,8 +9,8 @@ steps only.
                                     [--max-event-blocks 256]
 
 The tables are made as `sb.pull` makes them, with the solver's event budget
-(`SolverParams.max_event_blocks`, 256); sessions 8-11 timed make_tables' own default
-of 64 (more rejected steps, each a little cheaper), which `--max-event-blocks 64` gives.
+(`SolverParams.max_event_blocks`, 256); make_tables' own default
+is 64 (more rejected steps, each a little cheaper), which `--max-event-blocks 64` gives.
 """
 
 import argparse
@@ -85,7 +85,7 @@ def main(argv=None):
     )
     print(f"polymer-steps/s (trial steps):    {p * trials / best:.3e}")
     print(f"polymer-steps/s (accepted steps): {p * steps / best:.3e}")
-    print("target (issue 12): 2.0e+08 polymer-steps/s")
+    print("target: 2.0e+08 polymer-steps/s")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Issue 15, item 1: do the fit's 68 % intervals cover the truth on curves it does not model exactly?
+"""Do the fit's 68 % intervals cover the truth on curves it does not model exactly?
 
 Replicate data sets of synthetic sawtooth curves (`sb.afm.synthetic_sawtooth`) with
 correlated noise (AR(1), ρ = 0.9 at 0.5 nm spacing) and model error (each curve's own

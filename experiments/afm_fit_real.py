@@ -1,4 +1,4 @@
-"""Item 6: the global fit of the polymer model to the 104 CNGA1 curves and the 5 JPK curves.
+"""The global fit of the polymer model to the 104 CNGA1 curves and the 5 JPK curves.
 
 For each data set: the fitted b, α0, Δx_f, α_e, Δx_e with ± from the Hessian;
 the residual RMS of the global fit and of the standard per-peak Marko-Siggia fit

@@ -1,4 +1,4 @@
-"""Issue 15: curves at several pulling speeds in one fit separate the Bell rate from the distance.
+"""Curves at several pulling speeds in one fit separate the Bell rate from the distance.
 
 The same synthetic curves (N = 8 loops each, 10 pN white noise, drawn from the fit's
 model: `sb.afm.synthetic_sawtooth`) at one speed (10³ nm/s) and at three speeds a

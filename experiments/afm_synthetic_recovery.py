@@ -1,4 +1,4 @@
-"""Item 5: recover b, α0, Δx_f, α_e, Δx_e from 50 synthetic AFM curves (start 2x off).
+"""Recover b, α0, Δx_f, α_e, Δx_e from 50 synthetic AFM curves (start 2x off).
 
 Curves: one polymer each (N = 4 loops, Lc ~ U(75, 225) nm), stochastic
 thresholds, formation off, pulled at 10², 10³, 10⁴ nm/s in turn, 10 pN noise on

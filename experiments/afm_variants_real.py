@@ -1,4 +1,4 @@
-"""Issue 15, items 2-3: the model variants on the real curves, and how well each predicts
+"""The model variants on the real curves, and how well each predicts
 held-out curves.
 
 For CNGA1 (104 curves, speed assumed 500 nm/s) and the 5 JPK curves: every variant

@@ -1,4 +1,4 @@
-"""Do the crack metrics stand still when their own knobs turn? (issue 14 item 1b)
+"""Do the crack metrics stand still when their own knobs turn?
 
     python experiments/metric_robustness.py [--cache results/cache] [--seeds 8]
 

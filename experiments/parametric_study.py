@@ -46,7 +46,7 @@ STUDIES = {
     8: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     9: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     10: dict(param="mineralization", values=[0.0, 0.25, 0.5, 0.75, 1.0], density=10.0, n_bonds=8),
-    # the chain-length study (issue 14): block length fixed at 20 nm, the Fig. 6 case otherwise
+    # the chain-length study: block length fixed at 20 nm, the Fig. 6 case otherwise
     # quasistatic throughout: at 200 blocks F_int reaches the fibril's yield force (0.107 s)
     # before the crack starts, and the default dynamic phase would follow a yielding,
     # undamped mineralized fibril at ~1e-12 s steps (MODEL.md, failure map); below 200

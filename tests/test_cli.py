@@ -1,4 +1,4 @@
-"""The `sbhl` command line, run files, run directories and checkpoint/resume (issue 6).
+"""The `sbhl` command line, run files, run directories and checkpoint/resume.
 
 Chain runs go through subprocesses that share one JAX compilation cache, so the
 smoke chain is compiled once for the uninterrupted, the killed and the resumed run.
@@ -215,7 +215,7 @@ def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, caps
     assert json.loads((run / "metrics.json").read_text()) == before
     out = capsys.readouterr().out
     assert "initiation_time" in out
-    # the summary says how each seed's run ended (issue 14 item 6)
+    # the summary says how each seed's run ended
     assert "ended: interface detached: every polymer let go" in out
     assert before["per_seed"]["0"]["ending"] == "detached" and before["method"] == "breakpoint"
     # another κ recomputes the metrics from the stored results, still without a run

@@ -1,4 +1,4 @@
-"""Bad input, failed runs and feedback of the `sbhl` command line (issue 13).
+"""Bad input, failed runs and feedback of the `sbhl` command line.
 
 Bad input is refused before any work: `cli.main` returns 2 (it is what the console
 script passes to `sys.exit`, so a returned status means no traceback escaped), with

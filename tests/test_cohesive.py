@@ -1,4 +1,4 @@
-"""The cohesive law for finite-element codes (issue 14 item 7): traction-slip and the bilinear fit."""
+"""The cohesive law for finite-element codes: traction-slip and the bilinear fit."""
 
 import types
 

@@ -125,7 +125,7 @@ def _local_pool(workers: int):
         ctx = multiprocessing.get_context("spawn")
         # Each worker takes one core of this process's affinity mask (round robin when
         # there are more workers than cores). Unpinned, each worker's XLA starts a thread
-        # per core, and two workers on two cores slowed each other 2.3x (session 8).
+        # per core, and two workers on two cores slowed each other 2.3x (measured).
         cores = ctx.Queue()
         usable = usable_cores()
         for i in range(workers):
