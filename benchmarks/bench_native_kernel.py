@@ -1,5 +1,5 @@
-"""What a hand-fused native kernel (XLA FFI) would buy the pull's step (issue 12's
-last lever), measured instead of estimated.
+"""What a hand-fused native kernel (XLA FFI) would buy the pull's step,
+measured instead of estimated.
 
 Builds `native_kernel/dense.cc` with g++ (skips, saying so, without one), checks it
 against the XLA passes of `kinetics.trial_step`'s dense part on one state, then

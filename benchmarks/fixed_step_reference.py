@@ -1,4 +1,4 @@
-"""The plain fixed-step scan of the chain (issue 12's baseline; notes/performance.md).
+"""The plain fixed-step scan of the chain (the chain benchmark's baseline; notes/performance.md).
 
 Fixed dt, a fixed number of Newton iterations a step, float64, events applied
 densely by masking, no event rules and no step control: a reference to time

@@ -1,5 +1,5 @@
 """Which reading of the paper's parameters would put the crack at the paper's 0.106 s?
-(issue 14 item 5; reported in MODEL.md, the defaults are not changed)
+(reported in the model pages, docs/model/timing.md; the defaults are not changed)
 
     python experiments/timing_sensitivity.py [--seeds 2] [--step 0.1] [--out results/sensitivity]
 

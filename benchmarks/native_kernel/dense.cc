@@ -1,5 +1,5 @@
-// A hand-fused native kernel for the dense part of a pull's kinetics step (issue 12's
-// last lever): one pass over the slots computing the WLC force (Eq. 1, float32), the
+// A hand-fused native kernel for the dense part of a pull's kinetics step:
+// one pass over the slots computing the WLC force (Eq. 1, float32), the
 // three Bell factors (A1.1-A1.3, float32), the two trapezoid integrals (A1.7-A1.8,
 // float64), the event flag, the integration error, the force sum and the regularised
 // count -- what `kinetics.trial_step` does in about 13 XLA passes. A measurement, not
