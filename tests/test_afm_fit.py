@@ -269,7 +269,7 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     the same parameters and no lower."""
     from scipy.optimize import minimize
 
-    from sbhl_jax.afm import fit as afm_fit
+    from sbhl_jax.afm import problem as afm_problem
 
     curves, peaks = four_curves
     start = sb.PolymerParams(
@@ -287,7 +287,7 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     def unpack(u):
         return u[:5], jnp.zeros(mask.shape).at[mask].set(u[5:])
 
-    vg = jax.jit(jax.value_and_grad(lambda u: afm_fit.total_loss(*unpack(u), res.batch, kT)))
+    vg = jax.jit(jax.value_and_grad(lambda u: afm_problem.total_loss(*unpack(u), res.batch, kT)))
     u_fit = np.concatenate(
         [np.log([float(getattr(res.params, n)) for n in NAMES]), np.asarray(_padded_log_lengths(res))[mask]]
     )  # fmt: skip
@@ -301,7 +301,7 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     # variables scaled by sqrt|diag H|
     x0 = np.concatenate(
         [np.log([float(getattr(TRUE, n)) for n in NAMES]),
-         np.log(afm_fit.initial_available_lengths(res.batch, TRUE))[mask]]
+         np.log(afm_problem.initial_available_lengths(res.batch, TRUE))[mask]]
     )  # fmt: skip
 
     def fun(u):
@@ -321,7 +321,8 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     where the Hessian of the rupture NLL overflowed (its integrand formed k_p from z L / L).
     Now the Hessian is finite there, the L_k are held to z_k in [Z_RUPTURE_MIN, z_reg], and
     the fit, even started far out on the plateau, ends finite inside that box."""
-    from sbhl_jax.afm import fit as afm_fit
+    from sbhl_jax.afm import problem as afm_problem
+    from sbhl_jax.afm import solve as afm_solve
 
     rng = np.random.default_rng(1)
     xr = np.array([7.5, 60.0, 120.0])
@@ -336,20 +337,20 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     # with three model curves beside it, so that the Bell parameters are identifiable
     others, other_peaks = four_curves
     curves, peaks = [curve, *others[1:]], [xr, *other_peaks[1:]]
-    batch = afm_fit.pack_curves(
+    batch = afm_problem.pack_curves(
         curves, peaks, speed=500.0, noise=5.0, fit_from=0.0, tail=20.0, spring_in_series=False
     )
     log_g = jnp.log(jnp.array([float(getattr(TRUE, n)) for n in NAMES]))
     kT = float(TRUE.kT)
-    log_la = jnp.log(jnp.asarray(afm_fit.initial_available_lengths(batch, TRUE)))
+    log_la = jnp.log(jnp.asarray(afm_problem.initial_available_lengths(batch, TRUE)))
 
     def at(l1):
         return log_la.at[0, :3].set(jnp.log(jnp.array([l1, *la[1:]])))
 
-    fl = [float(afm_fit.total_loss(log_g, at(l1), batch, kT, 0.0)) for l1 in (1e4, 1e8, 1e150)]
+    fl = [float(afm_problem.total_loss(log_g, at(l1), batch, kT, 0.0)) for l1 in (1e4, 1e8, 1e150)]
     assert abs(fl[0] - fl[2]) < 0.1 and abs(fl[1] - fl[2]) < 1e-5  # a plateau to infinity
-    for l1 in (xr[0] / float(TRUE.z_reg), xr[0] / afm_fit.Z_RUPTURE_MIN, 2.3e155):
-        h = afm_fit._hessians_jit(log_g, at(l1), batch, kT, jnp.asarray(1.0))
+    for l1 in (xr[0] / float(TRUE.z_reg), xr[0] / afm_problem.Z_RUPTURE_MIN, 2.3e155):
+        h = afm_solve._hessians_jit(log_g, at(l1), batch, kT, jnp.asarray(1.0))
         assert np.all(np.isfinite(np.asarray(h))), l1
 
     res = sb.fit_afm(curves, peaks, start=TRUE, noise=5.0)
@@ -358,15 +359,17 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     z = np.concatenate(
         [p / a for p, a in zip(res.rupture_extensions, res.available_lengths, strict=True)]
     )
-    assert np.all((z >= afm_fit.Z_RUPTURE_MIN * (1 - 1e-9)) & (z <= float(TRUE.z_reg) * (1 + 1e-9)))
+    assert np.all(
+        (z >= afm_problem.Z_RUPTURE_MIN * (1 - 1e-9)) & (z <= float(TRUE.z_reg) * (1 + 1e-9))
+    )
 
     # the optimiser itself, started out on the plateau (L_1 = 2.3e155 nm): back inside the box
     xk = np.asarray(batch.rupture_extension)
     lo_l = jnp.asarray(np.log(xk / float(TRUE.z_reg)))
-    hi_l = jnp.asarray(np.log(xk / afm_fit.Z_RUPTURE_MIN))
-    lo = jnp.log(jnp.array([afm_fit.DEFAULT_BOUNDS[n][0] for n in NAMES]))
-    hi = jnp.log(jnp.array([afm_fit.DEFAULT_BOUNDS[n][1] for n in NAMES]))
-    st = afm_fit._newton_stage(
+    hi_l = jnp.asarray(np.log(xk / afm_problem.Z_RUPTURE_MIN))
+    lo = jnp.log(jnp.array([afm_problem.DEFAULT_BOUNDS[n][0] for n in NAMES]))
+    hi = jnp.log(jnp.array([afm_problem.DEFAULT_BOUNDS[n][1] for n in NAMES]))
+    st = afm_solve._newton_stage(
         log_g, at(2.3e155), lo, hi, lo_l, hi_l, jnp.asarray([True, False, False, False, False]),
         batch.peak_mask, batch, kT, jnp.asarray(0.0), jnp.asarray(500), jnp.asarray(1e-3),
     )  # fmt: skip

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax.afm import fit as afm_fit
+from sbhl_jax.afm import problem as afm_problem
+from sbhl_jax.afm import solve as afm_solve
 
 TRUE = sb.PolymerParams(formation=False)
-NAMES = afm_fit.GLOBAL_NAMES
+NAMES = afm_problem.GLOBAL_NAMES
 TRUTH = np.log([float(getattr(TRUE, n)) for n in NAMES])
 
 
@@ -67,7 +68,7 @@ def test_sandwich_matches_leave_one_curve_out_refits():
     for c in range(n):
         w = np.ones(n)
         w[c] = 0.0
-        st, *_ = afm_fit.solve(res.problem, res.theta_g, res.theta_l, w, stage1=False)
+        st, *_ = afm_solve.solve(res.problem, res.theta_g, res.theta_l, w, stage1=False)
         shifts.append(np.asarray(st.theta_g) - res.theta_g)
     d = np.asarray(shifts)
     d = d - d.mean(axis=0)
@@ -129,7 +130,7 @@ def test_force_offsets_are_recovered_per_curve():
     ]
     res = _fit(shifted, peaks, variant="offset")
     k = res.batch.peak_mask.shape[1]
-    free = afm_fit._free_locals(res.problem, res.theta_l)
+    free = afm_solve.free_locals(res.problem, res.theta_l)
     se = []
     for c in range(10):  # Var = A⁻¹ + A⁻¹Bᵀ Cov_g B A⁻¹: the globals' uncertainty included
         f = free[c]

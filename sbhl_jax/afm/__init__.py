@@ -3,7 +3,6 @@
 from .bundle import bundle_mean_force as bundle_mean_force
 from .bundle import bundle_mean_loss as bundle_mean_loss
 from .curves import AFMCurve as AFMCurve
-from .fit import VARIANTS as VARIANTS
 from .fit import AFMFitResult as AFMFitResult
 from .fit import fit_afm as fit_afm
 from .io import load_afm as load_afm
@@ -26,6 +25,7 @@ from .preprocess import fit_baseline as fit_baseline
 from .preprocess import prepare_curve as prepare_curve
 from .preprocess import prepare_curves as prepare_curves
 from .preprocess import rupture_extensions as rupture_extensions
+from .problem import VARIANTS as VARIANTS
 from .report import plot_overlay as plot_overlay
 from .report import report_markdown as report_markdown
 from .report import rupture_statistics as rupture_statistics

@@ -144,7 +144,7 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_LOSS_EXPONENT)) * inner, axis=-1)
 
 
-def _segment_forces(rupture_extension, available_length, params):
+def segment_forces(rupture_extension, available_length, params):
     """Force (pN) at the start and the end of each segment; segment 1 starts at x = 0."""
     x_start = jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
     f_a = wlc_force(x_start, available_length, params)
@@ -174,7 +174,7 @@ def rupture_nll(
     n = jnp.sum(peak_mask)
     k = jnp.arange(rupture_extension.shape[0])
     n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)  # N_b during segment k
-    f_a, f_b = _segment_forces(rupture_extension, available_length, params)
+    f_a, f_b = segment_forces(rupture_extension, available_length, params)
     la = available_length
     h_s, h_e = bond_hazards(f_a, f_b, la, params, speed, k_c)
     survival = jnp.sum(jnp.where(peak_mask, n_intact * h_s + h_e, 0.0))

@@ -29,9 +29,12 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 
 from .._validation import require_x64
+from ..params import PolymerParams
+from ..wlc import wlc_extension
 from .curves import AFMCurve
 
 
@@ -125,6 +128,15 @@ class PreparedCurve:
         return [self.branch(j) for j in range(len(self.peaks))]
 
 
+def branch_points(prepared: PreparedCurve) -> np.ndarray:
+    """bool [T]: the samples of the rising branches with x > 0 (what `fit_per_peak` fits)."""
+    x = prepared.curve.extension
+    mask = np.zeros(x.shape, bool)
+    for s, e in zip(prepared.peaks.branch_start, prepared.peaks.branch_end, strict=True):
+        mask[int(s) : int(e) + 1] = True
+    return mask & (x > 0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class PreparedSet:
     """Curves with peaks, and the names of those skipped for having none."""
@@ -191,11 +203,6 @@ def _check_curve(curve: AFMCurve, settings: Preprocessing):
 
 
 def _contour_lengths(extension, force, settings):
-    import jax.numpy as jnp
-
-    from ..params import PolymerParams
-    from ..wlc import wlc_extension
-
     # z_reg near 1: the inversion stays on Eq. (1), not on its tangent continuation
     params = PolymerParams(
         kT=settings.kT, persistence_length=settings.persistence_length, z_reg=0.9999

@@ -14,74 +14,13 @@ from __future__ import annotations
 import json
 import pathlib
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .losses import _segment_forces, bond_hazards
-
-#: Force grid (pN above the segment's start force) on which rupture forces are drawn.
-_DRAW_SPAN = 800.0
-_DRAW_POINTS = 161
-
-
-def _event_hazards(params, b, la, xr, mask, speed, k_c):
-    """Per event: the force at its start and at rupture, and the cumulative-hazard curve on a grid.
-
-    b: this curve's persistence length (nm; its own b_c in a hierarchical fit).
-    """
-    params = eqx.tree_at(lambda p: p.persistence_length, params, b)
-    f_a, f_b = _segment_forces(xr, la, params)
-    n = jnp.sum(mask)
-    k = jnp.arange(xr.shape[0])
-    n_b = jnp.where(mask, n - 1 - k, 0).astype(float)
-    is_end = k == n - 1
-    grid = f_a[:, None] + jnp.linspace(0.0, _DRAW_SPAN, _DRAW_POINTS)[None, :]
-
-    def cum(f_lo, f_hi, la_k, nb_k, end_k):
-        h_s, h_e = bond_hazards(f_lo, f_hi, la_k, params, speed, k_c)
-        return jnp.where(end_k, h_e, nb_k * h_s)
-
-    h_obs = cum(f_a, f_b, la, n_b, is_end)
-    h_grid = jax.vmap(
-        lambda g, la_k, nb_k, e: cum(jnp.full_like(g, g[0]), g, jnp.full_like(g, la_k), nb_k, e)
-    )(grid, la, n_b, is_end)
-    return f_b, h_obs, grid, h_grid
-
-
-#: Compiled once per shape (not per call: a second fit of the same curves reuses it).
-_event_hazards_batch = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0, 0)))
-
-
-def event_statistics(params, b_c, la, batch):
-    """Per curve and peak [C, K] (numpy): the chain force at rupture, its PIT value
-    u = 1 - exp(-H), whether it is the end bond, the mask of valid peaks, and the
-    cumulative hazard on a force grid (for drawing model ruptures).
-
-    params: the global parameters; b_c [C]: each curve's persistence length;
-    la [C, K]: the L_k (padding: any finite value).
-    """
-    mask = np.asarray(batch.peak_mask)
-    la = np.where(mask, np.asarray(la), 2.0 + 2.0 * np.asarray(batch.rupture_extension))
-    f_b, h_obs, grid, h_grid = _event_hazards_batch(
-        params,
-        jnp.asarray(b_c, dtype=float),
-        jnp.asarray(la),
-        batch.rupture_extension,
-        batch.peak_mask,
-        batch.speed,
-        batch.spring_constant,
-    )
-    n = mask.sum(axis=1)
-    return {
-        "mask": mask,
-        "force": np.asarray(f_b),
-        "pit": 1.0 - np.exp(-np.asarray(h_obs)),
-        "is_end": np.arange(mask.shape[1])[None, :] == (n[:, None] - 1),
-        "grid": np.asarray(grid),
-        "h_grid": np.asarray(h_grid),
-    }
+from .covariance import CORRELATION_LIMIT, bell_correlations
+from .events import event_statistics
+from .problem import GLOBAL_NAMES, curve_loss_terms
 
 
 def _padded(result):
@@ -99,7 +38,7 @@ def _b_per_curve(result):
 
 def rupture_statistics(result, key=None, draws_per_event=20):
     """Observed rupture forces, their PIT values and model draws (numpy), pooled over curves."""
-    from scipy import stats
+    from scipy import stats  # optional heavy dependency: imported where it is needed
 
     key = jax.random.PRNGKey(0) if key is None else key
     ev = event_statistics(result.params, _b_per_curve(result), _padded(result), result.batch)
@@ -143,8 +82,6 @@ def information_criteria(result):
     2k and BIC = 2 NLL + k ln n compare variants as fits of fixed effects (conservative for
     the hierarchical ones, whose b_c are shrunk). n: force samples + ruptures.
     """
-    from .fit import GLOBAL_NAMES
-
     pr = result.problem
     b = result.batch
     spread = 1.0 if result.spread is None else result.spread
@@ -169,8 +106,6 @@ def information_criteria(result):
 
 
 def _terms(log_g, theta_l, batch, kT, spread, layout):
-    from .fit import curve_loss_terms
-
     return jax.vmap(curve_loss_terms, in_axes=(None, 0, 0, None, None, None))(
         log_g, theta_l, batch, kT, spread, layout
     )
@@ -201,25 +136,9 @@ def fit_report(
     The ± of the table is the default method's (`result.uncertainty_method`);
     `uncertainty_methods` has the std of every log parameter by each method.
     """
-    from .fit import GLOBAL_NAMES
-    from .uncertainty import CORRELATION_LIMIT, bell_correlations
-
     st = rupture_statistics(result)
     n_peaks = int(np.asarray(result.batch.peak_mask).sum())
-    table = []
-    for name in GLOBAL_NAMES:
-        u = result.uncertainty[name]
-        table.append(
-            {
-                "parameter": name,
-                "value": float(getattr(result.params, name)),
-                # None (JSON null) where the fit did not converge: no uncertainty is known
-                "plus_minus": u["plus_minus"] if u.get("available", True) else None,
-                "std_log10": u["std_log"] / np.log(10.0) if u.get("available", True) else None,
-                "start": float(getattr(start, name)),
-                "at_bound": u["at_bound"],
-            }
-        )
+    table = _parameter_table(result, start)
     # None (JSON null) where a method's covariance is unavailable (NaN: not converged)
     methods = {
         m: {
@@ -232,14 +151,7 @@ def fit_report(
         k: (r if np.isfinite(r) else None)
         for k, r in bell_correlations(result.covariances[result.uncertainty_method]).items()
     }
-    notes = list(notes)
-    for pair, r in corr.items():
-        if r is not None and abs(r) > CORRELATION_LIMIT:
-            notes.append(
-                f"{pair}: correlation {r:.3f} (|corr| > {CORRELATION_LIMIT}): rate and distance are "
-                "not separately identified (at one pulling speed only a combination is); "
-                "fit curves at several speeds to separate them"
-            )
+    notes = list(notes) + _correlation_notes(corr)
     ic = information_criteria(result) if result.problem is not None else {}
     rep = {
         "variant": result.variant,
@@ -270,6 +182,46 @@ def fit_report(
         **{k: v for k, v in ic.items() if k != "n_parameters"},
         **(optimiser or {}),
     }
+    _add_per_curve_and_refits(rep, result, bootstrap, cross_validation)
+    rep["notes"] = notes
+    return rep
+
+
+def _parameter_table(result, start):
+    """The report's rows of the global parameters: value, ±, σ(log10), start, at bound."""
+    table = []
+    for name in GLOBAL_NAMES:
+        u = result.uncertainty[name]
+        table.append(
+            {
+                "parameter": name,
+                "value": float(getattr(result.params, name)),
+                # None (JSON null) where the fit did not converge: no uncertainty is known
+                "plus_minus": u["plus_minus"] if u.get("available", True) else None,
+                "std_log10": u["std_log"] / np.log(10.0) if u.get("available", True) else None,
+                "start": float(getattr(start, name)),
+                "at_bound": u["at_bound"],
+            }
+        )
+    return table
+
+
+def _correlation_notes(corr):
+    """A note per (rate, distance) pair whose |correlation| exceeds CORRELATION_LIMIT."""
+    notes = []
+    for pair, r in corr.items():
+        if r is not None and abs(r) > CORRELATION_LIMIT:
+            notes.append(
+                f"{pair}: correlation {r:.3f} (|corr| > {CORRELATION_LIMIT}): rate and distance are "
+                "not separately identified (at one pulling speed only a combination is); "
+                "fit curves at several speeds to separate them"
+            )
+    return notes
+
+
+def _add_per_curve_and_refits(rep, result, bootstrap, cross_validation):
+    """Into `rep`: the per-curve b_c and f_c quantiles, the bootstrap's and the
+    cross-validation's numbers (where the fit has them)."""
     if result.spread is not None:
         rep["persistence_length_spread_log"] = float(result.spread)
         q = np.percentile(result.persistence_lengths, [5, 25, 50, 75, 95])
@@ -292,8 +244,6 @@ def fit_report(
             "seconds": cv["seconds"],
             "pit": [float(u) for u in cv["pit"]],
         }
-    rep["notes"] = notes
-    return rep
 
 
 _UNITS = {
@@ -440,7 +390,7 @@ def save_report(report: dict, directory) -> None:
 
 def plot_overlay(result, indices=None, path=None, stats=None):
     """Data and model of a few fitted curves, and observed vs predicted rupture forces."""
-    import matplotlib
+    import matplotlib  # optional heavy dependency: imported where it is needed
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

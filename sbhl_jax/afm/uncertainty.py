@@ -10,7 +10,7 @@ resampling unit is the curve:
   are a traced argument). Covariance of log θ_g over the resamples (Efron &
   Tibshirani 1993, ch. 6; resampling clusters: Davison & Hinkley 1997, §3.8).
 - the sandwich covariance clustered by curve is computed by `fit_afm` itself
-  (`fit.sandwich_covariance`).
+  (`covariance.sandwich_covariance`).
 - `cross_validate`: K folds of curves; each fold's curves get weight 0, the
   global parameters (and, hierarchical, the spread) are refitted on the others,
   then each held-out curve's own L_k (offset, b_c) are fitted to its force curve
@@ -30,41 +30,10 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-#: The Bell parameter pairs (rate, distance) whose correlation is checked.
-BELL_PAIRS = (("alpha0", "dx_break"), ("alpha_end", "dx_end"))
-
-#: |corr| above which a (rate, distance) pair is reported as not separately identified.
-CORRELATION_LIMIT = 0.95
-
-
-def uncertainty_table(cov, log_g, at_bound, available=True):
-    """Per global parameter: std of its log, the ± in its unit, whether it is at a bound,
-    whether it is available (False, with NaN values, where the fit did not converge)."""
-    from .fit import GLOBAL_NAMES
-
-    std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    if not available:
-        std_log = np.full_like(std_log, np.nan)
-    values = np.exp(np.asarray(log_g))
-    return {
-        n: {
-            "std_log": float(s),
-            "plus_minus": float(v * s),
-            "at_bound": bool(b),
-            "available": bool(available) and bool(np.isfinite(s)),
-        }
-        for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
-    }
-
-
-def bell_correlations(cov):
-    """{"alpha0/dx_break": corr, "alpha_end/dx_end": corr} of the log parameters."""
-    from .fit import GLOBAL_NAMES
-
-    d = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
-    corr = cov / np.outer(d, d)
-    idx = {n: i for i, n in enumerate(GLOBAL_NAMES)}
-    return {f"{a}/{b}": float(corr[idx[a], idx[b]]) for a, b in BELL_PAIRS}
+from .events import event_statistics
+from .newton import RESULTS
+from .problem import params_from_log
+from .solve import run_stage, solve
 
 
 class _Progress:
@@ -97,9 +66,6 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     [R] (hierarchical) or None, "covariance": 5x5, "n_resamples", "n_not_converged",
     "seconds"}.
     """
-    from .fit import solve
-    from .newton import RESULTS
-
     pr = result.problem
     c = pr.batch.peak_mask.shape[0]
     rng = np.random.default_rng(seed)
@@ -129,12 +95,9 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
 
 def held_out_pit(result, log_g, theta_l, curves):
     """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy)."""
-    from .fit import _params_from_log
-    from .report import event_statistics
-
     pr = result.problem
     k = pr.batch.peak_mask.shape[1]
-    params = _params_from_log(jnp.asarray(log_g), pr.kT)
+    params = params_from_log(jnp.asarray(log_g), pr.kT)
     if pr.layout.hierarchical:
         b_c = np.exp(np.asarray(theta_l)[:, k + int(pr.layout.offset)])
     else:
@@ -182,10 +145,7 @@ def cross_validate(result, folds=5, *, seed=0):
     Returns {"folds", "pit", "observed_force", "is_end", "fold_of_curve", "ks": (D, p),
     "misfit": `pit_misfit` rows, "seconds"}.
     """
-    from scipy import stats
-
-    from .fit import _run_stage, solve
-    from .newton import RESULTS
+    from scipy import stats  # optional heavy dependency: imported where it is needed
 
     pr = result.problem
     c = pr.batch.peak_mask.shape[0]
@@ -210,7 +170,7 @@ def cross_validate(result, folds=5, *, seed=0):
         if pr.layout.hierarchical:
             iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset)
             theta_l[held, iu] = float(st.theta_g[0])
-        st_h = _run_stage(
+        st_h = run_stage(
             pr, st.theta_g, jnp.asarray(theta_l), held.astype(float), 0.0, [False] * 5, spread
         )
         u, fo, e = held_out_pit(

@@ -1,0 +1,320 @@
+"""The fitting problem of `fit_afm`: curves packed into a batch, the per-curve loss, bounds.
+
+Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e) (`GLOBAL_NAMES`), fitted in log
+space within bounds; per-curve nuisance parameters θ_l: the L_k (one per peak)
+and, by model variant (`VARIANTS`, a `Layout`), a force baseline offset f_c
+and/or a log persistence length log b_c drawn about the population mean. A
+`Problem` holds everything a (re)fit of the same curves needs; the solvers are
+in `sbhl_jax.afm.solve`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..params import PolymerParams
+from ..wlc import wlc_extension
+from .curves import AFMCurve
+from .losses import force_curve_loss, rupture_nll
+
+#: The fitted global parameters, in the order of the log-space vector.
+GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
+
+
+#: Default bounds (nm, 1/s): wide, physical ranges; a fit that ends on one says so.
+DEFAULT_BOUNDS = {
+    "persistence_length": (0.01, 10.0),
+    "alpha0": (1e-10, 1e4),
+    "dx_break": (0.01, 5.0),
+    "alpha_end": (1e-10, 1e4),
+    "dx_end": (0.01, 5.0),
+}
+
+
+#: Each L_k is held to x_k/L_k = z_k in [Z_RUPTURE_MIN, z_reg] at its own rupture x_k. Below
+#: Z_RUPTURE_MIN the chain would break at < 1 pN (any b >= 0.05 nm), no detectable peak;
+#: without the bound a segment whose data carry no WLC rise (an adhesion spike at the
+#: contact, a flat stretch) sends L_k to infinity, where the loss is flat and 1/k_p ∝ L_k
+#: overflows its Hessian (the JPK fit's NaN). Above z_reg the chain is on the tangent
+#: continuation of Eq. (1), not on the physics.
+Z_RUPTURE_MIN = 0.02
+
+
+class CurveBatch(eqx.Module):
+    """Curves padded to common shapes, ready to vmap: C curves, T points, K peaks."""
+
+    extension: jax.Array  # [C, T] nm
+    force: jax.Array  # [C, T] pN
+    point_mask: jax.Array  # [C, T] bool: points in the force-curve loss
+    rupture_extension: jax.Array  # [C, K] nm, increasing; the last valid one detaches
+    peak_mask: jax.Array  # [C, K] bool, valid peaks first
+    noise: jax.Array  # [C] pN, σ of the force noise
+    speed: jax.Array  # [C] nm/s
+    spring_constant: jax.Array  # [C] pN/nm (inf: no cantilever in series)
+
+
+class Layout(typing.NamedTuple):
+    """Which per-curve parameters follow the L_k in θ_l: [log L_1..K, f_c?, log b_c?]."""
+
+    offset: bool = False  # a force baseline offset f_c (pN) per curve
+    hierarchical: bool = False  # log b_c per curve, prior N(log b, s²)
+
+    @property
+    def n_extra(self) -> int:
+        return int(self.offset) + int(self.hierarchical)
+
+
+#: The layout of the shared variant: the default of the loss functions.
+SHARED = Layout()
+
+
+#: The model variants of `fit_afm(variant=...)`.
+VARIANTS = {
+    "shared": SHARED,
+    "offset": Layout(offset=True),
+    "hierarchical": Layout(hierarchical=True),
+    "hierarchical+offset": Layout(offset=True, hierarchical=True),
+}
+
+
+#: |f_c| bound (pN) of the per-curve force offset: a baseline residual, not a force scale.
+OFFSET_BOUND = 200.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything a refit of the same curves needs (bootstrap, cross-validation)."""
+
+    batch: CurveBatch
+    layout: Layout
+    kT: float
+    lo: jax.Array  # [5] log bounds of θ_g
+    hi: jax.Array
+    lo_l: jax.Array  # [C, K + n_extra] bounds of θ_l
+    hi_l: jax.Array
+    free_l: jax.Array  # [C, K + n_extra] bool: valid entries of θ_l
+    theta_l0: jax.Array  # [C, K + n_extra] the initial θ_l (from the data alone)
+    max_iter: int
+    gtol: float
+
+
+def params_from_log(log_g, kT):
+    """PolymerParams (formation off) from the log global parameters, in `GLOBAL_NAMES` order."""
+    v = jnp.exp(log_g)
+    return PolymerParams(
+        kT=kT,
+        persistence_length=v[0],
+        alpha0=v[1],
+        dx_break=v[2],
+        alpha_end=v[3],
+        dx_end=v[4],
+        formation=False,
+    )
+
+
+def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, kT, spread=1.0, layout=SHARED):
+    """(force-curve loss, rupture NLL, prior of log b_c) of one curve (no leading C axis).
+
+    theta_l = [log L_1..K, f_c (offset variants), log b_c (hierarchical variants)].
+    The offset is a baseline of the measured force, not a tension: the rupture NLL
+    sees the chain's own force.
+    """
+    k = batch_c.peak_mask.shape[0]
+    log_la = theta_l[:k]
+    offset = theta_l[k] if layout.offset else 0.0
+    if layout.hierarchical:
+        u = theta_l[k + int(layout.offset)]
+        params = params_from_log(log_g.at[0].set(u), kT)
+        prior = 0.5 * ((u - log_g[0]) / spread) ** 2 + jnp.log(spread)
+    else:
+        params = params_from_log(log_g, kT)
+        prior = jnp.zeros(())
+    la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
+    fl = force_curve_loss(
+        params,
+        la,
+        batch_c.rupture_extension,
+        batch_c.peak_mask,
+        batch_c.extension,
+        batch_c.force - offset,
+        batch_c.point_mask,
+        batch_c.noise,
+    )
+    nll = rupture_nll(
+        params,
+        la,
+        batch_c.rupture_extension,
+        batch_c.peak_mask,
+        batch_c.speed,
+        batch_c.spring_constant,
+    )
+    return fl, nll, prior
+
+
+def curve_loss(log_g, theta_l, batch_c: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=SHARED):
+    """Loss of one curve (the fields of `batch_c` without the leading C axis).
+
+    nll_weight = 0: the force-curve loss alone (stage 1 of the fit: b and L_k);
+    a traced weight, not a Python branch, so that every stage shares one compilation.
+    """
+    fl, nll, prior = curve_loss_terms(log_g, theta_l, batch_c, kT, spread, layout)
+    return fl + nll_weight * nll + prior
+
+
+def total_loss(
+    log_g, theta_l, batch: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
+):
+    """Σ over curves of weight x `curve_loss` (vmapped; weights default 1)."""
+    per = jax.vmap(curve_loss, in_axes=(None, 0, 0, None, None, None, None))(
+        log_g, theta_l, batch, kT, nll_weight, spread, layout
+    )
+    return jnp.sum(per if weights is None else weights * per)
+
+
+def _noise_estimate(force):
+    """σ (pN) from first differences, robust to the few rupture drops (MAD)."""
+    d = np.diff(force)
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
+
+
+def check_peaks(curve: AFMCurve, peaks, index):
+    """The rupture extensions of curves[index] as a float array, checked against the curve."""
+    p = np.asarray(peaks, dtype=float).ravel()
+    if p.size == 0:
+        return p
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"fit_afm: peaks[{index}] ({curve.name!r}) has non-finite extensions")
+    if np.any(p <= 0) or np.any(np.diff(p) <= 0):
+        raise ValueError(
+            f"fit_afm: peaks[{index}] ({curve.name!r}) must be positive and strictly "
+            f"increasing rupture extensions (nm), got {p.tolist()}"
+        )
+    if p[-1] > np.max(curve.extension):
+        raise ValueError(
+            f"fit_afm: peaks[{index}] ({curve.name!r}): rupture at {p[-1]:.4g} nm lies beyond "
+            f"the curve's last extension {np.max(curve.extension):.4g} nm"
+        )
+    return p
+
+
+def pack_curves(curves, peaks, *, speed, noise, fit_from, tail, spring_in_series, point_masks=None):
+    """Pad curves and their rupture extensions into a `CurveBatch` (numpy -> jax).
+
+    point_masks: per curve, the samples of the force-curve loss (bool [T]), in place
+    of fit_from < x <= last rupture + tail.
+    """
+    n_t = max(len(c) for c in curves)
+    n_k = max(len(p) for p in peaks)
+    C = len(curves)
+    x = np.zeros((C, n_t))
+    f = np.zeros((C, n_t))
+    pm = np.zeros((C, n_t), bool)
+    xr = np.zeros((C, n_k))
+    km = np.zeros((C, n_k), bool)
+    sig = np.zeros(C)
+    v = np.zeros(C)
+    kc = np.full(C, np.inf)
+    for i, (c, p) in enumerate(zip(curves, peaks, strict=True)):
+        t = len(c)
+        x[i, :t], f[i, :t] = c.extension, c.force
+        if point_masks is None:
+            pm[i, :t] = (c.extension > fit_from) & (c.extension <= p[-1] + tail)
+        else:
+            pm[i, :t] = point_masks[i]
+        xr[i, : len(p)] = p
+        xr[i, len(p) :] = p[-1] + 1.0 + np.arange(n_k - len(p))  # padding: finite, increasing
+        km[i, : len(p)] = True
+        if noise is None:
+            sig[i] = _noise_estimate(c.force[pm[i, :t]])
+        else:
+            sig[i] = noise[i] if np.ndim(noise) else noise
+        v[i] = c.speed if c.speed is not None else speed
+        if spring_in_series and c.spring_constant is not None:
+            kc[i] = c.spring_constant
+    if np.any(~(sig > 0)):
+        i = int(np.argmax(~(sig > 0)))
+        raise ValueError(f"fit_afm: noise of curve {curves[i].name!r} is {sig[i]!r}; pass noise=")
+    return CurveBatch(
+        extension=jnp.asarray(x),
+        force=jnp.asarray(f),
+        point_mask=jnp.asarray(pm),
+        rupture_extension=jnp.asarray(xr),
+        peak_mask=jnp.asarray(km),
+        noise=jnp.asarray(sig),
+        speed=jnp.asarray(v),
+        spring_constant=jnp.asarray(kc),
+    )
+
+
+def initial_available_lengths(batch: CurveBatch, params: PolymerParams, window=3.0):
+    """L_k by inverting Eq. (1) at the mean force of the last `window` nm before each rupture."""
+    x = np.asarray(batch.extension)
+    f = np.asarray(batch.force)
+    xr = np.asarray(batch.rupture_extension)
+    f_k = np.zeros_like(xr)
+    x_k = np.zeros_like(xr)
+    for i in range(xr.shape[0]):
+        for k in range(xr.shape[1]):
+            sel = (x[i] > xr[i, k] - window) & (x[i] <= xr[i, k])
+            if not np.any(sel):
+                sel = np.abs(x[i] - xr[i, k]) == np.min(np.abs(x[i] - xr[i, k]))
+            f_k[i, k] = max(float(np.mean(f[i, sel])), 5.0)
+            x_k[i, k] = np.mean(x[i, sel])
+    # one call for all peaks: an eager call per peak cost 0.15 s each (900 for CNGA1)
+    z = np.asarray(wlc_extension(jnp.asarray(f_k), 1.0, params))
+    return np.maximum(x_k / z, 1.02 * xr)
+
+
+def make_problem(
+    batch: CurveBatch, layout: Layout, start: PolymerParams, bounds, *, max_iter, gtol
+):
+    """The `Problem` of `batch` from the start parameters and the bounds of θ_g.
+
+    bounds: {name: (lo, hi)} for every name of `GLOBAL_NAMES`. The L_k start from
+    the data (`initial_available_lengths`), held to x_k/L_k in [Z_RUPTURE_MIN, z_reg];
+    the offsets start at 0 and the log b_c at log b of `start`. Returns (problem,
+    log θ_g of `start`).
+    """
+    lo = jnp.log(jnp.array([bounds[n][0] for n in GLOBAL_NAMES]))
+    hi = jnp.log(jnp.array([bounds[n][1] for n in GLOBAL_NAMES]))
+    log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in GLOBAL_NAMES]))
+    if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
+        raise ValueError("fit_afm: the start parameters lie outside the bounds")
+    xr = np.asarray(batch.rupture_extension)
+    lo_la = np.log(xr / float(start.z_reg))
+    hi_la = np.log(xr / Z_RUPTURE_MIN)
+    log_la0 = np.clip(np.log(initial_available_lengths(batch, start)), lo_la, hi_la)
+    n_c = xr.shape[0]
+    extra_lo, extra_hi, extra0 = [], [], []
+    if layout.offset:
+        extra_lo.append(-OFFSET_BOUND)
+        extra_hi.append(OFFSET_BOUND)
+        extra0.append(0.0)
+    if layout.hierarchical:
+        extra_lo.append(float(lo[0]))
+        extra_hi.append(float(hi[0]))
+        extra0.append(float(log_g0[0]))
+
+    def with_extra(base, values):
+        return jnp.asarray(np.concatenate([base, np.tile(values, (n_c, 1))], axis=1))
+
+    problem = Problem(
+        batch=batch,
+        layout=layout,
+        kT=float(start.kT),
+        lo=lo,
+        hi=hi,
+        lo_l=with_extra(lo_la, extra_lo),
+        hi_l=with_extra(hi_la, extra_hi),
+        free_l=with_extra(np.asarray(batch.peak_mask), [True] * layout.n_extra).astype(bool),
+        theta_l0=with_extra(log_la0, extra0),
+        max_iter=int(max_iter),
+        gtol=float(gtol),
+    )
+    return problem, log_g0

@@ -1,0 +1,396 @@
+"""The solvers of `fit_afm`: damped Newton stages, the spread's Laplace-EM, L-BFGS.
+
+The loss (`problem.total_loss`) is vmapped over padded curves and minimised by
+damped Newton steps on the block-arrow Hessian (`newton.arrow_newton`: exact
+per-curve (5 + K')² Hessians, the θ_l eliminated by a Schur complement per
+curve), or by L-BFGS (optax, shared b only). Every curve's loss carries a weight
+(1 by default): a bootstrap resample or a cross-validation fold is the same
+problem with other weights, solved from the full fit's optimum in the same
+compilation (`sbhl_jax.afm.uncertainty`).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optax.tree_utils as otu
+
+from .newton import RESULTS, arrow_newton
+from .problem import SHARED, Layout, Problem, curve_loss, total_loss
+
+#: Floor of the hierarchical spread s (log units): at s -> 0 the prior's curvature 1/s² diverges.
+SPREAD_MIN = 1e-3
+
+
+#: Laplace-EM of the spread: at most EM_MAX_ITER updates, stopped at |Δ log s| < EM_TOL.
+EM_MAX_ITER = 40
+
+
+EM_TOL = 1e-3
+
+
+def _curve_hessians(log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=SHARED):
+    """Per curve, the Hessian of its loss in (log θ_g, θ_l): [C, 5 + K', 5 + K']."""
+    n_g = log_g.shape[0]
+
+    def per_curve(theta_l_c, batch_c):
+        def f(theta):
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
+
+        return jax.hessian(f)(jnp.concatenate([log_g, theta_l_c]))
+
+    return jax.vmap(per_curve)(theta_l, batch)
+
+
+def _curve_derivatives(
+    log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
+):
+    """Per curve: loss [C], gradient [C, 5 + K'] and Hessian [C, 5 + K', 5 + K'] in (log θ_g, θ_l),
+    each times the curve's weight.
+
+    One forward-over-reverse pass (jacfwd of value_and_grad) gives all three.
+    """
+    n_g = log_g.shape[0]
+
+    def per_curve(theta_l_c, batch_c):
+        def f(theta):
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
+
+        def grad_with_value(theta):
+            v, g = jax.value_and_grad(f)(theta)
+            return g, (v, g)
+
+        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(
+            jnp.concatenate([log_g, theta_l_c])
+        )
+        return v, g, hess
+
+    v, g, h = jax.vmap(per_curve)(theta_l, batch)
+    if weights is None:
+        return v, g, h
+    return weights * v, weights[:, None] * g, weights[:, None, None] * h
+
+
+@functools.partial(jax.jit, static_argnames=("layout",))
+def _newton_stage(
+    log_g0,
+    theta_l0,
+    lo,
+    hi,
+    lo_l,
+    hi_l,
+    free_g,
+    free_l,
+    batch,
+    kT,
+    nll_weight,
+    max_iter,
+    gtol,
+    weights=None,
+    spread=1.0,
+    *,
+    layout=SHARED,
+):
+    """One stage of the fit by `arrow_newton`; every stage shares this one compilation.
+
+    weights [C] (default 1): the curves' weights (a bootstrap resample, a fold);
+    a curve of weight 0 has its θ_l held.
+    """
+    if weights is not None:
+        free_l = free_l & (weights > 0.0)[:, None]
+    return arrow_newton(
+        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight, spread, layout, weights),
+        lambda g, la: total_loss(g, la, batch, kT, nll_weight, spread, layout, weights),
+        log_g0,
+        theta_l0,
+        lo_g=lo,
+        hi_g=hi,
+        lo_l=lo_l,
+        hi_l=hi_l,
+        free_g=free_g,
+        free_l=free_l,
+        max_iter=max_iter,
+        gtol=gtol,
+    )
+
+
+_hessians_jit = jax.jit(_curve_hessians, static_argnames=("layout",))
+
+
+def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spread, free_l=None):
+    """One Newton stage of `problem` from (log_g, theta_l): the final `newton.NewtonState`.
+
+    free_g [5] bool: the globals that move; free_l (default: `problem.free_l`) the θ_l.
+    """
+    st = _newton_stage(
+        log_g,
+        theta_l,
+        problem.lo,
+        problem.hi,
+        problem.lo_l,
+        problem.hi_l,
+        jnp.asarray(free_g),
+        problem.free_l if free_l is None else free_l,
+        problem.batch,
+        problem.kT,
+        jnp.asarray(float(nll_weight)),
+        jnp.asarray(problem.max_iter),
+        jnp.asarray(problem.gtol),
+        jnp.asarray(weights, dtype=float),
+        jnp.asarray(float(spread)),
+        layout=problem.layout,
+    )
+    jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
+    return st
+
+
+def _check_finite(stage, log_g, theta_l):
+    """FloatingPointError where a stage of the fit ended with non-finite parameters."""
+    if not (np.all(np.isfinite(np.asarray(log_g))) and np.all(np.isfinite(np.asarray(theta_l)))):
+        raise FloatingPointError(
+            f"fit_afm: stage {stage} of the fit ended with non-finite parameters "
+            f"(log θ_g = {np.asarray(log_g).tolist()}); check the peaks and the start values"
+        )
+
+
+def free_locals(problem: Problem, theta_l, weights=None):
+    """bool [C, K']: valid θ_l entries not held at a bound (of curves with weight > 0)."""
+    t = np.asarray(theta_l)
+    at = (t <= np.asarray(problem.lo_l) + 1e-9) | (t >= np.asarray(problem.hi_l) - 1e-9)
+    free = np.asarray(problem.free_l) & ~at
+    if weights is not None:
+        free &= np.asarray(weights)[:, None] > 0
+    return free
+
+
+def _em_spread(problem: Problem, st, weights, n_g=5):
+    """Laplace-EM update of s: s² = Σ w_c [(u_c - μ)² + v_c] / Σ w_c, v_c = Var(u_c | data)
+    from the curve's local Hessian (the prior's 1/s² included)."""
+    k = problem.batch.peak_mask.shape[1]
+    iu = k + int(problem.layout.offset)
+    w = np.asarray(weights, dtype=float)
+    h = np.asarray(st.hess)[:, n_g:, n_g:]
+    free = free_locals(problem, st.theta_l, w)
+    u = np.asarray(st.theta_l)[:, iu]
+    mu = float(np.asarray(st.theta_g)[0])
+    num, den = 0.0, 0.0
+    for c in np.nonzero(w > 0)[0]:
+        f = free[c]
+        if not f[iu]:
+            v = 0.0
+        else:
+            a = h[c][np.ix_(f, f)] / w[c]
+            v = float(np.linalg.inv(a)[int(np.sum(f[:iu])), int(np.sum(f[:iu]))])
+        num += w[c] * ((u[c] - mu) ** 2 + v)
+        den += w[c]
+    if not num / den >= 0.0:  # a local Hessian that is not positive definite: no optimum
+        return float("nan")
+    return max(float(np.sqrt(num / den)), SPREAD_MIN)
+
+
+def _locals_name(layout: Layout) -> str:
+    """The per-curve parameters of a variant, in words (progress messages)."""
+    return (
+        "the L_k"
+        + (", offsets f_c" if layout.offset else "")
+        + (", b_c" if layout.hierarchical else "")
+    )
+
+
+def _say_stage(say, what, st, gtol, seconds):
+    """One progress message of a finished Newton stage: loss, scaled gradient norm, outcome."""
+    say(
+        f"{what}: loss {float(jnp.sum(st.value)):.6g}, |scaled gradient| "
+        f"{float(st.grad_norm):.3g} (gtol {gtol}), {int(st.n_iter)} iterations, "
+        f"{RESULTS(int(st.result)).message.split(':')[0]} ({seconds:.1f} s)"
+    )
+
+
+def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=True, say=None):
+    """The fit of `problem` from (log_g, theta_l) with curve weights (default 1).
+
+    stage 1 (stage1=True): b and the θ_l from the force curves alone; stage 2:
+    everything; hierarchical variants then alternate stage 2 with the Laplace-EM
+    update of the spread s. say: None, or a function of one progress message per
+    stage (and EM update). Returns (state, spread, iterations of stage 1, of the rest,
+    seconds of stage 1, EM updates).
+    """
+    c = problem.batch.peak_mask.shape[0]
+    weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
+    t0 = time.perf_counter()
+    n1 = 0
+    locals_ = _locals_name(problem.layout)
+    if stage1:
+        s1 = run_stage(
+            problem, log_g, theta_l, weights, 0.0, [True, False, False, False, False], spread
+        )
+        _check_finite(1, s1.theta_g, s1.theta_l)
+        log_g, theta_l, n1 = s1.theta_g, s1.theta_l, int(s1.n_iter)
+        if say is not None:
+            _say_stage(
+                say,
+                f"stage 1 (b and {locals_}, force curves only; compilation included)",
+                s1,
+                problem.gtol,
+                time.perf_counter() - t0,
+            )
+    t1 = time.perf_counter() - t0
+    st = run_stage(problem, log_g, theta_l, weights, 1.0, [True] * 5, spread)
+    _check_finite(2, st.theta_g, st.theta_l)
+    n2, n_em = int(st.n_iter), 0
+    if say is not None:
+        _say_stage(
+            say,
+            f"stage 2 (all parameters: the 5 globals and {locals_}; force curves and ruptures"
+            f"{f', spread s = {spread:.3g} held' if problem.layout.hierarchical else ''})",
+            st,
+            problem.gtol,
+            time.perf_counter() - t0 - t1,
+        )
+    if problem.layout.hierarchical:
+        for n_em in range(1, EM_MAX_ITER + 1):
+            t_em = time.perf_counter()
+            new = _em_spread(problem, st, weights)
+            if not np.isfinite(new):
+                # the θ_l are not at a local optimum (e.g. an unconverged stage 2): s stays
+                if say is not None:
+                    say(
+                        f"spread EM update {n_em}: no update (the per-curve Hessians are not "
+                        f"positive definite: not at an optimum); s = {spread:.4g} kept"
+                    )
+                n_em -= 1
+                break
+            done = abs(np.log(new / spread)) < EM_TOL
+            spread = new
+            st = run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * 5, spread)
+            _check_finite(2, st.theta_g, st.theta_l)
+            n2 += int(st.n_iter)
+            if say is not None:
+                _say_stage(
+                    say,
+                    f"spread EM update {n_em} (s = {spread:.4g}, then stage 2 again"
+                    f"{', |Δ log s| below tolerance' if done else ''})",
+                    st,
+                    problem.gtol,
+                    time.perf_counter() - t_em,
+                )
+            if done:
+                break
+    return st, float(spread), n1, n2, t1, n_em
+
+
+@jax.jit
+def _minimise(
+    log_g0, log_la0, d_g, d_l, lo, hi, lo_l, hi_l, batch, kT, max_iter, gtol, nll_weight, la_free
+):
+    """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
+
+    The variables are scaled by d = sqrt|diag H| at the start (d_g, d_l), so that a unit step
+    is about one standard error for every parameter: the L_k (hundreds of points
+    each) and the Bell parameters (a few events each) differ in curvature by
+    ~1e4, which plain L-BFGS crosses slowly. gtol applies to the scaled gradient.
+    la_free = 0 keeps the L_k fixed (only θ_g moves); 1 frees them; log L_k clipped to
+    [lo_l, hi_l].
+    """
+
+    def loss(u):
+        u_g, u_l = u
+        u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
+        return total_loss(
+            jnp.clip(u_g / d_g, lo, hi), jnp.clip(u_l / d_l, lo_l, hi_l), batch, kT, nll_weight
+        )
+
+    opt = optax.lbfgs()  # zoom line search: a backtracking one stalled in stage 3
+    value_and_grad = optax.value_and_grad_from_state(loss)
+    u0 = (log_g0 * d_g, log_la0 * d_l)
+
+    def step(carry):
+        u, state = carry
+        value, grad = value_and_grad(u, state=state)
+        updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(u, updates), state
+
+    def cond(carry):
+        _, state = carry
+        n = otu.tree_get(state, "count")
+        g = otu.tree_get(state, "grad")
+        return (n == 0) | ((n < max_iter) & (otu.tree_norm(g) > gtol))
+
+    u, state = jax.lax.while_loop(cond, step, (u0, opt.init(u0)))
+    u_g, u_l = u
+    return (
+        jnp.clip(u_g / d_g, lo, hi),
+        jnp.clip(u_l / d_l, lo_l, hi_l),
+        otu.tree_get(state, "value"),
+        otu.tree_get(state, "count"),
+    )
+
+
+def solve_lbfgs(problem: Problem, log_g0, say):
+    """The fit of a shared-variant `problem` by L-BFGS in three stages (`_minimise`).
+
+    Returns (log θ_g, log L_k, loss, iterations of stages 1 and 2, of stage 3,
+    per-curve Hessians, per-curve gradients at the optimum).
+    """
+    batch, kT = problem.batch, problem.kT
+    lo, hi, lo_l, hi_l = problem.lo, problem.hi, problem.lo_l, problem.hi_l
+
+    def run(log_g, log_la, nll_weight, la_free):
+        w = jnp.asarray(nll_weight)
+        h = _hessians_jit(log_g, log_la, batch, kT, w)
+        diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
+        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
+        d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
+        return _minimise(
+            log_g,
+            log_la,
+            d_g,
+            d_l,
+            lo,
+            hi,
+            lo_l,
+            hi_l,
+            batch,
+            kT,
+            jnp.asarray(problem.max_iter),
+            jnp.asarray(problem.gtol),
+            w,
+            jnp.asarray(la_free),
+        )
+
+    t_prev = [time.perf_counter()]
+
+    def said(stage, what, loss_s, n):
+        now = time.perf_counter()
+        say(
+            f"stage {stage} ({what}): loss {float(loss_s):.6g}, {int(n)} iterations "
+            f"({now - t_prev[0]:.1f} s)"
+        )
+        t_prev[0] = now
+
+    log_g1, log_la, loss1, n_iter1 = run(log_g0, problem.theta_l0, 0.0, 1.0)
+    _check_finite(1, log_g1, log_la)
+    said(1, "b and the L_k, force curves only", loss1, n_iter1)
+    log_g1 = log_g0.at[0].set(log_g1[0])
+    # stage 2: the global parameters with the L_k held (a well-conditioned 5-d
+    # problem: all L_k free from a far start, L-BFGS ran its Bell parameters
+    # onto the bounds); stage 3: everything, from there (the optimum the
+    # Hessian needs).
+    log_g2, _, loss2, n_iter2 = run(log_g1, log_la, 1.0, 0.0)
+    _check_finite(2, log_g2, log_la)
+    said(2, "the global parameters, the L_k held; force curves and ruptures", loss2, n_iter2)
+    log_g, log_la, loss, n_iter = run(log_g2, log_la, 1.0, 1.0)
+    _check_finite(3, log_g, log_la)
+    said(3, "all parameters, force curves and ruptures", loss, n_iter)
+    grad_fn = jax.jit(
+        jax.vmap(jax.grad(lambda t, bc: curve_loss(t[:5], t[5:], bc, kT)), in_axes=(0, 0))
+    )
+    hess = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+    n_c = log_la.shape[0]
+    grad = grad_fn(jnp.concatenate([jnp.tile(log_g, (n_c, 1)), log_la], axis=1), batch)
+    return log_g, log_la, float(loss), int(n_iter1 + n_iter2), int(n_iter), hess, grad
