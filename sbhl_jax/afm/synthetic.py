@@ -19,6 +19,7 @@ from ..population import sample_population
 from ..pull import pull
 from ..wlc import wlc_force
 from .curves import AFMCurve
+from .losses import bond_hazards, predicted_ruptures
 
 
 def synthetic_curves(
@@ -75,8 +76,6 @@ def synthetic_curves(
 def _sample_ruptures(params, b, la, theta_s, theta_e, speed):
     """Rupture forces and extensions of one curve by the threshold condition (exact first
     passage: θ ~ Exp(1)), and the end bond's cumulative hazard before its own segment."""
-    from .losses import bond_hazards, predicted_ruptures
-
     params = eqx.tree_at(lambda p: p.persistence_length, params, b)
     f_star, x_star = predicted_ruptures(params, la, theta_s, theta_e, speed)
     x_start = jnp.concatenate([jnp.zeros((1,)), x_star[:-1]])
@@ -127,7 +126,7 @@ def synthetic_sawtooth(
         raise ValueError(
             f"synthetic_sawtooth: noise_correlation must be in [0, 1), got {noise_correlation!r}"
         )
-    from scipy.signal import lfilter
+    from scipy.signal import lfilter  # optional heavy dependency: imported where it is needed
 
     speeds = list(speeds)
     k_pop, k_b, k_th, k_noise = jax.random.split(key, 4)
