@@ -26,8 +26,10 @@ Malformed files raise ValueError naming the file and the line.
 
 from __future__ import annotations
 
+import logging
 import os
 import pathlib
+import zipfile
 from collections.abc import Iterable
 
 import numpy as np
@@ -164,14 +166,9 @@ def _comment_entry(stripped: str):
     return (key.strip(), _header_value(value)) if sep else None
 
 
-def load_jpk(path) -> AFMCurve:
-    """The retract segment of a JPK text export, tension positive, nm and pN.
-
-    speed (nm/s) = relative-z-start / retract-scan-time (else the slope of the
-    measured head height against time, kept in metadata either way);
-    spring_constant (pN/nm) from the retract segment's `springConstant` (N/m).
-    """
-    path, lines = _read_lines(path)
+def _jpk_text_segments(path, lines):
+    """(file header, segments) of a JPK text export: per segment its header, data rows
+    (text), their line numbers and the line of its `# segmentIndex:`."""
     header: dict = {}  # the file's header, before the first segment
     segments: list[dict] = []
     for lineno, line in enumerate(lines, start=1):
@@ -200,7 +197,46 @@ def load_jpk(path) -> AFMCurve:
             )
         seg["rows"].append(stripped)
         seg["linenos"].append(lineno)
+    return header, segments
 
+
+def _jpk_text_speed(h, header, columns, data):
+    """(speed, measured speed) nm/s of a JPK retract segment (its header h, the file's
+    header, its columns and data): the header's, else the measured one (or None)."""
+    # the JPK header names the retract travel and its duration
+    z_start = h.get(
+        "force-settings.relative-z-start", header.get("force-settings.relative-z-start")
+    )
+    t_retract = h.get(
+        "force-settings.retract-scan-time", header.get("force-settings.retract-scan-time")
+    )
+    speed = None
+    if isinstance(z_start, float) and isinstance(t_retract, float) and t_retract > 0:
+        speed = abs(z_start) * M_TO_NM / t_retract
+    # the measured head height against time: a check on the header, and the speed
+    # when the header does not give it
+    measured = None
+    for height in ("smoothedCapacitiveSensorHeight", "capacitiveSensorHeight", "height"):
+        if height in columns and "time" in columns and len(data) > 2:
+            t = data[:, columns.index("time")]
+            if np.ptp(t) > 0:
+                slope = np.polyfit(t, data[:, columns.index(height)], 1)[0]
+                measured = abs(float(slope)) * M_TO_NM
+            break
+    if speed is None:
+        speed = measured
+    return speed, measured
+
+
+def load_jpk(path) -> AFMCurve:
+    """The retract segment of a JPK text export, tension positive, nm and pN.
+
+    speed (nm/s) = relative-z-start / retract-scan-time (else the slope of the
+    measured head height against time, kept in metadata either way);
+    spring_constant (pN/nm) from the retract segment's `springConstant` (N/m).
+    """
+    path, lines = _read_lines(path)
+    header, segments = _jpk_text_segments(path, lines)
     names = [str(s["header"].get("segment", "")) for s in segments]
     if "retract" not in names:
         raise ValueError(
@@ -240,28 +276,7 @@ def load_jpk(path) -> AFMCurve:
             f"{where}: the retract segment's force (vDeflection) or separation is NaN in every "
             f"one of its {len(force)} rows: nothing to fit"
         )
-    # the JPK header names the retract travel and its duration
-    z_start = h.get(
-        "force-settings.relative-z-start", header.get("force-settings.relative-z-start")
-    )
-    t_retract = h.get(
-        "force-settings.retract-scan-time", header.get("force-settings.retract-scan-time")
-    )
-    speed = None
-    if isinstance(z_start, float) and isinstance(t_retract, float) and t_retract > 0:
-        speed = abs(z_start) * M_TO_NM / t_retract
-    # the measured head height against time: a check on the header, and the speed
-    # when the header does not give it
-    measured = None
-    for height in ("smoothedCapacitiveSensorHeight", "capacitiveSensorHeight", "height"):
-        if height in columns and "time" in columns and len(data) > 2:
-            t = data[:, columns.index("time")]
-            if np.ptp(t) > 0:
-                slope = np.polyfit(t, data[:, columns.index(height)], 1)[0]
-                measured = abs(float(slope)) * M_TO_NM
-            break
-    if speed is None:
-        speed = measured
+    speed, measured = _jpk_text_speed(h, header, columns, data)
     metadata = {
         "format": "jpk",
         "segments": names,
@@ -500,8 +515,6 @@ def load_jpk_force(path) -> AFMCurve:
     spring constant: the force conversion's multiplier (N/m); speed: relative-z-start /
     retract-scan-time, as for the text export. The same numbers as `load_jpk` on the
     file's text export."""
-    import zipfile
-
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
@@ -619,13 +632,12 @@ def _check_magnitudes(curves, path, kind):
 
 def _load_afmformats(path) -> list[AFMCurve]:
     try:
-        import afmformats
+        import afmformats  # the optional extra 'afm': imported where it is needed
     except ImportError as err:
         raise ImportError(
             f"{path}: reading {path.suffix or 'this'} files needs afmformats: "
             "pip install 'sbhl-jax[afm]'"
         ) from err
-    import logging
 
     # afmformats logs a full traceback for every file it cannot read (logger.exception)
     # before raising: the error below says it in one line instead
