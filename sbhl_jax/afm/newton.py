@@ -122,6 +122,28 @@ def _held_at_bound(theta, grad, lo, hi):
     return ((theta <= lo) & (grad > 0.0)) | ((theta >= hi) & (grad < 0.0))
 
 
+def _initial_state(theta_g, theta_l, lam0) -> NewtonState:
+    """The state at the start: derivatives still to evaluate (fresh), damping λ = lam0."""
+    n = theta_g.shape[0] + theta_l.shape[1]
+    c = theta_l.shape[0]
+    dtype = theta_g.dtype
+    return NewtonState(
+        theta_g=theta_g,
+        theta_l=theta_l,
+        value=jnp.zeros((c,), dtype),
+        grad=jnp.zeros((c, n), dtype),
+        hess=jnp.zeros((c, n, n), dtype),
+        fresh=jnp.asarray(True),
+        lam=jnp.asarray(lam0, dtype),
+        nu=jnp.asarray(2.0, dtype),
+        n_iter=jnp.asarray(0),
+        n_accepted=jnp.asarray(0),
+        grad_norm=jnp.asarray(jnp.inf, dtype),
+        done=jnp.asarray(False),
+        result=jnp.asarray(int(RESULTS.successful)),
+    )
+
+
 def arrow_newton(
     derivatives,
     loss,
@@ -148,26 +170,7 @@ def arrow_newton(
     max_iter trial steps, or when no step lowers the loss. Traceable: call it under jit.
     """
     n_g = theta_g.shape[0]
-    theta_g = jnp.clip(theta_g, lo_g, hi_g)
-    theta_l = jnp.clip(theta_l, lo_l, hi_l)
-    n = n_g + theta_l.shape[1]
-    c = theta_l.shape[0]
-    dtype = theta_g.dtype
-    init = NewtonState(
-        theta_g=theta_g,
-        theta_l=theta_l,
-        value=jnp.zeros((c,), dtype),
-        grad=jnp.zeros((c, n), dtype),
-        hess=jnp.zeros((c, n, n), dtype),
-        fresh=jnp.asarray(True),
-        lam=jnp.asarray(lam0, dtype),
-        nu=jnp.asarray(2.0, dtype),
-        n_iter=jnp.asarray(0),
-        n_accepted=jnp.asarray(0),
-        grad_norm=jnp.asarray(jnp.inf, dtype),
-        done=jnp.asarray(False),
-        result=jnp.asarray(int(RESULTS.successful)),
-    )
+    init = _initial_state(jnp.clip(theta_g, lo_g, hi_g), jnp.clip(theta_l, lo_l, hi_l), lam0)
 
     def body(s: NewtonState) -> NewtonState:
         value, grad, hess = jax.lax.cond(
