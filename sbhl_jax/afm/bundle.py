@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 
 from .._validation import check_positive, require_x64
-from ..kinetics import k_break, k_end
 from ..params import PolymerParams
-from ..population import Population
-from ..wlc import wlc_force
+from ..polymer.kinetics import k_break, k_end
+from ..polymer.population import Population
+from ..polymer.wlc import wlc_force
 
 
 def _state_forces(x, la_table, params):

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PolymerParams
-from ..wlc import wlc_extension, wlc_force, wlc_tangent
+from ..polymer.wlc import wlc_extension, wlc_force, wlc_tangent
 
 #: Cap of the Bell exponent F Δx/kT (and of log H) in the losses: e^200 = 7e86. The
 #: simulator's cap (kinetics.MAX_BELL_EXPONENT = 700) keeps a rate finite, but not its

@@ -34,7 +34,7 @@ import numpy as np
 
 from .._validation import require_x64
 from ..params import PolymerParams
-from ..wlc import wlc_extension
+from ..polymer.wlc import wlc_extension
 from .curves import AFMCurve
 
 

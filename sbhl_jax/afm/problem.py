@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PolymerParams
-from ..wlc import wlc_extension
+from ..polymer.wlc import wlc_extension
 from .curves import AFMCurve
 from .losses import force_curve_loss, rupture_nll
 

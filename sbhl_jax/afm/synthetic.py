@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PolymerParams, PopulationParams
-from ..population import sample_population
-from ..pull import pull
-from ..wlc import wlc_force
+from ..polymer.population import sample_population
+from ..polymer.pull import pull
+from ..polymer.wlc import wlc_force
 from .curves import AFMCurve
 from .losses import bond_hazards, predicted_ruptures
 
