@@ -79,7 +79,7 @@ def one_curve():
 
 
 def test_force_curve_loss_gradient_matches_finite_differences(one_curve):
-    """Item 3a: ruptures by implicit differentiation of I(x*; θ) = θ_s, smooth weights τ."""
+    """Ruptures by implicit differentiation of I(x*; θ) = θ_s, smooth weights τ."""
     c = one_curve
     n_g = len(NAMES)
 
@@ -106,7 +106,7 @@ def test_force_curve_loss_gradient_matches_finite_differences(one_curve):
 
 
 def test_rupture_nll_gradient_matches_finite_differences(one_curve):
-    """Item 3b: the Bell first-passage likelihood is differentiable in rates and distances."""
+    """The Bell first-passage likelihood is differentiable in rates and distances."""
     c = one_curve
     n_g = len(NAMES)
     mask = jnp.ones(5, bool)
@@ -133,7 +133,7 @@ def test_rupture_nll_is_the_first_passage_density():
 
 @pytest.mark.slow
 def test_bundle_master_equation_matches_stochastic_pull():
-    """Item 3c: diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers."""
+    """Diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers."""
     base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
     rep = 100
     pop = sb.Population(
@@ -152,7 +152,7 @@ def test_bundle_master_equation_matches_stochastic_pull():
 
 @pytest.mark.slow
 def test_synthetic_recovery_reduced():
-    """Item 5 at reduced size: 10 curves at 3 speeds, start 2x off: each error within 3σ of
+    """10 curves at 3 speeds, start 2x off: each error within 3σ of
     the Hessian's, b within 5 %; a curve without peaks is skipped with a warning and counted."""
     curves, peaks, info = sb.afm.synthetic_curves(jax.random.PRNGKey(0), 10, TRUE)
     flat = sb.afm.AFMCurve(extension=np.linspace(1, 100, 200), force=np.zeros(200), name="flat")

@@ -1,4 +1,4 @@
-"""Issue 15: curve-level uncertainty (sandwich, bootstrap), model variants, cross-validation,
+"""Curve-level uncertainty (sandwich, bootstrap), model variants, cross-validation,
 several pulling speeds in one fit."""
 
 import warnings

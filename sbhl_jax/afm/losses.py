@@ -225,7 +225,7 @@ def force_curve_loss(
     return 0.5 * jnp.sum(r**2)
 
 
-# --- ruptures predicted by the threshold condition (item 3a) ------------------------------
+# --- ruptures predicted by the threshold condition ------------------------------
 
 
 def _bisect(fn, lo, hi, n_iter=96):
@@ -299,7 +299,7 @@ def predicted_force_curve_loss(
     temperature=0.5,
     spring_constant=jnp.inf,
 ):
-    """½ Σ ((F_model - F)/σ)² with the ruptures the model predicts (item 3a).
+    """½ Σ ((F_model - F)/σ)² with the ruptures the model predicts.
 
     Ruptures from `predicted_ruptures` (implicit differentiation); on a sampled
     grid the loss is piecewise constant in a rupture extension, so each point
