@@ -121,3 +121,19 @@ def test_no_import_circle():
 def test_layer_exists(name):
     # a layer the rules name is a folder of the package (or the base modules)
     assert name == "base" or (PACKAGE / name / "__init__.py").exists()
+
+
+#: a function may be longer than this only with a comment `# long: <reason>` on its def line
+MAX_FUNCTION_LINES = 100
+
+
+def test_functions_do_one_job():
+    long = []
+    for m, path in modules().items():
+        lines = path.read_text().splitlines()
+        for node in ast.walk(ast.parse("\n".join(lines))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES and "# long:" not in lines[node.lineno - 1]:
+                    long.append(f"{m}.{node.name}: {n} lines (line {node.lineno})")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines:\n" + "\n".join(long)

@@ -18,6 +18,7 @@ size the crack length at its end. Two ways to find that end:
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 #: The scalar entries of `crack_metrics` that run directories and studies tabulate.
@@ -176,6 +177,77 @@ def _speed(t, c):
     return float(np.polyfit(t, c, 1)[0]) if len(t) >= 2 else np.nan
 
 
+def _run_jumps(result, t, c):
+    """The crack's jumps (times, lengths) and the blocks' arrivals: exact from the blocks'
+    detachment times where the result has them, else read off the output rows."""
+    if getattr(result, "block_detach_time", None) is not None:
+        t_j, c_j = exact_crack_jumps(result.block_detach_time, result.block_length)
+        c_b, t_b = block_arrivals(result.block_detach_time, result.block_length)
+    else:
+        t_j, c_j = crack_jumps(t, c)
+        c_b, t_b = c_j, t_j
+    return t_j, c_j, t_b, c_b
+
+
+def _runaway_regime(t_j, c_j, kappa, min_points, window):
+    """(speed, critical length, critical time, runaway speed, runaway, index of the last
+    stable jump) by the "runaway" method."""
+    crit_len = crit_time = runaway_speed = np.nan
+    speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points, window)
+    if len(t_j):
+        crit_len, crit_time = float(c_j[last]), float(t_j[last])
+        runaway_speed = _speed(t_j[last:], c_j[last:])
+    return speed, crit_len, crit_time, runaway_speed, runaway, last
+
+
+def _breakpoint_regime(t_j, c_j, t_b, c_b, inst, kappa, min_points):
+    """The same by the "breakpoint" method (a two-segment fit of the blocks' arrivals)."""
+    # the history up to an instability: what follows it is another solver's
+    before = t_b <= inst if np.isfinite(inst) else np.ones(len(t_b), bool)
+    crit_len, crit_time, speed, runaway_speed = two_segment_fit(
+        c_b[before], t_b[before], min_points
+    )
+    runaway = bool(runaway_speed > kappa * speed)
+    if runaway:
+        # a crack length the crack had: that of the last block before the breakpoint
+        crit_len = float(c_b[before][c_b[before] <= crit_len + 1e-9][-1])
+    elif before.any():
+        # no acceleration: the regime lasts to the end of the history
+        crit_len, crit_time = float(c_b[before][-1]), float(t_b[before][-1])
+        speed = _speed(t_b[before], c_b[before])
+        runaway_speed = np.nan
+    last = max(int(np.searchsorted(c_j, crit_len + 1e-9)) - 1, 0)
+    return speed, crit_len, crit_time, runaway_speed, runaway, last
+
+
+def _onset(t_j, c_j, crit_len, crit_time, runaway, inst):
+    """(critical length, critical time, dynamic onset): an instability before the
+    critical time ends the stable regime there."""
+    if not (len(t_j) and np.isfinite(crit_len)):
+        return np.nan, np.nan, "instability" if np.isfinite(inst) else "none"
+    onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")
+    if np.isfinite(inst) and inst < crit_time:
+        crit_time = inst
+        before = t_j <= inst
+        crit_len = float(c_j[before][-1]) if before.any() else 0.0
+        onset = "instability"
+    return crit_len, crit_time, onset
+
+
+def _dynamic_speed(result, t_j, c_j, onset, last):
+    """Least-squares speed of the jumps of a dynamic phase (nm/s); NaN without one."""
+    switch = getattr(result, "switch_time", None)
+    switch = np.nan if switch is None else float(np.asarray(switch))
+    if not (np.isfinite(switch) and len(t_j)):
+        return np.nan
+    # from the crack before the switch's step: its last jump before the switch, and
+    # at a runaway switch (whose own jump falls inside that step) the critical size
+    first = max(int(np.searchsorted(t_j, switch)) - 1, 0)
+    if onset == "runaway":
+        first = min(first, last)
+    return _speed(t_j[first:], c_j[first:]) if t_j[-1] >= switch else np.nan
+
+
 def crack_metrics(
     result,
     kappa: float = 3.0,
@@ -201,10 +273,10 @@ def crack_metrics(
     jumps of a dynamic phase, from the crack length at the switch; NaN without one), and
     the curves dissipated_vs_time and dissipated_vs_crack (arrays).
     """
+    if method not in METHODS:
+        raise ValueError(f"crack_metrics: method must be one of {METHODS}, got {method!r}")
     n_out = np.asarray(result.n_outputs)
     if n_out.ndim:
-        import jax
-
         return [
             crack_metrics(
                 jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points, window, method
@@ -219,58 +291,18 @@ def crack_metrics(
     k = int(n_out)
     diss = np.asarray(result.energy["dissipated"])[:k]
     inst = float(np.asarray(result.instability_time))
-
-    if method not in METHODS:
-        raise ValueError(f"crack_metrics: method must be one of {METHODS}, got {method!r}")
-    if getattr(result, "block_detach_time", None) is not None:
-        t_j, c_j = exact_crack_jumps(result.block_detach_time, result.block_length)
-        c_b, t_b = block_arrivals(result.block_detach_time, result.block_length)
-    else:
-        t_j, c_j = crack_jumps(t, c)
-        c_b, t_b = c_j, t_j
+    t_j, c_j, t_b, c_b = _run_jumps(result, t, c)
     initiation = float(t_j[0]) if len(t_j) else np.nan
-    runaway_speed = crit_len = crit_time = np.nan
     if method == "runaway":
-        speed, last, runaway = stable_regime(t_j, c_j, kappa, min_points, window)
-        if len(t_j):
-            crit_len, crit_time = float(c_j[last]), float(t_j[last])
-            runaway_speed = _speed(t_j[last:], c_j[last:])
-    else:
-        # the history up to an instability: what follows it is another solver's
-        before = t_b <= inst if np.isfinite(inst) else np.ones(len(t_b), bool)
-        crit_len, crit_time, speed, runaway_speed = two_segment_fit(
-            c_b[before], t_b[before], min_points
+        speed, crit_len, crit_time, runaway_speed, runaway, last = _runaway_regime(
+            t_j, c_j, kappa, min_points, window
         )
-        runaway = bool(runaway_speed > kappa * speed)
-        if runaway:
-            # a crack length the crack had: that of the last block before the breakpoint
-            crit_len = float(c_b[before][c_b[before] <= crit_len + 1e-9][-1])
-        elif before.any():
-            # no acceleration: the regime lasts to the end of the history
-            crit_len, crit_time = float(c_b[before][-1]), float(t_b[before][-1])
-            speed = _speed(t_b[before], c_b[before])
-            runaway_speed = np.nan
-        last = max(int(np.searchsorted(c_j, crit_len + 1e-9)) - 1, 0)
-    if len(t_j) and np.isfinite(crit_len):
-        onset = "runaway" if runaway else ("instability" if np.isfinite(inst) else "none")
-        if np.isfinite(inst) and inst < crit_time:
-            crit_time = inst
-            before = t_j <= inst
-            crit_len = float(c_j[before][-1]) if before.any() else 0.0
-            onset = "instability"
     else:
-        crit_len, crit_time, onset = np.nan, np.nan, "instability" if np.isfinite(inst) else "none"
-    switch = getattr(result, "switch_time", None)
-    switch = np.nan if switch is None else float(np.asarray(switch))
-    if np.isfinite(switch) and len(t_j):
-        # from the crack before the switch's step: its last jump before the switch, and
-        # at a runaway switch (whose own jump falls inside that step) the critical size
-        first = max(int(np.searchsorted(t_j, switch)) - 1, 0)
-        if onset == "runaway":
-            first = min(first, last)
-        dynamic_speed = _speed(t_j[first:], c_j[first:]) if t_j[-1] >= switch else np.nan
-    else:
-        dynamic_speed = np.nan
+        speed, crit_len, crit_time, runaway_speed, runaway, last = _breakpoint_regime(
+            t_j, c_j, t_b, c_b, inst, kappa, min_points
+        )
+    crit_len, crit_time, onset = _onset(t_j, c_j, crit_len, crit_time, runaway, inst)
+    dynamic_speed = _dynamic_speed(result, t_j, c_j, onset, last)
     i_peak = int(np.argmax(f_avg))
     failed = np.nonzero(n_att == 0)[0]
     i_fail = int(failed[0]) if len(failed) else k - 1
