@@ -232,3 +232,52 @@ def test_tables_refuse_blocks_wider_than_a_word():
         sb.make_tables(pop, block_size=33)
     with pytest.raises(ValueError, match=r"max_event_blocks must be >= 1"):
         sb.make_tables(pop, max_event_blocks=0)
+
+
+def _slot_prefixes_reference(m, c, n_levels, min_slots):
+    # the pull's prefixes as first written: halvings rounded up to whole event blocks
+    out = [m]
+    while len(out) < n_levels and out[-1] >= 2 * c:
+        half = -(-out[-1] // (2 * c)) * c
+        if half < min_slots:
+            break
+        out.append(half)
+    return tuple(out)
+
+
+def _column_levels_reference(width, n, n_levels, min_slots):
+    # the chain's widths as first written: halved columns, none below 8 or min_slots slots
+    levels = [width]
+    while len(levels) < n_levels and levels[-1] >= 16:
+        half = -(-levels[-1] // 2)
+        if half * n < min_slots:
+            break
+        levels.append(half)
+    return tuple(levels)
+
+
+def test_one_halving_ladder_gives_both_solvers_their_levels():
+    from types import SimpleNamespace
+
+    from sbhl_jax.chain.quasistatic import column_levels
+    from sbhl_jax.polymer.pull import slot_prefixes
+
+    floors = (0, 1, 64, 100, 1000, 4096, 8192, 10**6)
+    n_distinct = 0
+    for n_levels in range(1, 7):
+        for floor in floors:
+            solver = SimpleNamespace(column_levels=n_levels, min_level_slots=floor)
+            for c in (1, 2, 7, 32):
+                for m in range(c, 130 * c, c):
+                    tables = SimpleNamespace(n_slots=m, block_size=c)
+                    expected = _slot_prefixes_reference(m, c, n_levels, floor)
+                    assert slot_prefixes(tables, solver) == expected, (m, c, n_levels, floor)
+                    n_distinct += len(expected) > 2
+            config = SimpleNamespace(solver=solver)
+            for n in (1, 2, 3, 10, 100):
+                for width in range(1, 600, 7):
+                    tables = SimpleNamespace(shape=(width, n))
+                    expected = _column_levels_reference(width, n, n_levels, floor)
+                    assert column_levels(tables, config) == expected, (width, n, n_levels, floor)
+                    n_distinct += len(expected) > 2
+    assert n_distinct > 1000  # the cases reach past a single halving

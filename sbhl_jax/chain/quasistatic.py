@@ -28,6 +28,7 @@ from ..polymer.kinetics import (
     after_reads,
     bond_prefix,
     commit,
+    halving_ladder,
     init_bonds,
     narrowest,
     trial_step,
@@ -254,13 +255,9 @@ def column_levels(tables: BondTables, config: ChainConfig) -> tuple:
     width, then halved, `SolverParams.column_levels` widths in all, none below 8 columns
     or `min_level_slots` slots (MODEL.md, "Slot layout"). One compiled chunk program each."""
     (width, n), sol = tables.shape, config.solver
-    levels = [width]
-    while len(levels) < sol.column_levels and levels[-1] >= 16:
-        half = -(-levels[-1] // 2)
-        if half * n < sol.min_level_slots:
-            break
-        levels.append(half)
-    return tuple(levels)
+    # the ladder in slots, a column being the n slots of one polymer in every block
+    slots = halving_ladder(width * n, sol.column_levels, n, 8 * n, sol.min_level_slots)
+    return tuple(s // n for s in slots)
 
 
 def _level(bonds: BondState, tables: BondTables, config: ChainConfig, width=None):

@@ -537,6 +537,22 @@ def with_prefix(whole: BondState, part: BondState) -> BondState:
     return jax.tree.map(lambda w, q: w.at[: q.shape[0]].set(q), whole, part)
 
 
+def halving_ladder(count: int, n_levels: int, unit: int, least: int, floor: int) -> tuple:
+    """The level sizes a step program is compiled for (static ints): `count`, then each
+    half the last rounded up to whole `unit`s, `n_levels` in all, halving only a size of
+    at least two `least` and stopping before a half below `floor` (MODEL.md, "Slot
+    layout"). In slots for both solvers: a pull's prefixes in event blocks
+    (`unit = least = block_size`), a chain's widths in polymer columns (`unit` = one
+    column of slots, `least` = 8 columns)."""
+    out = [count]
+    while len(out) < n_levels and out[-1] >= 2 * least:
+        half = -(-out[-1] // (2 * unit)) * unit
+        if half < floor:
+            break
+        out.append(half)
+    return tuple(out)
+
+
 def narrowest(attached, bounds: tuple):
     """Index of the last of `bounds` (slot counts, decreasing, static) that still holds
     every attached slot of `attached` (a prefix of the slots: all attached ones lie in it).

@@ -23,6 +23,7 @@ from .kinetics import (
     after_reads,
     bond_prefix,
     commit,
+    halving_ladder,
     init_bonds,
     make_tables,
     narrowest,
@@ -121,14 +122,8 @@ def _longest_first(tables: BondTables):
 def slot_prefixes(tables: BondTables, solver: SolverParams) -> tuple:
     """The slot counts the steps are compiled for: all slots, then halvings rounded up to
     whole event blocks, `solver.column_levels` in all, none below `min_level_slots`."""
-    m, c = tables.n_slots, tables.block_size
-    out = [m]
-    while len(out) < solver.column_levels and out[-1] >= 2 * c:
-        half = -(-out[-1] // (2 * c)) * c
-        if half < solver.min_level_slots:
-            break
-        out.append(half)
-    return tuple(out)
+    c = tables.block_size
+    return halving_ladder(tables.n_slots, solver.column_levels, c, c, solver.min_level_slots)
 
 
 def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
