@@ -226,6 +226,43 @@ def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
         assert int(trial.n_event_blocks) == max(n_blocks_hit, n_in_rows)
 
 
+def _event_slots_reference(flags, c, budget):
+    # NumPy: the flagged slots of the first `budget` flagged blocks, the first `budget` of them
+    blocks = np.nonzero(flags.reshape(-1, c).any(axis=1))[0]
+    in_rows = [s for b in blocks[:budget] for s in range(b * c, (b + 1) * c) if flags[s]]
+    slots = np.full(budget, flags.shape[0])
+    slots[: min(budget, len(in_rows))] = in_rows[:budget]
+    return slots, len(blocks), len(in_rows)
+
+
+@pytest.mark.parametrize("block_size", [1, 7, 32])
+def test_event_slots_select_the_first_flags_of_the_first_flagged_blocks(block_size):
+    # the search on its own, against NumPy: budgets met, blocks over budget, events over
+    # budget in few blocks, none and every slot flagged
+    from sbhl_jax.polymer.kinetics import event_slots
+
+    rng = np.random.default_rng(11)
+    c = block_size
+    n_over = {"blocks": 0, "events": 0}
+    for n_blocks in (1, 5, 300):
+        m = n_blocks * c
+        for budget in sorted({1, 4, min(16, n_blocks)}):
+            search = jax.jit(lambda f, b=budget: event_slots(f, c, b))
+            for p in (0.0, 0.003, 0.05, 0.3, 1.0):
+                flags = rng.random(m) < p
+                if p == 0.05 and n_blocks > 2:  # crowd the events into two blocks
+                    flags[: -2 * c] = False
+                found = search(jnp.asarray(flags))
+                slots, n_ev_blocks, n_events = _event_slots_reference(flags, c, budget)
+                np.testing.assert_array_equal(found.slots, slots)
+                assert int(found.n_event_blocks) == n_ev_blocks
+                assert int(found.n_events) == n_events
+                n_over["blocks"] += n_ev_blocks > budget
+                n_over["events"] += n_events > budget >= n_ev_blocks
+    # both budgets were exceeded somewhere (one-slot blocks hold no more events than blocks)
+    assert n_over["blocks"] > 0 and (c == 1 or n_over["events"] > 0)
+
+
 def test_tables_refuse_blocks_wider_than_a_word():
     pop = sb.sample_population(jax.random.PRNGKey(4), 70, 4)
     with pytest.raises(ValueError, match=r"block_size must be <= 32"):

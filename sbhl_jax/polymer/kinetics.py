@@ -310,6 +310,208 @@ def polymer_forces(extension, state: BondState, params: PolymerParams):
     return jnp.where(state.attached, f, 0.0)
 
 
+def _rates(f, nb, att, lc, params: PolymerParams, kernel):
+    """(g_s, g_e) in the kernel's precision from forces f (pN): the integrands of
+    Eqs. (A1.7-A1.8), zero where detached."""
+    fk = f.astype(kernel)
+    g_s = sacrificial_rate(fk, nb, lc.astype(kernel), params)
+    g_e = k_end(fk, params)
+    return jnp.where(att, g_s, 0.0).astype(kernel), jnp.where(att, g_e, 0.0).astype(kernel)
+
+
+class _Advance(eqx.Module):
+    """The dense part of a trial step, over its P advanced slots, events not yet applied."""
+
+    force: jax.Array  # [P] pN at the new extension, current La
+    rate_s: jax.Array  # [P] 1/s, integrands at the new extension (kernel precision)
+    rate_e: jax.Array
+    integral_s: jax.Array  # [P] I_s and I_e advanced by the trapezoid
+    integral_e: jax.Array
+    event: jax.Array  # [P] bool: I_s >= θ (a bond left) or I_e >= θ_e, while loading
+    integration_error: jax.Array  # max |g1 - g0| dt/2 over the slots without events
+    force_before: jax.Array  # scalar pN, total force
+    n_regularised: jax.Array  # attached slots past z_reg
+    finite: jax.Array  # bool: the total force and every integral finite
+
+
+def _advance(state: BondState, tables, x, active, dt, force, lc, params, kernel) -> _Advance:
+    """Every advanced slot's force, Bell integrands and trapezoid integrals (Eqs.
+    A1.7-A1.8), one event flag, the error estimate: the work of every slot every step
+    (kept lean: it sets the throughput)."""
+    la = state.available_length
+    dtype, m = la.dtype, la.shape[0]
+    if force is None:
+        # the force law in the kernel's precision too (a float32 WLC is exact to 1e-6
+        # relative below z_reg); totals and integrals are float64 either way
+        f1 = wlc_force(x.astype(kernel), la.astype(kernel), params).astype(dtype)
+        f1 = jnp.where(state.attached, f1, 0.0)
+    else:
+        f1 = jnp.broadcast_to(jnp.asarray(force, dtype), la.shape)
+    g1_s, g1_e = _rates(f1, state.n_intact, state.attached, lc, params, kernel)
+    # the trapezoids in float64 (a float32 sum of the two integrands would round)
+    g0_s, g0_e = state.rate_s.astype(dtype), state.rate_e.astype(dtype)
+    g1_s64, g1_e64 = g1_s.astype(dtype), g1_e.astype(dtype)
+    i_s = jnp.where(active, state.integral_s + 0.5 * (g0_s + g1_s64) * dt, state.integral_s)
+    i_e = jnp.where(active, state.integral_e + 0.5 * (g0_e + g1_e64) * dt, state.integral_e)
+    # one dense event flag: which of the two it is gets worked out on the event slots
+    # alone (a flag per kind would be two more polymer-sized passes)
+    ev = active & (((state.n_intact > 0) & (i_s >= state.theta_now)) | (i_e >= tables.theta_e[:m]))
+    corr = jnp.maximum(jnp.abs(g1_s64 - g0_s), jnp.abs(g1_e64 - g0_e)) * (0.5 * dt)
+    corr = jnp.where(active & ~ev, corr, 0.0)
+    # a non-finite integral makes the error infinite, and a non-finite force the total
+    # force: two reductions the step needs anyway say whether everything is finite (a
+    # separate check was one more polymer-sized pass)
+    corr = jnp.where(jnp.isfinite(i_s) & jnp.isfinite(i_e), corr, jnp.inf)
+    integration_error = jnp.max(corr, initial=0.0)
+    force_before = jnp.sum(f1)
+    # past z_reg <=> |F| > F(z_reg): the WLC force depends on z = x/La alone and grows
+    # with it, so the count reads the step's forces (counted from x/La it was a pass of
+    # its own, with a division per slot and an integer reduction)
+    f_reg = wlc_force(params.z_reg, 1.0, params)
+    past = state.attached & (jnp.abs(f1) > f_reg)
+    n_reg = jnp.sum(jnp.where(past, 1.0, 0.0)).astype(jnp.int32)  # exact in float64
+    return _Advance(
+        force=f1,
+        rate_s=g1_s,
+        rate_e=g1_e,
+        integral_s=i_s,
+        integral_e=i_e,
+        event=ev,
+        integration_error=integration_error,
+        force_before=force_before,
+        n_regularised=n_reg,
+        finite=jnp.isfinite(force_before) & jnp.isfinite(integration_error),
+    )
+
+
+class EventSlots(eqx.Module):
+    """Where a step's events are: the slots it applies them at, and how many it had."""
+
+    slots: jax.Array  # [E] int32 flat slot indices, increasing; P (the slot count): none
+    n_event_blocks: jax.Array  # blocks holding an event, all of them
+    n_events: jax.Array  # events in the first E of those blocks
+
+
+def event_slots(flags, block_size: int, budget: int) -> EventSlots:
+    """The first `budget` set `flags` ([P] bool, P whole blocks of `block_size` slots)
+    of the first `budget` blocks holding one, in slot order; E = `budget` entries.
+
+    Compacted in two levels so that no pass scans every slot serially: each block's
+    flags are the bits of one word (a reduction the dense pass fuses), the blocks with
+    events and then the events in them the first set bits of those words
+    (`_first_set_bits`: no cumulative sum or scatter over slots). Events past either
+    budget are not found: the caller defers them."""
+    c = block_size
+    m = flags.shape[0]
+    n_blocks = m // c
+    block_words = jnp.sum(
+        flags.reshape(n_blocks, c).astype(jnp.uint32) << jnp.arange(c, dtype=jnp.uint32),
+        axis=1,
+        dtype=jnp.uint32,
+    )
+    rows, n_ev_blocks = _first_set_bits(_pack_bits(block_words != 0), budget, n_blocks)
+    row_words = jnp.where(rows < n_blocks, block_words[jnp.minimum(rows, n_blocks - 1)], 0)
+    pick, n_ev_slots = _first_set_bits(row_words, budget, budget * c, bits=c)
+    row = jnp.minimum(pick // c, budget - 1)
+    slot = jnp.where(pick < budget * c, rows[row] * c + pick % c, m)
+    # materialised once (a scatter is not fused into its consumers): fused into each
+    # gather of the event slots, XLA would redo the search per array (an optimization
+    # barrier is removed before fusion on CPU)
+    slot = jnp.zeros_like(slot).at[jnp.arange(budget)].set(slot, unique_indices=True)
+    return EventSlots(slots=slot, n_event_blocks=n_ev_blocks, n_events=n_ev_slots)
+
+
+class _Events(eqx.Module):
+    """The events of a trial step, worked out on its E event slots alone."""
+
+    values: BondState  # [E] post-event values (log fields: [E, 2] fractions and extensions)
+    valid: jax.Array  # [E] bool, the entry is a slot
+    hit_s: jax.Array  # [E] bool, a loop released
+    hit_e: jax.Array  # [E] bool, the end bond broke
+    broken_before: jax.Array  # [E] int32, loops released before the step
+    released_events: jax.Array  # [E] pN, force drops f1 - f2
+    released_force: jax.Array  # pN, their sum
+    dissipated: jax.Array  # pN·nm, energy released
+    max_overshoot: jax.Array  # max I - θ (-inf if none)
+    double_event: jax.Array  # bool: some polymer owed two sacrificial events
+
+
+def _crossing(i0, i1, theta):
+    """Where within the step an integral crossed `theta`, as a fraction of the step
+    (linear in the integral, whose trapezoid error `integration_tol` bounds)."""
+    rise = i1 - i0
+    return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
+
+
+def _apply_events(state, tables, dense: _Advance, slot, x, x0, active, lc, params, kernel):
+    """The work of a rupture, on the event slots `slot` ([E], P: none) alone: a sacrificial
+    bond breaks (N_b -= 1, La += the next hidden loop, the integral reset, the next
+    threshold), the end bond breaks (detached), the new force and rates, the force
+    drop, the dissipated energy W(x, La) - W(x, La'), and the log's crossings."""
+    m = state.available_length.shape[0]
+    valid = slot < m
+
+    def take(a):
+        return jnp.take(a, jnp.minimum(slot, m - 1), axis=0)
+
+    e_la, e_nb, e_att = take(state.available_length), take(state.n_intact), take(state.attached)
+    e_lc, e_x, e_x0, e_f1 = take(lc), take(x), take(x0), take(dense.force)
+    e_is0, e_ie0 = take(state.integral_s), take(state.integral_e)
+    e_is, e_ie = take(dense.integral_s), take(dense.integral_e)
+    e_theta, e_theta_e = take(state.theta_now), take(tables.theta_e[:m])
+    e_active = take(active) & valid
+    e_ev_s = e_active & (e_nb > 0) & (e_is >= e_theta)  # the dense flag's two halves
+    e_ev_e = e_active & (e_ie >= e_theta_e)
+    e_broken = take(tables.n_bonds) - e_nb
+    e_loop = _gather_last(take(tables.hidden_lengths), e_broken)
+    e_theta_next = _gather_last(take(tables.theta_s), e_broken + 1)
+
+    la_new = jnp.where(e_ev_s, e_la + e_loop, e_la)
+    nb_new = jnp.where(e_ev_s, e_nb - 1, e_nb)
+    att_new = e_att & ~e_ev_e
+    f2 = jnp.where(att_new, wlc_force(e_x, la_new, params), 0.0)
+    g2_s, g2_e = _rates(f2, nb_new, att_new, e_lc, params, kernel)
+    e_any = e_ev_s | e_ev_e
+
+    e_released = jnp.where(e_any, e_f1 - f2, 0.0)
+    released = jnp.sum(e_released)
+    u_old = wlc_energy(e_x, e_la, params)
+    u_new = jnp.where(att_new, wlc_energy(e_x, la_new, params), 0.0)
+    dissipated = jnp.sum(jnp.where(e_any, u_old - u_new, 0.0))
+    over = jnp.maximum(
+        jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
+    )
+    max_overshoot = jnp.max(over, initial=-jnp.inf)
+    double = jnp.any(e_ev_s & (nb_new > 0) & (e_is - e_theta >= e_theta_next))
+    frac_s = _crossing(e_is0, e_is, e_theta)
+    frac_e = _crossing(e_ie0, e_ie, e_theta_e)
+    values = BondState(
+        available_length=la_new,
+        n_intact=nb_new,
+        attached=att_new,
+        integral_s=jnp.where(e_ev_s, 0.0, e_is),
+        integral_e=e_ie,
+        rate_s=g2_s,
+        rate_e=g2_e,
+        theta_now=jnp.where(e_ev_s, e_theta_next, e_theta),
+        # [E, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
+        event_time=jnp.stack([frac_s, frac_e], axis=-1),
+        event_extension=jnp.stack([e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)], -1),
+    )
+    return _Events(
+        values=values,
+        valid=valid,
+        hit_s=e_ev_s,
+        hit_e=e_ev_e,
+        broken_before=e_broken,
+        released_events=e_released,
+        released_force=released,
+        dissipated=dissipated,
+        max_overshoot=max_overshoot,
+        double_event=double,
+    )
+
+
 def trial_step(
     state: BondState,
     tables: BondTables,
@@ -345,13 +547,11 @@ def trial_step(
     m = tables.n_slots if n_active is None else n_active
     if m % c or not 0 < m <= tables.n_slots:
         raise ValueError(f"trial_step: n_active ({m}) must be whole event blocks of {c} slots")
-    n_blocks = m // c
-    k_rows = tables.max_event_blocks  # the same budget whatever P: the same step control
+    budget = tables.max_event_blocks  # the same budget whatever P: the same step control
     lc = tables.contour_length[:m]
     state_full = state
     state = jax.tree.map(lambda a: a[:m], state)
-    la = state.available_length
-    dtype = la.dtype
+    dtype = state.available_length.dtype
     kernel = rate_dtype(precision)
     if state.rate_s.dtype != kernel or state.rate_e.dtype != kernel:
         raise ValueError(
@@ -359,167 +559,45 @@ def trial_step(
             f"{precision!r} keeps them {jnp.dtype(kernel)} (make the state with "
             f"init_bonds(..., precision={precision!r}))"
         )
-    x = jnp.broadcast_to(jnp.asarray(extension, dtype), la.shape)
+    shape = state.available_length.shape
+    x = jnp.broadcast_to(jnp.asarray(extension, dtype), shape)
     x0 = (
         x
         if extension_start is None
-        else jnp.broadcast_to(jnp.asarray(extension_start, dtype), la.shape)
+        else jnp.broadcast_to(jnp.asarray(extension_start, dtype), shape)
     )
-    active = state.attached & jnp.broadcast_to(loading, la.shape)
-
-    def rates(f, nb, att, lc_):
-        """(g_s, g_e) in the kernel's precision from forces f."""
-        fk = f.astype(kernel)
-        g_s = sacrificial_rate(fk, nb, lc_.astype(kernel), params)
-        g_e = k_end(fk, params)
-        return jnp.where(att, g_s, 0.0).astype(kernel), jnp.where(att, g_e, 0.0).astype(kernel)
-
-    # dense part: every slot, every step (kept lean: it sets the throughput)
-    if force is None:
-        # the force law in the kernel's precision too (a float32 WLC is exact to 1e-6
-        # relative below z_reg); totals and integrals are float64 either way
-        f1 = wlc_force(x.astype(kernel), la.astype(kernel), params).astype(dtype)
-        f1 = jnp.where(state.attached, f1, 0.0)
-    else:
-        f1 = jnp.broadcast_to(jnp.asarray(force, dtype), la.shape)
-    g1_s, g1_e = rates(f1, state.n_intact, state.attached, lc)
-    # the trapezoids in float64 (a float32 sum of the two integrands would round)
-    g0_s, g0_e = state.rate_s.astype(dtype), state.rate_e.astype(dtype)
-    g1_s64, g1_e64 = g1_s.astype(dtype), g1_e.astype(dtype)
-    i_s = jnp.where(active, state.integral_s + 0.5 * (g0_s + g1_s64) * dt, state.integral_s)
-    i_e = jnp.where(active, state.integral_e + 0.5 * (g0_e + g1_e64) * dt, state.integral_e)
-    # one dense event flag: which of the two it is gets worked out on the event slots
-    # alone (a flag per kind would be two more polymer-sized passes)
-    ev = active & (((state.n_intact > 0) & (i_s >= state.theta_now)) | (i_e >= tables.theta_e[:m]))
-    corr = jnp.maximum(jnp.abs(g1_s64 - g0_s), jnp.abs(g1_e64 - g0_e)) * (0.5 * dt)
-    corr = jnp.where(active & ~ev, corr, 0.0)
-    # a non-finite integral makes the error infinite, and a non-finite force the total
-    # force: two reductions the step needs anyway say whether everything is finite (a
-    # separate check was one more polymer-sized pass)
-    corr = jnp.where(jnp.isfinite(i_s) & jnp.isfinite(i_e), corr, jnp.inf)
-    integration_error = jnp.max(corr, initial=0.0)
-    force_before = jnp.sum(f1)
-    # past z_reg <=> |F| > F(z_reg): the WLC force depends on z = x/La alone and grows
-    # with it, so the count reads the step's forces (counted from x/La it was a pass of
-    # its own, with a division per slot and an integer reduction)
-    f_reg = wlc_force(params.z_reg, 1.0, params)
-    past = state.attached & (jnp.abs(f1) > f_reg)
-    n_reg = jnp.sum(jnp.where(past, 1.0, 0.0)).astype(jnp.int32)  # exact in float64
-    finite = jnp.isfinite(force_before) & jnp.isfinite(integration_error)
-
-    # sparse part, compacted in two levels so that no pass scans every slot serially:
-    # the blocks of `block_size` slots holding an event (at most max_event_blocks), then
-    # the events in those rows (at most max_event_blocks); only these get the work of a
-    # rupture (next loop, new force and rates, dissipated energy, the log)
-    n_events_max = k_rows
-    # each block's event flags as the bits of one word (a reduction the dense pass
-    # fuses); the blocks with events, then the events in them, are the first set bits
-    # of those words (`_first_set_bits`: no cumulative sum or scatter over slots)
-    block_words = jnp.sum(
-        ev.reshape(n_blocks, c).astype(jnp.uint32) << jnp.arange(c, dtype=jnp.uint32),
-        axis=1,
-        dtype=jnp.uint32,
-    )
-    rows, n_ev_blocks = _first_set_bits(_pack_bits(block_words != 0), k_rows, n_blocks)
-    row_words = jnp.where(rows < n_blocks, block_words[jnp.minimum(rows, n_blocks - 1)], 0)
-    pick, n_ev_slots = _first_set_bits(row_words, n_events_max, k_rows * c, bits=c)
-    row = jnp.minimum(pick // c, k_rows - 1)
-    slot = jnp.where(pick < k_rows * c, rows[row] * c + pick % c, m)
-    # materialised once (a scatter is not fused into its consumers): fused into each
-    # gather below, XLA would redo the search per array (an optimization barrier is
-    # removed before fusion on CPU)
-    slot = jnp.zeros_like(slot).at[jnp.arange(n_events_max)].set(slot, unique_indices=True)
-    valid = slot < m
-
-    def take(a):
-        return jnp.take(a, jnp.minimum(slot, m - 1), axis=0)
-
-    e_la, e_nb, e_att = take(la), take(state.n_intact), take(state.attached)
-    e_lc, e_x, e_x0, e_f1 = take(lc), take(x), take(x0), take(f1)
-    e_is0, e_ie0, e_is, e_ie = take(state.integral_s), take(state.integral_e), take(i_s), take(i_e)
-    e_theta, e_theta_e = take(state.theta_now), take(tables.theta_e[:m])
-    e_active = take(active) & valid
-    e_ev_s = e_active & (e_nb > 0) & (e_is >= e_theta)  # the dense flag's two halves
-    e_ev_e = e_active & (e_ie >= e_theta_e)
-    e_broken = take(tables.n_bonds) - e_nb
-    e_loop = _gather_last(take(tables.hidden_lengths), e_broken)
-    e_theta_next = _gather_last(take(tables.theta_s), e_broken + 1)
-
-    la_new = jnp.where(e_ev_s, e_la + e_loop, e_la)
-    nb_new = jnp.where(e_ev_s, e_nb - 1, e_nb)
-    att_new = e_att & ~e_ev_e
-    f2 = jnp.where(att_new, wlc_force(e_x, la_new, params), 0.0)
-    g2_s, g2_e = rates(f2, nb_new, att_new, e_lc)
-    e_any = e_ev_s | e_ev_e
-
-    e_released = jnp.where(e_any, e_f1 - f2, 0.0)
-    released = jnp.sum(e_released)
-    u_old = wlc_energy(e_x, e_la, params)
-    u_new = jnp.where(att_new, wlc_energy(e_x, la_new, params), 0.0)
-    dissipated = jnp.sum(jnp.where(e_any, u_old - u_new, 0.0))
-    over = jnp.maximum(
-        jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
-    )
-    max_overshoot = jnp.max(over, initial=-jnp.inf)
-    double = jnp.any(e_ev_s & (nb_new > 0) & (e_is - e_theta >= e_theta_next))
-
-    # the log: where within the step each integral crossed its threshold (linear in the
-    # integral, whose trapezoid error `integration_tol` bounds), as a fraction of the step
-    def crossing(i0, i1, theta):
-        rise = i1 - i0
-        return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
-
-    frac_s = crossing(e_is0, e_is, e_theta)
-    frac_e = crossing(e_ie0, e_ie, e_theta_e)
-
-    # the dense fields (integrals and rates) are the P advanced slots; the rest is the state's
-    cand = BondState(
-        available_length=state_full.available_length,
-        n_intact=state_full.n_intact,
-        attached=state_full.attached,
-        integral_s=i_s,
-        integral_e=i_e,
-        rate_s=g1_s,
-        rate_e=g1_e,
-        theta_now=state_full.theta_now,
-        event_time=state_full.event_time,
-        event_extension=state_full.event_extension,
-    )
-    event_values = BondState(
-        available_length=la_new,
-        n_intact=nb_new,
-        attached=att_new,
-        integral_s=jnp.where(e_ev_s, 0.0, e_is),
-        integral_e=e_ie,
-        rate_s=g2_s,
-        rate_e=g2_e,
-        theta_now=jnp.where(e_ev_s, e_theta_next, e_theta),
-        # [E, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
-        event_time=jnp.stack([frac_s, frac_e], axis=-1),
-        event_extension=jnp.stack([e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)], -1),
-    )
-    # events beyond the budgets are not applied: the dense candidate keeps their
+    active = state.attached & jnp.broadcast_to(loading, shape)
+    dense = _advance(state, tables, x, active, dt, force, lc, params, kernel)
+    found = event_slots(dense.event, c, budget)
+    ev = _apply_events(state, tables, dense, found.slots, x, x0, active, lc, params, kernel)
+    # the dense fields (integrals and rates) are the P advanced slots; the rest is the
+    # state's. Events beyond the budgets are not applied: the candidate keeps their
     # integrals over threshold, so they fire next step
+    cand = eqx.tree_at(
+        lambda s: (s.integral_s, s.integral_e, s.rate_s, s.rate_e),
+        state_full,
+        (dense.integral_s, dense.integral_e, dense.rate_s, dense.rate_e),
+    )
     return Trial(
         state=cand,
-        event_values=event_values,
-        force_before=force_before,
-        force_after=force_before - released,
-        max_overshoot=max_overshoot,
-        double_event=double,
-        deferred=(n_ev_blocks > k_rows) | (n_ev_slots > n_events_max),
-        released_force=released,
-        integration_error=integration_error,
-        dissipated=dissipated,
-        n_events=jnp.sum(e_ev_s, dtype=jnp.int32) + jnp.sum(e_ev_e, dtype=jnp.int32),
-        n_regularised=n_reg,
-        finite=finite,
-        slots=jnp.where(valid, slot, tables.n_slots),
-        hit_s=e_ev_s,
-        hit_e=e_ev_e,
-        broken_before=e_broken,
-        n_event_blocks=jnp.maximum(n_ev_blocks, n_ev_slots),
-        released_events=e_released,
+        event_values=ev.values,
+        force_before=dense.force_before,
+        force_after=dense.force_before - ev.released_force,
+        max_overshoot=ev.max_overshoot,
+        double_event=ev.double_event,
+        deferred=(found.n_event_blocks > budget) | (found.n_events > budget),
+        released_force=ev.released_force,
+        integration_error=dense.integration_error,
+        dissipated=ev.dissipated,
+        n_events=jnp.sum(ev.hit_s, dtype=jnp.int32) + jnp.sum(ev.hit_e, dtype=jnp.int32),
+        n_regularised=dense.n_regularised,
+        finite=dense.finite,
+        slots=jnp.where(ev.valid, found.slots, tables.n_slots),
+        hit_s=ev.hit_s,
+        hit_e=ev.hit_e,
+        broken_before=ev.broken_before,
+        n_event_blocks=jnp.maximum(found.n_event_blocks, found.n_events),
+        released_events=ev.released_events,
     )
 
 
