@@ -126,21 +126,14 @@ def slot_prefixes(tables: BondTables, solver: SolverParams) -> tuple:
     return halving_ladder(tables.n_slots, solver.column_levels, c, c, solver.min_level_slots)
 
 
-def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
+def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
+    """(the carry at t0, at extension x0 (nm), every bond intact; dt_cap (s), the speed
+    bound on dt: at most `max_displacement_step` of extension per step)."""
     dtype = tables.contour_length.dtype
-    t0 = protocol.times[0]
-    x0 = protocol(t0)
-    # the run works on the slots sorted longest first, in a sequence of loops over
-    # shorter and shorter prefixes of them (each ends when the attached polymers fit
-    # the next); the event log comes back in the population's own order
-    by_length, inverse = _longest_first(tables)
-    original, tables = tables, by_length
-    prefixes = slot_prefixes(tables, solver)
     bonds0 = init_bonds(tables, params, x0, solver.precision)
     n = solver.max_steps
     f0 = jnp.sum(polymer_forces(x0, bonds0, params))
     n_att0 = jnp.sum(bonds0.attached, dtype=jnp.int32)
-    # speed bound on dt: at most max_displacement_step of extension per step
     rates = jnp.abs(jnp.diff(protocol.extensions)) / jnp.diff(protocol.times)
     dt_cap = jnp.minimum(solver.dt_max, solver.max_displacement_step / jnp.max(rates))
 
@@ -166,10 +159,14 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         out_dissipated=buf(0.0),
         level=narrowest(bonds0.attached, prefixes),
     )
-    t_end = protocol.end_time
+    return carry, dt_cap
 
-    def cond(c: _Carry):
-        return (c.t < t_end) & (c.n_attached > 0) & (c.result == RESULTS.successful)
+
+def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end):
+    """The loop body `body(carry, n_active)`: one trial step at the first `n_active`
+    slots (a level's prefix), judged by the step controller, committed if accepted and
+    recorded in the outputs."""
+    n = solver.max_steps
 
     def body(c: _Carry, n_active: int):
         t1 = jnp.minimum(c.t + c.dt, protocol.next_breakpoint(c.t))
@@ -234,18 +231,23 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
             level=narrowest(bonds.attached, prefixes),
         )
 
-    # each level's loop carries the bond state of its prefix alone (`bond_prefix`),
-    # written back into the whole state when the level ends
-    c = carry
-    bonds = c.bonds
-    for k, p in enumerate(prefixes):
-        c = eqx.tree_at(lambda c: c.bonds, c, bond_prefix(bonds, p))
-        c = jax.lax.while_loop(
-            lambda c, k=k: cond(c) & (c.level == k), lambda c, p=p: body(c, p), c
-        )
-        bonds = with_prefix(bonds, c.bonds)
-    c = eqx.tree_at(lambda c: c.bonds, c, bonds)
-    # pad with the last valid value, so padded outputs plot and reduce sanely
+    return body
+
+
+def _level_loop(c: _Carry, bonds: BondState, k: int, p: int, cond, body):
+    """Level `k`'s loop: steps at the first `p` slots while the run goes on and its
+    attached polymers need them. The loop carries the bond state of the prefix alone
+    (`bond_prefix`); (its last carry, `bonds` with the prefix written back)."""
+    c = eqx.tree_at(lambda c: c.bonds, c, bond_prefix(bonds, p))
+    c = jax.lax.while_loop(lambda c: cond(c) & (c.level == k), lambda c: body(c, p), c)
+    return c, with_prefix(bonds, c.bonds)
+
+
+def _result(c: _Carry, inverse, tables: BondTables, params: PolymerParams) -> PullResult:
+    """The outputs of the final carry (bonds in sorted slot order, `inverse` the
+    permutation back to `tables`' order), padded with the last valid value, so padded
+    outputs plot and reduce sanely."""
+    n = c.out_time.shape[0]
     valid = jnp.arange(n) < c.n_out
     last = c.n_out - 1
 
@@ -258,13 +260,35 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         force=pad(c.out_force),
         n_attached=pad(c.out_attached),
         dissipated=pad(c.out_dissipated),
-        events=_event_log(jax.tree.map(lambda a: a[inverse], c.bonds), original, params),
+        events=_event_log(jax.tree.map(lambda a: a[inverse], c.bonds), tables, params),
         n_steps=c.n_out,
         n_trials=c.n_trials,
         n_forced=c.n_forced,
         n_regularised=c.n_reg,
         result=c.result,
     )
+
+
+def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
+    """The whole pull, one traced program: a `lax.while_loop` for each slot prefix."""
+    t0 = protocol.times[0]
+    x0 = protocol(t0)
+    # the run works on the slots sorted longest first, in a sequence of loops over
+    # shorter and shorter prefixes of them (each ends when the attached polymers fit
+    # the next); the event log comes back in the population's own order
+    by_length, inverse = _longest_first(tables)
+    prefixes = slot_prefixes(by_length, solver)
+    carry, dt_cap = _initial_carry(by_length, params, protocol, solver, prefixes, t0, x0)
+    t_end = protocol.end_time
+
+    def cond(c: _Carry):
+        return (c.t < t_end) & (c.n_attached > 0) & (c.result == RESULTS.successful)
+
+    body = _step_body(by_length, params, protocol, solver, dt_cap, prefixes, t_end)
+    c, bonds = carry, carry.bonds
+    for k, p in enumerate(prefixes):
+        c, bonds = _level_loop(c, bonds, k, p, cond, body)
+    return _result(eqx.tree_at(lambda c: c.bonds, c, bonds), inverse, tables, params)
 
 
 def _event_log(bonds: BondState, tables: BondTables, params: PolymerParams) -> EventLog:
