@@ -512,6 +512,24 @@ def _apply_events(state, tables, dense: _Advance, slot, x, x0, active, lc, param
     )
 
 
+def _advanced_slots(state: BondState, tables: BondTables, precision: str, n_active) -> int:
+    """The number P of slots a trial step advances, its arguments checked."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"trial_step: precision must be one of {PRECISIONS}, got {precision!r}")
+    c = tables.block_size
+    m = tables.n_slots if n_active is None else n_active
+    if m % c or not 0 < m <= tables.n_slots:
+        raise ValueError(f"trial_step: n_active ({m}) must be whole event blocks of {c} slots")
+    kernel = rate_dtype(precision)
+    if state.rate_s.dtype != kernel or state.rate_e.dtype != kernel:
+        raise ValueError(
+            f"trial_step: the state's integrands are {state.rate_s.dtype}, precision "
+            f"{precision!r} keeps them {jnp.dtype(kernel)} (make the state with "
+            f"init_bonds(..., precision={precision!r}))"
+        )
+    return m
+
+
 def trial_step(
     state: BondState,
     tables: BondTables,
@@ -541,25 +559,13 @@ def trial_step(
     same); per-slot arguments and the candidate's dense fields are then [P]. The
     candidate is accepted with `commit` or dropped by the caller.
     """
-    if precision not in PRECISIONS:
-        raise ValueError(f"trial_step: precision must be one of {PRECISIONS}, got {precision!r}")
-    c = tables.block_size
-    m = tables.n_slots if n_active is None else n_active
-    if m % c or not 0 < m <= tables.n_slots:
-        raise ValueError(f"trial_step: n_active ({m}) must be whole event blocks of {c} slots")
+    m = _advanced_slots(state, tables, precision, n_active)
+    c, kernel = tables.block_size, rate_dtype(precision)
     budget = tables.max_event_blocks  # the same budget whatever P: the same step control
     lc = tables.contour_length[:m]
     state_full = state
     state = jax.tree.map(lambda a: a[:m], state)
-    dtype = state.available_length.dtype
-    kernel = rate_dtype(precision)
-    if state.rate_s.dtype != kernel or state.rate_e.dtype != kernel:
-        raise ValueError(
-            f"trial_step: the state's integrands are {state.rate_s.dtype}, precision "
-            f"{precision!r} keeps them {jnp.dtype(kernel)} (make the state with "
-            f"init_bonds(..., precision={precision!r}))"
-        )
-    shape = state.available_length.shape
+    dtype, shape = state.available_length.dtype, state.available_length.shape
     x = jnp.broadcast_to(jnp.asarray(extension, dtype), shape)
     x0 = (
         x
