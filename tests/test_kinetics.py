@@ -226,9 +226,95 @@ def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
         assert int(trial.n_event_blocks) == max(n_blocks_hit, n_in_rows)
 
 
+def _event_slots_reference(flags, c, budget):
+    # NumPy: the flagged slots of the first `budget` flagged blocks, the first `budget` of them
+    blocks = np.nonzero(flags.reshape(-1, c).any(axis=1))[0]
+    in_rows = [s for b in blocks[:budget] for s in range(b * c, (b + 1) * c) if flags[s]]
+    slots = np.full(budget, flags.shape[0])
+    slots[: min(budget, len(in_rows))] = in_rows[:budget]
+    return slots, len(blocks), len(in_rows)
+
+
+@pytest.mark.parametrize("block_size", [1, 7, 32])
+def test_event_slots_select_the_first_flags_of_the_first_flagged_blocks(block_size):
+    # the search on its own, against NumPy: budgets met, blocks over budget, events over
+    # budget in few blocks, none and every slot flagged
+    from sbhl_jax.polymer.kinetics import event_slots
+
+    rng = np.random.default_rng(11)
+    c = block_size
+    n_over = {"blocks": 0, "events": 0}
+    for n_blocks in (1, 5, 300):
+        m = n_blocks * c
+        for budget in sorted({1, 4, min(16, n_blocks)}):
+            search = jax.jit(lambda f, b=budget: event_slots(f, c, b))
+            for p in (0.0, 0.003, 0.05, 0.3, 1.0):
+                flags = rng.random(m) < p
+                if p == 0.05 and n_blocks > 2:  # crowd the events into two blocks
+                    flags[: -2 * c] = False
+                found = search(jnp.asarray(flags))
+                slots, n_ev_blocks, n_events = _event_slots_reference(flags, c, budget)
+                np.testing.assert_array_equal(found.slots, slots)
+                assert int(found.n_event_blocks) == n_ev_blocks
+                assert int(found.n_events) == n_events
+                n_over["blocks"] += n_ev_blocks > budget
+                n_over["events"] += n_events > budget >= n_ev_blocks
+    # both budgets were exceeded somewhere (one-slot blocks hold no more events than blocks)
+    assert n_over["blocks"] > 0 and (c == 1 or n_over["events"] > 0)
+
+
 def test_tables_refuse_blocks_wider_than_a_word():
     pop = sb.sample_population(jax.random.PRNGKey(4), 70, 4)
     with pytest.raises(ValueError, match=r"block_size must be <= 32"):
         sb.make_tables(pop, block_size=33)
     with pytest.raises(ValueError, match=r"max_event_blocks must be >= 1"):
         sb.make_tables(pop, max_event_blocks=0)
+
+
+def _slot_prefixes_reference(m, c, n_levels, min_slots):
+    # the pull's prefixes as first written: halvings rounded up to whole event blocks
+    out = [m]
+    while len(out) < n_levels and out[-1] >= 2 * c:
+        half = -(-out[-1] // (2 * c)) * c
+        if half < min_slots:
+            break
+        out.append(half)
+    return tuple(out)
+
+
+def _column_levels_reference(width, n, n_levels, min_slots):
+    # the chain's widths as first written: halved columns, none below 8 or min_slots slots
+    levels = [width]
+    while len(levels) < n_levels and levels[-1] >= 16:
+        half = -(-levels[-1] // 2)
+        if half * n < min_slots:
+            break
+        levels.append(half)
+    return tuple(levels)
+
+
+def test_one_halving_ladder_gives_both_solvers_their_levels():
+    from types import SimpleNamespace
+
+    from sbhl_jax.chain.quasistatic import column_levels
+    from sbhl_jax.polymer.pull import slot_prefixes
+
+    floors = (0, 1, 64, 100, 1000, 4096, 8192, 10**6)
+    n_distinct = 0
+    for n_levels in range(1, 7):
+        for floor in floors:
+            solver = SimpleNamespace(column_levels=n_levels, min_level_slots=floor)
+            for c in (1, 2, 7, 32):
+                for m in range(c, 130 * c, c):
+                    tables = SimpleNamespace(n_slots=m, block_size=c)
+                    expected = _slot_prefixes_reference(m, c, n_levels, floor)
+                    assert slot_prefixes(tables, solver) == expected, (m, c, n_levels, floor)
+                    n_distinct += len(expected) > 2
+            config = SimpleNamespace(solver=solver)
+            for n in (1, 2, 3, 10, 100):
+                for width in range(1, 600, 7):
+                    tables = SimpleNamespace(shape=(width, n))
+                    expected = _column_levels_reference(width, n, n_levels, floor)
+                    assert column_levels(tables, config) == expected, (width, n, n_levels, floor)
+                    n_distinct += len(expected) > 2
+    assert n_distinct > 1000  # the cases reach past a single halving
