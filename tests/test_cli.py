@@ -215,6 +215,8 @@ def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, caps
     assert json.loads((run / "metrics.json").read_text()) == before
     out = capsys.readouterr().out
     assert "initiation_time" in out
+    # one seed: a mean without a spread (no "± 0 (n = 1)")
+    assert "(one seed)" in out and "±" not in out
     # the summary says how each seed's run ended
     assert "ended: interface detached: every polymer let go" in out
     assert before["per_seed"]["0"]["ending"] == "detached" and before["method"] == "breakpoint"

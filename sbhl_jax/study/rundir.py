@@ -459,6 +459,13 @@ def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window, method="brea
     )
 
 
+def _summary_line(s: dict, unit: str) -> str:
+    """"mean ± std unit (n = N)" over seeds; one seed has no spread to show."""
+    if s["n"] == 1:
+        return f"{_fmt(s['mean'])} {unit}  (one seed)"
+    return f"{_fmt(s['mean'])} ± {_fmt(s['std'])} {unit}  (n = {s['n']})"
+
+
 def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> list[pathlib.Path]:
     """Recompute metrics and redraw the figures of a finished run directory (no re-run)."""
     stream = sys.stdout if stream is None else stream
@@ -495,10 +502,7 @@ def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> li
             "peak_f_avg",
             "energy_dissipated",
         ):
-            s = metrics["summary"][k]
-            stream.write(
-                f"{k:>28}: {_fmt(s['mean'])} ± {_fmt(s['std'])} {UNITS[k]}  (n = {s['n']})\n"
-            )
+            stream.write(f"{k:>28}: {_summary_line(metrics['summary'][k], UNITS[k])}\n")
         for seed, row in metrics["per_seed"].items():
             if row["ending"] is not None:
                 stream.write(f"seed {seed} ended: {ENDINGS[row['ending']].message}\n")
