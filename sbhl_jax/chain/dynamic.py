@@ -193,7 +193,7 @@ class DynState(eqx.Module):
 def _chain_dofs(u0_next, history, bonds, tables, config):
     """evaluate(u_free) for newmark_step, with the edge block at u0_next."""
 
-    def evaluate(u_free):
+    def evaluate_free(u_free):
         u = jnp.concatenate([u0_next[None], u_free])
         return evaluate(u, history, bonds, tables, config)[:3]
 
@@ -213,7 +213,7 @@ def _chain_dofs(u0_next, history, bonds, tables, config):
         d_eps = jnp.max(jnp.where(near, d_eps, 0.0))
         return jnp.minimum(1.0, 0.25 * fib.tooth / jnp.maximum(d_eps, 1e-300))
 
-    return evaluate, trust
+    return evaluate_free, trust
 
 
 def kinetic_energy(v, config):
@@ -306,9 +306,9 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     t1 = jnp.minimum(state.t + state.dt, state.t_end)
     dt = t1 - state.t
     u0_next = load.speed * t1
-    evaluate, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
+    evaluate_free, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
     uf, vf, af, converged, iters, worst = newmark_step(
-        evaluate,
+        evaluate_free,
         state.u[1:],
         state.velocity[1:],
         state.acceleration[1:],
