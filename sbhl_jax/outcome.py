@@ -8,6 +8,9 @@ says what the physics did by the end of a successful chain run.
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
+
+import jax.numpy as jnp
 
 
 class RESULTS(enum.IntEnum):
@@ -44,6 +47,20 @@ class RESULTS(enum.IntEnum):
 
 #: the RESULTS codes that are solver failures (the others are outcomes)
 FAILURES = (int(RESULTS.nonfinite), int(RESULTS.max_trials_reached), int(RESULTS.not_converged))
+
+
+def step_result(previous, outcomes: Sequence):
+    """The result code (int32) after a solver step: the first failure sticks.
+
+    `previous`: the code before the step; where it is not `successful` it stays.
+    `outcomes`: (condition, RESULTS code) pairs, highest priority first; the code of
+    the first whose condition holds, `successful` where none does. Conditions are
+    bools broadcasting against `previous`.
+    """
+    code = jnp.asarray(int(RESULTS.successful), jnp.int32)
+    for happened, result in reversed(outcomes):
+        code = jnp.where(happened, jnp.int32(int(result)), code)
+    return jnp.where(previous == RESULTS.successful, code, previous).astype(jnp.int32)
 
 
 class ENDINGS(enum.IntEnum):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import is_concrete, require_x64
-from ..outcome import RESULTS
+from ..outcome import RESULTS, step_result
 from ..params import PolymerParams, SolverParams, check_thresholds
 from .kinetics import (
     BondState,
@@ -203,21 +203,18 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
         def rec(buf, v):
             return buf.at[i].set(v, mode="drop")
 
-        result = jnp.where(trial.finite, c.result, RESULTS.nonfinite)
         n_out = c.n_out + accept
         n_trials = c.n_trials + 1
         t_new = jnp.where(accept, t1, c.t)
         att_new = jnp.where(accept, n_att, c.n_attached)
         running = (t_new < t_end) & (att_new > 0)
-        result = jnp.where(
-            (result == RESULTS.successful) & (n_out >= n) & running,
-            RESULTS.output_full,
-            result,
-        )
-        result = jnp.where(
-            (result == RESULTS.successful) & (n_trials >= solver.max_trials) & running,
-            RESULTS.max_trials_reached,
-            result,
+        result = step_result(
+            c.result,
+            [
+                (~trial.finite, RESULTS.nonfinite),
+                ((n_out >= n) & running, RESULTS.output_full),
+                ((n_trials >= solver.max_trials) & running, RESULTS.max_trials_reached),
+            ],
         )
         return _Carry(
             t=t_new,
