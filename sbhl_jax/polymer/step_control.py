@@ -51,14 +51,31 @@ def judge(trial: Trial, max_event_blocks: int, sol: SolverParams) -> EventVerdic
 def next_dt(dt, used, accept, cap, sol: SolverParams):
     """The next trial step (s), at most `cap`.
 
-    "predictive": sized so that the step would have used `safety` of its tightest
-    allowance (at most `growth` times longer; a rejection shrinks by 0.1-0.5);
+    "predictive": `predictive_dt` with `SolverParams`' growth, safety and dt_min;
     "halving": the paper's rule, grow by `growth` and halve on rejection.
     """
     if sol.step_control == "halving":
         grown, shrunk = dt * sol.growth, 0.5 * dt
-    else:
-        fit = sol.safety / jnp.maximum(used, 1e-300)
-        grown = dt * jnp.minimum(sol.growth, fit)
-        shrunk = dt * jnp.where(used > 1.0, jnp.clip(fit, 0.1, 0.5), 0.5)
-    return jnp.where(accept, jnp.minimum(grown, cap), jnp.maximum(shrunk, sol.dt_min))
+        return jnp.where(accept, jnp.minimum(grown, cap), jnp.maximum(shrunk, sol.dt_min))
+    return predictive_dt(
+        dt, used, accept, cap, growth=sol.growth, safety=sol.safety, dt_min=sol.dt_min
+    )
+
+
+def predictive_dt(dt, used, accept, cap, *, growth, safety, dt_min, floor_accepted=False):
+    """The next trial step (s) after a step of `dt` that used the fraction `used` of its
+    tightest allowance (scaled to ~ Δt; > 1: too coarse).
+
+    Accepted: the step that would have used `safety` of it, at most `growth` times
+    longer and at most `cap`. Rejected: 0.1-0.5 times shorter as `used` says (half
+    where `used` <= 1 says nothing, e.g. a failed solve), at least `dt_min`.
+    `floor_accepted`: an accepted step's successor is at least `dt_min` too (the Newmark
+    solver; the quasistatic one lets a step forced at the floor propose less, and takes
+    any step at or below `dt_min` as one at the floor).
+    """
+    fit = safety / jnp.maximum(used, 1e-300)
+    grown = dt * jnp.minimum(growth, fit)
+    if floor_accepted:
+        grown = jnp.maximum(grown, dt_min)
+    shrunk = dt * jnp.where(used > 1.0, jnp.clip(fit, 0.1, 0.5), 0.5)
+    return jnp.where(accept, jnp.minimum(grown, cap), jnp.maximum(shrunk, dt_min))
