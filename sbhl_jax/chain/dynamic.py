@@ -25,7 +25,7 @@ by more than `strain_step`, and no free block move by more than
 spring's recoil, a fibril breaking: Δt ≈ 1e-12 s) and lets the step grow to
 `dt_max` while the motion is slow. The next step is sized from the largest
 fraction of an allowance the last one used (motion, and the rate integrals'
-trapezoid correction, which grows as Δt²). The Zienkiewicz-Xie local error estimate,
+trapezoid correction, which grows as Δt²: `step_control.predictive_dt`). The Zienkiewicz-Xie local error estimate,
 e = |β - 1/6| Δt² |a_{t+Δt} - a_t|, is available (`local_error_tol`) but off by
 default: the model has no damping, every bond rupture sets the chain ringing
 at ω ≈ 2 sqrt(k/m) with amplitudes of 1e-5 nm, and the estimate would then
@@ -37,6 +37,8 @@ than 1e-4 of its value. A step that fails to converge is halved down to
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -44,16 +46,22 @@ import jax.numpy as jnp
 from ..outcome import RESULTS
 from ..params import DynamicParams
 from ..polymer.kinetics import BondState, BondTables
+from ..polymer.step_control import predictive_dt
 from .equilibrium import energy_account, evaluate, strains
 from .fibril import SpringHistory, spring_tangent
-from .quasistatic import (
-    ENERGY_FIELDS,
+from .quasistatic import QSState
+from .stepping import (
     MODE_DYNAMIC,
+    ChainState,
     Outputs,
-    QSState,
-    _record,
+    accept,
     account_step,
+    conclude,
+    detach_times,
+    empty_outputs,
     kinetics_trial,
+    record_if_due,
+    tally,
 )
 
 # --------------------------------------------------------------------------
@@ -159,7 +167,9 @@ def local_error(a0, a1, dt, p: DynamicParams):
 # the chain
 
 
-class DynState(eqx.Module):
+class DynState(ChainState):
+    """The Newmark stepper's state (the fields of `ChainState` and its own)."""
+
     t: jax.Array
     u: jax.Array  # [n] nm
     velocity: jax.Array  # [n] nm/s
@@ -221,22 +231,6 @@ def kinetic_energy(v, config):
     return 0.5 * config.fibril.block_mass * jnp.sum(v[1:] ** 2)
 
 
-def _empty_outputs(config, dtype, n):
-    rows = config.dynamic.output_rows
-    return Outputs(
-        time=jnp.zeros((rows,), dtype),
-        edge_displacement=jnp.zeros((rows,), dtype),
-        crack_length=jnp.zeros((rows,), dtype),
-        interface_force=jnp.zeros((rows,), dtype),
-        n_attached=jnp.zeros((rows,), jnp.int32),
-        block_displacement=jnp.zeros((rows, n), dtype),
-        spring_force=jnp.zeros((rows, n - 1), dtype),
-        polymer_force=jnp.zeros((rows, n), dtype),
-        energy=jnp.zeros((rows, len(ENERGY_FIELDS)), dtype),
-        mode=jnp.zeros((rows,), jnp.int32),
-    )
-
-
 def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
     """Continue dynamically from a quasistatic state: displacements, bonds and spring
     history as they are, velocities from the last accepted quasistatic step, and the
@@ -292,7 +286,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         n_out=jnp.asarray(0, jnp.int32),
         t_out=qs.t - 2 * p.output_interval,  # the first accepted step is recorded
         dt_out=jnp.asarray(p.output_interval, dtype),
-        out=_empty_outputs(config, dtype, n),
+        out=empty_outputs(p.output_rows, n, dtype),
     )
 
 
@@ -300,11 +294,24 @@ def running(state: DynState, config):
     return (state.t < state.t_end) & (state.n_attached > 0) & (state.result == RESULTS.successful)
 
 
-def step(state: DynState, tables: BondTables, config) -> DynState:
-    """One Newmark trial step with the quasistatic solver's event rules."""
+#: the fraction of its tightest allowance the next step aims at (`step_control.predictive_dt`)
+SAFETY = 0.9
+
+
+class NewmarkTrial(eqx.Module):
+    """A Newmark trial step of the chain to t1, edge block included."""
+
+    u: jax.Array  # [n] nm
+    velocity: jax.Array  # [n] nm/s
+    acceleration: jax.Array  # [n] nm/s² (block 0: 0)
+    converged: jax.Array
+    iterations: jax.Array
+    worst: jax.Array  # the free dof of the largest residual (block worst + 1)
+
+
+def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTrial:
+    """The Newmark step (A2.2-A2.3) of the free blocks to t1, the edge at u_0 = v_0 t1."""
     p, load, fib = config.dynamic, config.loading, config.fibril
-    t1 = jnp.minimum(state.t + state.dt, state.t_end)
-    dt = t1 - state.t
     u0_next = load.speed * t1
     evaluate_free, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
     uf, vf, af, converged, iters, worst = newmark_step(
@@ -312,7 +319,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         state.u[1:],
         state.velocity[1:],
         state.acceleration[1:],
-        dt,
+        t1 - state.t,
         fib.block_mass,
         p,
         trust=trust,
@@ -322,37 +329,36 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
         # spurious, buckled branch of the spring law there)
         guess=state.u[1:] + (u0_next - state.u[0]),
     )
-    zero = jnp.zeros((1,), uf.dtype)
-    u1 = jnp.concatenate([u0_next[None], uf])
-    v1 = jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf])
-    a1 = jnp.concatenate([zero, af])
-
-    # a block loads its polymers unless it has retreated by more than
-    # `unload_hysteresis` from its largest displacement: the ringing that every
-    # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
-    kt = kinetics_trial(
-        state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
+    return NewmarkTrial(
+        u=jnp.concatenate([u0_next[None], uf]),
+        velocity=jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf]),
+        acceleration=jnp.concatenate([jnp.zeros((1,), uf.dtype), af]),
+        converged=converged,
+        iterations=iters,
+        worst=worst,
     )
-    trial, v = kt.trial, kt.verdicts
-    bad_event, coarse_integral = v.bad_event, v.coarse_integral
+
+
+def _motion_used(state: DynState, nm: NewmarkTrial, trial, dt, config):
+    """(the largest fraction of a motion allowance the step used, scaled to ~ Δt, and
+    with the rate integrals' trapezoid correction; whether the motion was too coarse)."""
+    p, fib = config.dynamic, config.fibril
     # a step that touches the non-smooth part of a spring's law, |ε| >= (1 - δ) ε_y
     # (yield, the saw-tooth with teeth of 0.02 above it, the reloading point ε_max
     # of a yielded spring, buckling at -ε_y), moves that spring's strain by at most
     # `strain_step`; below it the law is smooth (the elastic line) and the spring is
     # resolved through the block motion; a broken spring carries nothing
-    eps0, eps1 = strains(state.u, fib), strains(u1, fib)
+    eps0, eps1 = strains(state.u, fib), strains(nm.u, fib)
     eps_near = (1.0 - p.switch_margin) * fib.yield_strain
     near_yield = (jnp.maximum(eps0, eps1) >= eps_near) | (
         (jnp.minimum(eps0, eps1) <= -eps_near) & ~state.history.buckled
     )
     d_eps = jnp.max(jnp.where(near_yield & ~state.history.broken, jnp.abs(eps1 - eps0), 0.0))
-    d_u = jnp.max(jnp.abs(uf - state.u[1:]))
-    # how much of its motion allowance the step used (> 1: too coarse); motion
-    # scales with Δt, so the next step is sized from it rather than by halving
+    d_u = jnp.max(jnp.abs(nm.u[1:] - state.u[1:]))
+    # motion scales with Δt, so the next step is sized from it rather than by halving
     used = jnp.maximum(d_eps / p.strain_step, d_u / p.displacement_step)
-    used = jnp.maximum(
-        used, jnp.max(local_error(state.acceleration[1:], af, dt, p)) / p.local_error_tol
-    )
+    a0, a1 = state.acceleration[1:], nm.acceleration[1:]
+    used = jnp.maximum(used, jnp.max(local_error(a0, a1, dt, p)) / p.local_error_tol)
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
     coarse_motion = used > 1.0
     # the rate integrals' trapezoid correction grows as Δt²: the next step is sized from
@@ -361,107 +367,111 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     used = jnp.maximum(
         used, jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol)
     )
-    used = jnp.where(jnp.isfinite(used), used, jnp.inf)
-    too_coarse = v.too_coarse | coarse_motion
-    at_floor = dt <= p.dt_min * (1 + 1e-9)
-    finite = jnp.all(jnp.isfinite(u1)) & trial.finite
-    accept = converged & finite & (~too_coarse | at_floor)
+    return jnp.where(jnp.isfinite(used), used, jnp.inf), coarse_motion
 
-    bonds, history, work, diss, r_post, att_block = account_step(
-        state, kt, tables, config, u1, t1, accept
+
+def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicParams):
+    """(t_break, t_end): the first spring failure, and where the phase ends (s)."""
+    broke_now = (
+        accepted & jnp.any(history.broken & ~state.history.broken) & jnp.isnan(state.t_break)
     )
-    n_att = jnp.sum(att_block, dtype=jnp.int32)
-
-    broke_now = accept & jnp.any(history.broken & ~state.history.broken) & jnp.isnan(state.t_break)
     t_break = jnp.where(broke_now, t1, state.t_break)
     t_end = jnp.where(broke_now, jnp.minimum(state.t_end, t1 + p.settle_time), state.t_end)
     if p.stop_at_detachment:
         # the interface has started to fail: the failure mode is decided (failure maps)
-        detached_now = accept & jnp.any((att_block == 0) & jnp.isnan(state.block_detach_time))
+        detached_now = accepted & jnp.any((att_block == 0) & jnp.isnan(state.block_detach_time))
         t_end = jnp.where(detached_now, jnp.minimum(t_end, t1), t_end)
+    return t_break, t_end
+
+
+def step(state: DynState, tables: BondTables, config) -> DynState:
+    """One Newmark trial step with the quasistatic solver's event rules."""
+    p = config.dynamic
+    t1 = jnp.minimum(state.t + state.dt, state.t_end)
+    dt = t1 - state.t
+    nm = _newmark_trial(state, tables, config, t1)
+    u1, converged = nm.u, nm.converged
+    # a block loads its polymers unless it has retreated by more than
+    # `unload_hysteresis` from its largest displacement: the ringing that every
+    # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
+    kt = kinetics_trial(
+        state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
+    )
+    trial = kt.trial
+    used, coarse_motion = _motion_used(state, nm, trial, dt, config)
+    at_floor = dt <= p.dt_min * (1 + 1e-9)
+    finite = jnp.all(jnp.isfinite(u1)) & trial.finite
+    ok = converged & finite & (~(kt.verdicts.too_coarse | coarse_motion) | at_floor)
+
+    acc = account_step(state, kt, tables, config, u1, t1, ok)
+    n_att = jnp.sum(acc.attached_per_block, dtype=jnp.int32)
+    t_break, t_end = _phase_end(state, ok, acc.history, acc.attached_per_block, t1, p)
 
     # one row per output_interval at most, and one per step where steps are longer
     t_next = state.t_out + state.dt_out
     ended = (t1 >= t_end) | (n_att == 0)
-    write = accept & ((t1 >= t_next * (1 - 1e-15)) | ended)
+    write = ok & ((t1 >= t_next * (1 - 1e-15)) | ended)
 
-    def record(o):
-        energy = energy_account(
+    def energy():
+        return energy_account(
             u1,
-            history,
-            bonds,
+            acc.history,
+            acc.bonds,
             tables,
             config,
-            work,
-            diss,
-            kinetic_energy(v1, config),
+            acc.external_work,
+            acc.dissipated_polymers,
+            kinetic_energy(nm.velocity, config),
             dissipated_relaxation=state.dissipated_relaxation,
         )
-        return _record(o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_DYNAMIC)
 
-    out = jax.lax.cond(write, record, lambda o: o, state.out)
-
-    def pick(new, old):
-        return jax.tree.map(lambda x, y: jnp.where(accept, x, y), new, old)
-
-    result = state.result
-    # a diverging corrector ends in inf: that is a failure to converge, not a NaN
-    result = jnp.where(~converged & at_floor, RESULTS.not_converged, result)
-    result = jnp.where(converged & ~finite & at_floor, RESULTS.nonfinite, result)
-    result = jnp.where(
-        (result == RESULTS.successful) & (state.n_trials + 1 >= p.max_steps),
-        RESULTS.max_trials_reached,
-        result,
+    recorded = record_if_due(
+        state, write, energy, t1, u1, acc.bonds, acc.history, tables, config, MODE_DYNAMIC
     )
-    failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
+    new = accept(
+        state,
+        ok,
+        t=t1,
+        u=u1,
+        velocity=nm.velocity,
+        acceleration=nm.acceleration,
+        u_peak=jnp.maximum(state.u_peak, u1),
+        history=acc.history,
+        external_work=acc.external_work,
+        reaction=acc.reaction,
+        dissipated_polymers=acc.dissipated_polymers,
+        n_attached=n_att,
+    )
+    # a diverging corrector ends in inf: that is a failure to converge, not a NaN
+    outcomes = [
+        (converged & ~finite & at_floor, RESULTS.nonfinite),
+        (~converged & at_floor, RESULTS.not_converged),
+        (state.n_trials + 1 >= p.max_steps, RESULTS.max_trials_reached),
+    ]
     bad_block = jnp.where(
-        jnp.all(jnp.isfinite(u1)), (worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
+        jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
     ).astype(jnp.int32)
-    fit = 0.9 / jnp.maximum(used, 1e-300)  # the step that would have used 90 % of it
-    grow = jnp.clip(dt * jnp.minimum(p.growth, fit), p.dt_min, p.dt_max)
-    shrink_by = jnp.where((used > 1.0) & converged, jnp.clip(fit, 0.1, 0.5), 0.5)
-    shrink = jnp.maximum(dt * shrink_by, p.dt_min)
-    return DynState(
-        t=jnp.where(accept, t1, state.t),
-        u=pick(u1, state.u),
-        velocity=pick(v1, state.velocity),
-        acceleration=pick(a1, state.acceleration),
-        u_peak=jnp.where(accept, jnp.maximum(state.u_peak, u1), state.u_peak),
-        dt=jnp.where(accept, grow, shrink),
-        bonds=bonds,
-        history=pick(history, state.history),
-        external_work=jnp.where(accept, work, state.external_work),
-        reaction=jnp.where(accept, r_post, state.reaction),
-        dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
-        dissipated_relaxation=state.dissipated_relaxation,
-        n_attached=jnp.where(accept, n_att, state.n_attached),
-        block_detach_time=jnp.where(
-            accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
-            t1,
-            state.block_detach_time,
+    causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
+    return dataclasses.replace(
+        new,
+        dt=predictive_dt(
+            dt,
+            jnp.where(converged, used, 0.0),  # an unconverged step says nothing: halve
+            ok,
+            p.dt_max,
+            growth=p.growth,
+            safety=SAFETY,
+            dt_min=p.dt_min,
+            floor_accepted=True,
         ),
-        t_switch=state.t_switch,
+        bonds=acc.bonds,
+        block_detach_time=detach_times(state, ok, acc.attached_per_block, t1),
         t_break=t_break,
         t_end=t_end,
-        n_trials=state.n_trials + 1,
-        n_accepted=state.n_accepted + accept,
-        n_iter=state.n_iter + iters,
-        rejections=state.rejections
-        + (~accept).astype(jnp.int32)
-        * jnp.stack(
-            [
-                ~converged,
-                bad_event,
-                trial.double_event,
-                trial.deferred,
-                coarse_integral,
-                coarse_motion,
-            ]
-        ).astype(jnp.int32),
-        result=result.astype(jnp.int32),
-        fail_time=jnp.where(failed_now, t1, state.fail_time),
-        fail_block=jnp.where(failed_now, bad_block, state.fail_block),
-        **_thin_when_full(out, state.n_out + write, state.dt_out, p.output_rows),
+        n_iter=state.n_iter + nm.iterations,
+        **tally(state, ok, causes + [kt.verdicts.coarse_integral, coarse_motion]),
+        **conclude(state, outcomes, t1, bad_block),
+        **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
         t_out=jnp.where(write, t1, state.t_out),
     )
 

@@ -17,6 +17,8 @@ chunks whose results do not depend on the chunk size.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,62 +27,41 @@ from ..outcome import RESULTS
 from ..polymer.kinetics import (
     BondState,
     BondTables,
-    after_reads,
     bond_prefix,
-    commit,
     init_bonds,
     narrowest,
-    trial_step,
     with_prefix,
 )
-from ..polymer.step_control import EventVerdicts, judge, next_dt
+from ..polymer.step_control import next_dt
 from .config import ChainConfig
-from .equilibrium import (
-    block_polymer_force,
-    energy_account,
-    newton_equilibrium,
-    reaction_force,
-    spring_forces,
-    strains,
-)
-from .fibril import SpringHistory, init_history, update_history
-from .layout import active_slots, attached_per_block, crack_length, per_slot
-
-MODE_QUASISTATIC = 0
-MODE_DYNAMIC = 1
-
-ENERGY_FIELDS = (
-    "external_work",
-    "stored_springs",
-    "stored_polymers",
-    "kinetic",
-    "dissipated_polymers",
-    "dissipated_fibril",
-    "dissipated_relaxation",
+from .equilibrium import energy_account, newton_equilibrium, strains
+from .fibril import SpringHistory, init_history
+from .layout import active_slots, attached_per_block
+from .stepping import ENERGY_FIELDS as ENERGY_FIELDS
+from .stepping import (
+    MODE_QUASISTATIC,
+    ChainState,
+    KineticsTrial,
+    Outputs,
+    accept,
+    account_step,
+    conclude,
+    detach_times,
+    empty_outputs,
+    kinetics_trial,
+    record,
+    record_if_due,
+    tally,
 )
 
 
-class Outputs(eqx.Module):
-    """Fixed-size output buffers, one row per output time."""
+class QSState(ChainState):
+    """The quasistatic stepper's state (the fields of `ChainState` and its own)."""
 
-    time: jax.Array  # [T] s
-    edge_displacement: jax.Array  # [T] nm
-    crack_length: jax.Array  # [T] nm
-    interface_force: jax.Array  # [T] pN
-    n_attached: jax.Array  # [T]
-    block_displacement: jax.Array  # [T, n] nm
-    spring_force: jax.Array  # [T, n-1] pN
-    polymer_force: jax.Array  # [T, n] pN, F_p,i of each block
-    energy: jax.Array  # [T, 6] pN·nm, ENERGY_FIELDS
-    mode: jax.Array  # [T] MODE_*
-
-
-class QSState(eqx.Module):
     t: jax.Array
     u: jax.Array  # [n] nm
-    velocity: (
-        jax.Array
-    )  # [n] nm/s, from the last accepted step (a predictor, and for a dynamic switch)
+    # [n] nm/s, from the last accepted step (a predictor, and for a dynamic switch)
+    velocity: jax.Array
     settle: jax.Array  # [n] nm, where the last step's ruptures move the equilibrium (predictor)
     dt: jax.Array
     bonds: BondState
@@ -95,9 +76,8 @@ class QSState(eqx.Module):
     n_accepted: jax.Array
     n_forced: jax.Array
     n_newton: jax.Array
-    rejections: (
-        jax.Array
-    )  # [5] by cause: Newton, event overshoot, double event, deferred, integration
+    # [5] rejected steps by cause: Newton, event overshoot, double event, deferred, integration
+    rejections: jax.Array
     result: jax.Array
     fail_time: jax.Array
     fail_block: jax.Array
@@ -134,12 +114,12 @@ def _init_jumps(window: int, dtype) -> CrackJumps:
     )
 
 
-def _advance_jumps(jumps: CrackJumps, att_block, detach_time, accept, config: ChainConfig):
+def _advance_jumps(jumps: CrackJumps, att_block, detach_time, accepted, config: ChainConfig):
     """(new jumps, whether this step's jump is a runaway), SPEC 8 as in `metrics.stable_regime`,
     on the same jump times: the tip's arrival, the latest detachment of the leading blocks."""
     p, a = config.dynamic, config.fibril.block_length
     tip = jnp.sum(jnp.cumprod(att_block == 0), dtype=jnp.int32)
-    jump = accept & (tip > jumps.tip)
+    jump = accepted & (tip > jumps.tip)
     leading = jnp.arange(att_block.shape[0]) < tip
     t1 = jnp.max(jnp.where(leading & jnp.isfinite(detach_time), detach_time, -jnp.inf))
     t_first = jnp.where(jump & (jumps.count == 0), t1, jumps.t_first)
@@ -155,7 +135,7 @@ def _advance_jumps(jumps: CrackJumps, att_block, detach_time, accept, config: Ch
     runaway = jump & (jumps.count >= p.runaway_min_jumps) & (running > p.runaway_kappa * speed)
     grow = jump & ~runaway
     new = CrackJumps(
-        tip=jnp.where(accept, jnp.maximum(tip, jumps.tip), jumps.tip),
+        tip=jnp.where(accepted, jnp.maximum(tip, jumps.tip), jumps.tip),
         count=jumps.count + grow,
         t_first=t_first,
         sums=jnp.where(grow, jumps.sums + jnp.stack([tau, c, tau**2, tau * c]), jumps.sums),
@@ -172,30 +152,6 @@ def n_outputs(config: ChainConfig) -> int:
     return config.output_rows
 
 
-def _record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, width=None):
-    fib = config.fibril
-    f, _ = block_polymer_force(u, bonds, tables, config.polymer, width)
-    e = jnp.stack([getattr(energy, k) for k in ENERGY_FIELDS])
-
-    def put(buf, v):
-        return buf.at[i].set(v, mode="drop")
-
-    return Outputs(
-        time=put(out.time, t),
-        edge_displacement=put(out.edge_displacement, u[0]),
-        crack_length=put(out.crack_length, crack_length(bonds, tables, fib, width)),
-        interface_force=put(out.interface_force, jnp.sum(f)),
-        n_attached=put(
-            out.n_attached, jnp.sum(attached_per_block(bonds, tables, width), dtype=jnp.int32)
-        ),
-        block_displacement=put(out.block_displacement, u),
-        spring_force=put(out.spring_force, spring_forces(u, history, fib)),
-        polymer_force=put(out.polymer_force, f),
-        energy=put(out.energy, e),
-        mode=put(out.mode, jnp.asarray(mode, jnp.int32)),
-    )
-
-
 def init_state(tables: BondTables, config: ChainConfig) -> QSState:
     """The unloaded chain at t = 0, with its first output recorded."""
     n = config.fibril.n_blocks
@@ -203,22 +159,10 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
     u = jnp.zeros((n,), dtype)
     bonds = init_bonds(tables, config.polymer, 0.0, config.solver.precision)
     history = init_history(n - 1, dtype)
-    t_out = n_outputs(config)
-    out = Outputs(
-        time=jnp.zeros((t_out,), dtype),
-        edge_displacement=jnp.zeros((t_out,), dtype),
-        crack_length=jnp.zeros((t_out,), dtype),
-        interface_force=jnp.zeros((t_out,), dtype),
-        n_attached=jnp.zeros((t_out,), jnp.int32),
-        block_displacement=jnp.zeros((t_out, n), dtype),
-        spring_force=jnp.zeros((t_out, n - 1), dtype),
-        polymer_force=jnp.zeros((t_out, n), dtype),
-        energy=jnp.zeros((t_out, len(ENERGY_FIELDS)), dtype),
-        mode=jnp.zeros((t_out,), jnp.int32),
-    )
+    out = empty_outputs(n_outputs(config), n, dtype)
     zero = jnp.asarray(0.0, dtype)
     energy = energy_account(u, history, bonds, tables, config, zero, zero)
-    out = _record(out, 0, zero, u, bonds, history, tables, config, energy, MODE_QUASISTATIC)
+    out = record(out, 0, zero, u, bonds, history, tables, config, energy, MODE_QUASISTATIC)
     sol, load = config.solver, config.loading
     return QSState(
         t=zero,
@@ -286,40 +230,6 @@ def running(state: QSState, config: ChainConfig):
     )
 
 
-class KineticsTrial(eqx.Module):
-    """The bond kinetics of a trial step at the solved displacements, and its verdicts."""
-
-    trial: object  # kinetics.Trial
-    verdicts: EventVerdicts  # what the kinetics rules say of it (step_control.judge)
-
-
-def kinetics_trial(
-    bonds, tables, config, u1, dt, loading_block, *, polymer_force=None, u0=None, width=None
-) -> KineticsTrial:
-    """Advance every polymer's rate integrals to its block's displacement u1 [n] (shared by
-    the quasistatic and the dynamic stepper); `loading_block` [n] says which blocks load.
-    `polymer_force` [w, n] (pN): the forces at u1 from the last Newton evaluation,
-    reused so the kinetics evaluate no WLC; `u0` [n]: the step's start, for the log.
-    `width`: only the first `width` columns of polymers (all the attached ones) advance."""
-
-    def to_slots(a):
-        return per_slot(a, tables, width)
-
-    trial = trial_step(
-        bonds,
-        tables,
-        to_slots(u1),
-        dt,
-        to_slots(loading_block),
-        config.polymer,
-        force=None if polymer_force is None else polymer_force.reshape(-1),
-        extension_start=None if u0 is None else to_slots(u0),
-        precision=config.solver.precision,
-        n_active=active_slots(tables, width),
-    )
-    return KineticsTrial(trial, judge(trial, tables.max_event_blocks, config.solver))
-
-
 def _per_fibril_block(trial, tables: BondTables, n_blocks: int, values, reduce: str):
     """Reduce [E] values of the step's event slots into the fibril blocks [n] ("sum" or
     "max"), through a one-hot [E, n]: a few thousand operations, where a scatter would be
@@ -355,19 +265,73 @@ def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
     return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), settle
 
 
-def account_step(state, kt: KineticsTrial, tables, config, u1, t1, accept, width=None):
-    """Commit the events (where accepted) and advance the spring history and the energy
-    account over the step: (bonds, history, work, dissipated, reaction after the events,
-    attached per block)."""
-    fib = config.fibril
-    r_pre = reaction_force(u1, state.history, state.bonds, tables, config, width)
-    accept = after_reads(accept, kt.trial, r_pre)  # the same flag, after the reads
-    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
-    history = update_history(strains(u1, fib), state.history, fib)
-    r_post = reaction_force(u1, history, bonds, tables, config, width)
-    work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])
-    diss = state.dissipated_polymers + kt.trial.dissipated
-    return bonds, history, work, diss, r_post, attached_per_block(bonds, tables, width)
+class QSVerdict(eqx.Module):
+    """What the step control says of a quasistatic trial step."""
+
+    accept: jax.Array
+    too_coarse: jax.Array  # some rule asks for a shorter step (a forced step where accepted)
+    at_floor: jax.Array  # the step is at dt_min: accepted whatever it does, if it solved
+    finite: jax.Array  # displacements, forces and rate integrals finite
+    unstable: jax.Array  # Newton failed at dt_min: a quasistatic instability
+    to_switch: jax.Array  # the largest spring strain reached (1 - δ) ε_y (mode "auto")
+
+
+def _trial(state: QSState, tables, config: ChainConfig, t1, width=None):
+    """(equilibrium, kinetics) of the trial step to t1: the edge block at u_0 = v_0 t1,
+    Newton from the predicted displacements, the polymers' rate integrals at them."""
+    load = config.loading
+    dt = t1 - state.t
+    # the last step's ruptures move the equilibrium by `settle`; the loading by v·dt
+    guess = state.u + state.settle + state.velocity * dt
+    guess = guess.at[0].set(load.speed * t1)
+    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config, width)
+    # each polymer loads when its block moves forward
+    kt = kinetics_trial(
+        state.bonds,
+        tables,
+        config,
+        eq.u,
+        dt,
+        eq.u > state.u,
+        polymer_force=eq.polymer_force,
+        u0=state.u,
+        width=width,
+    )
+    return eq, kt
+
+
+def _verdict(state: QSState, eq, kt: KineticsTrial, dt, config: ChainConfig) -> QSVerdict:
+    """Accept or reject the trial step (`SolverParams`' kinetics rules, Newton, yield)."""
+    sol, fib = config.solver, config.fibril
+    too_coarse = kt.verdicts.too_coarse
+    at_floor = dt <= sol.dt_min * (1 + 1e-9)
+    finite = jnp.all(eq.finite) & kt.trial.finite
+    if config.dynamic.mode == "auto":
+        # switch (SPEC 7) at the first step whose largest spring strain reaches
+        # (1 - δ) ε_y; a step that would pass ε_y itself is halved instead, so the
+        # dynamic phase always starts before yield
+        eps_top = jnp.max(strains(eq.u, fib))
+        to_switch = eps_top >= (1.0 - config.dynamic.switch_margin) * fib.yield_strain
+        past_yield = (eps_top >= fib.yield_strain) & (
+            jnp.max(state.history.max_strain) < fib.yield_strain
+        )
+        too_coarse = too_coarse | (past_yield & ~at_floor)
+    else:
+        to_switch = jnp.asarray(False)
+    accept = eq.converged & finite & (~too_coarse | at_floor)
+    unstable = ~eq.converged & at_floor
+    return QSVerdict(accept, too_coarse, at_floor, finite, unstable, to_switch)
+
+
+def _outcomes(state: QSState, v: QSVerdict, runaway, n_att, config: ChainConfig) -> list:
+    """The step's (condition, RESULTS code) pairs, highest priority first."""
+    return [
+        (~v.finite & v.at_floor, RESULTS.nonfinite),
+        (v.unstable & v.finite, RESULTS.qs_instability),
+        (v.accept & v.to_switch, RESULTS.switched),  # before a runaway of the same step
+        (runaway & (n_att > 0), RESULTS.runaway),
+        (state.n_trials + 1 >= config.solver.max_trials, RESULTS.max_trials_reached),
+    ]
 
 
 def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) -> QSState:
@@ -378,136 +342,87 @@ def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) ->
     sol, load, fib = config.solver, config.loading, config.fibril
     t1 = jnp.minimum(state.t + state.dt, load.duration)
     dt = t1 - state.t
-    # the last step's ruptures move the equilibrium by `settle`; the loading by v·dt
-    guess = state.u + state.settle + state.velocity * dt
-    guess = guess.at[0].set(load.speed * t1)
-    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config, width)
-    u1, converged, iters, finite_blocks = eq.u, eq.converged, eq.iterations, eq.finite
+    eq, kt = _trial(state, tables, config, t1, width)
+    u1, trial = eq.u, kt.trial
+    v = _verdict(state, eq, kt, dt, config)
 
-    # kinetics at the new displacements; each polymer loads when its block moves forward
-    kt = kinetics_trial(
-        state.bonds,
-        tables,
-        config,
-        u1,
-        dt,
-        u1 > state.u,
-        polymer_force=eq.polymer_force,
-        u0=state.u,
-        width=width,
-    )
-    trial, bad_event, too_coarse = kt.trial, kt.verdicts.bad_event, kt.verdicts.too_coarse
-    at_floor = dt <= sol.dt_min * (1 + 1e-9)
-    finite = jnp.all(finite_blocks) & trial.finite
-    if config.dynamic.mode == "auto":
-        # switch (SPEC 7) at the first step whose largest spring strain reaches
-        # (1 - δ) ε_y; a step that would pass ε_y itself is halved instead, so the
-        # dynamic phase always starts before yield
-        eps_top = jnp.max(strains(u1, fib))
-        to_switch = eps_top >= (1.0 - config.dynamic.switch_margin) * fib.yield_strain
-        past_yield = (eps_top >= fib.yield_strain) & (
-            jnp.max(state.history.max_strain) < fib.yield_strain
-        )
-        too_coarse = too_coarse | (past_yield & ~at_floor)
-    else:
-        to_switch = jnp.asarray(False)
-    accept = converged & finite & (~too_coarse | at_floor)
-    unstable = ~converged & at_floor
-
-    bonds, history, work, diss, r_post, att_block = account_step(
-        state, kt, tables, config, u1, t1, accept, width
-    )
+    acc = account_step(state, kt, tables, config, u1, t1, v.accept, width)
     relax_energy, settle = relaxation(trial, tables, eq.tangent, fib.n_blocks)
     relax = state.dissipated_relaxation + relax_energy
     # when its last polymer let go, interpolated within the step as the event log is
-    detach_time = jnp.where(
-        accept & jnp.isnan(state.block_detach_time) & (att_block == 0),
-        jnp.clip(last_detachment(trial, tables, t1, dt, fib.n_blocks), state.t, t1),
-        state.block_detach_time,
+    t_detach = jnp.clip(last_detachment(trial, tables, t1, dt, fib.n_blocks), state.t, t1)
+    detach_time = detach_times(state, v.accept, acc.attached_per_block, t_detach)
+    jumps, runaway = _advance_jumps(
+        state.jumps, acc.attached_per_block, detach_time, v.accept, config
     )
-    jumps, runaway = _advance_jumps(state.jumps, att_block, detach_time, accept, config)
     runaway = runaway & (config.dynamic.mode == "auto") & config.dynamic.follow_runaway
+    n_att = jnp.sum(acc.attached_per_block, dtype=jnp.int32)  # padding slots are never attached
 
-    # outputs: the first accepted step at or past the next output time
+    # outputs: the first accepted step at or past the next output time, and the last
     t_next = state.n_out.astype(t1.dtype) * sol.output_interval
-    due = accept & (t1 >= t_next * (1 - 1e-12))
-    n_att = jnp.sum(att_block, dtype=jnp.int32)  # padding slots are never attached
+    due = v.accept & (t1 >= t_next * (1 - 1e-12))
     ended = (t1 >= load.duration) | (n_att == 0)
-    write = accept & (due | ended)
+    write = v.accept & (due | ended)
 
-    def record(o):  # the energy account is only needed where it is recorded
-        energy = energy_account(
+    def energy():  # the energy account is only needed where it is recorded
+        return energy_account(
             u1,
-            history,
-            bonds,
+            acc.history,
+            acc.bonds,
             tables,
             config,
-            work,
-            diss,
+            acc.external_work,
+            acc.dissipated_polymers,
             dissipated_relaxation=relax,
             width=width,
         )
-        return _record(
-            o, state.n_out, t1, u1, bonds, history, tables, config, energy, MODE_QUASISTATIC, width
-        )
 
-    out = jax.lax.cond(write, record, lambda o: o, state.out)
-
-    def pick(new, old):
-        return jax.tree.map(lambda a, b: jnp.where(accept, a, b), new, old)
-
-    result = state.result
-    result = jnp.where(accept & to_switch, RESULTS.switched, result)
-    result = jnp.where(
-        runaway & (result == RESULTS.successful) & (n_att > 0), RESULTS.runaway, result
+    new = accept(
+        state,
+        v.accept,
+        t=t1,
+        u=u1,
+        velocity=(u1 - state.u - state.settle) / dt,
+        settle=settle,
+        history=acc.history,
+        external_work=acc.external_work,
+        reaction=acc.reaction,
+        dissipated_polymers=acc.dissipated_polymers,
+        dissipated_relaxation=relax,
+        n_attached=n_att,
     )
-    result = jnp.where(unstable & finite, RESULTS.qs_instability, result)
-    result = jnp.where(~finite & at_floor, RESULTS.nonfinite, result)
-    result = jnp.where(
-        (result == RESULTS.successful) & (state.n_trials + 1 >= sol.max_trials),
-        RESULTS.max_trials_reached,
-        result,
-    )
-    bad_block = jnp.argmax(~finite_blocks).astype(jnp.int32)
-    failed_now = (result != RESULTS.successful) & (state.result == RESULTS.successful)
-    return QSState(
-        t=jnp.where(accept, t1, state.t),
-        u=pick(u1, state.u),
-        velocity=pick((u1 - state.u - state.settle) / dt, state.velocity),
-        settle=pick(settle, state.settle),
-        dt=next_dt(dt, jnp.where(converged, kt.verdicts.used, 0.0), accept, _dt_cap(config), sol),
-        bonds=bonds,
-        history=pick(history, state.history),
-        external_work=jnp.where(accept, work, state.external_work),
-        reaction=jnp.where(accept, r_post, state.reaction),
-        dissipated_polymers=jnp.where(accept, diss, state.dissipated_polymers),
-        dissipated_relaxation=jnp.where(accept, relax, state.dissipated_relaxation),
-        n_attached=jnp.where(accept, n_att, state.n_attached),
+    used = jnp.where(eq.converged, kt.verdicts.used, 0.0)
+    causes = [~eq.converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
+    return dataclasses.replace(
+        new,
+        dt=next_dt(dt, used, v.accept, _dt_cap(config), sol),
+        bonds=acc.bonds,
         block_detach_time=detach_time,
-        n_trials=state.n_trials + 1,
-        n_accepted=state.n_accepted + accept,
-        n_forced=state.n_forced + (accept & too_coarse),
-        n_newton=state.n_newton + iters,
-        rejections=state.rejections
-        + (~accept).astype(jnp.int32)
-        * jnp.stack(
-            [
-                ~converged,
-                bad_event,
-                trial.double_event,
-                trial.deferred,
-                kt.verdicts.coarse_integral,
-            ]
-        ).astype(jnp.int32),
-        result=result.astype(jnp.int32),
-        fail_time=jnp.where(failed_now, t1, state.fail_time),
-        fail_block=jnp.where(
-            failed_now & (result == RESULTS.nonfinite), bad_block, state.fail_block
-        ),
-        n_out=state.n_out + write,
-        out=out,
+        n_forced=state.n_forced + (v.accept & v.too_coarse),
+        n_newton=state.n_newton + eq.iterations,
         jumps=jumps,
-        level=_level(bonds, tables, config, width),
+        level=_level(acc.bonds, tables, config, width),
+        **tally(state, v.accept, causes + [kt.verdicts.coarse_integral]),
+        **record_if_due(
+            state,
+            write,
+            energy,
+            t1,
+            u1,
+            acc.bonds,
+            acc.history,
+            tables,
+            config,
+            MODE_QUASISTATIC,
+            width,
+        ),
+        **conclude(
+            state,
+            _outcomes(state, v, runaway, n_att, config),
+            t1,
+            jnp.argmax(~eq.finite).astype(jnp.int32),
+            blamed_for=(RESULTS.nonfinite,),  # an instability has no one block to blame
+        ),
     )
 
 
