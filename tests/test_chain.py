@@ -1,4 +1,5 @@
-"""The chain, its quasistatic solver, energy account and drivers (SPEC 5-8)."""
+"""The chain's equilibrium, its drivers (ensembles, batches, compiled levels) and the crack
+metrics (SPEC 5-8); the quasistatic solver itself is tested in tests/test_quasistatic.py."""
 
 import dataclasses
 import os
@@ -51,78 +52,6 @@ def test_newton_matches_independent_root_finder():
     np.testing.assert_allclose(np.asarray(u[1:]), ref.x, rtol=1e-10, atol=1e-9)
     # the polymers hold the fibril back: displacements decrease away from the edge
     assert np.all(np.diff(np.asarray(u)) < 0)
-
-
-@pytest.fixture(scope="module")
-def small_run():
-    return sb.simulate(small_config(), jax.random.PRNGKey(3))
-
-
-def test_energy_balance_small_chain(small_run):
-    e = small_run.energy
-    k = int(small_run.n_outputs)
-    w = np.asarray(e["external_work"])[:k]
-    err = np.asarray(e["balance_error"])[:k]
-    assert w[-1] > 0
-    assert np.max(np.abs(err)) <= 1e-3 * w[-1]
-    # everything detached: nothing stays stored in the polymers
-    assert int(small_run.n_attached[k - 1]) == 0
-    assert float(e["stored_polymers"][k - 1]) == 0.0
-
-
-def test_run_is_complete_and_monotone(small_run):
-    k = int(small_run.n_outputs)
-    assert int(small_run.result) == 0
-    assert np.all(np.diff(np.asarray(small_run.time[:k])) > 0)
-    np.testing.assert_allclose(
-        small_run.edge_displacement[:k], 1000.0 * small_run.time[:k], rtol=1e-12
-    )
-    assert np.all(np.diff(np.asarray(small_run.crack_length[:k])) >= 0)
-    assert float(small_run.crack_length[k - 1]) == pytest.approx(160.0)
-    np.testing.assert_allclose(small_run.f_avg, small_run.interface_force / 160.0)
-    assert int(small_run.ending) == sb.ENDINGS.detached
-
-
-def test_results_identical_for_any_chunk_size():
-    cfg = small_config()
-    a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
-    b = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=100_000)
-    for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
-
-
-def test_narrowing_to_the_attached_columns_changes_no_number():
-    """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
-    "Slot layout") give the numbers of steps on every polymer."""
-    from sbhl_jax.runs.simulate import _done, _narrowing_chunk, _setup
-
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
-        population=sb.PopulationParams(density=2.0, n_bonds=3),
-        loading=sb.LoadingParams(duration=0.25),
-        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),  # narrow even this chain
-    ).resolved()  # 40 polymers a block: levels of 40, 20 and 10 columns
-    full_solver = dataclasses.replace(cfg.solver, column_levels=1)
-    key = jax.random.PRNGKey(4)
-    tables, state = _setup(key, cfg)
-    levels, chunk = [], _narrowing_chunk(cfg, 50)
-    while not _done(state, cfg):
-        levels.append(int(state.level))
-        state = chunk(state, tables)
-    assert levels[0] == 0 and max(levels) == 2  # it did narrow, to the last level
-    # other chunk boundaries, the same steps: each level is left at the same step
-    narrow = sb.simulate(cfg, key, chunk_size=37)
-    assert int(narrow.stats["trial_steps"]) == int(state.n_trials)
-    np.testing.assert_array_equal(narrow.block_detach_time, state.block_detach_time)
-    full = sb.simulate(dataclasses.replace(cfg, solver=full_solver), key, chunk_size=50)
-    assert int(narrow.stats["trial_steps"]) == int(full.stats["trial_steps"])
-    for name in ("time", "crack_length", "interface_force", "block_detach_time"):
-        np.testing.assert_allclose(getattr(narrow, name), getattr(full, name), rtol=1e-12)
-    np.testing.assert_allclose(narrow.event_time, full.event_time, rtol=1e-12)
-    np.testing.assert_allclose(
-        narrow.energy["dissipated_polymers"], full.energy["dissipated_polymers"], rtol=1e-12
-    )
 
 
 def test_ensemble_matches_single_runs():
@@ -258,36 +187,6 @@ def test_breakpoint_metric_without_acceleration_keeps_the_whole_history():
     assert m["stable_speed"] == pytest.approx(4e4, rel=1e-9)
 
 
-def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
-    # a thin fibril (10 nm side: yield force 30 nN) on a strong interface: the
-    # first spring yields and softens, equilibrium is lost, the run says when
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=8, length=160.0, side=10.0, mineralization=0.0),
-        population=sb.PopulationParams(density=5.0, n_bonds=2),
-        loading=sb.LoadingParams(duration=0.25),
-        dynamic=sb.DynamicParams(mode="quasistatic"),  # no switch here: see test_dynamic.py
-    )
-    res = sb.simulate(cfg, jax.random.PRNGKey(0))
-    k = int(res.n_outputs)
-    assert int(res.result) == sb.RESULTS.qs_instability
-    assert int(res.ending) == sb.ENDINGS.instability
-    t_inst = float(res.instability_time)
-    assert 0.0 < t_inst < 0.25
-    assert np.all(np.isfinite(np.asarray(res.block_displacement[:k])))
-    yield_force = float(cfg.fibril.yield_force)
-    assert float(np.max(res.spring_force[:k])) >= 0.98 * yield_force  # it got there by yielding
-
-
-def test_nan_in_the_state_stops_with_step_and_block():
-    import equinox as eqx
-
-    cfg = small_config()
-    # bypass validation to plant a NaN stiffness in the polymer law
-    bad = eqx.tree_at(lambda c: c.polymer.kT, cfg, jnp.nan)
-    with pytest.raises(FloatingPointError, match=r"trial step \d+.*block \d+"):
-        sb.simulate(bad, jax.random.PRNGKey(0))
-
-
 def test_exact_crack_jumps_from_detachment_times():
     from sbhl_jax.study.metrics import exact_crack_jumps
 
@@ -346,45 +245,6 @@ def test_stack_configs_names_what_differs():
         sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
     with pytest.raises(TypeError, match="item 1"):
         sb.stack_configs([a, "fibril"])
-
-
-def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
-    """Issue 12, item 2 at reduced scale: the default step program (mixed-precision
-    kinetics, default tolerances, predictive step control) against float64 with every
-    step tolerance 4x tighter."""
-    import dataclasses
-
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=30, length=600.0),
-        population=sb.PopulationParams(density=1.0, n_bonds=4),
-    )
-    s = cfg.solver
-    tight = dataclasses.replace(
-        s,
-        precision="float64",
-        event_tol=s.event_tol / 4,
-        release_tol=s.release_tol / 4,
-        integration_tol=s.integration_tol / 4,
-    )
-    key = jax.random.PRNGKey(0)
-    fast = sb.simulate(cfg, key)
-    ref = sb.simulate(dataclasses.replace(cfg, solver=tight), key)
-    assert s.precision == "mixed" and s.step_control == "predictive"  # the defaults
-    assert int(ref.stats["trial_steps"]) > 2 * int(fast.stats["trial_steps"])
-    m_fast, m_ref = sb.crack_metrics(fast), sb.crack_metrics(ref)
-    for name in (
-        "peak_f_avg",
-        "initiation_time",
-        "critical_length",
-        "stable_speed",
-        "energy_dissipated",
-    ):
-        assert np.isfinite(m_ref[name]) and m_ref[name] > 0, name
-        assert m_fast[name] == pytest.approx(m_ref[name], rel=5e-3), name
-    for run in (fast, ref):
-        k = int(run.n_outputs)
-        w = float(run.energy["external_work"][k - 1])
-        assert abs(float(run.energy["balance_error"][k - 1])) <= 1e-3 * w
 
 
 def test_levels_compile_side_by_side_from_the_states_own():
