@@ -1,4 +1,4 @@
-"""Dynamic Newmark-beta solver (issue 4): closed forms, convergence order, energy,
+"""Dynamic Newmark-beta solver: closed forms, convergence order, energy,
 switching from the quasistatic solver, and agreement of the two solvers (T7)."""
 
 import dataclasses
