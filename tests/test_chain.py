@@ -158,7 +158,7 @@ def _diverging_history(rng, breakpoint, speed=5e4, jump=10.0, decay=200.0, jitte
 
 @pytest.mark.parametrize("breakpoint", [300.0, 500.0, 700.0])
 def test_breakpoint_metric_recovers_a_known_critical_size_and_speed(breakpoint):
-    # issue 14 item 1(a): within one block and 5 %, for every documented min_points
+    # within one block and 5 %, for every documented min_points
     rng = np.random.default_rng(int(breakpoint))
     for _ in range(10):
         c, t = _diverging_history(rng, breakpoint)

@@ -128,7 +128,7 @@ def test_nan_in_the_state_stops_with_step_and_block():
 
 
 def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
-    """Issue 12, item 2 at reduced scale: the default step program (mixed-precision
+    """At reduced scale: the default step program (mixed-precision
     kinetics, default tolerances, predictive step control) against float64 with every
     step tolerance 4x tighter."""
     import dataclasses
