@@ -44,7 +44,9 @@ jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.chain.quasistatic import column_levels  # noqa: E402
-from sbhl_jax.runs.simulate import _drive, _narrowing_chunk, _setup, _to_result, compile_levels  # noqa: E402
+from sbhl_jax.runs.driver import Phase, drive, quasistatic_done  # noqa: E402
+from sbhl_jax.runs.programs import compile_levels, narrowing_chunk, setup  # noqa: E402
+from sbhl_jax.runs.result import to_result  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from fixed_step_reference import fixed_step_run, summary  # noqa: E402
@@ -60,7 +62,7 @@ def timed_run(cfg, key, chunk=4000):
     the compile time is the setup and every column level's program, compiled as
     `simulate` compiles them (side by side, a thread per core: `compile_levels`)."""
     t0 = time.perf_counter()
-    tables, state = _setup(key, cfg)
+    tables, state = setup(key, cfg)
     jax.block_until_ready(state)
     n_threads = min(len(host.usable_cores()), len(column_levels(tables, cfg)))
     with concurrent.futures.ThreadPoolExecutor(n_threads) as pool:
@@ -68,32 +70,36 @@ def timed_run(cfg, key, chunk=4000):
         compiled = {k: f.result() for k, f in futures.items()}
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    drive = _narrowing_chunk(cfg, chunk, compiled)
-    state = _drive(state, tables, cfg, drive, progress=False)
+    state = drive(quasistatic_phase(cfg, narrowing_chunk(tables, cfg, chunk, compiled)), state)
     jax.block_until_ready(state)
-    return t_compile, time.perf_counter() - t0, _to_result(state, cfg)
+    return t_compile, time.perf_counter() - t0, to_result(state, cfg)
+
+
+def quasistatic_phase(cfg, chunk):
+    """The quasistatic phase of a run of `cfg` by `chunk(state)`, without progress lines."""
+    return Phase(chunk=chunk, done=lambda s: quasistatic_done(s, cfg), show=None)
 
 
 def level_timer(cfg, key, chunk=4000):
     """timer() -> (run s, {level: [columns, trial steps, s]}): one run through the
     library's chunk programs (compiled on the first call), each chunk timed."""
-    tables, state0 = _setup(key, cfg)
+    tables, state0 = setup(key, cfg)
     widths = column_levels(tables, cfg)
-    drive = _narrowing_chunk(cfg, chunk)
+    step = narrowing_chunk(tables, cfg, chunk)
 
     def timer():
         spent = {k: [w, 0, 0.0] for k, w in enumerate(widths)}
 
-        def timed(state, tables):
+        def timed(state):
             level, n0 = int(state.level), int(state.n_trials)
             t0 = time.perf_counter()
-            state = jax.block_until_ready(drive(state, tables))
+            state = jax.block_until_ready(step(state))
             spent[level][1] += int(state.n_trials) - n0
             spent[level][2] += time.perf_counter() - t0
             return state
 
         t_run = time.perf_counter()
-        _drive(state0, tables, cfg, timed, progress=False)
+        drive(quasistatic_phase(cfg, timed), state0)
         return time.perf_counter() - t_run, spent
 
     return timer

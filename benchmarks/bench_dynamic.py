@@ -17,15 +17,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.runs.simulate import (  # noqa: E402
-    _chunk_jit,
-    _drive,
-    _dyn_chunk_jit,
-    _dyn_done,
-    _dyn_init_jit,
-    _setup,
-    _to_result,
-)
+from sbhl_jax.runs import programs  # noqa: E402
+from sbhl_jax.runs.driver import Phase, drive, dynamic_done, quasistatic_done  # noqa: E402
+from sbhl_jax.runs.result import to_result  # noqa: E402
 
 
 def main(argv=None):
@@ -73,8 +67,13 @@ def main(argv=None):
     n_poly = args.n_blocks * cfg.slots_per_block
 
     t0 = time.perf_counter()
-    tables, state = _setup(key, cfg)
-    state = _drive(state, tables, cfg, lambda s, t: _chunk_jit(s, t, cfg, n_trials=2000), False)
+    tables, state = programs.setup(key, cfg)
+    quasistatic = Phase(
+        chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
+        done=lambda s: quasistatic_done(s, cfg),
+        show=None,
+    )
+    state = drive(quasistatic, state)
     jax.block_until_ready(state)
     t_qs = time.perf_counter() - t0
     print(
@@ -84,25 +83,23 @@ def main(argv=None):
     if int(state.result) not in (int(sb.RESULTS.switched), int(sb.RESULTS.qs_instability)):
         print("no switch: the interface failed first")
         return
-    dyn = _dyn_init_jit(state, tables, cfg)
+    dyn = programs.start_dynamic(state, tables, cfg)
     t0 = time.perf_counter()
-    _dyn_chunk_jit.lower(dyn, tables, cfg, n_trials=2000).compile()
+    # compiled ahead to time it apart; the chunks below find it compiled (`programs.py`)
+    programs.dynamic_chunk.lower(dyn, tables, cfg, n_trials=2000).compile()
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    dyn = _drive(
-        dyn,
-        tables,
-        cfg,
-        lambda s, t: _dyn_chunk_jit(s, t, cfg, n_trials=2000),
-        True,
-        done=_dyn_done,
-        show=lambda s, c, started, stream, final=False: stream.write(
+    dynamic = Phase(
+        chunk=lambda s: programs.dynamic_chunk(s, tables, cfg, n_trials=2000),
+        done=dynamic_done,
+        show=lambda s, started, stream, final=False: stream.write(
             f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, {int(s.n_trials)} steps"
         ),
     )
+    dyn = drive(dynamic, dyn, progress=True)
     jax.block_until_ready(dyn)
     t_dyn = time.perf_counter() - t0
-    res = _to_result(state, cfg, dyn)
+    res = to_result(state, cfg, dyn)
     steps = int(dyn.n_trials)
     print(
         f"dynamic phase: {t_dyn:.1f} s (target <= 30 s), compile {t_compile:.1f} s, "

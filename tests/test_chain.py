@@ -1,10 +1,7 @@
-"""The chain, its quasistatic solver, energy account and drivers (SPEC 5-8)."""
+"""The chain, its quasistatic solver, energy account and crack metrics (SPEC 5-8); the
+drivers that run it are tested in tests/test_simulate.py."""
 
 import dataclasses
-import os
-import subprocess
-import sys
-import textwrap
 import types
 
 import jax
@@ -81,89 +78,6 @@ def test_run_is_complete_and_monotone(small_run):
     assert float(small_run.crack_length[k - 1]) == pytest.approx(160.0)
     np.testing.assert_allclose(small_run.f_avg, small_run.interface_force / 160.0)
     assert int(small_run.ending) == sb.ENDINGS.detached
-
-
-def test_results_identical_for_any_chunk_size():
-    cfg = small_config()
-    a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
-    b = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=100_000)
-    for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
-
-
-def test_narrowing_to_the_attached_columns_changes_no_number():
-    """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
-    "Slot layout") give the numbers of steps on every polymer."""
-    from sbhl_jax.runs.simulate import _done, _narrowing_chunk, _setup
-
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
-        population=sb.PopulationParams(density=2.0, n_bonds=3),
-        loading=sb.LoadingParams(duration=0.25),
-        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),  # narrow even this chain
-    ).resolved()  # 40 polymers a block: levels of 40, 20 and 10 columns
-    full_solver = dataclasses.replace(cfg.solver, column_levels=1)
-    key = jax.random.PRNGKey(4)
-    tables, state = _setup(key, cfg)
-    levels, chunk = [], _narrowing_chunk(cfg, 50)
-    while not _done(state, cfg):
-        levels.append(int(state.level))
-        state = chunk(state, tables)
-    assert levels[0] == 0 and max(levels) == 2  # it did narrow, to the last level
-    # other chunk boundaries, the same steps: each level is left at the same step
-    narrow = sb.simulate(cfg, key, chunk_size=37)
-    assert int(narrow.stats["trial_steps"]) == int(state.n_trials)
-    np.testing.assert_array_equal(narrow.block_detach_time, state.block_detach_time)
-    full = sb.simulate(dataclasses.replace(cfg, solver=full_solver), key, chunk_size=50)
-    assert int(narrow.stats["trial_steps"]) == int(full.stats["trial_steps"])
-    for name in ("time", "crack_length", "interface_force", "block_detach_time"):
-        np.testing.assert_allclose(getattr(narrow, name), getattr(full, name), rtol=1e-12)
-    np.testing.assert_allclose(narrow.event_time, full.event_time, rtol=1e-12)
-    np.testing.assert_allclose(
-        narrow.energy["dissipated_polymers"], full.energy["dissipated_polymers"], rtol=1e-12
-    )
-
-
-def test_ensemble_matches_single_runs():
-    cfg = small_config()
-    keys = jax.random.split(jax.random.PRNGKey(2), 3)
-    ens = sb.simulate_ensemble(cfg, keys)
-    assert ens.time.shape[0] == 3
-    one = sb.simulate(cfg, keys[1])
-    k = int(one.n_outputs)
-    assert int(ens.n_outputs[1]) == k
-    np.testing.assert_allclose(ens.crack_length[1, :k], one.crack_length[:k], rtol=1e-10)
-    np.testing.assert_allclose(
-        ens.interface_force[1, :k], one.interface_force[:k], rtol=1e-9, atol=1e-6
-    )
-
-
-def test_sharded_ensemble_equals_unsharded():
-    code = textwrap.dedent(
-        """
-        import jax, numpy as np
-        jax.config.update("jax_enable_x64", True)
-        import sbhl_jax as sb
-        assert len(jax.local_devices()) == 2
-        cfg = sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=8, length=160.0),
-                             population=sb.PopulationParams(density=1.0, n_bonds=3),
-                             loading=sb.LoadingParams(duration=0.25))
-        keys = jax.random.split(jax.random.PRNGKey(2), 2)
-        a = sb.simulate_ensemble(cfg, keys, shard=True)
-        b = sb.simulate_ensemble(cfg, keys, shard=False)
-        np.testing.assert_allclose(a.crack_length, b.crack_length, rtol=1e-10)
-        np.testing.assert_allclose(a.interface_force, b.interface_force, rtol=1e-9, atol=1e-6)
-        print("SHARDED-OK")
-        """
-    )
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
-    )
-    assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
 
 
 def test_config_errors_name_field_and_value():
@@ -298,61 +212,10 @@ def test_exact_crack_jumps_from_detachment_times():
     assert exact_crack_jumps(np.array([np.nan, 0.1]), 20.0)[0].size == 0
 
 
-def _batch_member(density, mineralization, width=None):
-    return sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=4, length=80.0, mineralization=mineralization),
-        population=sb.PopulationParams(density=density, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e4, duration=0.05),
-        max_polymers_per_block=width,
-    )
-
-
-def test_batch_of_configs_gives_each_run_its_own_numbers():
-    # a sweep over D and φ as one vmapped batch: padded to the widest block (SPEC 2)
-    configs = [_batch_member(3.0, 1.0), _batch_member(5.0, 0.0)]
-    keys = jax.random.split(jax.random.PRNGKey(1), 2)
-    batch = sb.simulate_batch(configs, keys)
-    for i, (d, phi) in enumerate(((3.0, 1.0), (5.0, 0.0))):
-        # the single runs at the batch's block width (100 slots), so one compile serves both
-        one = sb.simulate(_batch_member(d, phi, width=100), keys[i])
-        k = int(one.n_outputs)
-        assert int(batch.n_outputs[i]) == k
-        np.testing.assert_array_equal(np.asarray(batch.time[i, :k]), np.asarray(one.time[:k]))
-        # padding slots add exact zeros; only the order of the polymer sums can differ
-        for name in ("interface_force", "edge_displacement", "crack_length"):
-            np.testing.assert_allclose(
-                np.asarray(getattr(batch, name)[i, :k]),
-                np.asarray(getattr(one, name)[:k]),
-                rtol=1e-12,
-                atol=1e-9,
-            )
-        np.testing.assert_allclose(
-            float(batch.energy["dissipated"][i, k - 1]),
-            float(one.energy["dissipated"][k - 1]),
-            rtol=1e-12,
-        )
-
-
-def test_stack_configs_names_what_differs():
-    import equinox as eqx
-
-    a = _batch_member(3.0, 1.0)
-    with pytest.raises(ValueError, match="n_blocks"):
-        sb.stack_configs([a, sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=7, length=80.0))])
-    with pytest.raises(ValueError, match="fibril.length"):
-        shorter = eqx.tree_at(lambda c: c.fibril, a, sb.FibrilParams(n_blocks=4, length=100.0))
-        sb.stack_configs([a, shorter])
-    with pytest.raises(ValueError, match="2 configs but 3 keys"):
-        sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
-    with pytest.raises(TypeError, match="item 1"):
-        sb.stack_configs([a, "fibril"])
-
-
 def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
     """Issue 12, item 2 at reduced scale: the default step program (mixed-precision
     kinetics, default tolerances, predictive step control) against float64 with every
     step tolerance 4x tighter."""
-    import dataclasses
 
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=30, length=600.0),
@@ -385,59 +248,3 @@ def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
         k = int(run.n_outputs)
         w = float(run.energy["external_work"][k - 1])
         assert abs(float(run.energy["balance_error"][k - 1])) <= 1e-3 * w
-
-
-def test_levels_compile_side_by_side_from_the_states_own():
-    """`simulate` compiles the state's column level and every narrower one on a thread
-    pool (`compile_levels`); a state already narrowed (a resumed run) skips the wider."""
-    import concurrent.futures
-
-    import equinox as eqx
-
-    from sbhl_jax.runs.simulate import _chunk_jit, _setup, compile_levels
-
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
-        population=sb.PopulationParams(density=2.0, n_bonds=3),
-        loading=sb.LoadingParams(duration=0.25),
-        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),
-    ).resolved()  # levels of 40, 20 and 10 columns
-    tables, state = _setup(jax.random.PRNGKey(4), cfg)
-    with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        assert sorted(compile_levels(state, tables, cfg, 50, pool)) == [0, 1, 2]
-        narrowed = eqx.tree_at(lambda s: s.level, state, jnp.asarray(1, state.level.dtype))
-        programs = compile_levels(narrowed, tables, cfg, 50, pool)
-        assert sorted(programs) == [1, 2]
-        out = programs[1].result()(narrowed, tables, cfg)
-    ref = _chunk_jit(narrowed, tables, cfg, n_trials=50, level=1)
-    np.testing.assert_array_equal(out.block_detach_time, ref.block_detach_time)
-    assert int(out.n_trials) == int(ref.n_trials)
-
-
-def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypatch):
-    """Mode "dynamic" takes no quasistatic step: `simulate` must not compile the
-    quasistatic level programs beside it (they would only compete with the run)."""
-    import importlib
-
-    simulate_module = importlib.import_module("sbhl_jax.runs.simulate")
-    calls = []
-
-    def spy(*args, **kwargs):  # records the call; no programs, so the run compiles lazily
-        calls.append(1)
-        return {}
-
-    monkeypatch.setattr(simulate_module, "compile_levels", spy)
-    monkeypatch.setattr(simulate_module.host, "usable_cores", lambda: [0, 1])
-    solver = sb.SolverParams(dt_max=5e-4, min_level_slots=1)  # narrow even this chain
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
-        population=sb.PopulationParams(density=1.5, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e5, duration=1e-4),
-        solver=solver,
-        dynamic=sb.DynamicParams(mode="dynamic", max_duration=1e-4, output_rows=50),
-    )
-    sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=200)
-    assert calls == []
-    quasistatic = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
-    sb.simulate(quasistatic, jax.random.PRNGKey(1), chunk_size=200)
-    assert calls == [1]  # the same chain stepped quasistatically does compile its levels

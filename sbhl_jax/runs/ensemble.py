@@ -10,20 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import require_x64
-from ..chain import dynamic
 from ..chain.config import ChainConfig
-from ..chain.quasistatic import run_chunk
 from .parallel import map_runs
-from .simulate import (
-    SimulationResult,
-    _check_config,
-    _dyn_init,
-    _raise_on_failure,
-    _run,
-    _setup,
-    _to_result,
-    simulate,
-)
+from .result import SimulationResult
+from .simulate import check_config, run_batch, simulate
 
 #: Below this many polymer slots a run takes about a second: worker processes (which
 #: start and compile in seconds) would cost more than they save, so such an ensemble
@@ -37,7 +27,7 @@ def _stack_results(results) -> SimulationResult:
     """One batched SimulationResult from per-run ones (numpy or JAX), on a leading axis.
 
     Runs whose output buffers differ in length (a dynamic phase adds rows) are padded
-    by repeating their last row, as `_to_result` pads a single run; statistics that
+    by repeating their last row, as `result.to_result` pads a single run; statistics that
     only some runs have (the dynamic phase's) are 0 for the others.
     """
     results = [jax.tree.map(np.asarray, r) for r in results]
@@ -104,7 +94,7 @@ def simulate_ensemble(
     """
     require_x64()
     config = ChainConfig() if config is None else config
-    _check_config(config)
+    check_config(config)
     if parallel not in PARALLEL_MODES:
         raise ValueError(
             f"simulate_ensemble: parallel must be one of {PARALLEL_MODES}, got {parallel!r}"
@@ -144,21 +134,12 @@ def simulate_ensemble(
             simulate(config, k, chunk_size=chunk_size, progress=progress, throw=throw) for k in keys
         ]
         return _stack_results(runs)
-    tables, state = jax.jit(jax.vmap(lambda k: _setup(k, config)))(keys)
-    devices = jax.local_devices()
-    if shard and len(devices) > 1 and keys.shape[0] % len(devices) == 0:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-        mesh = Mesh(np.array(devices), ("batch",))
-        spec = NamedSharding(mesh, PartitionSpec("batch"))
-        tables, state = jax.device_put((tables, state), spec)
-    chunk = jax.jit(jax.vmap(lambda s, t: run_chunk(s, t, config, chunk_size)))
-    dyn_chunk = jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, chunk_size)))
-    init = jax.jit(jax.vmap(lambda s, t: _dyn_init(s, t, config)))
-    state, dyn = _run(state, tables, config, chunk, dyn_chunk, progress, init)
-    res = _to_result(state, config, dyn)
-    if throw:
-        _raise_on_failure(res, state, dyn)
-    return res
-
-
+    return run_batch(
+        keys,
+        config,
+        None,
+        chunk_size=chunk_size,
+        progress=progress,
+        throw=throw,
+        shard=shard,
+    )

@@ -1,0 +1,143 @@
+"""The compiled programs of a chain run, each built one way: a module-level jitted function.
+
+A program is compiled when first called, or ahead of time as the same function's
+`.lower(...).compile()` (`compile_levels`, on a thread per core beside the run). Both are
+one lowering of one function with the config as an argument (no values baked in), so JAX
+keeps one executable for both, in memory and under one key of the persistent compilation
+cache (`host.enable_compilation_cache`): a program compiled by either path is found by the
+other, and by any later run of a config of the same static choices.
+
+Batches (`simulate_batch`, the vmapped ensemble) run the vmapped programs `batch_*`:
+`config_axis` 0 for one config per run (stacked, `stack_configs`), None for one config
+shared by every run.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..chain import dynamic, quasistatic
+from ..chain.layout import chain_tables
+from ..outcome import RESULTS
+from . import host
+
+
+@jax.jit
+def setup(key, config):
+    """(tables, first quasistatic state) of the run of `config` drawn with `key`."""
+    tables = chain_tables(key, config)
+    return tables, quasistatic.init_state(tables, config)
+
+
+#: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`
+quasistatic_chunk = jax.jit(quasistatic.run_chunk, static_argnames=("n_trials", "level"))
+
+#: dynamic_chunk(state, tables, config, n_trials=...): `dynamic.run_chunk`
+dynamic_chunk = jax.jit(dynamic.run_chunk, static_argnames=("n_trials",))
+
+
+def _start_dynamic(state, tables, config):
+    """The dynamic phase's start, for every run that switched (or all, in mode "dynamic");
+    the others get t_end = t_switch, a phase of no steps."""
+    dyn = dynamic.init_from_quasistatic(state, tables, config)
+    if config.dynamic.mode == "dynamic":
+        go = jnp.asarray(True)
+    else:
+        go = (
+            (state.result == RESULTS.switched)
+            | (state.result == RESULTS.qs_instability)
+            | (state.result == RESULTS.runaway)
+        )
+    return eqx.tree_at(lambda d: d.t_end, dyn, jnp.where(go, dyn.t_end, dyn.t_switch))
+
+
+start_dynamic = jax.jit(_start_dynamic)
+
+#: dynamic_running(dyn): which runs of a dynamic state (or batch) are still stepping
+dynamic_running = jax.jit(lambda dyn: dynamic.running(dyn, None))
+
+
+@functools.partial(jax.jit, static_argnames=("config_axis",))
+def batch_setup(keys, config, config_axis):
+    return jax.vmap(setup, in_axes=(0, config_axis))(keys, config)
+
+
+@functools.partial(jax.jit, static_argnames=("n_trials", "config_axis"))
+def batch_quasistatic_chunk(state, tables, config, n_trials, config_axis):
+    # every column (level None): the runs of a batch narrow at different steps
+    def one(s, t, c):
+        return quasistatic.run_chunk(s, t, c, n_trials)
+
+    return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
+
+
+@functools.partial(jax.jit, static_argnames=("n_trials", "config_axis"))
+def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
+    def one(s, t, c):
+        return dynamic.run_chunk(s, t, c, n_trials)
+
+    return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config_axis",))
+def batch_start_dynamic(state, tables, config, config_axis):
+    return jax.vmap(_start_dynamic, in_axes=(0, 0, config_axis))(state, tables, config)
+
+
+def compile_levels(state, tables, config, chunk_size, executor):
+    """{level: future of its compiled chunk program} for the state's column level and
+    every narrower one, compiled on `executor`'s threads, the state's own first.
+
+    A run to full detachment passes through every level. Submitted together, on a pool
+    of one thread per core, they compile beside the run's first chunks instead of
+    stalling it at each level change. (Side by side they compile no faster than one
+    after another with jaxlib 0.10, whose compile of one program keeps 1.7 cores busy;
+    MODEL.md, "Slot layout".)"""
+    first = int(state.level)
+    n_levels = len(quasistatic.column_levels(tables, config))
+
+    def build(k):
+        return quasistatic_chunk.lower(
+            state, tables, config, n_trials=chunk_size, level=k
+        ).compile()
+
+    return {k: executor.submit(build, k) for k in range(first, n_levels)}
+
+
+@contextlib.contextmanager
+def levels_compiling(state, tables, config, chunk_size, steps_left: bool = True):
+    """A context giving {level: future of its program} (`compile_levels`) while a thread per
+    core compiles them, or None where that does not pay: a one-core process (an ensemble
+    worker compiles each level when it reaches it), a single level, or no quasistatic step
+    left (`steps_left`: mode "dynamic", a finished checkpoint). Leaving it drops the
+    compiles not yet started (an interrupted run does not wait for them)."""
+    n_cores = len(host.usable_cores())
+    levels = len(quasistatic.column_levels(tables, config)) - int(state.level)
+    if n_cores < 2 or levels < 2 or not steps_left:
+        yield None
+        return
+    pool = concurrent.futures.ThreadPoolExecutor(min(n_cores, levels), "sbhl-compile")
+    try:
+        yield compile_levels(state, tables, config, chunk_size, pool)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def narrowing_chunk(tables, config, chunk_size, compiled=None):
+    """chunk(state) for one run: a chunk at the state's column level (`quasistatic.run_chunk`),
+    by that level's program in `compiled` {level: future of it} where one is there (waiting
+    for its compile), else by `quasistatic_chunk`."""
+
+    def chunk(state):
+        level = int(state.level)
+        if compiled is not None and level in compiled:
+            return compiled[level].result()(state, tables, config)
+        return quasistatic_chunk(state, tables, config, n_trials=chunk_size, level=level)
+
+    return chunk
