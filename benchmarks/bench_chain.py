@@ -77,7 +77,7 @@ def timed_run(cfg, key, chunk=4000):
 
 def quasistatic_phase(cfg, chunk):
     """The quasistatic phase of a run of `cfg` by `chunk(state)`, without progress lines."""
-    return Phase(chunk=chunk, done=lambda s: quasistatic_done(s, cfg), show=None)
+    return Phase(chunk=chunk, done=lambda s: quasistatic_done(s, cfg))
 
 
 def level_timer(cfg, key, chunk=4000):

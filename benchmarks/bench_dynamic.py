@@ -71,7 +71,6 @@ def main(argv=None):
     quasistatic = Phase(
         chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
         done=lambda s: quasistatic_done(s, cfg),
-        show=None,
     )
     state = drive(quasistatic, state)
     jax.block_until_ready(state)

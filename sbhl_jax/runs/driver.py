@@ -27,27 +27,29 @@ from .programs import dynamic_running
 class Phase:
     """One phase of a run: chunks of steps until it is done.
 
-    - `chunk(state) -> state`: a jitted chunk of trial steps (or none, at the end);
+    - `chunk(state) -> state`: a jitted chunk of trial steps;
     - `done(state) -> bool`: every run of the state has ended this phase;
     - `start(previous) -> state`: the phase's first state, from the state the run arrived
       with (the previous phase's last, or the run's first for the first phase);
     - `wanted(previous) -> bool`: whether the phase runs at all (else it is passed over);
-    - `show(state, started, stream, final)`: redraw the progress line (`started`: the
-      phase's `time.perf_counter()` at its start);
+    - `show(state, started, stream, final=False)`: redraw the progress line (`started`:
+      the phase's `time.perf_counter()` at its start), or None: no progress lines;
     - `save(state)`: after every chunk (a checkpoint), or None.
     """
 
     chunk: Callable[[Any], Any]
     done: Callable[[Any], bool]
-    show: Callable[..., None]
+    show: Callable[..., None] | None = None
     start: Callable[[Any], Any] = lambda previous: previous
     wanted: Callable[[Any], bool] = lambda previous: True
     save: Callable[[Any], None] | None = None
 
 
 def drive(phase: Phase, state, progress: bool = False):
-    """Call `phase.chunk` from `state` until `phase.done` (`phase.save` after each chunk)."""
+    """Call `phase.chunk` from `state` until `phase.done` (`phase.save` after each chunk),
+    with progress lines on stderr where `progress` (and the phase has them)."""
     started = time.perf_counter()
+    progress = progress and phase.show is not None
     if progress:
         # the first chunk compiles the program (seconds, silent otherwise); later calls reuse
         # it, and the narrower column levels compile beside the run (`compile_levels`) or,
