@@ -58,6 +58,19 @@ def assert_identical(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # NaNs equal
 
 
+def assert_rounding_close(a, b):
+    """Every integer array (steps, codes, counts) equal, every float array equal to
+    rounding: the same steps, whose sums XLA may order otherwise in another program."""
+    a, b = rundir.result_arrays(a), rundir.result_arrays(b)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if a[k].dtype.kind == "f":
+            scale = np.nanmax(np.abs(a[k])) if np.any(np.isfinite(a[k])) else 0.0
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-10, atol=1e-10 * scale, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 class Recording(Checkpoint):
     """A checkpoint that records the phase of every save."""
 
@@ -114,7 +127,7 @@ def test_a_switching_run_goes_through_both_phases_in_order(tmp_path, capsys):
     )
     assert len(ckpt.saves) > n_qs
     err = capsys.readouterr().err
-    assert err.index("[#") < err.index("[dynamic]")
+    assert err.index("%  t = ") < err.index("[dynamic]")
     # the same steps in chunks of another size, in both phases
     assert_identical(res, sb.simulate(cfg, key, chunk_size=5000))
 
@@ -128,14 +141,17 @@ def test_results_identical_for_any_chunk_size():
     np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
 
 
-def test_one_run_a_batch_and_a_vmapped_ensemble_give_identical_numbers():
+def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
+    """Through both phases. The batch steps every column (the single run narrows), and
+    the ensemble's config is shared, not stacked: the same steps, their sums ordered
+    otherwise by XLA (measured: within 3e-12 of each array's largest value)."""
     cfg, keys = switching_config(), jax.random.split(jax.random.PRNGKey(5), 2)
     batch = sb.simulate_batch([cfg, cfg], keys, chunk_size=700)
-    ensemble = sb.simulate_ensemble(cfg, keys, parallel="vmap")
-    assert_identical(batch, ensemble)
+    assert int(batch.stats["dynamic_trial_steps"][0]) > 0
+    assert_rounding_close(batch, sb.simulate_ensemble(cfg, keys, parallel="vmap"))
     for i, key in enumerate(keys):
         one = sb.simulate(cfg, key, chunk_size=300)
-        assert_identical(one, jax.tree.map(lambda a: a[i], batch))
+        assert_rounding_close(one, jax.tree.map(lambda a: a[i], batch))
 
 
 def test_narrowing_to_the_attached_columns_changes_no_number():

@@ -5,7 +5,9 @@ A program is compiled when first called, or ahead of time as the same function's
 one lowering of one function with the config as an argument (no values baked in), so JAX
 keeps one executable for both, in memory and under one key of the persistent compilation
 cache (`host.enable_compilation_cache`): a program compiled by either path is found by the
-other, and by any later run of a config of the same static choices.
+other, and by any later run of a config of the same static choices. For that the state a
+phase starts from has the types of every later one (`strong_types`): a program compiled
+from the first state is the program of every chunk.
 
 Batches (`simulate_batch`, the vmapped ensemble) run the vmapped programs `batch_*`:
 `config_axis` 0 for one config per run (stacked, `stack_configs`), None for one config
@@ -28,11 +30,21 @@ from ..outcome import RESULTS
 from . import host
 
 
+def strong_types(state):
+    """`state` with no weakly typed leaf (`jax.numpy` weak types).
+
+    A chunk hands back strongly typed leaves (its loop carries them so), and a leaf made
+    from a Python number is weakly typed: without this the first chunk of a phase would
+    be a program of its own, compiled again for the second chunk, and a level compiled
+    ahead from the first state would not be the one compiled from a later state."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+
+
 @jax.jit
 def setup(key, config):
     """(tables, first quasistatic state) of the run of `config` drawn with `key`."""
     tables = chain_tables(key, config)
-    return tables, quasistatic.init_state(tables, config)
+    return tables, strong_types(quasistatic.init_state(tables, config))
 
 
 #: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`
@@ -54,7 +66,8 @@ def _start_dynamic(state, tables, config):
             | (state.result == RESULTS.qs_instability)
             | (state.result == RESULTS.runaway)
         )
-    return eqx.tree_at(lambda d: d.t_end, dyn, jnp.where(go, dyn.t_end, dyn.t_switch))
+    dyn = eqx.tree_at(lambda d: d.t_end, dyn, jnp.where(go, dyn.t_end, dyn.t_switch))
+    return strong_types(dyn)
 
 
 start_dynamic = jax.jit(_start_dynamic)
