@@ -40,11 +40,13 @@ def strong_types(state):
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
 
 
-@jax.jit
-def setup(key, config):
+def _setup(key, config):
     """(tables, first quasistatic state) of the run of `config` drawn with `key`."""
     tables = chain_tables(key, config)
     return tables, strong_types(quasistatic.init_state(tables, config))
+
+
+setup = jax.jit(_setup)
 
 
 #: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`
@@ -101,6 +103,33 @@ def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
 @functools.partial(jax.jit, static_argnames=("config_axis",))
 def batch_start_dynamic(state, tables, config, config_axis):
     return jax.vmap(_start_dynamic, in_axes=(0, 0, config_axis))(state, tables, config)
+
+
+def shared_config_programs(config, n_trials):
+    """(setup(keys), quasistatic chunk(state, tables), dynamic chunk(state, tables),
+    start_dynamic(state, tables)): the vmapped programs of a batch of runs of one config,
+    whose values are the programs' constants (compiled for each config).
+
+    The batch programs above take the config as an argument; with its values folded in
+    XLA orders some sums otherwise (differences of about 1e-12 of an array's scale), and
+    an ensemble of one config gives the numbers of a vmap of that config's own program."""
+    return (
+        jax.jit(jax.vmap(lambda k: _setup(k, config))),
+        jax.jit(jax.vmap(lambda s, t: quasistatic.run_chunk(s, t, config, n_trials))),
+        jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, n_trials))),
+        jax.jit(jax.vmap(lambda s, t: _start_dynamic(s, t, config))),
+    )
+
+
+def stacked_config_programs(config, n_trials):
+    """The same programs for stacked configs, one per run (`stack_configs`), the config an
+    argument of the module-level `batch_*` programs."""
+    return (
+        lambda keys: batch_setup(keys, config, config_axis=0),
+        lambda s, t: batch_quasistatic_chunk(s, t, config, n_trials=n_trials, config_axis=0),
+        lambda s, t: batch_dynamic_chunk(s, t, config, n_trials=n_trials, config_axis=0),
+        lambda s, t: batch_start_dynamic(s, t, config, config_axis=0),
+    )
 
 
 def compile_levels(state, tables, config, chunk_size, executor):

@@ -90,7 +90,11 @@ def run_batch(
     stacked configs, one per key (`config_axis` 0, `stack_configs`); results gain a leading
     axis. `shard`: split the batch across the local devices where there are several and
     they divide it."""
-    tables, state = programs.batch_setup(keys, config, config_axis=config_axis)
+    make = (
+        programs.shared_config_programs if config_axis is None else programs.stacked_config_programs
+    )
+    setup, qs_chunk, dyn_chunk, start_dynamic = make(config, chunk_size)
+    tables, state = setup(keys)
     devices = jax.local_devices()
     if shard and len(devices) > 1 and keys.shape[0] % len(devices) == 0:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -99,13 +103,9 @@ def run_batch(
         tables, state = jax.device_put((tables, state), spec)
     phases = chain_phases(
         config,
-        lambda s: programs.batch_quasistatic_chunk(
-            s, tables, config, n_trials=chunk_size, config_axis=config_axis
-        ),
-        lambda s: programs.batch_dynamic_chunk(
-            s, tables, config, n_trials=chunk_size, config_axis=config_axis
-        ),
-        lambda s: programs.batch_start_dynamic(s, tables, config, config_axis=config_axis),
+        lambda s: qs_chunk(s, tables),
+        lambda s: dyn_chunk(s, tables),
+        lambda s: start_dynamic(s, tables),
     )
     state, dyn = run_chain(phases, state, progress)
     return finish(state, config, dyn, throw)
