@@ -4,6 +4,7 @@ import os
 import pathlib
 
 import jax
+import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
@@ -12,6 +13,26 @@ import sbhl_jax as sb  # noqa: E402
 
 #: Real AFM curves live beside the repository, never inside it.
 AFM_DIR = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "afm"
+
+
+def tree_allclose(a, b, *, rtol: float = 0.0, atol: float = 0.0, scale: float = 0.0):
+    """Assert that two pytrees (results, states, dicts of arrays) have the same structure
+    and equal leaves: integer and boolean leaves exactly, float leaves within `rtol`,
+    `atol` and `scale` times the leaf's largest finite magnitude (exact by default; NaN
+    equals NaN). The message names the path of the leaf that differs."""
+    paths_a, tree_a = jax.tree_util.tree_flatten_with_path(a)
+    paths_b, tree_b = jax.tree_util.tree_flatten_with_path(b)
+    assert tree_a == tree_b, f"pytree structures differ:\n{tree_a}\n{tree_b}"
+    for (path, x), (_, y) in zip(paths_a, paths_b, strict=True):
+        where = jax.tree_util.keystr(path)
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape, f"{where}: shapes {x.shape} and {y.shape}"
+        if x.dtype.kind != "f" or (rtol == atol == scale == 0.0):
+            np.testing.assert_array_equal(x, y, err_msg=where)
+            continue
+        finite = np.abs(x[np.isfinite(x)])
+        tol = atol + scale * (finite.max() if finite.size else 0.0)
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=tol, err_msg=where)
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import tree_allclose
 
 import sbhl_jax as sb
 from sbhl_jax.runs import host, parallel
@@ -47,13 +48,9 @@ def reference():
 
 def assert_same_runs(batch, runs):
     for i, one in enumerate(runs):
-        for name in FIELDS:
-            np.testing.assert_array_equal(
-                np.asarray(getattr(batch, name))[i], np.asarray(getattr(one, name))
-            )
-        np.testing.assert_array_equal(
-            np.asarray(batch.energy["balance_error"])[i], np.asarray(one.energy["balance_error"])
-        )
+        fields = {name: getattr(one, name) for name in FIELDS}
+        tree_allclose({name: np.asarray(getattr(batch, name))[i] for name in FIELDS}, fields)
+        tree_allclose(batch.energy["balance_error"][i], one.energy["balance_error"])
         assert int(batch.stats["trial_steps"][i]) == int(one.stats["trial_steps"])
 
 

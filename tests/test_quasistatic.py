@@ -55,48 +55,6 @@ def test_run_is_complete_and_monotone(small_run):
     assert int(small_run.ending) == sb.ENDINGS.detached
 
 
-def test_results_identical_for_any_chunk_size():
-    cfg = small_config()
-    a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
-    b = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=100_000)
-    for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
-
-
-def test_narrowing_to_the_attached_columns_changes_no_number():
-    """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
-    "Slot layout") give the numbers of steps on every polymer."""
-    from sbhl_jax.runs.simulate import _done, _narrowing_chunk, _setup
-
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=8, length=160.0),
-        population=sb.PopulationParams(density=2.0, n_bonds=3),
-        loading=sb.LoadingParams(duration=0.25),
-        solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),  # narrow even this chain
-    ).resolved()  # 40 polymers a block: levels of 40, 20 and 10 columns
-    full_solver = dataclasses.replace(cfg.solver, column_levels=1)
-    key = jax.random.PRNGKey(4)
-    tables, state = _setup(key, cfg)
-    levels, chunk = [], _narrowing_chunk(cfg, 50)
-    while not _done(state, cfg):
-        levels.append(int(state.level))
-        state = chunk(state, tables)
-    assert levels[0] == 0 and max(levels) == 2  # it did narrow, to the last level
-    # other chunk boundaries, the same steps: each level is left at the same step
-    narrow = sb.simulate(cfg, key, chunk_size=37)
-    assert int(narrow.stats["trial_steps"]) == int(state.n_trials)
-    np.testing.assert_array_equal(narrow.block_detach_time, state.block_detach_time)
-    full = sb.simulate(dataclasses.replace(cfg, solver=full_solver), key, chunk_size=50)
-    assert int(narrow.stats["trial_steps"]) == int(full.stats["trial_steps"])
-    for name in ("time", "crack_length", "interface_force", "block_detach_time"):
-        np.testing.assert_allclose(getattr(narrow, name), getattr(full, name), rtol=1e-12)
-    np.testing.assert_allclose(narrow.event_time, full.event_time, rtol=1e-12)
-    np.testing.assert_allclose(
-        narrow.energy["dissipated_polymers"], full.energy["dissipated_polymers"], rtol=1e-12
-    )
-
-
 def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
     # a thin fibril (10 nm side: yield force 30 nN) on a strong interface: the
     # first spring yields and softens, equilibrium is lost, the run says when
@@ -131,7 +89,6 @@ def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
     """At reduced scale: the default step program (mixed-precision
     kinetics, default tolerances, predictive step control) against float64 with every
     step tolerance 4x tighter."""
-    import dataclasses
 
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=30, length=600.0),

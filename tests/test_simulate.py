@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tree_allclose
 
 import sbhl_jax as sb
 from sbhl_jax.runs import programs
@@ -52,23 +53,13 @@ def switching_config():
 
 
 def assert_identical(a, b):
-    a, b = rundir.result_arrays(a), rundir.result_arrays(b)
-    assert sorted(a) == sorted(b)
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # NaNs equal
+    tree_allclose(rundir.result_arrays(a), rundir.result_arrays(b))
 
 
 def assert_rounding_close(a, b):
     """Every integer array (steps, codes, counts) equal, every float array equal to
     rounding: the same steps, whose sums XLA may order otherwise in another program."""
-    a, b = rundir.result_arrays(a), rundir.result_arrays(b)
-    assert sorted(a) == sorted(b)
-    for k in a:
-        if a[k].dtype.kind == "f":
-            scale = np.nanmax(np.abs(a[k])) if np.any(np.isfinite(a[k])) else 0.0
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-10, atol=1e-10 * scale, err_msg=k)
-        else:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    tree_allclose(rundir.result_arrays(a), rundir.result_arrays(b), rtol=1e-10, scale=1e-10)
 
 
 class Recording(Checkpoint):
@@ -136,9 +127,7 @@ def test_results_identical_for_any_chunk_size():
     cfg = small_config()
     a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
     b = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=100_000)
-    for name in ("time", "crack_length", "interface_force", "block_displacement", "spring_force"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    np.testing.assert_array_equal(a.energy["balance_error"], b.energy["balance_error"])
+    assert_identical(a, b)
 
 
 def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
@@ -358,3 +347,17 @@ def test_stack_configs_names_what_differs():
         sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
     with pytest.raises(TypeError, match="item 1"):
         sb.stack_configs([a, "fibril"])
+
+
+def test_a_stopped_run_ends_its_progress_line(capsys):
+    """Ctrl-C (or any error) inside a chunk: the progress line is ended, so what reports
+    the stop starts a line of its own instead of being glued to "compiling ..."."""
+
+    def interrupted(state):
+        raise KeyboardInterrupt
+
+    phase = Phase(chunk=interrupted, done=lambda s: False, show=lambda *a, **k: None)
+    with pytest.raises(KeyboardInterrupt):
+        run_phases([phase], 0, progress=True)
+    err = capsys.readouterr().err
+    assert err.startswith("compiling (first chunk) ...") and err.endswith("\n")

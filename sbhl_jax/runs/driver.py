@@ -57,15 +57,21 @@ def drive(phase: Phase, state, progress: bool = False):
         sys.stderr.write("compiling (first chunk) ...")
         sys.stderr.flush()
     first = True
-    while not phase.done(state):
-        state = phase.chunk(state)
-        if phase.save is not None:
-            phase.save(state)
-        if progress:
-            if first:
-                sys.stderr.write(f" {time.perf_counter() - started:.1f} s\n")
-                first = False
-            phase.show(state, started, sys.stderr)
+    try:
+        while not phase.done(state):
+            state = phase.chunk(state)
+            if phase.save is not None:
+                phase.save(state)
+            if progress:
+                if first:
+                    sys.stderr.write(f" {time.perf_counter() - started:.1f} s\n")
+                    first = False
+                phase.show(state, started, sys.stderr)
+    except BaseException:
+        if progress:  # end the open progress line: what reports the stop starts a line of its own
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+        raise
     if progress:
         if first:
             sys.stderr.write(" nothing to run\n")
