@@ -7,6 +7,7 @@ gives the arrays of `simulate(config, key)` for each key, bit for bit.
 import dataclasses
 import subprocess
 import sys
+import textwrap
 
 import jax
 import numpy as np
@@ -163,3 +164,32 @@ def test_study_cache_stores_each_run_once_and_keys_every_setting(tmp_path):
     capped = dataclasses.replace(cfg, dynamic=sb.DynamicParams(max_duration=1e-3))
     assert runcache.run_name(capped, 0) != runcache.run_name(cfg, 0)
     assert runcache.load_run(tmp_path, capped, 0) is None
+
+
+def test_a_script_without_the_main_guard_is_told_what_to_do(tmp_path, subprocess_env):
+    """Workers import the script that starts them: one that runs an ensemble at import
+    (no `if __name__ == "__main__":`) gets one clear error, not a worker that starts workers."""
+    script = tmp_path / "no_guard.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import jax
+            jax.config.update("jax_enable_x64", True)
+            import sbhl_jax as sb
+            cfg = sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=4, length=80.0),
+                                 population=sb.PopulationParams(density=0.5, n_bonds=1))
+            sb.simulate_ensemble(cfg, jax.random.split(jax.random.PRNGKey(0), 2),
+                                 parallel="processes", workers=2)
+            """
+        )
+    )
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        env=subprocess_env,
+        timeout=300,
+    )
+    assert out.returncode != 0
+    assert 'if __name__ == "__main__":' in out.stderr, out.stderr[-2000:]
+    assert "RuntimeError: a worker process died" in out.stderr, out.stderr[-2000:]

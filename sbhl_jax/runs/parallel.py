@@ -117,7 +117,24 @@ def run_one(config, key, chunk_size: int = 2000, throw: bool = True, cache: bool
     return res
 
 
+#: what a script that starts workers at import needs (worker processes import the script)
+GUARD_ADVICE = (
+    "worker processes import the script that starts them, so a script that runs an "
+    'ensemble in processes must do so under `if __name__ == "__main__":` '
+    '(or pass parallel="sequential")'
+)
+
+
+def _check_not_bootstrapping() -> None:
+    """Refuse to start workers from a process that is itself a worker still importing its
+    parent's script: without the guard every worker would start workers of its own."""
+    # multiprocessing marks a spawned child so while it imports the parent's main module
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError(f"simulate_ensemble was called while a worker started: {GUARD_ADVICE}")
+
+
 def _local_pool(workers: int):
+    _check_not_bootstrapping()
     key = (workers, os.environ.get("SBHL_CACHE_DIR"))
     pool = _POOL.get(key)
     if pool is None:
@@ -210,6 +227,12 @@ def iter_runs(runs, *, workers=None, scheduler=None, chunk_size=2000, throw=True
     try:
         for f in concurrent.futures.as_completed(futures):
             yield futures[f], f.result()
+    except concurrent.futures.process.BrokenProcessPool as err:
+        _POOL.pop((workers or default_workers(), os.environ.get("SBHL_CACHE_DIR")), None)
+        raise RuntimeError(
+            f"a worker process died before its run ended ({err}); if it died while starting, "
+            f"the usual cause: {GUARD_ADVICE}"
+        ) from err
     finally:
         for f in futures:
             f.cancel()  # a caller that stops early leaves no queued runs behind
