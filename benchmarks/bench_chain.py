@@ -1,4 +1,4 @@
-"""Paper-scale chain run (issue 12's figures): 100 blocks, D = 25/nm (50 000 polymers),
+"""Paper-scale chain run: 100 blocks, D = 25/nm (50 000 polymers),
 N = 8, φ = 1, deterministic thresholds, seed 0, to full detachment.
 
 Prints, all timed in this process on this machine:
@@ -232,7 +232,7 @@ def main(argv=None):
             f"({', '.join(f'{r:.2f}' for r in ratios)}), so {k} seeds on "
             f"{parallel.default_workers()} one-thread workers take at least {per_worker} x "
             f"{ratio:.2f} = {per_worker * ratio:.2f} of this process's runs (before the "
-            "workers' contention; issue 12 item 3: 4.5 for 8 seeds)"
+            "workers' contention)"
         )
 
     if args.baseline_repeats:

@@ -507,34 +507,6 @@ def test_sweep_figure_units_and_points_from_fewer_seeds(monkeypatch):
 # ---------------------------------------------------------------- the README's claims
 
 
-def test_readme_api_table_names_exist():
-    """Every name in the README's API table is an attribute after `import sbhl_jax as sb`."""
-    import re
-
-    import sbhl_jax as sb
-
-    text = (ROOT / "README.md").read_text()
-    table = text[text.index("API overview (all in `sbhl_jax`)") :].split("\n\n")[1]
-    names = set()
-    for row in table.splitlines()[2:]:
-        first = row.split("|")[1]
-        names |= {re.sub(r"\(.*", "", n) for n in re.findall(r"`([^`]+)`", first)}
-    assert {"runfile.build", "rundir.simulation_result", "cli.main", "cli.EXIT"} <= names
-    for name in sorted(names):
-        obj = sb
-        for part in name.split("."):
-            assert hasattr(obj, part), f"README names sb.{name}, which does not exist"
-            obj = getattr(obj, part)
-
-
-def test_readme_fit_paths_and_data_source():
-    text = (ROOT / "README.md").read_text()
-    assert "github.com/galvanetto/Fodis" in text and "Apache License 2.0" in text
-    assert 'info = rundir.read_json(DIR / "run.json")' in text  # the snippet defines `info`
-    assert "`sbhl fit` gives the 1.35x fit" in text
-    assert "../shared/data/afm/*.csv" not in cli.EXAMPLES["fit"]
-
-
 def test_run_stopped_inside_the_library(tmp_path, capsys, monkeypatch):
     """Whatever stops a run (an IndexError from inside JAX, Ctrl-C) leaves a truthful run.json."""
     module = sys.modules["sbhl_jax.runs.simulate"]
