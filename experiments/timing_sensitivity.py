@@ -10,7 +10,7 @@ over seeds) of the initiation time and the peak interface force, and the factor
 on p alone that the linearised elasticity says would move the initiation time to
 0.106 s: exp(ln(0.106 / t0) / e); readings within a factor 2 are then run to check
 the linearisation. Runs are stored in the shared cache
-(`sbhl_jax.runcache`), one worker per core.
+(`sbhl_jax.runs.runcache`), one worker per core.
 """
 
 import argparse

@@ -76,10 +76,14 @@ def subprocess_env(tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """`slow` tests run only with SBHL_SLOW_TESTS=1: CI has 15 minutes on 2 cores."""
-    if os.environ.get("SBHL_SLOW_TESTS") == "1":
+    """`fit_scale` tests (minutes each on 2 cores) run only with SBHL_FIT_SCALE_TESTS=1.
+    `slow` tests (seconds to a minute: compiling chain programs) run by default, in CI;
+    `-m "not slow"` leaves them out for a quick check while developing."""
+    if os.environ.get("SBHL_FIT_SCALE_TESTS") == "1":
         return
-    skip = pytest.mark.skip(reason="slow (minutes on 2 cores): set SBHL_SLOW_TESTS=1 to run it")
+    skip = pytest.mark.skip(
+        reason="fit scale (minutes on 2 cores): set SBHL_FIT_SCALE_TESTS=1 to run it"
+    )
     for item in items:
-        if "slow" in item.keywords:
+        if "fit_scale" in item.keywords:
             item.add_marker(skip)

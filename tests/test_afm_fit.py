@@ -30,6 +30,7 @@ def _fd_check(fn, x0, rel=1e-2, h=1e-5):
     return g
 
 
+@pytest.mark.slow
 def test_hazard_integral_matches_quadrature_in_extension():
     """∫ α0 e^{FΔx/kT} dt along Eq. (1), by the ω-substitution, against scipy.quad in x."""
     la, v = 150.0, 1e3
@@ -78,6 +79,7 @@ def one_curve():
     return {"la": la, "theta": th, "x_star": x_star, "x": x, "f": f}
 
 
+@pytest.mark.slow
 def test_force_curve_loss_gradient_matches_finite_differences(one_curve):
     """Ruptures by implicit differentiation of I(x*; θ) = θ_s, smooth weights τ."""
     c = one_curve
@@ -131,7 +133,7 @@ def test_rupture_nll_is_the_first_passage_density():
     assert total == pytest.approx(1.0, abs=2e-3)
 
 
-@pytest.mark.slow
+@pytest.mark.fit_scale
 def test_bundle_master_equation_matches_stochastic_pull():
     """Diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers."""
     base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
@@ -150,7 +152,7 @@ def test_bundle_master_equation_matches_stochastic_pull():
     assert mean.max() > 1e4  # a real signal: several hundred polymers at ~100 pN
 
 
-@pytest.mark.slow
+@pytest.mark.fit_scale
 def test_synthetic_recovery_reduced():
     """10 curves at 3 speeds, start 2x off: each error within 3σ of
     the Hessian's, b within 5 %; a curve without peaks is skipped with a warning and counted."""
@@ -262,6 +264,7 @@ def four_curves():
     return curves, [np.asarray(x) for x in x_star]
 
 
+@pytest.mark.slow
 def test_newton_fit_reaches_the_optimum(four_curves):
     """Start 2x off: Newton converges in tens of iterations to a point where an independent
     gradient (jax.grad of the total loss) vanishes in standard-error units, the reduced
@@ -314,6 +317,7 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     np.testing.assert_array_less(np.abs(ref.x[:5] / d[:5] - u_fit[:5]), 0.05 * std)
 
 
+@pytest.mark.slow
 def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     """The JPK NaN: a first segment that is an adhesion spike at the contact (a dip to -30 pN,
     a spike to +45 pN within 7.5 nm), not a WLC rise. Its force loss is flat as L_1 -> inf

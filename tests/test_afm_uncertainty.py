@@ -27,6 +27,7 @@ def _sawtooth(seed, n, **kw):
     return sb.afm.synthetic_sawtooth(jax.random.PRNGKey(seed), n, TRUE, **kw)
 
 
+@pytest.mark.slow
 def test_default_intervals_cover_under_correlated_noise_and_model_error():
     """AR(1) noise (ρ = 0.9) and a persistence length per curve (log-normal, spread 0.1),
     fitted with one shared b: over 40 replicate data sets of 12 curves, the default
@@ -55,6 +56,7 @@ def test_default_intervals_cover_under_correlated_noise_and_model_error():
     assert np.median(ratio) > 3.0  # the Hessian's σ(b) is several times too small
 
 
+@pytest.mark.slow
 def test_sandwich_matches_leave_one_curve_out_refits():
     """The default sandwich (CR3: the one-step delete-one-curve jackknife) against exact
     delete-one-curve refits (each curve's weight set to 0 and the fit rerun from the
@@ -79,6 +81,7 @@ def test_sandwich_matches_leave_one_curve_out_refits():
     assert np.all((cr1[3:] < exact[3:]) & (exact[3:] < cr3[3:])), (cr1, exact, cr3)
 
 
+@pytest.mark.slow
 def test_bootstrap_over_curves_agrees_with_the_sandwich():
     """100 resamples of whole curves, each refitted warm, none failing: σ of log b, α0, Δx_f
     within a factor 1.5 of the default sandwich's (both estimate the curve-to-curve
@@ -98,6 +101,7 @@ def test_bootstrap_over_curves_agrees_with_the_sandwich():
     assert set(res.report["uncertainty_methods_std_log"]) >= {"hessian", "sandwich", "bootstrap"}
 
 
+@pytest.mark.slow
 def test_hierarchical_persistence_length_recovers_the_population():
     """b_c = b exp(s ξ_c), s = 0.25, 24 curves: the hierarchical variant's median b within
     3 of its standard errors of 0.1 nm and its spread within 0.25 ± 0.08 (≈ 3 σ of an
@@ -116,6 +120,7 @@ def test_hierarchical_persistence_length_recovers_the_population():
     assert rep["aic"] < shared.report["aic"] and rep["bic"] < shared.report["bic"]
 
 
+@pytest.mark.slow
 def test_force_offsets_are_recovered_per_curve():
     """A known baseline offset per curve (N(0, 8 pN)) is fitted jointly with the shared
     parameters: the errors in units of their own standard errors (from the block-arrow
@@ -148,6 +153,7 @@ def test_force_offsets_are_recovered_per_curve():
     assert res.report["aic"] < plain["aic"] and res.report["bic"] < plain["bic"]
 
 
+@pytest.mark.slow
 def test_cross_validated_pit_is_uniform_for_the_true_model_and_not_for_a_wrong_one():
     """5-fold cross-validation over 20 curves drawn from the model: the held-out PIT is
     uniform (KS p > 0.01). The same curves fitted at a pulling speed 10x too low for half of
@@ -174,6 +180,7 @@ def _speed_fits(n_curves, seed=51):
     return _fit(one, p_one), _fit(three, p_three)
 
 
+@pytest.mark.slow
 def test_several_speeds_separate_rate_and_distance_reduced():
     """40 curves of 8 loops, each curve fitted at its own speed. At one speed (10³ nm/s) the
     sacrificial bond's rate and distance are identified only together (|corr| > 0.95,
@@ -191,7 +198,7 @@ def test_several_speeds_separate_rate_and_distance_reduced():
     assert r3.report["speed_nm_per_s"] == [1e2, 1e3, 1e4]
 
 
-@pytest.mark.slow
+@pytest.mark.fit_scale
 def test_several_speeds_recover_rate_and_distance_within_10_percent():
     """400 curves of 8 loops (3600 ruptures). At 10², 10³, 10⁴ nm/s: α0 and Δx_f each within
     10 % of the truth, with σ(log) < 0.05 (10 % is > 2 σ: by design, not by luck). At one
@@ -205,6 +212,7 @@ def test_several_speeds_recover_rate_and_distance_within_10_percent():
     assert abs(r1.report["bell_correlation"]["alpha0/dx_break"]) > 0.95
 
 
+@pytest.mark.slow
 def test_unconverged_fit_has_no_uncertainty_by_any_method():
     """max_iter=0: every covariance (Hessian, sandwich, bootstrap) is NaN and unavailable,
     the report's ± and σ are null (strict JSON) and "n/a" in its markdown; the bootstrap

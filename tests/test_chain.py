@@ -26,6 +26,7 @@ def small_config(**solver):
     ).resolved()
 
 
+@pytest.mark.slow
 def test_newton_matches_independent_root_finder():
     cfg = small_config()
     tables = chain_tables(jax.random.PRNGKey(0), cfg)

@@ -50,6 +50,7 @@ def dynamic_chain():
     )
 
 
+@pytest.mark.slow
 def test_dynamic_phase_resumes_to_identical_arrays(tmp_path):
     cfg, key = dynamic_chain(), jax.random.PRNGKey(1)
     reference = sb.simulate(cfg, key, chunk_size=200)

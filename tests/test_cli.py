@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 import sbhl_jax as sb
-from sbhl_jax import cli, rundir, runfile
+import sbhl_jax.cli as cli
 from sbhl_jax.cli import lifecycle
+from sbhl_jax.runs import runfile
+from sbhl_jax.study import rundir
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CHUNK = "500"  # the smoke run takes ~12 000 trial steps: ~24 checkpoints
@@ -145,6 +147,7 @@ def test_help_shows_examples(capsys):
         assert f"sbhl {command}" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_run_directory_holds_everything(reference):
     for name in ("config.toml", "run.json", "results.npz", "metrics.json", "simulation.png"):
         assert (reference / name).is_file(), name
@@ -178,7 +181,7 @@ def test_progress_says_compiling_and_ends_at_100_percent(reference):
 
 
 def test_simulation_figure_names_the_case_and_tells_seeds_apart(reference, monkeypatch):
-    from sbhl_jax import plotting
+    from sbhl_jax.study import plotting
 
     figs = []
     monkeypatch.setattr(plotting, "save", lambda fig, path: figs.append(fig) or path)
@@ -227,6 +230,7 @@ def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, caps
     assert json.loads((run / "metrics.json").read_text())["method"] == "runaway"
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_identical_results(reference, tmp_path, env, capsys):
     out = tmp_path / "killed"
     argv = ["simulate", "--preset", "smoke", "--chunk-size", CHUNK, "--out", str(out), "--quiet"]
@@ -263,6 +267,7 @@ def test_resume_refuses_another_config_and_says_why(reference, capsys):
     assert "population.density: 2.5 -> 6.0" in err and "seeds: [0] -> [0, 1]" in err
 
 
+@pytest.mark.slow
 def test_pull_matches_the_library_call(tmp_path, env):
     out = tmp_path / "pull"
     p = run_cli(["pull", "--set", "pull.x_max=300", "--out", str(out), "--quiet"], env)
@@ -345,6 +350,7 @@ def _fit_cli(tmp_path, *extra):
     return json.loads((out / "report.json").read_text()), out
 
 
+@pytest.mark.slow
 @_NO_AFM_DATA
 def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, capsys):
     """`sbhl fit` with the issue-15 flags on 8 CNGA1 curves: the report names the variant and
@@ -365,7 +371,7 @@ def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, caps
     assert cli.main(["fit", str(AFM_DATA / "CNGA1_104_selected.txt"), "--cv-folds", "1"]) == 2
 
 
-@pytest.mark.slow
+@pytest.mark.fit_scale
 @_NO_AFM_DATA
 def test_fit_compare_variants_writes_the_table(tmp_path):
     """`--compare-variants`: the four variants and the per-peak row, with AIC and BIC."""

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from sbhl_jax import cli
+import sbhl_jax.cli as cli
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -101,6 +101,7 @@ def env(subprocess_env):
     return subprocess_env
 
 
+@pytest.mark.slow
 def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env, capsys):
     out = tmp_path / "sim"
     argv = ["simulate", "--preset", "smoke", "--set", "solver.max_trials=300", "--out", str(out)]
@@ -123,6 +124,7 @@ def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env, capsy
     assert "already holds a failed run (RuntimeError" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_failed_pull_marks_run_json(tmp_path, env, capsys):
     out = tmp_path / "pull"
     argv = ["pull", "--preset", "smoke", "--set", "solver.max_steps=5", "--out", str(out)]
@@ -184,7 +186,7 @@ def _out_argv(command, tmp_path):
 @pytest.fixture
 def no_work(monkeypatch):
     """Building a config or loading a curve (the first work of a run) fails the test."""
-    from sbhl_jax import runfile
+    from sbhl_jax.runs import runfile
 
     def work(*a, **k):
         raise AssertionError("work started before --out was checked")
@@ -282,7 +284,7 @@ def test_out_in_a_read_only_folder_is_refused(tmp_path, capsys, no_work, command
 
 
 def test_cohesive_and_figure_refuse_a_file_as_out(tmp_path, capsys, monkeypatch):
-    from sbhl_jax import runcache
+    from sbhl_jax.runs import runcache
 
     def work(*a, **k):
         raise AssertionError("work started before --out was checked")
@@ -420,6 +422,7 @@ def test_fit_refuses_an_existing_folder(tmp_path, capsys):
     assert (out / "results.npz").read_bytes() == b"keep"
 
 
+@pytest.mark.slow
 def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     """--max-iter 0: a warning, uncertainties unavailable, exit 3; the folder's unreadable
     files are skipped with a warning each and counted in the report (--strict refuses)."""
@@ -481,7 +484,7 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
 
 
 def _capture_figures(monkeypatch):
-    from sbhl_jax import plotting
+    from sbhl_jax.study import plotting
 
     figs = []
     monkeypatch.setattr(plotting, "save", lambda fig, path: figs.append(fig) or path)
@@ -489,7 +492,7 @@ def _capture_figures(monkeypatch):
 
 
 def test_sweep_figure_units_and_points_from_fewer_seeds(monkeypatch):
-    from sbhl_jax import rundir
+    from sbhl_jax.study import rundir
 
     figs = _capture_figures(monkeypatch)
     row = {k: 1.0 for k in rundir.SCALARS}

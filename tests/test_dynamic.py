@@ -99,6 +99,7 @@ def _small_chain(**kw):
     )
 
 
+@pytest.mark.slow
 def test_dynamic_run_energy_balance_with_events():
     # dynamic from t = 0 at a high pulling speed, through every event to full detachment
     cfg = _small_chain(
@@ -136,6 +137,7 @@ def _dyn_kw(cfg):
     return {f.name: getattr(cfg.dynamic, f.name) for f in dataclasses.fields(cfg.dynamic)}
 
 
+@pytest.mark.slow
 def test_quasistatic_and_dynamic_agree_in_stable_regime():
     # T7 (Fig. A2.1): the same chain, both solvers, elastic fibril: the same polymers
     # rupture at the same times and extensions, i.e. the same force-extension history
@@ -172,6 +174,7 @@ def test_quasistatic_and_dynamic_agree_in_stable_regime():
     )
 
 
+@pytest.mark.slow
 def test_switch_near_yield_fibril_breaks_first():
     # T6 on a reduced chain: unmineralized, a thin fibril (yield force 0.12 µN) on a
     # dense polymer layer that holds more: the quasistatic run switches to dynamic
@@ -245,6 +248,7 @@ def test_bad_dynamic_params(kw, field):
         DynamicParams(**kw)
 
 
+@pytest.mark.slow
 def test_unconverged_step_at_floor_names_time_and_block():
     # the fixed-point corrector cannot converge with steps far above sqrt(m/k), and
     # the floor forbids halving: the run stops with an error, never NaN
@@ -271,6 +275,7 @@ def _runaway_config(follow):
     )
 
 
+@pytest.mark.slow
 def test_runaway_crack_is_followed_dynamically_to_full_detachment():
     key = jax.random.PRNGKey(2)
     qs = sb.simulate(_runaway_config(False), key)

@@ -67,6 +67,7 @@ def test_stochastic_ruptures_follow_bell_evans_density(single_bond_params):
     assert abs(f.mean() - f_star(rate, p)) < p.kT / p.dx_break
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("precision, rtol", [("float64", 1e-12), ("mixed", 1e-6)])
 def test_no_rupture_while_unloading(params, precision, rtol):
     # float64 retraces Eq. (1) to rounding; the mixed kernel's float32 force law to 1e-6
@@ -134,6 +135,7 @@ def test_narrowest_is_the_last_bound_past_every_attached_slot():
             assert int(narrowest(jnp.asarray(attached), bounds)) == expected
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("field", ["integral_s", "integral_e", "rate_s", "rate_e", None])
 def test_trial_reports_any_non_finite_integral_or_force(field):
     # the step reads finiteness off two reductions it needs anyway (total force and
@@ -180,6 +182,7 @@ def test_integrands_are_kept_in_the_kernels_precision():
         sb.trial_step(b64, tables, 30.5, 1e-4, True, params, precision="mixed")
 
 
+@pytest.mark.slow
 def test_first_set_bits_is_nonzero_with_a_size():
     # the event compaction's search: the first `size` set flags in order, as jnp.nonzero
     from sbhl_jax.polymer.kinetics import _first_set_bits, _pack_bits
@@ -195,6 +198,7 @@ def test_first_set_bits_is_nonzero_with_a_size():
             assert int(count) == flags.sum()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block_size", [7, 32])
 def test_event_slots_are_the_first_events_of_the_first_event_blocks(block_size):
     # two-level budget: the first max_event_blocks blocks holding an event, then the
@@ -235,6 +239,7 @@ def _event_slots_reference(flags, c, budget):
     return slots, len(blocks), len(in_rows)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block_size", [1, 7, 32])
 def test_event_slots_select_the_first_flags_of_the_first_flagged_blocks(block_size):
     # the search on its own, against NumPy: budgets met, blocks over budget, events over
@@ -263,6 +268,7 @@ def test_event_slots_select_the_first_flags_of_the_first_flagged_blocks(block_si
     assert n_over["blocks"] > 0 and (c == 1 or n_over["events"] > 0)
 
 
+@pytest.mark.slow
 def test_tables_refuse_blocks_wider_than_a_word():
     pop = sb.sample_population(jax.random.PRNGKey(4), 70, 4)
     with pytest.raises(ValueError, match=r"block_size must be <= 32"):

@@ -35,6 +35,7 @@ def _run_small(name, subprocess_env):
     assert p.returncode == 0, p.stderr[-3000:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm"])
 def test_notebook_runs_small(name, subprocess_env):
     # 03: 8 synthetic and 8 real curves, ~45 s on 2 cores, most of it compiling the fit

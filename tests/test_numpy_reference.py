@@ -5,6 +5,7 @@ import sys
 
 import jax
 import numpy as np
+import pytest
 
 import sbhl_jax as sb
 from sbhl_jax.study import metrics
@@ -13,6 +14,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks
 from numpy_reference import run_reference  # noqa: E402
 
 
+@pytest.mark.slow
 def test_same_population_same_crack_history():
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=8, length=160.0),

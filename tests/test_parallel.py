@@ -55,6 +55,7 @@ def assert_same_runs(batch, runs):
         assert int(batch.stats["trial_steps"][i]) == int(one.stats["trial_steps"])
 
 
+@pytest.mark.slow
 def test_process_pool_ensemble_equals_sequential_runs(reference, cache_dir):
     cfg, keys, runs = reference
     batch = sb.simulate_ensemble(cfg, keys, parallel="processes", workers=2)
@@ -69,6 +70,7 @@ def test_sequential_mode_equals_single_runs(reference):
     assert_same_runs(sb.simulate_ensemble(cfg, keys, parallel="sequential"), runs)
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_equals_in_process_runs(reference):
     distributed = pytest.importorskip(
         "distributed", reason="Dask distributed (the dask extra) is not installed"

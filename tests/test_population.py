@@ -9,6 +9,7 @@ from scipy import stats
 import sbhl_jax as sb
 
 
+@pytest.mark.slow
 def test_contour_lengths_and_loops_are_uniform():
     key = jax.random.PRNGKey(1)
     n, n_bonds = 3000, 4
@@ -21,6 +22,7 @@ def test_contour_lengths_and_loops_are_uniform():
         assert stats.kstest(u[:, k], "uniform").pvalue > 0.01
 
 
+@pytest.mark.slow
 def test_initial_length_positive_with_redraws():
     params = sb.PopulationParams(hidden_coeff=1.0, min_initial_length=1.0)
     for n_bonds in (1, 2, 8):
@@ -37,6 +39,7 @@ def test_initial_length_positive_with_redraws():
     assert 0.3 < np.mean(h / lc) < 0.7
 
 
+@pytest.mark.slow
 def test_zero_bonds_and_zero_polymers():
     pop = sb.sample_population(jax.random.PRNGKey(0), 5, 0)
     assert pop.hidden_lengths.shape == (5, 0)
@@ -50,6 +53,7 @@ def test_zero_bonds_and_zero_polymers():
     assert float(jnp.max(jnp.abs(res.force))) == 0.0
 
 
+@pytest.mark.slow
 def test_padded_slots_carry_no_force_and_change_nothing():
     key = jax.random.PRNGKey(3)
     small = sb.sample_population(key, 20, 3)

@@ -20,6 +20,7 @@ def halved(solver: sb.SolverParams) -> sb.SolverParams:
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_polymers", [1, 40])
 def test_rupture_forces_converge_when_tolerance_halved(n_polymers, params):
     pop = sb.sample_population(jax.random.PRNGKey(11), n_polymers, 4)
@@ -77,6 +78,7 @@ def reference_ruptures(lc, loops, params, speed):
 
 
 # the integrand grows like exp(50) at the far end of the root bracket; the roots lie far below
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
 def test_single_polymer_matches_independent_quadrature(params):
     lc, loops = 160.0, [20.0, 12.0, 25.0]
@@ -89,6 +91,7 @@ def test_single_polymer_matches_independent_quadrature(params):
     np.testing.assert_allclose(ev["force"], [f for _, f in ref], rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_vmap_over_speeds_matches_single_runs(params):
     pop = sb.sample_population(jax.random.PRNGKey(0), 3, 2)
     speeds = jnp.array([1e2, 1e3, 1e4])
@@ -102,6 +105,7 @@ def test_vmap_over_speeds_matches_single_runs(params):
         np.testing.assert_allclose(batched.events.time[i], single.events.time, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_vmap_over_populations(params):
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
     pops = jax.vmap(lambda k: sb.sample_population(k, 4, 3))(keys)
@@ -110,6 +114,7 @@ def test_vmap_over_populations(params):
     np.testing.assert_allclose(batched.events.force[1], one.events.force, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_deterministic_given_seed(params):
     pop = sb.sample_population(jax.random.PRNGKey(4), 30, 3)
     a = sb.pull(pop, params, 1e3, 350.0, thresholds="stochastic", key=jax.random.PRNGKey(9))
@@ -121,6 +126,7 @@ def test_deterministic_given_seed(params):
     )
 
 
+@pytest.mark.slow
 def test_bundle_sawtooth_and_energy(params):
     pop = sb.sample_population(jax.random.PRNGKey(8), 100, 4)
     res = sb.pull(pop, params, 1e3, 400.0)
@@ -134,6 +140,7 @@ def test_bundle_sawtooth_and_energy(params):
     assert float(res.dissipated[-1]) == pytest.approx(work, rel=2e-3)
 
 
+@pytest.mark.slow
 def test_load_unload_bundle_retraces_eq1(params):
     pop = sb.sample_population(jax.random.PRNGKey(1), 50, 4)
     proto = sb.load_unload(1e3, [110.0, 40.0, 300.0])
@@ -145,6 +152,7 @@ def test_load_unload_bundle_retraces_eq1(params):
     assert not np.any((ev["time"] > float(proto.times[1])) & (ev["time"] <= float(proto.times[2])))
 
 
+@pytest.mark.slow
 def test_bad_input_is_named(params):
     pop = sb.sample_population(jax.random.PRNGKey(0), 2, 1)
     with pytest.raises(ValueError, match="speed"):
@@ -161,6 +169,7 @@ def test_bad_input_is_named(params):
         sb.pull(pop, params, 1e3, 300.0, solver=sb.SolverParams(max_steps=10))
 
 
+@pytest.mark.slow
 def test_pull_on_shrinking_prefixes_changes_no_number(params):
     """A bundle pull works on the slots (longest first) that hold every attached polymer
     (MODEL.md, "Slot layout"): the same forces and event log, in the population's order,

@@ -30,6 +30,7 @@ def small_run():
     return sb.simulate(small_config(), jax.random.PRNGKey(3))
 
 
+@pytest.mark.slow
 def test_energy_balance_small_chain(small_run):
     e = small_run.energy
     k = int(small_run.n_outputs)
@@ -55,6 +56,7 @@ def test_run_is_complete_and_monotone(small_run):
     assert int(small_run.ending) == sb.ENDINGS.detached
 
 
+@pytest.mark.slow
 def test_fibril_yield_ends_in_a_reported_quasistatic_instability():
     # a thin fibril (10 nm side: yield force 30 nN) on a strong interface: the
     # first spring yields and softens, equilibrium is lost, the run says when
@@ -85,6 +87,7 @@ def test_nan_in_the_state_stops_with_step_and_block():
         sb.simulate(bad, jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
 def test_fast_path_matches_float64_with_tolerances_four_times_tighter():
     """At reduced scale: the default step program (mixed-precision
     kinetics, default tolerances, predictive step control) against float64 with every
@@ -153,6 +156,7 @@ def leaves(state):
 TRIAL_COUNTERS = (".dt", ".n_trials", ".n_newton", ".rejections")
 
 
+@pytest.mark.slow
 def test_a_rejected_step_keeps_the_state_and_writes_no_row():
     _, _, state, step = first_steps()
     # a first step over the whole loading (100 nm of edge displacement) cannot pass
@@ -187,6 +191,7 @@ def test_an_accepted_step_moves_the_state_and_writes_row_n_out():
     np.testing.assert_array_equal(short.out.time, new.out.time)
 
 
+@pytest.mark.slow
 def test_the_first_failure_sticks_with_its_time():
     # one trial step allowed: the first step reports it, at its own end
     _, cfg, state, step = first_steps(max_trials=1)

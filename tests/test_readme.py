@@ -39,6 +39,7 @@ def test_examples_that_start_workers_are_guarded():
             assert 'if __name__ == "__main__":' in code, f"README.md:{line}: no __main__ guard"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("line,code", BLOCKS, ids=[f"README.md:{line}" for line, _ in BLOCKS])
 def test_readme_example_runs(line, code, tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)

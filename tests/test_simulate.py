@@ -106,6 +106,7 @@ def test_phases_run_in_order_each_from_the_state_before(capsys):
     assert err.count("compiling (first chunk) ...") == 4 and err.count("nothing to run") == 2
 
 
+@pytest.mark.slow
 def test_a_switching_run_goes_through_both_phases_in_order(tmp_path, capsys):
     cfg, key = switching_config(), jax.random.PRNGKey(0)
     ckpt = Recording(tmp_path)
@@ -123,6 +124,7 @@ def test_a_switching_run_goes_through_both_phases_in_order(tmp_path, capsys):
     assert_identical(res, sb.simulate(cfg, key, chunk_size=5000))
 
 
+@pytest.mark.slow
 def test_results_identical_for_any_chunk_size():
     cfg = small_config()
     a = sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=37)
@@ -130,6 +132,7 @@ def test_results_identical_for_any_chunk_size():
     assert_identical(a, b)
 
 
+@pytest.mark.slow
 def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
     """Through both phases. The batch steps every column (the single run narrows), and
     the ensemble's config is shared, not stacked: the same steps, their sums ordered
@@ -143,6 +146,7 @@ def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
         assert_rounding_close(one, jax.tree.map(lambda a: a[i], batch))
 
 
+@pytest.mark.slow
 def test_narrowing_to_the_attached_columns_changes_no_number():
     """Steps on the narrowest column level that holds every attached polymer (MODEL.md,
     "Slot layout") give the numbers of steps on every polymer."""
@@ -185,6 +189,7 @@ def test_levels_compile_side_by_side_from_the_states_own():
     assert int(out.n_trials) == int(ref.n_trials)
 
 
+@pytest.mark.slow
 def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypatch):
     """Mode "dynamic" takes no quasistatic step: `simulate` must not compile the
     quasistatic level programs beside it (they would only compete with the run)."""
@@ -234,6 +239,7 @@ CACHE_RUN = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_a_program_compiled_ahead_is_the_one_compiled_when_called(tmp_path, subprocess_env):
     """The persistent compilation cache holds one entry per program, whichever way it was
     compiled: a process that compiles each level when it reaches it finds those that
@@ -258,6 +264,7 @@ def test_a_program_compiled_ahead_is_the_one_compiled_when_called(tmp_path, subp
     assert chunks_after == chunks and crack_lazy == crack_ahead
 
 
+@pytest.mark.slow
 def test_ensemble_matches_single_runs():
     cfg = small_config()
     keys = jax.random.split(jax.random.PRNGKey(2), 3)
@@ -272,6 +279,7 @@ def test_ensemble_matches_single_runs():
     )
 
 
+@pytest.mark.slow
 def test_sharded_ensemble_equals_unsharded():
     code = textwrap.dedent(
         """
@@ -308,6 +316,7 @@ def _batch_member(density, mineralization, width=None):
     )
 
 
+@pytest.mark.slow
 def test_batch_of_configs_gives_each_run_its_own_numbers():
     # a sweep over D and φ as one vmapped batch: padded to the widest block (SPEC 2)
     configs = [_batch_member(3.0, 1.0), _batch_member(5.0, 0.0)]
