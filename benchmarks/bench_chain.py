@@ -67,10 +67,11 @@ def timed_run(cfg, key, chunk=4000):
     n_threads = min(len(host.usable_cores()), len(column_levels(tables, cfg)))
     with concurrent.futures.ThreadPoolExecutor(n_threads) as pool:
         futures = compile_levels(state, tables, cfg, chunk, pool)
-        compiled = {k: f.result() for k, f in futures.items()}
+        for f in futures.values():
+            f.result()  # the compile time: every level's program ready
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
-    state = drive(quasistatic_phase(cfg, narrowing_chunk(tables, cfg, chunk, compiled)), state)
+    state = drive(quasistatic_phase(cfg, narrowing_chunk(tables, cfg, chunk, futures)), state)
     jax.block_until_ready(state)
     return t_compile, time.perf_counter() - t0, to_result(state, cfg)
 
