@@ -55,17 +55,50 @@ def _bell(rate0, force, distance, params: PolymerParams):
 
 
 def k_break(force, params: PolymerParams):
-    """Sacrificial-bond breaking rate (1/s), Eq. (A1.1)."""
+    """Sacrificial-bond breaking rate (1/s), Eq. (A1.1).
+
+    Args:
+        force: Polymer force F (pN); any shape. Its dtype sets the precision of the
+            result (float32 stays float32).
+        params: Polymer parameters; `kT`, `alpha0` and `dx_break` are read.
+
+    Returns:
+        The rate (1/s), of the shape and dtype of `force`: `alpha0` exp(F `dx_break` / kT),
+        the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
+        `MAX_BELL_EXPONENT_F32` (float32).
+    """
     return _bell(params.alpha0, force, params.dx_break, params)
 
 
 def k_form(force, params: PolymerParams):
-    """Sacrificial-bond forming rate (1/s), Eq. (A1.2)."""
+    """Sacrificial-bond forming rate (1/s), Eq. (A1.2).
+
+    Args:
+        force: Polymer force F (pN); any shape. Its dtype sets the precision of the
+            result (float32 stays float32).
+        params: Polymer parameters; `kT`, `beta0` and `dx_form` are read.
+
+    Returns:
+        The rate (1/s), of the shape and dtype of `force`: `beta0` exp(-F `dx_form` / kT),
+        the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
+        `MAX_BELL_EXPONENT_F32` (float32).
+    """
     return _bell(params.beta0, -force, params.dx_form, params)
 
 
 def k_end(force, params: PolymerParams):
-    """End-bond breaking rate (1/s), Eq. (A1.3)."""
+    """End-bond breaking rate (1/s), Eq. (A1.3).
+
+    Args:
+        force: Polymer force F (pN); any shape. Its dtype sets the precision of the
+            result (float32 stays float32).
+        params: Polymer parameters; `kT`, `alpha_end` and `dx_end` are read.
+
+    Returns:
+        The rate (1/s), of the shape and dtype of `force`: `alpha_end` exp(F `dx_end` / kT),
+        the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
+        `MAX_BELL_EXPONENT_F32` (float32).
+    """
     return _bell(params.alpha_end, force, params.dx_end, params)
 
 
@@ -81,7 +114,24 @@ def sacrificial_rate(force, n_intact, contour_length, params: PolymerParams):
 
 
 class BondTables(eqx.Module):
-    """What a run of bond kinetics reads but never changes (flat polymer axis M)."""
+    """What a run of bond kinetics reads but never changes (flat polymer axis M).
+
+    Made by `make_tables`: M is the population's size padded to whole event blocks,
+    N its most sacrificial bonds per polymer.
+
+    Attributes:
+        contour_length: [M] nm, contour length Lc of each slot (1 for padding).
+        hidden_lengths: [M, N] nm, hidden loop lengths in release order.
+        n_bonds: [M] int32, sacrificial bonds intact at the start.
+        exists: [M] bool, False for padding slots.
+        theta_s: [M, N] thresholds θ_s of the successive sacrificial events
+            (1, or Exp(1) draws).
+        theta_e: [M] end-bond threshold θ_e.
+        shape: Static: the population shape [..., P] before flattening.
+        block_size: Static: slots per event block (at most 32).
+        max_event_blocks: Static: most event blocks (and events) applied per step,
+            at most the number of blocks.
+    """
 
     contour_length: jax.Array  # [M] nm
     hidden_lengths: jax.Array  # [M, N] nm, release order
@@ -107,7 +157,25 @@ class BondTables(eqx.Module):
 
 
 class BondState(eqx.Module):
-    """Bond state of every polymer slot; fixed shape from step to step."""
+    """Bond state of every polymer slot; fixed shape from step to step.
+
+    Made by `init_bonds`, advanced by `trial_step` and `commit`. M is the slot count
+    of the `BondTables`, N their most sacrificial bonds per polymer.
+
+    Attributes:
+        available_length: [M] nm, available length La.
+        n_intact: [M] int32, intact sacrificial bonds N_b.
+        attached: [M] bool, end bond intact (and slot exists).
+        integral_s: [M] rate integral I_s, Eq. (A1.7).
+        integral_e: [M] rate integral I_e, Eq. (A1.8).
+        rate_s: [M] 1/s, integrand of I_s at the current state, in the Bell kernel's
+            precision (float32 under "mixed"); the integrals add it in float64.
+        rate_e: [M] 1/s, integrand of I_e, likewise.
+        theta_now: [M] threshold of the next sacrificial event.
+        event_time: [M, N+1] s, time of the k-th loop release, the last column the
+            end bond; NaN where none.
+        event_extension: [M, N+1] nm, extension at those events; NaN where none.
+    """
 
     available_length: jax.Array  # [M] nm, La
     n_intact: jax.Array  # [M] int32, N_b
@@ -160,7 +228,26 @@ def make_tables(
     """Flatten a population, pad it to whole blocks and draw every threshold it will need.
 
     `block_size` (slots per event block) is at most 32: a block's event flags are one
-    uint32 word of the event search."""
+    uint32 word of the event search.
+
+    Args:
+        population: The polymers, of shape [..., P] (`Population`).
+        thresholds: "deterministic" (every θ = 1, the paper) or "stochastic"
+            (θ ~ Exp(1), drawn from `key`).
+        key: JAX PRNG key for the stochastic thresholds; unused when deterministic.
+        block_size: Slots per event block, 1 to 32.
+        max_event_blocks: Most event blocks (and events) applied per step; capped
+            at the number of blocks.
+
+    Returns:
+        The `BondTables`, M = the population's size rounded up to whole blocks.
+
+    Raises:
+        ValueError: `thresholds` is neither mode, `block_size` or `max_event_blocks`
+            is below 1, `block_size` exceeds 32, or `thresholds="stochastic"`
+            without a `key`.
+        TypeError: `block_size` or `max_event_blocks` is not an integer.
+    """
     check_thresholds("bond kinetics", thresholds)
     check_int("make_tables", "block_size", block_size, 1)
     if block_size > WORD_BITS:
@@ -231,7 +318,22 @@ def init_bonds(
     """All bonds intact, integrals zero, at `extension` (nm; scalar or [M]).
 
     `precision` ("float64" or "mixed") is the kinetics kernel's (`SolverParams.precision`):
-    the integrands are evaluated and stored in it, as every step does."""
+    the integrands are evaluated and stored in it, as every step does.
+
+    Args:
+        tables: The bond tables (`make_tables`).
+        params: Polymer parameters (force law and Bell rates).
+        extension: Extension (nm) of every slot, scalar or [M], at which the initial
+            forces and integrands are evaluated.
+        precision: "float64" or "mixed" (float32 integrands).
+
+    Returns:
+        The initial `BondState`: La = L0, every bond intact, the attached slots
+        those that exist, I_s = I_e = 0, the event log NaN.
+
+    Raises:
+        ValueError: `precision` is neither "float64" nor "mixed".
+    """
     kernel = rate_dtype(precision)
     lc = tables.contour_length
     la = lc - jnp.sum(tables.hidden_lengths, axis=-1)
@@ -305,7 +407,16 @@ def _first_set_bits(words, size: int, fill: int, bits: int = WORD_BITS):
 
 
 def polymer_forces(extension, state: BondState, params: PolymerParams):
-    """Force (pN) of each slot at `extension` (scalar or [M]) with its current La."""
+    """Force (pN) of each slot at `extension` (scalar or [M]) with its current La.
+
+    Args:
+        extension: Extension (nm), scalar or [M].
+        state: The bond state (its `available_length` and `attached` are read).
+        params: Polymer parameters (force law).
+
+    Returns:
+        [M] pN, Eq. (1) at `extension` and the slot's La; 0 where detached.
+    """
     f = wlc_force(extension, state.available_length, params)
     return jnp.where(state.attached, f, 0.0)
 
@@ -558,6 +669,32 @@ def trial_step(
     detached (whose integrals and rates are frozen anyway, so the result is the
     same); per-slot arguments and the candidate's dense fields are then [P]. The
     candidate is accepted with `commit` or dropped by the caller.
+
+    Args:
+        state: The bond state at the step's start (`BondState`).
+        tables: The bond tables (`BondTables`).
+        extension: Extension (nm) at the step's end, scalar or [P].
+        dt: Step length (s).
+        loading: Bool, scalar or [M]: where the extension grew during the step.
+        params: Polymer parameters (force law and Bell rates).
+        force: Optional [M] pN, each slot's force at `extension` with its current La;
+            None: evaluated here.
+        extension_start: Optional extension (nm) at the step's start, for the event
+            log's interpolation; None: `extension`.
+        precision: "float64" or "mixed", as the state was made with.
+        n_active: Static slot count P, a multiple of the block size; None: every slot.
+
+    Returns:
+        A `Trial`: the candidate state (integrals and rates advanced, events not yet
+        applied), the post-event values of the event slots, and what the step
+        controller reads (forces before and after events (pN), the largest threshold
+        overshoot, the trapezoid correction, the released force (pN) and dissipated
+        energy (pN·nm), event counts, and whether events were deferred).
+
+    Raises:
+        ValueError: `precision` is neither mode, `n_active` is not a whole number of
+            event blocks within the slot count, or the state's integrands are not
+            in `precision`'s dtype.
     """
     m = _advanced_slots(state, tables, precision, n_active)
     c, kernel = tables.block_size, rate_dtype(precision)
@@ -677,6 +814,19 @@ def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=
     max_event_blocks entries per array (a rejected step scatters to no slot). `time` (s)
     is the step's end and `dt` its length: the log holds each event's interpolated
     crossing time and extension.
+
+    Args:
+        state: The bond state the trial started from (`BondState`).
+        trial: The trial step (`trial_step`).
+        tables: The bond tables (`BondTables`).
+        time: Time (s) at the step's end.
+        accept: Bool scalar: apply the trial (False leaves `state` as it was).
+        dt: Step length (s), for the log's interpolated crossing times.
+
+    Returns:
+        The new `BondState`: where `accept`, the trial's integrals and rates, its
+        events applied (La, N_b, attachment, thresholds) and logged; else `state`'s
+        values.
     """
     m = tables.n_slots
     k = state.event_time.shape[-1]

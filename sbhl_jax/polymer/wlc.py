@@ -58,7 +58,19 @@ def _energy_reduced(z, params):
 
 
 def wlc_force(x, available_length, params: PolymerParams):
-    """Polymer tension F (pN) at end-to-end extension x (nm), Eq. (1)."""
+    """Polymer tension F (pN) at end-to-end extension x (nm), Eq. (1).
+
+    Args:
+        x: End-to-end extension (nm); any shape, broadcast against
+            `available_length`. Negative extensions give the odd/even continuation.
+        available_length: Available length La (nm) of the polymer: contour length
+            minus the hidden loops not yet released; broadcasts against `x`.
+        params: Polymer parameters; `kT`, `persistence_length` (b) and `z_reg` are read.
+
+    Returns:
+        The force F (pN), odd in `x`, of the broadcast shape of `x` and
+        `available_length`; past |x|/La = `z_reg` the tangent continuation.
+    """
 
     def f(x):
         z, beyond, z_safe = _reduced(x, available_length, params)
@@ -70,7 +82,19 @@ def wlc_force(x, available_length, params: PolymerParams):
 
 
 def wlc_tangent(x, available_length, params: PolymerParams):
-    """Tangent stiffness dF/dx (pN/nm) of Eq. (1), even in x."""
+    """Tangent stiffness dF/dx (pN/nm) of Eq. (1), even in x.
+
+    Args:
+        x: End-to-end extension (nm); any shape, broadcast against
+            `available_length`. Negative extensions give the odd/even continuation.
+        available_length: Available length La (nm) of the polymer: contour length
+            minus the hidden loops not yet released; broadcasts against `x`.
+        params: Polymer parameters; `kT`, `persistence_length` (b) and `z_reg` are read.
+
+    Returns:
+        The stiffness dF/dx (pN/nm), of the broadcast shape of `x` and
+        `available_length`; constant past |x|/La = `z_reg`.
+    """
 
     def k(x):
         _, beyond, z_safe = _reduced(x, available_length, params)
@@ -81,7 +105,19 @@ def wlc_tangent(x, available_length, params: PolymerParams):
 
 
 def wlc_energy(x, available_length, params: PolymerParams):
-    """Stored entropic energy U (pN·nm) at extension x (nm); F = dU/dx."""
+    """Stored entropic energy U (pN·nm) at extension x (nm); F = dU/dx.
+
+    Args:
+        x: End-to-end extension (nm); any shape, broadcast against
+            `available_length`. Negative extensions give the odd/even continuation.
+        available_length: Available length La (nm) of the polymer: contour length
+            minus the hidden loops not yet released; broadcasts against `x`.
+        params: Polymer parameters; `kT`, `persistence_length` (b) and `z_reg` are read.
+
+    Returns:
+        The energy U (pN·nm), even in `x`, of the broadcast shape of `x` and
+        `available_length`; past |x|/La = `z_reg` the matching quadratic.
+    """
 
     def u(x):
         z, beyond, z_safe = _reduced(x, available_length, params)
@@ -112,7 +148,19 @@ def wlc_force_tangent(x, available_length, params: PolymerParams):
 
 
 def wlc_regularised(x, available_length, params: PolymerParams):
-    """True where an evaluation at (x, La) lies on the tangent continuation."""
+    """True where an evaluation at (x, La) lies on the tangent continuation.
+
+    Args:
+        x: End-to-end extension (nm); any shape, broadcast against
+            `available_length`. Negative extensions give the odd/even continuation.
+        available_length: Available length La (nm) of the polymer: contour length
+            minus the hidden loops not yet released; broadcasts against `x`.
+        params: Polymer parameters; `kT`, `persistence_length` (b) and `z_reg` are read.
+
+    Returns:
+        A bool array, of the broadcast shape of `x` and `available_length`:
+        True where |x|/La > `params.z_reg`.
+    """
     return jnp.abs(x) / available_length > params.z_reg
 
 
@@ -150,6 +198,17 @@ def wlc_extension(force, available_length, params: PolymerParams):
     """Inverse of Eq. (1): the extension x (nm) at which the tension is `force` (pN).
 
     Odd in force; differentiable (implicitly) in force and available length.
+
+    Args:
+        force: Tension (pN); any shape, broadcast against `available_length`.
+        available_length: Available length La (nm) of the polymer; broadcasts
+            against `force`.
+        params: Polymer parameters; `kT`, `persistence_length` (b) and `z_reg` are read.
+
+    Returns:
+        The extension x (nm) with `wlc_force(x, available_length, params) == force`,
+        of the broadcast shape of `force` and `available_length` (found by 64
+        bisection halvings on [0, z_reg], then the tangent continuation past it).
     """
     scale = params.persistence_length / params.kT
     force = jnp.asarray(force, dtype=float)
