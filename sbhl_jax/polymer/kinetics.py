@@ -663,8 +663,8 @@ def trial_step(
     `extension_start` (nm) is the extension at the step's start, for the event
     log's interpolation. `precision` ("float64" or "mixed") is the arithmetic of
     the Bell factors, and the dtype the state's integrands are kept in (`init_bonds`
-    with the same `precision` makes the state); the rate integrals are float64 either way. `n_active`
-    (static, a multiple of the event block size): only the first P = n_active
+    with the same `precision` makes the state); the rate integrals are float64 either
+    way. `n_active` (static, a multiple of the event block size): only the first P = n_active
     slots are advanced, the caller guaranteeing that every slot past them is
     detached (whose integrals and rates are frozen anyway, so the result is the
     same); per-slot arguments and the candidate's dense fields are then [P]. The

@@ -22,6 +22,26 @@ class Population(eqx.Module):
     """A set of polymers with sacrificial bonds and hidden length.
 
     Loops are released in the order stored (column 0 first).
+
+    Args:
+        contour_length: [P] nm, contour lengths Lc (leading batch axes allowed).
+        hidden_lengths: [P, N_max] nm, loop lengths in release order ([P] is taken
+            as N_max = 1).
+        n_bonds: Intact sacrificial bonds at the start, scalar or [P]; None: N_max.
+        exists: Bool, scalar or [P], False for padding slots; None: all True.
+
+    Attributes:
+        contour_length: [P] nm, Lc.
+        hidden_lengths: [P, N_max] nm, loop lengths in release order.
+        n_bonds: [P] int, intact sacrificial bonds at the start (<= N_max).
+        exists: [P] bool, False for padding slots.
+
+    Raises:
+        ValueError: `hidden_lengths` does not match `contour_length`'s shape, or
+            (for concrete values) a contour length of an existing slot is not
+            positive, a loop is negative or not finite, `n_bonds` exceeds N_max,
+            or an existing polymer's L0 = Lc - sum(loops) is not positive.
+        TypeError: `n_bonds` is not a number.
     """
 
     contour_length: jax.Array  # [P] nm, Lc
@@ -116,6 +136,26 @@ def sample_population(
     density sweep) when the static `max_polymers` / `max_bonds` give the padded
     shape; slots past `n_polymers` have `exists = False`. The same key gives the
     same first polymers whatever the padding.
+
+    Args:
+        key: JAX PRNG key.
+        n_polymers: Number of polymers P (may be traced with `max_polymers` given).
+        n_bonds: Sacrificial bonds per polymer N (may be traced with `max_bonds` given).
+        params: Population parameters (`lc_min`, `lc_max`, `hidden_coeff`,
+            `min_initial_length` are read); None: the defaults.
+        max_polymers: Static padded slot count; None: `n_polymers`.
+        max_bonds: Static padded loop count; None: `n_bonds`.
+        max_redraws: Most redraws of a polymer whose L0 is too short; one still
+            too short after them has its loops scaled so L0 = `min_initial_length`.
+
+    Returns:
+        A `Population` of shape [max_polymers] with [max_polymers, max_bonds] loops.
+
+    Raises:
+        RuntimeError: float64 is not enabled.
+        ValueError: a traced `n_polymers` / `n_bonds` without `max_polymers` /
+            `max_bonds`, a negative or non-integer count, or a count above its maximum.
+        TypeError: a count is not a number.
     """
     require_x64()
     params = PopulationParams() if params is None else params

@@ -13,7 +13,20 @@ from .._validation import check_positive, is_concrete, show
 class Protocol(eqx.Module):
     """Extension imposed at the pulling point, linear between breakpoints.
 
-    `times` must increase strictly; the run ends at `times[-1]`.
+    `times` must increase strictly; the run ends at `times[-1]`. Calling it at
+    a time t (s) gives the interpolated extension (nm).
+
+    Args:
+        times: [K] s, breakpoint times, K >= 2, strictly increasing.
+        extensions: [K] nm, the extension at each breakpoint.
+
+    Attributes:
+        times: [K] s, breakpoint times.
+        extensions: [K] nm, extension at each breakpoint.
+
+    Raises:
+        ValueError: the arrays are not 1-D of equal length >= 2, or (for concrete
+            values) not finite, or `times` does not increase strictly.
     """
 
     times: jax.Array  # [K] s
@@ -54,7 +67,18 @@ class Protocol(eqx.Module):
 
 
 def constant_speed(speed, x_max) -> Protocol:
-    """x(t) = speed·t until x_max (speed in nm/s, x_max in nm)."""
+    """x(t) = speed·t until x_max (speed in nm/s, x_max in nm).
+
+    Args:
+        speed: Pulling speed (nm/s), > 0.
+        x_max: Final extension (nm), > 0, reached at t = x_max / speed.
+
+    Returns:
+        A two-breakpoint `Protocol` from (0, 0) to (x_max / speed, x_max).
+
+    Raises:
+        ValueError: `speed` or `x_max` is not finite and positive.
+    """
     check_positive("pull", "speed", speed)
     check_positive("pull", "x_max", x_max)
     speed = jnp.asarray(speed, dtype=float)
@@ -67,6 +91,18 @@ def load_unload(speed, waypoints, x0=0.0) -> Protocol:
 
     Example: `load_unload(1e3, [150, 100, 250])` loads to 150 nm, unloads to
     100 nm, then reloads to 250 nm (paper Fig. 5).
+
+    Args:
+        speed: Speed (nm/s), > 0, of every leg.
+        waypoints: Extensions (nm) to visit in turn.
+        x0: Extension (nm) at t = 0.
+
+    Returns:
+        A `Protocol` with breakpoints at `x0` and each waypoint.
+
+    Raises:
+        ValueError: `speed` is not finite and positive, or two consecutive
+            points are equal.
     """
     check_positive("load_unload", "speed", speed)
     pts = np.concatenate([[x0], np.asarray(waypoints, dtype=float)])

@@ -41,6 +41,11 @@ class EventLog(eqx.Module):
     """Per-polymer record of ruptures; column k < N is the k-th loop, the last the end bond.
 
     Entries that did not happen hold NaN. `flat()` lists events in time order.
+
+    Attributes:
+        time: [..., P, N+1] s, time of each event.
+        extension: [..., P, N+1] nm, extension at each event.
+        force: [..., P, N+1] pN, the polymer's force just before the event.
     """
 
     time: jax.Array  # [..., P, N+1] s
@@ -69,6 +74,26 @@ class EventLog(eqx.Module):
 
 
 class PullResult(eqx.Module):
+    """The outcome of a `pull`: the force-extension record and the rupture log.
+
+    The [T] arrays hold the accepted steps. Called eagerly, `pull` trims them to
+    `n_steps` entries; under `jit` or `vmap` they keep the padded length
+    `SolverParams.max_steps`, padded with the last valid value.
+
+    Attributes:
+        time: [T] s, accepted steps (first entry: t = 0).
+        extension: [T] nm, the shared extension.
+        force: [T] pN, summed over polymers, after the step's events.
+        n_attached: [T] polymers still bound.
+        dissipated: [T] pN·nm, cumulative energy released by ruptures.
+        events: The per-polymer rupture log (`EventLog`).
+        n_steps: Valid entries in the [T] arrays.
+        n_trials: Trial steps, accepted and rejected.
+        n_forced: Steps accepted at `dt_min` against the tolerances.
+        n_regularised: Polymer evaluations past `z_reg`.
+        result: `RESULTS` code of the run.
+    """
+
     time: jax.Array  # [T] s, accepted steps (first entry: t = 0)
     extension: jax.Array  # [T] nm
     force: jax.Array  # [T] pN, summed over polymers, after the step's events
@@ -331,6 +356,26 @@ def pull(
     constant-speed pull. The run stops at the protocol's end or when every
     polymer has detached. thresholds: "deterministic" (θ = 1, the paper) or
     "stochastic" (θ ~ Exp(1), needs `key`).
+
+    Args:
+        population: The polymers (`Population`, shape [..., P]).
+        params: Polymer parameters; None: the defaults.
+        speed: Pulling speed (nm/s) of the constant-speed protocol.
+        x_max: Final extension (nm) of the constant-speed protocol.
+        thresholds: "deterministic" or "stochastic".
+        key: JAX PRNG key for the stochastic thresholds.
+        protocol: An imposed extension history x(t); None: `constant_speed(speed, x_max)`.
+        solver: Step control parameters; None: the defaults.
+        throw: Raise when a concrete run ends with a `result` other than successful.
+
+    Returns:
+        The `PullResult`; trimmed to `n_steps` entries when the run is concrete.
+
+    Raises:
+        RuntimeError: float64 is not enabled, or (with `throw`) the run did not
+            end successfully (the message names the `RESULTS` code).
+        ValueError: `thresholds` is neither mode, `speed` or `x_max` is not
+            positive, or `thresholds="stochastic"` without a `key`.
     """
     require_x64()
     params = PolymerParams() if params is None else params
