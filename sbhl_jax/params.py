@@ -33,6 +33,23 @@ class PolymerParams(eqx.Module):
     """Worm-like chain and Bell-kinetics parameters of one polymer (paper Eq. 1, A1).
 
     Defaults are the paper's (appendix A1, after Lieou et al. 2013) at 298 K.
+
+    Attributes:
+        kT: Thermal energy, pN·nm (4.114: 298 K).
+        persistence_length: b, nm.
+        alpha0: α0, sacrificial-bond breaking rate at zero force, 1/s (A1.1).
+        beta0: β0, sacrificial-bond forming rate at zero force, 1/s (A1.2).
+        alpha_end: α_e, end-bond breaking rate at zero force, 1/s (A1.3).
+        dx_break: Δx_f, transition-state distance of breaking, nm.
+        dx_form: Δx_b, transition-state distance of forming, nm.
+        dx_end: Δx_e, end-bond transition-state distance, nm.
+        z_reg: Past x/La = z_reg, Eq. (1) is continued by its tangent; in (0, 1).
+        formation: Static: keep the forming term k_form N_f in I_s (A1.7).
+
+    Raises:
+        ValueError: a rate, distance, `kT` or `persistence_length` is not finite
+            and positive, or `z_reg` is not in (0, 1).
+        TypeError: a numeric field is not a number.
     """
 
     kT: float = 4.114  # thermal energy, pN·nm (298 K)
@@ -62,13 +79,40 @@ class PolymerParams(eqx.Module):
 
     @classmethod
     def at_temperature(cls, temperature: float, **kwargs) -> PolymerParams:
-        """Build with kT = k_B T for a temperature in kelvin."""
+        """Build with kT = k_B T for a temperature in kelvin.
+
+        Args:
+            temperature: Temperature (K), > 0.
+            **kwargs: The other fields of `PolymerParams`.
+
+        Returns:
+            The `PolymerParams` with kT = 1.380649e-2 pN·nm/K × `temperature`.
+
+        Raises:
+            ValueError: `temperature` is not finite and positive.
+        """
         check_positive("PolymerParams", "temperature", temperature)
         return cls(kT=BOLTZMANN_PN_NM * temperature, **kwargs)
 
 
 class PopulationParams(eqx.Module):
-    """How the polymers of the interface are drawn (paper 2.2-2.3, Table 1)."""
+    """How the polymers of the interface are drawn (paper 2.2-2.3, Table 1).
+
+    Attributes:
+        density: D, polymers per nm of fibril.
+        n_bonds: Static: N, sacrificial bonds of each polymer.
+        lc_min: Contour length lower bound, nm.
+        lc_max: Contour length upper bound, nm.
+        hidden_coeff: C: each hidden loop ~ U(0, C·Lc/N).
+        min_initial_length: nm; L0 = Lc - sum(loops) must exceed it, else the
+            polymer is redrawn.
+
+    Raises:
+        ValueError: a length, `density` or `hidden_coeff` is not finite and positive,
+            `n_bonds` is negative, `lc_min` exceeds `lc_max`, or `min_initial_length`
+            is not below `lc_min`.
+        TypeError: a field is not a number (`n_bonds`: not an integer).
+    """
 
     density: float = 25.0  # D, polymers per nm of fibril
     n_bonds: int = eqx.field(default=8, static=True)  # N, sacrificial bonds each
@@ -117,6 +161,35 @@ class SolverParams(eqx.Module):
     aiming at `safety` of the tightest; "halving" is the paper's rule (grow by `growth`,
     halve on rejection). `precision`: the Bell factors of the kinetics kernel in
     float32 ("mixed", the rate integrals stay float64) or "float64" (for checking).
+
+    Attributes:
+        dt_initial: First trial step, s.
+        dt_min: Smallest step, s; a step this short is accepted whatever it does.
+        dt_max: Largest step, s.
+        growth: Factor (>= 1) by which an accepted easy step grows the next one.
+        event_tol: ε, allowed overshoot of a threshold, in units of I.
+        release_tol: Tolerated released force / total force.
+        integration_tol: Allowed trapezoid correction per step, in units of I.
+        max_displacement_step: Most imposed displacement in one step, nm.
+        newton_rtol: Quasistatic equilibrium: |R| <= rtol · force scale.
+        newton_max_iter: Static: most Newton iterations per quasistatic solve.
+        output_interval: Chain runs: simulated time between outputs, s.
+        max_steps: Static: pull output buffer size (>= 2).
+        max_trials: Static: most trial steps, accepted and rejected.
+        step_control: Static: "predictive" or "halving".
+        safety: Predictive control aims at this fraction of an allowance; in (0, 1).
+        max_event_blocks: Static: event rows per step, blocks of 32 polymer slots
+            holding an event (more wait a step).
+        precision: Static: "mixed" or "float64" (for checking).
+        column_levels: Static: steps compiled for every polymer and for halvings of
+            the polymer set (1: always every polymer).
+        min_level_slots: Static: no level narrower than this many polymer slots.
+
+    Raises:
+        ValueError: a choice is not one of its values, a step, tolerance or interval
+            is not finite and positive, `safety` is not in (0, 1), `growth` < 1, a
+            count is below its minimum, or `dt_min` exceeds `dt_max`.
+        TypeError: a numeric field is not a number, or a static count not an integer.
     """
 
     dt_initial: float = 1e-5  # s
@@ -208,6 +281,48 @@ class DynamicParams(eqx.Module):
     quasistatic answer stands (MODEL.md). `stop_at_detachment`: the dynamic phase
     also ends when a block loses its last polymer (the interface has begun to fail:
     enough to tell the failure mode, `experiments/failure_map.py`).
+
+    Attributes:
+        mode: Static: "auto", "quasistatic" or "dynamic".
+        scheme: Static: "newton" or "predictor_corrector" (the Newmark step's solve).
+        beta: Newmark β.
+        gamma: Newmark γ.
+        dt_initial: First dynamic step, s.
+        dt_min: Smallest dynamic step, s.
+        dt_max: Largest dynamic step, s.
+        growth: Step growth factor (>= 1).
+        corrector_rtol: Predictor-corrector: relative change of u and v (paper A2).
+        max_corrector_iter: Static: most predictor-corrector iterations.
+        newton_rtol: Newton converges when |residual| <= rtol · force scale, or
+            when `newton_utol` holds.
+        newton_utol: nm: Newton converges when the last update moved no block by
+            more than this.
+        newton_max_iter: Static: most Newton iterations per step.
+        strain_step: Most |Δε| in one step of a spring at |ε| >= (1 - δ) ε_y.
+        displacement_step: Most |Δu| of any free block in one step, nm.
+        local_error_tol: Zienkiewicz-Xie local error estimate per step, nm
+            (inf: off).
+        unload_hysteresis: nm a block must retreat before its polymers unload.
+        switch_margin: δ: switch at (1 - δ) ε_y; in [0, 1).
+        settle_time: Simulated time after the first spring failure, s.
+        max_duration: Longest dynamic phase, s; None: no limit but the loading's
+            duration.
+        follow_runaway: Static: switch at a crack runaway and follow it dynamically.
+        stop_at_detachment: Static: end at the first block lost.
+        runaway_kappa: κ of the runaway switch (SPEC 8).
+        runaway_window: Static: jumps in the running speed (>= 1).
+        runaway_min_jumps: Static: jumps before a speed is fitted.
+        output_interval: Simulated time between dynamic outputs, s.
+        output_rows: Static: rows of the dynamic output buffer (>= 4).
+        max_steps: Static: most dynamic trial steps.
+
+    Raises:
+        ValueError: `mode` or `scheme` is not one of its values, a step, tolerance or
+            time is not finite and positive, `growth` < 1, `switch_margin` is not in
+            [0, 1), a count is negative, `output_rows` < 4, `runaway_window` < 1, or
+            `dt_min` exceeds `dt_max`.
+        TypeError: a numeric field is not a number, a count not an integer, or
+            `follow_runaway` not a bool.
     """
 
     mode: str = eqx.field(default="auto", static=True)

@@ -26,7 +26,15 @@ from .fibril import (
 
 
 class LoadingParams(eqx.Module):
-    """Displacement control of the edge block (paper 2.3)."""
+    """Displacement control of the edge block (paper 2.3).
+
+    Attributes:
+        speed: v_0, nm/s (default 1000: 1 µm/s).
+        duration: s; a run stops earlier once every polymer has detached.
+
+    Raises:
+        ValueError: `speed` or `duration` is not finite and positive.
+    """
 
     speed: float = 1000.0  # v_0, nm/s (1 µm/s)
     duration: float = 0.3  # s; a run stops earlier once every polymer has detached
@@ -37,7 +45,27 @@ class LoadingParams(eqx.Module):
 
 
 class ChainConfig(eqx.Module):
-    """Everything a chain run needs. Defaults: the paper's Fig. 6 case (SPEC 11)."""
+    """Everything a chain run needs. Defaults: the paper's Fig. 6 case (SPEC 11).
+
+    Attributes:
+        fibril: Fibril spring law and geometry (`FibrilParams`).
+        population: How each block's polymers are drawn (`PopulationParams`).
+        polymer: Force law and Bell kinetics (`PolymerParams`).
+        loading: Edge displacement control (`LoadingParams`).
+        solver: Adaptive event stepping (`SolverParams`); the default loosens
+            `dt_max` to 5e-4 s and the three tolerances to 2e-3 for chain runs.
+        dynamic: Newmark solver and switch (`DynamicParams`).
+        thresholds: Static: "deterministic" or "stochastic".
+        max_polymers_per_block: Static padding of each block's polymer slots (for
+            sweeps); None: round(D·a).
+        output_rows: Static output buffer rows, fixed by `resolved()`; None: from
+            `loading.duration / solver.output_interval`.
+
+    Raises:
+        TypeError: a part is not of its class, or a static count not an integer.
+        ValueError: `thresholds` is neither mode, `max_polymers_per_block` < 1,
+            `output_rows` < 2, or `max_polymers_per_block` below round(D·a).
+    """
 
     fibril: FibrilParams = eqx.field(default_factory=FibrilParams)
     population: PopulationParams = eqx.field(default_factory=PopulationParams)
@@ -100,7 +128,17 @@ class ChainConfig(eqx.Module):
 
 
 def sample_chain_population(key, config: ChainConfig) -> Population:
-    """Polymers of every block, shape [n_blocks, slots]; block i draws from fold_in(key, i)."""
+    """Polymers of every block, shape [n_blocks, slots]; block i draws from fold_in(key, i).
+
+    Args:
+        key: JAX PRNG key.
+        config: The chain configuration: `fibril.n_blocks`, `fibril.block_length`,
+            `population` and `slots_per_block` are read.
+
+    Returns:
+        A `Population` of shape [n_blocks, slots_per_block], round(D·a) polymers
+        existing in each block.
+    """
     n = config.fibril.n_blocks
     width = config.slots_per_block
     p_real = jnp.round(config.population.density * config.fibril.block_length).astype(jnp.int32)
