@@ -14,7 +14,27 @@ import jax.numpy as jnp
 
 
 class RESULTS(enum.IntEnum):
-    """Solver outcome of a pull, or of one phase of a chain run; the first failure sticks."""
+    """Solver outcome of a pull, or of one phase of a chain run; the first failure sticks.
+
+    `message` gives each code's wording; `failed` is True for the solver failures
+    (`nonfinite`, `max_trials_reached`, `not_converged`), whose numbers past the
+    failure are not to be used.
+
+    Attributes:
+        successful: 0, completed.
+        qs_instability: 1, quasistatic: equilibrium lost at the minimum step (a
+            result, not an error).
+        nonfinite: 2, a displacement, force or rate integral became NaN or inf.
+        max_trials_reached: 3, too many trial steps (`SolverParams.max_trials`
+            for quasistatic runs and pulls, `DynamicParams.max_steps` for dynamic).
+        switched: 4, quasistatic: handed over to the dynamic solver near yield
+            (`DynamicParams.mode = "auto"`).
+        runaway: 5, quasistatic: handed over at a crack runaway
+            (`DynamicParams.follow_runaway`).
+        not_converged: 6, dynamic: the Newmark step failed at `dt_min`.
+        output_full: 7, pull: the output buffer (`SolverParams.max_steps`) filled
+            before the end.
+    """
 
     successful = 0
     qs_instability = 1  # quasistatic: equilibrium lost at the minimum step (a result, not an error)
@@ -64,7 +84,21 @@ def step_result(previous, outcomes: Sequence):
 
 
 class ENDINGS(enum.IntEnum):
-    """How a chain run ended (`SimulationResult.ending`)."""
+    """How a chain run ended (`SimulationResult.ending`).
+
+    `message` gives each code's wording.
+
+    Attributes:
+        detached: 0, every polymer let go: the interface failed along the whole fibril.
+        fibril_failed: 1, a spring broke, and the chain was followed `settle_time`
+            beyond.
+        loading_ended: 2, `LoadingParams.duration` reached before either.
+        time_limit: 3, `DynamicParams.max_duration` reached before either.
+        first_detachment: 4, `DynamicParams.stop_at_detachment`: the first block let go.
+        solver_failed: 5, the solver failed (see `result` / `dynamic_result`).
+        instability: 6, `DynamicParams.mode = "quasistatic"`: stopped at a
+            quasistatic instability.
+    """
 
     detached = 0  # every polymer let go: the interface failed along the whole fibril
     fibril_failed = 1  # a spring broke, and the chain was followed settle_time beyond

@@ -84,6 +84,35 @@ class FibrilParams(eqx.Module):
     between the unmineralized (φ = 0) and fully mineralized (φ = 1) limits.
     The mineralized failure strain is solved so that the energy to failure is
     `dissipation_ratio` (5, Buehler 2007) times the unmineralized one.
+
+    Built from keyword arguments only, one per field below.
+
+    Attributes:
+        mineralization: φ, in [0, 1].
+        length: L_f, fibril length, nm.
+        n_blocks: Static: n, blocks of the chain (>= 2); n - 1 springs.
+        side: l_s, side of the square section, nm.
+        density: ρ, pN·s²/nm⁴ (1500 kg/m³: 1 pN·s²/nm⁴ = 1e24 kg/m³).
+        yield_strain: ε_y, in tension and compression.
+        modulus_unmineralized: E at φ = 0, pN/nm² (4.3 GPa).
+        modulus_mineralized: E at φ = 1, pN/nm² (5.7 GPa).
+        hardening_unmineralized: h at φ = 0.
+        hardening_mineralized: h at φ = 1.
+        drop: d, fraction of stress lost at each slip, in [0, 1], both limits.
+        tooth: Δε_t, strain width of a saw tooth, both limits.
+        failure_strain_unmineralized: ε_f at φ = 0 (above `yield_strain`).
+        dissipation_ratio: Energy to failure at φ = 1 over that at φ = 0.
+        failure_strain_mineralized: ε_f at φ = 1; solved from `dissipation_ratio`
+            if None.
+
+    Raises:
+        TypeError: an unknown field, a non-numeric value, or a non-integer `n_blocks`.
+        ValueError: `mineralization` or `drop` is not in [0, 1], `length`, `side`,
+            `density`, a modulus, `yield_strain`, `tooth`, `failure_strain_unmineralized`
+            or `dissipation_ratio` is not finite and positive, a hardening is
+            negative or not finite, `n_blocks` < 2,
+            `failure_strain_unmineralized` does not exceed `yield_strain`, or no
+            mineralized failure strain meets `dissipation_ratio`.
     """
 
     mineralization: float = 1.0  # φ
@@ -250,7 +279,13 @@ class FibrilParams(eqx.Module):
 
 
 class SpringHistory(eqx.Module):
-    """History of every spring: fixed-shape arrays [n - 1]."""
+    """History of every spring: fixed-shape arrays [n - 1].
+
+    Attributes:
+        max_strain: [n - 1] largest strain reached (>= 0).
+        buckled: [n - 1] bool: compressive strength lost.
+        broken: [n - 1] bool: ε_f reached.
+    """
 
     max_strain: jax.Array  # largest strain reached (>= 0)
     buckled: jax.Array  # bool: compressive strength lost
