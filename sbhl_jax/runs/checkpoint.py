@@ -50,6 +50,16 @@ class Checkpoint:
 
     `open(config, key)` starts it: a folder holding another run's checkpoint
     raises `CheckpointMismatch` naming what differs; `fresh=True` discards it.
+
+    Args:
+        directory: The checkpoint folder (a path).
+        fresh: Discard a checkpoint already in the folder when opened.
+
+    Attributes:
+        directory: The checkpoint folder (`pathlib.Path`).
+        fresh: Whether `open` discards an existing checkpoint.
+        chunks: Chunks saved so far per phase ("quasistatic", "dynamic").
+        resumed: Per phase: whether `restore` loaded a saved state.
     """
 
     def __init__(self, directory, *, fresh: bool = False):
@@ -63,6 +73,19 @@ class Checkpoint:
         return self.directory / f"{phase}.eqx"
 
     def open(self, config, key) -> Checkpoint:
+        """Start the checkpoint of the run of `config` and `key`, creating the folder.
+
+        Args:
+            config: The run's resolved `ChainConfig`.
+            key: The run's PRNG key.
+
+        Returns:
+            This checkpoint, its chunk counts those of a matching saved run (or zero).
+
+        Raises:
+            CheckpointMismatch: the folder holds another run's checkpoint (a different
+                config, key or package version) and `fresh` is False.
+        """
 
         config_toml = runfile.to_toml(config)
         kd = key_data(key)
@@ -95,7 +118,15 @@ class Checkpoint:
         _atomic_write(self.directory / "meta.json", lambda fh: fh.write(text))
 
     def restore(self, phase: str, template):
-        """The saved state of `phase` loaded into `template`, or `template` if none was saved."""
+        """The saved state of `phase` loaded into `template`, or `template` if none was saved.
+
+        Args:
+            phase: "quasistatic" or "dynamic".
+            template: A state of the same pytree structure to load the leaves into.
+
+        Returns:
+            The saved state, or `template` itself.
+        """
         path = self._path(phase)
         if not path.exists():
             return template
@@ -103,7 +134,14 @@ class Checkpoint:
         return eqx.tree_deserialise_leaves(path, like=template)
 
     def saver(self, phase: str):
-        """A function `save(state)` that writes `state` as the latest of `phase`."""
+        """A function `save(state)` that writes `state` as the latest of `phase`.
+
+        Args:
+            phase: "quasistatic" or "dynamic".
+
+        Returns:
+            `save(state)`, which writes the state atomically and counts the chunk.
+        """
 
         def save(state):
             state = jax.device_get(state)

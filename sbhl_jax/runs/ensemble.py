@@ -91,6 +91,32 @@ def simulate_ensemble(
       (what pays on accelerators, or for gradients through a whole ensemble);
     - "auto" (default): "processes" when a scheduler is given, or on a CPU for runs of at
       least `PROCESS_MIN_SLOTS` polymer slots; "vmap" on an accelerator; else "sequential".
+
+    Args:
+        config: The configuration of every run; None: `ChainConfig()`.
+        keys: [runs, 2] PRNG keys, one per run.
+        chunk_size: Trial steps per compiled chunk of the host loop.
+        progress: Draw progress lines on stderr.
+        throw: Raise when a run fails (a non-finite state, the trial-step limit, or
+            a failed dynamic phase); False: the failure is only in `result` and
+            `dynamic_result`.
+        shard: "vmap": split the batch across the local devices where there are
+            several and they divide it.
+        parallel: "auto", "processes", "sequential" or "vmap".
+        workers: Local worker processes for "processes"; None: one per usable core.
+        scheduler: A Dask scheduler address or `distributed.Client` for "processes".
+
+    Returns:
+        The `SimulationResult`, every field with a leading axis of length runs
+        (rows padded to the longest run where runs are stacked from separate results).
+
+    Raises:
+        TypeError: `config` is not a `ChainConfig`.
+        ValueError: round(D·a) < 1 polymers per block, `parallel` is not one of the
+            modes, `workers` is not a positive integer, or `keys` is not 2-D.
+        FloatingPointError: with `throw`, a run became non-finite.
+        RuntimeError: float64 is not enabled, or, with `throw`, a run reached the
+            trial-step limit or its dynamic phase failed.
     """
     require_x64()
     config = ChainConfig() if config is None else config

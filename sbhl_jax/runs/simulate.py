@@ -60,7 +60,30 @@ def simulate(
 
     `checkpoint`: a folder (or a `Checkpoint`); the state is saved there after every
     chunk, and a folder holding a checkpoint of the same config and key is continued
-    from it, with results identical to an uninterrupted run (`checkpoint.py`)."""
+    from it, with results identical to an uninterrupted run (`checkpoint.py`).
+
+    Args:
+        config: The run's configuration; None: `ChainConfig()` (the paper's Fig. 6 case).
+        key: JAX PRNG key of the polymers and thresholds; None: `PRNGKey(0)`.
+        chunk_size: Trial steps per compiled chunk of the host loop.
+        progress: Draw progress lines on stderr.
+        throw: Raise when a run fails (a non-finite state, the trial-step limit, or
+            a failed dynamic phase); False: the failure is only in `result` and
+            `dynamic_result`.
+        checkpoint: A folder path or a `Checkpoint`; None: no checkpoint.
+
+    Returns:
+        The `SimulationResult` of the run.
+
+    Raises:
+        TypeError: `config` is not a `ChainConfig`.
+        ValueError: round(D·a) < 1 polymers per block.
+        CheckpointMismatch: the checkpoint folder holds another run's checkpoint
+            (a `ValueError`).
+        FloatingPointError: with `throw`, a run became non-finite.
+        RuntimeError: float64 is not enabled, or, with `throw`, a run reached the
+            trial-step limit or its dynamic phase failed.
+    """
     require_x64()
     config = ChainConfig() if config is None else config
     check_config(config)
@@ -119,6 +142,19 @@ def stack_configs(configs) -> ChainConfig:
     solver modes) and on the chain length and loading duration, which size the outputs.
     Every config is padded to the widest block (`max_polymers_per_block`) and the longest
     output buffer, so a sweep over D is one batch (SPEC 2).
+
+    Args:
+        configs: An iterable of `ChainConfig`.
+
+    Returns:
+        One resolved `ChainConfig` whose leaves are stacked along a leading axis of
+        length len(configs).
+
+    Raises:
+        ValueError: `configs` is empty, a config has round(D·a) < 1 polymers per
+            block, configs differ in a static choice, or they differ in
+            `fibril.length`, `loading.duration` or `solver.output_interval`.
+        TypeError: an item is not a `ChainConfig`.
     """
     configs = list(configs)
     if not configs:
@@ -177,6 +213,26 @@ def simulate_batch(
     `configs`: a list of ChainConfig (see `stack_configs` for what may differ), `keys`:
     one PRNG key per config (default: PRNGKey(0) for all). Results gain a leading axis in
     the order of `configs`; each run's numbers are those of `simulate(config, key)`.
+
+    Args:
+        configs: An iterable of `ChainConfig` (see `stack_configs`).
+        keys: [len(configs), 2] PRNG keys, one per config; None: `PRNGKey(0)` for all.
+        chunk_size: Trial steps per compiled chunk of the host loop.
+        progress: Draw progress lines on stderr.
+        throw: Raise when a run fails (a non-finite state, the trial-step limit, or
+            a failed dynamic phase); False: the failure is only in `result` and
+            `dynamic_result`.
+
+    Returns:
+        The `SimulationResult`, every field with a leading axis of length len(configs).
+
+    Raises:
+        ValueError: the configs cannot be stacked (`stack_configs`), or the number of
+            keys differs from the number of configs.
+        TypeError: an item of `configs` is not a `ChainConfig`.
+        FloatingPointError: with `throw`, a run became non-finite.
+        RuntimeError: float64 is not enabled, or, with `throw`, a run reached the
+            trial-step limit or its dynamic phase failed.
     """
     require_x64()
     batch = stack_configs(configs)
