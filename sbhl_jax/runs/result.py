@@ -16,7 +16,42 @@ from ..outcome import ENDINGS, FAILURES, RESULTS
 
 
 class SimulationResult(eqx.Module):
-    """Outputs of a chain run at the output times (SPEC 11); batched runs add a leading axis."""
+    """Outputs of a chain run at the output times (SPEC 11); batched runs add a leading axis.
+
+    T is the output buffer's length (`n_outputs` rows valid, the rows past them
+    repeating the last), n the number of blocks.
+
+    Attributes:
+        time: [T] s.
+        edge_displacement: [T] nm, the loaded edge block's displacement.
+        crack_length: [T] nm.
+        interface_force: [T] pN, F_int = Σ_i F_p,i.
+        f_avg: [T] pN/nm, F_int / L_f.
+        energy: name -> [T] pN·nm (the `ENERGY_FIELDS` terms, stored, dissipated,
+            balance_error).
+        block_displacement: [T, n] nm.
+        spring_force: [T, n-1] pN.
+        polymer_force: [T, n] pN, F_p,i of each block.
+        mode: [T] 0 quasistatic, 1 dynamic.
+        n_attached: [T] polymers still bound.
+        block_detach_time: [n] s, exact time each block lost its last polymer
+            (NaN: never).
+        n_outputs: Valid rows.
+        result: `RESULTS` code (of the quasistatic phase).
+        instability_time: s, NaN if none.
+        stats: Counts: trial / accepted / forced steps, Newton iterations, rejections
+            by cause (and those of the dynamic phase).
+        switch_time: s, start of the dynamic phase (NaN: none).
+        break_time: s, first spring failure in the dynamic phase (NaN: none).
+        dynamic_result: `RESULTS` code of the dynamic phase (-1: none).
+        ending: `ENDINGS` code: how the run ended.
+        event_time: [n·width, N+1] s, every polymer's events (SPEC 3): row
+            b·width + j the j-th longest polymer of block b (padding last), column
+            k < N the k-th loop release, column N the end bond; NaN: not (yet).
+        event_extension: [n·width, N+1] nm, the block's displacement at the event.
+        fibril_length: Static: L_f, nm.
+        block_length: Static: a, nm.
+    """
 
     time: jax.Array  # [T] s
     edge_displacement: jax.Array  # [T] nm

@@ -262,16 +262,31 @@ def crack_metrics(
     the second segment is faster than `kappa` times the first) or "runaway"
     (`kappa`, `window`, and `min_points` jumps before a speed is fitted).
 
-    Returns initiation_time (s), stable_speed (nm/s), critical_length (nm),
-    critical_time (s), dynamic_onset ('runaway', 'instability' or 'none'),
-    peak_f_avg (pN/nm), edge_displacement_at_peak (nm), edge_displacement_at_failure
-    (nm), energy_dissipated (pN·nm, total), energy_dissipated_critical (pN·nm, up to
-    the critical size), initiation_toughness (pN·nm dissipated at initiation),
-    instability_time (s, NaN if none), runaway_speed (nm/s, the speed past the critical
-    size: the second segment's, or with "runaway" the least-squares speed of the jumps
-    from the critical size to the end), dynamic_speed (nm/s, the same over the
-    jumps of a dynamic phase, from the crack length at the switch; NaN without one), and
-    the curves dissipated_vs_time and dissipated_vs_crack (arrays).
+    Args:
+        result: A `SimulationResult` of one run, or of a batch (leading axis).
+        kappa: Runaway factor κ: a speed above `kappa` times the stable one ends the
+            stable regime.
+        min_points: "breakpoint": fewest blocks per segment; "runaway": jumps before
+            a speed is fitted.
+        window: "runaway": jumps in the running speed.
+        method: "breakpoint" or "runaway".
+
+    Returns:
+        A dict (a list of dicts, one per run, for a batched result) with
+        initiation_time (s), stable_speed (nm/s), critical_length (nm),
+        critical_time (s), dynamic_onset ('runaway', 'instability' or 'none'),
+        peak_f_avg (pN/nm), edge_displacement_at_peak (nm), edge_displacement_at_failure
+        (nm), energy_dissipated (pN·nm, total), energy_dissipated_critical (pN·nm, up to
+        the critical size), initiation_toughness (pN·nm dissipated at initiation),
+        instability_time (s, NaN if none), runaway_speed (nm/s, the speed past the
+        critical size: the second segment's, or with "runaway" the least-squares speed
+        of the jumps from the critical size to the end), dynamic_speed (nm/s, the same
+        over the jumps of a dynamic phase, from the crack length at the switch; NaN
+        without one), the curves dissipated_vs_time and dissipated_vs_crack ((time or
+        crack length, dissipated energy) pairs of arrays), and method.
+
+    Raises:
+        ValueError: `method` is neither "breakpoint" nor "runaway".
     """
     if method not in METHODS:
         raise ValueError(f"crack_metrics: method must be one of {METHODS}, got {method!r}")
