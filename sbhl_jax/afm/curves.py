@@ -13,6 +13,18 @@ class AFMCurve:
 
     `speed` (nm/s) and `spring_constant` (pN/nm) are None when the file does not
     say; `metadata` keeps whatever else the file's header carried.
+
+    Attributes:
+        extension: [T] nm, from the contact point (stored as a float array).
+        force: [T] pN, tension positive (stored as a float array).
+        name: The curve's name.
+        source: The file it came from.
+        speed: Retraction speed, nm/s; None: not given.
+        spring_constant: Cantilever spring constant, pN/nm; None: not given.
+        metadata: Whatever else the file's header carried.
+
+    Raises:
+        ValueError: `extension` and `force` are not 1-D arrays of one length.
     """
 
     extension: np.ndarray  # [T] nm

@@ -64,17 +64,33 @@ UNCERTAINTY_METHODS = ("sandwich", "hessian", "bootstrap")
 class AFMFitResult:
     """What `fit_afm` returns.
 
-    params: the fitted PolymerParams (formation off; for a hierarchical variant
-    b is the population median exp(μ)); uncertainty: per global parameter, the
-    standard deviation of its natural log (≈ relative error) and the ± in its own
-    unit, by the default method (`uncertainty_method`); covariances: 5x5 of the log
-    global parameters by each method ("hessian", "sandwich", "bootstrap" when run);
-    covariance: the Hessian one (the inverse information); report: numbers for
-    the fit report (see `sbhl_jax.afm.report`); available_lengths /
-    rupture_extensions: per fitted curve, L_k and x_k (nm); persistence_lengths,
-    offsets: per fitted curve, b_c (nm) and f_c (pN); spread: s of log b_c
-    (hierarchical variants; else None); names: the fitted curves; hessians: per
-    fitted curve, the Hessian of its loss at the optimum in (log θ_g, θ_l).
+    Attributes:
+        params: The fitted PolymerParams (formation off; for a hierarchical variant
+            b is the population median exp(μ)).
+        uncertainty: Per global parameter, the standard deviation of its natural log
+            (≈ relative error) and the ± in its own unit, by the default method
+            (`uncertainty_method`).
+        report: Numbers for the fit report (see `sbhl_jax.afm.report`).
+        available_lengths: Per fitted curve, the L_k (nm).
+        rupture_extensions: Per fitted curve, the x_k (nm).
+        names: The fitted curves.
+        covariance: 5x5, the Hessian covariance of the log global parameters (the
+            inverse information).
+        batch: The fitted curves padded to common shapes (`CurveBatch`).
+        hessians: Per fitted curve, the Hessian of its loss at the optimum in
+            (log θ_g, θ_l).
+        variant: The model variant (`VARIANTS`).
+        persistence_lengths: Per fitted curve, b_c (nm), hierarchical variants; else None.
+        offsets: Per fitted curve, f_c (pN), variants with an offset; else None.
+        spread: s of log b_c (hierarchical variants; else None).
+        covariances: 5x5 of the log global parameters by each method ("hessian",
+            "sandwich", "bootstrap" when run).
+        uncertainty_method: The method behind `uncertainty` ("hessian" where the one
+            asked for is not available).
+        theta_g: [5] the optimum's log global parameters.
+        theta_l: [C, ...] the optimum's per-curve parameters (log L_k, then f_c
+            and/or log b_c by variant).
+        problem: What a refit of the same curves needs (bootstrap, cross-validation).
     """
 
     params: PolymerParams
@@ -97,7 +113,14 @@ class AFMFitResult:
     problem: Problem | None = dataclasses.field(default=None, repr=False)
 
     def curve_params(self, i: int) -> PolymerParams:
-        """The PolymerParams of fitted curve i (its own b_c in a hierarchical variant)."""
+        """The PolymerParams of fitted curve i (its own b_c in a hierarchical variant).
+
+        Args:
+            i: Index of the fitted curve.
+
+        Returns:
+            `params`, with persistence length b_c where the variant fits one per curve.
+        """
         if self.persistence_lengths is None:
             return self.params
         return eqx.tree_at(
@@ -106,7 +129,15 @@ class AFMFitResult:
 
     def model_force(self, i: int, extension=None):
         """Model force (pN) of fitted curve i at `extension` (nm; default: its data points),
-        its baseline offset included."""
+        its baseline offset included.
+
+        Args:
+            i: Index of the fitted curve.
+            extension: Extensions (nm); None: the curve's data points.
+
+        Returns:
+            A numpy array of forces (pN), of the shape of the extensions.
+        """
         b = self.batch
         x = b.extension[i] if extension is None else jnp.asarray(extension, dtype=float)
         la = jnp.asarray(self.available_lengths[i])
@@ -186,6 +217,42 @@ def fit_afm(
     `available` False (a Hessian, sandwich or bootstrap about a point that is not the
     optimum says nothing about them); the bootstrap and the cross-validation, refits from
     that point, are then skipped (noted in the report).
+
+    Args:
+        curves: `AFMCurve`s (with `peaks`), or raw curves or `PreparedCurve`s
+            (peaks=None).
+        peaks: Per curve, the rupture extensions (nm, increasing; the last the
+            detachment); None: from preprocessing.
+        start: Initial parameters; None: the paper's (formation off).
+        speed: Pulling speed (nm/s) where a curve does not say; > 0.
+        noise: σ of the force noise (pN), > 0; None: estimated per curve.
+        bounds: Bounds of global parameters, merged into the defaults
+            (`DEFAULT_BOUNDS`).
+        fit_from: nm; points at smaller extension are left out.
+        tail: nm past the last rupture kept in the loss.
+        spring_in_series: Include each curve's cantilever in the loading rate.
+        max_iter: Trial steps (Newton) or iterations (L-BFGS) per stage.
+        gtol: Stop at a scaled gradient below this.
+        method: "newton" or "lbfgs" (variant "shared" only).
+        points: "curve" or "branches" (prepared curves only).
+        variant: "shared", "offset", "hierarchical" or "hierarchical+offset".
+        uncertainty: "sandwich", "hessian" or "bootstrap".
+        n_bootstrap: Bootstrap resamples (>= 2 with "bootstrap").
+        cv_folds: 0 (off) or K >= 2 folds of the cross-validation.
+        seed: Random numbers of the folds and the bootstrap.
+        progress: False, True (messages on stderr) or a callable taking each message.
+
+    Returns:
+        The `AFMFitResult`, its report included.
+
+    Raises:
+        RuntimeError: float64 is not enabled.
+        ValueError: an option is out of its choices (`method`, `variant`, "lbfgs" with
+            a variant other than "shared", `uncertainty`, `n_bootstrap`, `cv_folds`,
+            `points`, "branches" with `peaks`), no curves, peak lists not one per
+            curve, invalid peaks, `speed` or `noise` not > 0, or bounds for unknown
+            parameters.
+        TypeError: a curve is not an `AFMCurve` or `PreparedCurve`.
     """
     require_x64()
     say = _progress_writer(progress)

@@ -731,6 +731,18 @@ def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
     Text files are told apart by content (JPK header, CSV header, else Fodis
     columns); other suffixes go through afmformats (extra `afm`). In a directory
     only files with a suffix of TEXT_SUFFIXES or VENDOR_SUFFIXES are read.
+
+    Args:
+        path: A file, a directory, or an iterable of files and directories.
+
+    Returns:
+        The `AFMCurve`s of every file, in order (a file may hold several).
+
+    Raises:
+        FileNotFoundError: a path does not exist.
+        ValueError: a directory holds no curve files, or a file is empty or cannot
+            be read as a curve.
+        ImportError: a vendor file needs afmformats, which is not installed.
     """
     if isinstance(path, (str, os.PathLike)):
         p = pathlib.Path(path)

@@ -56,6 +56,13 @@ class EventLog(eqx.Module):
         """Events as 1-D numpy arrays sorted by time: time, extension, force, kind, polymer.
 
         kind is "sacrificial" or "end".
+
+        Returns:
+            A dict of 1-D numpy arrays: "time" (s), "extension" (nm), "force" (pN),
+            "kind" ("sacrificial" or "end") and "polymer" (the slot index).
+
+        Raises:
+            ValueError: the log is batched (its time array is not [P, N+1]).
         """
         t = np.asarray(self.time)
         if t.ndim != 2:
