@@ -35,6 +35,9 @@ plugins:
           paths: [.]
           options:
             docstring_style: google
+            # argument types are in the signatures (or the prose: units and shapes)
+            docstring_options:
+              warn_missing_types: false
             show_root_heading: true
             show_root_full_path: false
             show_source: false
