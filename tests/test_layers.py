@@ -123,7 +123,8 @@ def test_layer_exists(name):
     assert name == "base" or (PACKAGE / name / "__init__.py").exists()
 
 
-#: a function may be longer than this only with a comment `# long: <reason>` on its def line
+#: a function's code (its docstring left out) may be longer than this only with a comment
+#: `# long: <reason>` on its def line
 MAX_FUNCTION_LINES = 100
 
 
@@ -134,6 +135,9 @@ def test_functions_do_one_job():
         for node in ast.walk(ast.parse("\n".join(lines))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = node.end_lineno - node.lineno + 1
+                first = node.body[0]
+                if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                    n -= first.end_lineno - first.lineno + 1  # the docstring is no code
                 if n > MAX_FUNCTION_LINES and "# long:" not in lines[node.lineno - 1]:
                     long.append(f"{m}.{node.name}: {n} lines (line {node.lineno})")
     assert not long, f"functions over {MAX_FUNCTION_LINES} lines:\n" + "\n".join(long)
