@@ -2,24 +2,12 @@
 
 import os
 import pathlib
-import shutil
-import tempfile
 
 import jax
 import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-
-#: one compilation cache for the whole test run, shared by the xdist workers (named
-#: for the controller's process), so a chain program that tests in both workers compile
-#: is compiled once; a cache the caller configured is left alone, and the run's folder is
-#: removed at its end
-RUN_CACHE = pathlib.Path(tempfile.gettempdir()) / (
-    f"sbhl-test-xla-{os.getppid() if os.environ.get('PYTEST_XDIST_WORKER') else os.getpid()}"
-)
-if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    jax.config.update("jax_compilation_cache_dir", str(RUN_CACHE))
 
 import sbhl_jax as sb  # noqa: E402
 
@@ -99,10 +87,3 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "fit_scale" in item.keywords:
             item.add_marker(skip)
-
-
-def pytest_sessionfinish(session, exitstatus):
-    """The run's compilation cache goes when the run ends (in the controller, after every
-    worker: a worker has PYTEST_XDIST_WORKER set)."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        shutil.rmtree(RUN_CACHE, ignore_errors=True)
