@@ -56,7 +56,7 @@ def afm_dir():
     return AFM_DIR
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")  # the whole tests folder
 def subprocess_env(tmp_path_factory):
     """Environment for tests that run the package in a subprocess: this checkout on the path,
     and one JAX compilation cache shared by those subprocesses, so each program compiles once."""
