@@ -183,7 +183,7 @@ def test_levels_compile_side_by_side_from_the_states_own():
         narrowed = eqx.tree_at(lambda s: s.level, state, jnp.asarray(1, state.level.dtype))
         compiled = programs.compile_levels(narrowed, tables, cfg, 50, pool)
         assert sorted(compiled) == [1, 2]
-        out = compiled[1].result()(narrowed, tables, cfg)
+        out = compiled[1].result()(narrowed, tables, cfg, n_trials=50)
     ref = programs.quasistatic_chunk(narrowed, tables, cfg, n_trials=50, level=1)
     np.testing.assert_array_equal(out.block_detach_time, ref.block_detach_time)
     assert int(out.n_trials) == int(ref.n_trials)

@@ -59,6 +59,7 @@ from .stepping import (
     conclude,
     detach_times,
     empty_outputs,
+    fresh_tally,
     kinetics_trial,
     record_if_due,
     tally,
@@ -276,13 +277,8 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
             if p.max_duration is None
             else jnp.minimum(qs.t + p.max_duration, config.loading.duration),
         ),
-        n_trials=jnp.asarray(0, jnp.int32),
-        n_accepted=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
-        rejections=jnp.zeros((6,), jnp.int32),
-        result=jnp.asarray(int(RESULTS.successful), jnp.int32),
-        fail_time=jnp.asarray(jnp.nan, dtype),
-        fail_block=jnp.asarray(-1, jnp.int32),
+        **fresh_tally(6, dtype),
         n_out=jnp.asarray(0, jnp.int32),
         t_out=qs.t - 2 * p.output_interval,  # the first accepted step is recorded
         dt_out=jnp.asarray(p.output_interval, dtype),
@@ -495,9 +491,10 @@ def _thin_when_full(out, n_out, dt_out, rows: int) -> dict:
     }
 
 
-def run_chunk(state: DynState, tables: BondTables, config, n_trials: int) -> DynState:
-    """Advance at most `n_trials` dynamic trial steps, or to the end of the phase."""
-    stop_at = state.n_trials + n_trials
+def run_chunk(state: DynState, tables: BondTables, config, n_trials) -> DynState:
+    """Advance at most `n_trials` (an int or a traced integer) dynamic trial steps, or to
+    the end of the phase."""
+    stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
 
     def cond(s):
         return running(s, config) & (s.n_trials < stop_at)

@@ -49,6 +49,7 @@ from .stepping import (
     conclude,
     detach_times,
     empty_outputs,
+    fresh_tally,
     kinetics_trial,
     record,
     record_if_due,
@@ -179,14 +180,9 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         dissipated_relaxation=zero,
         n_attached=jnp.sum(bonds.attached, dtype=jnp.int32),
         block_detach_time=jnp.where(attached_per_block(bonds, tables) == 0, zero, jnp.nan),
-        n_trials=jnp.asarray(0, jnp.int32),
-        n_accepted=jnp.asarray(0, jnp.int32),
         n_forced=jnp.asarray(0, jnp.int32),
         n_newton=jnp.asarray(0, jnp.int32),
-        rejections=jnp.zeros((5,), jnp.int32),
-        result=jnp.asarray(int(RESULTS.successful), jnp.int32),
-        fail_time=jnp.asarray(jnp.nan, dtype),
-        fail_block=jnp.asarray(-1, jnp.int32),
+        **fresh_tally(5, dtype),
         n_out=jnp.asarray(1, jnp.int32),
         out=out,
         jumps=_init_jumps(config.dynamic.runaway_window, dtype),
@@ -424,9 +420,10 @@ def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) ->
 
 
 def run_chunk(
-    state: QSState, tables: BondTables, config: ChainConfig, n_trials: int, level=None
+    state: QSState, tables: BondTables, config: ChainConfig, n_trials, level=None
 ) -> QSState:
-    """Advance at most `n_trials` trial steps, or to the end of the run.
+    """Advance at most `n_trials` trial steps (an int or a traced integer), or to the end
+    of the run.
 
     `level` (static): the steps work on the first `column_levels(...)[level]` polymer
     columns only, and the chunk also ends as soon as the attached polymers fit a
@@ -434,7 +431,7 @@ def run_chunk(
     whatever the chunk size, so the numbers do not depend on it). None: every column,
     never ending early (batches under vmap, whose runs narrow at different steps).
     """
-    stop_at = state.n_trials + n_trials
+    stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
     width = None if level is None else column_levels(tables, config)[level]
 
     def cond(s):

@@ -211,6 +211,20 @@ def detach_times(state: ChainState, accepted, attached_per_block, t_detach):
     return jnp.where(new, t_detach, state.block_detach_time)
 
 
+def fresh_tally(n_causes: int, dtype) -> dict:
+    """The trial counters and result of a stepper that has not stepped yet: no trials,
+    no rejections (`n_causes` of them, the length of `ChainState.rejections`), the
+    result successful, no failure time or block."""
+    return {
+        "n_trials": jnp.asarray(0, jnp.int32),
+        "n_accepted": jnp.asarray(0, jnp.int32),
+        "rejections": jnp.zeros((n_causes,), jnp.int32),
+        "result": jnp.asarray(int(RESULTS.successful), jnp.int32),
+        "fail_time": jnp.asarray(jnp.nan, dtype),
+        "fail_block": jnp.asarray(-1, jnp.int32),
+    }
+
+
 def tally(state: ChainState, accepted, causes: Sequence) -> dict:
     """The trial counters after one more trial: `n_trials`, `n_accepted` and
     `rejections`, where a rejected step counts under every one of `causes` (bools, in

@@ -73,9 +73,7 @@ def _parse_param(text):
 def _value_configs(base, name, values):
     """Every value's config, built (and checked) before any run starts."""
     configs = [
-        runfile.apply(
-            base, runfile.parse_set(f"{name}={runfile._toml_value(v)}"), f"--param {name}={v}"
-        ).resolved()
+        runfile.apply(base, runfile.set_table(name, v), f"--param {name}={v}").resolved()
         for v in values
     ]
     refuse_unused_max_steps(base)

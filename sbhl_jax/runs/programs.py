@@ -49,11 +49,12 @@ def _setup(key, config):
 setup = jax.jit(_setup)
 
 
-#: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`
-quasistatic_chunk = jax.jit(quasistatic.run_chunk, static_argnames=("n_trials", "level"))
+#: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`.
+#: `n_trials` is traced (one program for every chunk size), `level` static.
+quasistatic_chunk = jax.jit(quasistatic.run_chunk, static_argnames=("level",))
 
 #: dynamic_chunk(state, tables, config, n_trials=...): `dynamic.run_chunk`
-dynamic_chunk = jax.jit(dynamic.run_chunk, static_argnames=("n_trials",))
+dynamic_chunk = jax.jit(dynamic.run_chunk)
 
 
 def _start_dynamic(state, tables, config):
@@ -83,7 +84,7 @@ def batch_setup(keys, config, config_axis):
     return jax.vmap(setup, in_axes=(0, config_axis))(keys, config)
 
 
-@functools.partial(jax.jit, static_argnames=("n_trials", "config_axis"))
+@functools.partial(jax.jit, static_argnames=("config_axis",))
 def batch_quasistatic_chunk(state, tables, config, n_trials, config_axis):
     # every column (level None): the runs of a batch narrow at different steps
     def one(s, t, c):
@@ -92,7 +93,7 @@ def batch_quasistatic_chunk(state, tables, config, n_trials, config_axis):
     return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
 
 
-@functools.partial(jax.jit, static_argnames=("n_trials", "config_axis"))
+@functools.partial(jax.jit, static_argnames=("config_axis",))
 def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
     def one(s, t, c):
         return dynamic.run_chunk(s, t, c, n_trials)
@@ -113,10 +114,16 @@ def shared_config_programs(config, n_trials):
     The batch programs above take the config as an argument; with its values folded in
     XLA orders some sums otherwise (differences of about 1e-12 of an array's scale), and
     an ensemble of one config gives the numbers of a vmap of that config's own program."""
+    qs_chunk = jax.jit(
+        jax.vmap(lambda s, t, n: quasistatic.run_chunk(s, t, config, n), in_axes=(0, 0, None))
+    )
+    dyn_chunk = jax.jit(
+        jax.vmap(lambda s, t, n: dynamic.run_chunk(s, t, config, n), in_axes=(0, 0, None))
+    )
     return (
         jax.jit(jax.vmap(lambda k: _setup(k, config))),
-        jax.jit(jax.vmap(lambda s, t: quasistatic.run_chunk(s, t, config, n_trials))),
-        jax.jit(jax.vmap(lambda s, t: dynamic.run_chunk(s, t, config, n_trials))),
+        lambda s, t: qs_chunk(s, t, n_trials),
+        lambda s, t: dyn_chunk(s, t, n_trials),
         jax.jit(jax.vmap(lambda s, t: _start_dynamic(s, t, config))),
     )
 
@@ -179,7 +186,7 @@ def narrowing_chunk(tables, config, chunk_size, compiled=None):
     def chunk(state):
         level = int(state.level)
         if compiled is not None and level in compiled:
-            return compiled[level].result()(state, tables, config)
+            return compiled[level].result()(state, tables, config, n_trials=chunk_size)
         return quasistatic_chunk(state, tables, config, n_trials=chunk_size, level=level)
 
     return chunk

@@ -257,11 +257,16 @@ def parse_set(item: str) -> dict:
     name, sep, value = item.partition("=")
     if not sep or not name.strip():
         raise ConfigError(f"--set {item!r}: expected section.key=value")
-    parts = name.strip().split(".")
-    if len(parts) > 2:
+    if len(name.strip().split(".")) > 2:
         raise ConfigError(f"--set {item!r}: expected section.key=value")
-    v = parse_value(value.strip())
-    return {parts[0]: {parts[1]: v}} if len(parts) == 2 else {parts[0]: v}
+    return set_table(name, parse_value(value.strip()))
+
+
+def set_table(name: str, value) -> dict:
+    """`section.key` (or a top-level `key`) and its value as a nested table, as `apply`
+    takes it."""
+    parts = name.strip().split(".")
+    return {parts[0]: {parts[1]: value}} if len(parts) == 2 else {parts[0]: value}
 
 
 def build(kind: str, name: str = "paper", files=(), sets=()):
