@@ -142,9 +142,12 @@ class AFMFitResult:
         x = b.extension[i] if extension is None else jnp.asarray(extension, dtype=float)
         la = jnp.asarray(self.available_lengths[i])
         xr = jnp.asarray(self.rupture_extensions[i])
-        f = model_force(x, la, xr, jnp.ones(la.shape, bool), self.curve_params(i))
+        f = _model_force(x, la, xr, jnp.ones(la.shape, bool), self.curve_params(i))
         off = 0.0 if self.offsets is None else float(self.offsets[i])
         return np.asarray(f) + off
+
+
+_model_force = jax.jit(model_force)  # one program, not one per operation
 
 
 def _progress_writer(progress):

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -207,8 +208,16 @@ def _contour_lengths(extension, force, settings):
     params = PolymerParams(
         kT=settings.kT, persistence_length=settings.persistence_length, z_reg=0.9999
     )
-    z = np.asarray(wlc_extension(jnp.asarray(force, dtype=float), 1.0, params), dtype=float)
+    # padded to a power of two: one compiled program for every curve of about that length,
+    # not one per length (an eager call compiles each of its operations for each length)
+    n = force.size
+    padded = np.zeros(1 << max(n - 1, 1).bit_length())
+    padded[:n] = force
+    z = np.asarray(_wlc_extension(jnp.asarray(padded), 1.0, params), dtype=float)[:n]
     return extension / z
+
+
+_wlc_extension = jax.jit(wlc_extension)
 
 
 def smoothed(extension, force, settings: Preprocessing = Preprocessing()):

@@ -21,6 +21,9 @@ from ..polymer.wlc import wlc_force
 from .curves import AFMCurve
 from .losses import bond_hazards, predicted_ruptures
 
+#: one program for a whole batch of curves (eager calls compile each operation per shape)
+_wlc_force = jax.jit(wlc_force)
+
 
 def synthetic_curves(
     key,
@@ -53,23 +56,28 @@ def synthetic_curves(
         sel = np.arange(n_curves) % len(speeds) == j
         ev[sel] = np.asarray(res.events.extension)[sel]
     rng = np.random.default_rng(np.asarray(jax.random.key_data(k_noise)).ravel()[-1])
-    curves, peaks, early = [], [], 0
+    # every curve's points on one grid, their forces in one call (one compiled program,
+    # not one per curve length); curve i keeps the first len(x_i) points
+    grid = np.arange(spacing, np.nanmax(ev[:, -1]) + tail, spacing)
+    peaks = []
+    la = np.empty((n_curves, grid.size))
     for i in range(n_curves):
-        x_end = ev[i, -1]
         loops = ev[i, :-1]
-        released = loops[np.isfinite(loops) & (loops < x_end)]
-        early += released.size < n_bonds
-        p = np.concatenate([np.sort(released), [x_end]])
-        x = np.arange(spacing, x_end + tail, spacing)
+        released = loops[np.isfinite(loops) & (loops < ev[i, -1])]
+        peaks.append(np.concatenate([np.sort(released), [ev[i, -1]]]))
+        la[i] = table[i, np.minimum(np.searchsorted(peaks[i], grid, side="left"), n_bonds)]
+    force = np.asarray(_wlc_force(np.broadcast_to(grid, la.shape), la, params))
+    curves, early = [], 0
+    for i, p in enumerate(peaks):
+        early += p.size - 1 < n_bonds
+        x = np.arange(spacing, p[-1] + tail, spacing)
         seg = np.searchsorted(p, x, side="left")
-        la = table[i, np.minimum(seg, n_bonds)]
-        f = np.where(seg < p.size, np.asarray(wlc_force(x, la, params)), 0.0)
+        f = np.where(seg < p.size, force[i, : x.size], 0.0)
         f = f + noise * rng.standard_normal(x.shape)
         v = speeds[i % len(speeds)]
         curves.append(
             AFMCurve(extension=x, force=f, name=f"synthetic-{i:03d}", source="synthetic", speed=v)
         )
-        peaks.append(p)
     return curves, peaks, {"early_detachment": int(early), "available_lengths": table}
 
 
