@@ -379,3 +379,20 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     )  # fmt: skip
     assert np.all(np.isfinite(np.asarray(st.theta_l))) and np.isfinite(float(st.theta_g[0]))
     assert np.all(np.asarray(st.theta_l) <= np.asarray(hi_l) + 1e-12)
+
+
+@pytest.mark.parametrize(
+    "curves,says",
+    [
+        (["x.txt"], "curves[0] is 'x.txt' (a str)"),
+        ([1.0], "curves[0] is 1.0 (a float)"),
+        ([None], "curves[0] is None (a NoneType)"),
+        (np.zeros((2, 3)), "got a NumPy array"),
+        ("curves.txt", "got one str"),
+    ],
+)
+def test_items_that_are_not_curves_are_a_type_error_before_any_work(curves, says):
+    for call in (sb.fit_afm, sb.afm.prepare_curves):
+        with pytest.raises(TypeError, match="sb.load_afm") as err:
+            call(curves)
+        assert says in str(err.value), str(err.value)

@@ -437,6 +437,34 @@ def test_bruker_text_export_with_unit_header(afm_dir):
     assert 100.0 < curve.force[far].max() < 150.0
 
 
+@pytest.mark.parametrize(
+    "header,encoding,sep,length,force",
+    [
+        ("\u00b5m\tnN", "latin-1", "\t", 1e3, 1e3),  # NanoScope: "µm" as the byte 0xB5
+        ("  \u00b5m   \u00b5N  ", "utf-8", "   ", 1e3, 1e6),  # UTF-8 µ, padded with spaces
+        ("\u03bcm  pN", "utf-8", "  ", 1e3, 1.0),  # the Greek letter mu
+        ("um\tnN", "ascii", "\t", 1e3, 1e3),
+        ("pm  uN", "ascii", " ", 1e-3, 1e6),
+        ("nm\tpN", "latin-1", " \t ", 1.0, 1.0),
+    ],
+)
+def test_unit_header_in_any_encoding_separator_and_padding(
+    tmp_path, header, encoding, sep, length, force
+):
+    """A units text export reads whatever its header's encoding (Latin-1 or UTF-8 µ, "um"),
+    column separator or padding, converted to nm and pN."""
+    x = np.linspace(0.0, 0.3, 200)  # in the file's length unit
+    f = 0.05 * np.sin(40.0 * x) - 0.5 * (x < 0.01)  # in its force unit; the contact presses
+    rows = [f"  {a:.6f}{sep}{b:.6f}  " for a, b in zip(x, f, strict=True)]
+    path = tmp_path / "nanoscope.txt"
+    path.write_bytes(("\n".join([header, *rows]) + "\n").encode(encoding))
+    (curve,) = sb.load_afm(path)
+    assert curve.metadata["format"] == "units"
+    assert curve.metadata["force_sign_flipped"] is False
+    np.testing.assert_allclose(curve.extension, np.round(x, 6) * length, rtol=1e-12)
+    np.testing.assert_allclose(curve.force, np.round(f, 6) * force, rtol=1e-12, atol=1e-9)
+
+
 def test_implausible_magnitudes_name_the_unit_mistake(tmp_path, afm_dir):
     path = afm_dir / "bruker" / "Bruker_extracted_file1.txt"
     if not path.exists():

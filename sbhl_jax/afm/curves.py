@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import numpy as np
 
@@ -48,3 +49,23 @@ class AFMCurve:
 
     def __len__(self) -> int:
         return int(self.extension.shape[0])
+
+
+def check_curve_list(owner: str, curves, allowed: tuple = (AFMCurve,)) -> list:
+    """`curves` as a list, or TypeError naming the first item that is not one of `allowed`
+    (a path, a number, an array, None: what to do instead is in the message)."""
+    names = " or ".join(cls.__name__ for cls in allowed)
+    hint = "; load files with sb.load_afm(path)"
+    if isinstance(curves, str | bytes | pathlib.PurePath) or isinstance(curves, allowed):
+        raise TypeError(
+            f"{owner}: curves must be a list of {names}, got one {type(curves).__name__}{hint}"
+        )
+    if isinstance(curves, np.ndarray):
+        raise TypeError(f"{owner}: curves must be a list of {names}, got a NumPy array{hint}")
+    curves = list(curves)
+    for i, c in enumerate(curves):
+        if not isinstance(c, allowed):
+            raise TypeError(
+                f"{owner}: curves[{i}] is {c!r:.60} (a {type(c).__name__}), not an {names}{hint}"
+            )
+    return curves

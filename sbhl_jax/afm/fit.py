@@ -37,7 +37,7 @@ import numpy as np
 from .._validation import require_x64
 from ..params import PolymerParams
 from .covariance import covariance_from_hessians, sandwich_covariance, uncertainty_table
-from .curves import AFMCurve
+from .curves import AFMCurve, check_curve_list
 from .losses import model_force
 from .newton import RESULTS
 from .preprocess import PreparedCurve, branch_points, prepare_curve
@@ -344,7 +344,7 @@ def _prepare_inputs(curves, peaks, points, say):
     are not `PreparedCurve`s already, and the peaks, noise σ and (points="branches")
     the samples of the rising branches are theirs.
     """
-    curves = list(curves)
+    curves = check_curve_list("fit_afm", curves, (AFMCurve, PreparedCurve))
     if not curves:
         raise ValueError("fit_afm: no curves given")
     if points not in ("curve", "branches"):
@@ -364,11 +364,8 @@ def _prepare_inputs(curves, peaks, points, say):
         curve_noise = [pc.noise for pc in prepared]
         if points == "branches":
             curve_points = [branch_points(pc) for pc in prepared]
-    for i, c in enumerate(curves):
-        if not isinstance(c, AFMCurve):
-            raise TypeError(
-                f"fit_afm: curves[{i}] is a {type(c).__name__}, not an AFMCurve or PreparedCurve"
-            )
+    if peaks is not None and any(isinstance(c, PreparedCurve) for c in curves):
+        raise TypeError("fit_afm: with peaks given, curves must be AFMCurves, not PreparedCurves")
     if len(peaks) != len(curves):
         raise ValueError(f"fit_afm: {len(peaks)} peak lists for {len(curves)} curves")
     return curves, peaks, curve_noise, curve_points

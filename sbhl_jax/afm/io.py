@@ -93,14 +93,22 @@ def _read_lines(path):
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
-    with open(path, "rb") as fh:
-        if b"\x00" in fh.read(4096):  # text exports hold no NUL byte; binaries nearly always do
-            raise ValueError(
-                f"{path}: a binary file, not a text export (vendor binaries need their own "
-                f"suffix: {', '.join(VENDOR_SUFFIXES)})"
-            )
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        return path, fh.read().splitlines()
+    raw = path.read_bytes()
+    if b"\x00" in raw[:4096]:  # text exports hold no NUL byte; binaries nearly always do
+        raise ValueError(
+            f"{path}: a binary file, not a text export (vendor binaries need their own "
+            f"suffix: {', '.join(VENDOR_SUFFIXES)})"
+        )
+    return path, _decode(raw).splitlines()
+
+
+def _decode(raw: bytes) -> str:
+    """A text export's bytes as text: UTF-8, else Latin-1 (NanoScope writes "µm" as the
+    single byte 0xB5; every byte is a Latin-1 character, so this never fails)."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
 
 
 def load_fodis(path) -> list[AFMCurve]:
@@ -596,8 +604,8 @@ def load_jpk_force(path) -> AFMCurve:
 
 def _sniff(path, lines_to_read=100):
     """'jpk', 'csv', 'units' or 'fodis' from a text file's first lines."""
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        head = [fh.readline() for _ in range(lines_to_read)]
+    with open(path, "rb") as fh:
+        head = _decode(b"".join(fh.readline() for _ in range(lines_to_read))).splitlines(True)
     for line in head:
         s = line.strip()
         if s.startswith("# TEXT EXPORT") or s.startswith("# segmentIndex"):

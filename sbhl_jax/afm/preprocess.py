@@ -36,7 +36,7 @@ import numpy as np
 from .._validation import require_x64
 from ..params import PolymerParams
 from ..polymer.wlc import wlc_extension
-from .curves import AFMCurve
+from .curves import AFMCurve, check_curve_list
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,6 +294,10 @@ def _contact_extension(x, f0, c, noise, settings):
 def prepare_curve(curve: AFMCurve, settings: Preprocessing = Preprocessing()) -> PreparedCurve:
     """Baseline, contact point and rupture peaks of one retraction curve (steps 1-4)."""
     require_x64()  # the WLC inversion runs in JAX
+    if not isinstance(curve, AFMCurve):
+        raise TypeError(
+            f"prepare_curve: {curve!r:.60} (a {type(curve).__name__}) is not an AFMCurve"
+        )
     _check_curve(curve, settings)
     x = curve.extension
     x_far = x.max() - settings.far_fraction * (x.max() - x.min())
@@ -359,7 +363,7 @@ def rupture_extensions(curve: AFMCurve, settings: Preprocessing = Preprocessing(
 def prepare_curves(curves, settings: Preprocessing = Preprocessing()) -> PreparedSet:
     """Prepare each curve; a curve without peaks is skipped with a warning and counted."""
     kept, skipped = [], []
-    for curve in curves:
+    for curve in check_curve_list("prepare_curves", curves):
         prepared = prepare_curve(curve, settings)
         if len(prepared.peaks) == 0:
             warnings.warn(
