@@ -170,7 +170,7 @@ def test_load_afm_directory_list_and_missing_extra(tmp_path, monkeypatch):
     _write_fodis(tmp_path / "a.txt", [_curve(10, 0), _curve(10, 1)])
     x, f = _curve(12, 3)
     _write_jpk(tmp_path / "b.txt", [("extend", x, f), ("retract", x, f)])
-    save_csv(sb.AFMCurve(x, f, name="c"), tmp_path / "c.csv")
+    save_csv(sb.AFMCurve(*_curve(12, 4), name="c"), tmp_path / "c.csv")  # another measurement
     (tmp_path / "README.md").write_text("not a curve")
     (tmp_path / "plot.png").write_bytes(b"\x89PNG")
     curves = sb.load_afm(tmp_path)
@@ -537,3 +537,29 @@ def test_afmformats_errors_wrapped_without_its_traceback(tmp_path, capfd):
         with pytest.raises(ValueError, match=re.escape(f"{path}: afmformats cannot read it: ")):
             sb.load_afm(path)
     assert "Traceback" not in capfd.readouterr().err  # afmformats logs one unless silenced
+
+
+def test_one_measurement_in_two_formats_is_one_curve(afm_dir):
+    """A JPK text export beside its .jpk-force file: one measurement, read once (a
+    warning names both); duplicates="error" refuses, "keep" keeps both; other curves
+    are never taken for copies."""
+    text = [afm_dir / "fodis" / f"jpk-force-save-{n}.txt" for n in ("0441", "0446")]
+    native = [
+        afm_dir / "fodis" / "jpk-force" / f"force-save-{n}.jpk-force" for n in ("0446", "0502")
+    ]
+    with pytest.warns(
+        UserWarning, match=r"'force-save-0446' .* is the measurement of 'jpk-force-save-0446'"
+    ):
+        curves = sb.load_afm([*text, *native])
+    assert [c.name for c in curves] == [
+        "jpk-force-save-0441",
+        "jpk-force-save-0446",
+        "force-save-0502",
+    ]
+    with pytest.raises(ValueError, match="read twice"):
+        sb.load_afm([*text, *native], duplicates="error")
+    assert len(sb.load_afm([*text, *native], duplicates="keep")) == 4
+    with pytest.raises(ValueError, match="duplicates must be one of"):
+        sb.load_afm(text, duplicates="first")
+    # the 104 CNGA1 curves of one file are 104 measurements
+    assert len(sb.load_afm(afm_dir / "fodis" / "CNGA1_104_selected.txt", duplicates="error")) == 104

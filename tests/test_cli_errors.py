@@ -425,7 +425,8 @@ def test_fit_refuses_an_existing_folder(tmp_path, capsys):
 @pytest.mark.slow
 def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     """--max-iter 0: a warning, uncertainties unavailable, exit 3; the folder's unreadable
-    files are skipped with a warning each and counted in the report (--strict refuses)."""
+    files are skipped with a warning each and counted in the report, and a measurement
+    saved in two formats is fitted once (--strict refuses both)."""
     from sbhl_jax.afm import report as afm_report
 
     figures = []
@@ -436,6 +437,8 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     for name in ("0441", "0446"):  # temporary copies of the shared data, never in the repo
         src = afm_dir / "fodis" / f"jpk-force-save-{name}.txt"
         (folder / f"a{name}.txt").write_bytes(src.read_bytes())
+    native = afm_dir / "fodis" / "jpk-force" / "force-save-0446.jpk-force"
+    (folder / "d0446.jpk-force").write_bytes(native.read_bytes())  # a0446.txt's measurement
     (folder / "b_empty.txt").write_text("")
     _jpk_text(folder / "c_nan.txt", "nan")
     out = tmp_path / "fit"
@@ -445,6 +448,7 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     err = captured.err
     assert "Traceback" not in err
     assert err.count("warning: skipped unreadable file") == 2
+    assert "d0446.jpk-force) is the measurement of 'a0446'" in err and "kept once" in err
     for stage in ("preprocessing 2 curves", "stage 1", "stage 2", "report: residuals"):
         assert stage in err
     assert "loss" in err and "|scaled gradient|" in err
@@ -460,6 +464,8 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     ]
     assert "not converged" in captured.out and "| n/a |" in captured.out
     assert "2 unreadable file(s) skipped" in (out / "report.md").read_text()
+    assert report["n_duplicate_measurements"] == 1
+    assert "1 measurement(s) read twice, fitted once" in (out / "report.md").read_text()
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "not_converged" and info["kind"] == "fit"
     assert (out / "overlay.png").stat().st_size > 0
@@ -474,6 +480,12 @@ def test_unconverged_fit_of_a_folder(tmp_path, capsys, afm_dir, monkeypatch):
     assert cli.main(["fit", str(folder), "--strict", "--out", str(tmp_path / "strict")]) == 2
     line = one_error_line(capsys.readouterr().err, "fit")
     assert "b_empty.txt: empty file (--strict" in line
+    assert not (tmp_path / "strict").exists()
+    for f in ("b_empty.txt", "c_nan.txt"):
+        (folder / f).unlink()
+    assert cli.main(["fit", str(folder), "--strict", "--out", str(tmp_path / "strict")]) == 2
+    line = one_error_line(capsys.readouterr().err, "fit")
+    assert "read twice (--strict: each measurement once)" in line
     assert not (tmp_path / "strict").exists()
     # the existing output folder needs --overwrite
     assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 2

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
+import warnings
 import zipfile
 from collections.abc import Iterable
 
@@ -733,25 +734,83 @@ def curve_files(directory) -> list[pathlib.Path]:
     )
 
 
-def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
+def load_afm(path: str | os.PathLike | Iterable, *, duplicates: str = "drop") -> list[AFMCurve]:
     """Curves from a file, a directory (its curve files, sorted, not recursing) or a list.
 
     Text files are told apart by content (JPK header, CSV header, else Fodis
     columns); other suffixes go through afmformats (extra `afm`). In a directory
-    only files with a suffix of TEXT_SUFFIXES or VENDOR_SUFFIXES are read.
+    only files with a suffix of TEXT_SUFFIXES or VENDOR_SUFFIXES are read. One
+    measurement saved twice (a JPK text export beside its `.jpk-force` file) is one
+    curve, not two (`drop_duplicate_measurements`).
 
     Args:
         path: A file, a directory, or an iterable of files and directories.
+        duplicates: What to do with a measurement read twice: "drop" (keep the first,
+            warn naming both), "error" (ValueError naming both) or "keep".
 
     Returns:
         The `AFMCurve`s of every file, in order (a file may hold several).
 
     Raises:
         FileNotFoundError: a path does not exist.
-        ValueError: a directory holds no curve files, or a file is empty or cannot
-            be read as a curve.
+        ValueError: a directory holds no curve files, a file is empty or cannot
+            be read as a curve, a measurement is read twice with duplicates="error",
+            or `duplicates` is none of its choices.
         ImportError: a vendor file needs afmformats, which is not installed.
     """
+    if duplicates not in DUPLICATES:
+        raise ValueError(f"load_afm: duplicates must be one of {DUPLICATES}, got {duplicates!r}")
+    curves = _load_any(path)
+    if duplicates == "keep":
+        return curves
+    kept, dropped = drop_duplicate_measurements(curves)
+    for d in dropped:
+        message = f"{d['dropped']} is the measurement of {d['kept']}, read twice"
+        if duplicates == "error":
+            raise ValueError(message)
+        warnings.warn(f"{message}: kept once", stacklevel=2)
+    return kept
+
+
+#: `load_afm(duplicates=...)`
+DUPLICATES = ("drop", "error", "keep")
+
+#: Two curves are one measurement when every sample agrees within these (a JPK text
+#: export prints 8 digits: its samples differ from the .jpk-force file's by up to
+#: 5e-4 nm and 1e-4 pN; two measurements differ by their noise, tens of pN).
+SAME_MEASUREMENT_NM = 1e-2
+SAME_MEASUREMENT_PN = 1e-2
+
+
+def same_measurement(a: AFMCurve, b: AFMCurve) -> bool:
+    """True when `a` and `b` are one measurement read from two files: the same number
+    of samples, every extension within `SAME_MEASUREMENT_NM` and every force within
+    `SAME_MEASUREMENT_PN`."""
+    return (
+        len(a) == len(b)
+        and np.allclose(a.extension, b.extension, rtol=0.0, atol=SAME_MEASUREMENT_NM)
+        and np.allclose(a.force, b.force, rtol=0.0, atol=SAME_MEASUREMENT_PN)
+    )
+
+
+def drop_duplicate_measurements(curves) -> tuple[list, list[dict]]:
+    """(the curves with each measurement once, the first of its copies kept; one
+    {"kept", "dropped"} of the sources (or names) for each copy left out)."""
+    kept, dropped = [], []
+    for c in curves:
+        twin = next((k for k in kept if same_measurement(k, c)), None)
+        if twin is None:
+            kept.append(c)
+        else:
+            dropped.append({"kept": _where(twin), "dropped": _where(c)})
+    return kept, dropped
+
+
+def _where(curve: AFMCurve) -> str:
+    return f"{curve.name!r} ({curve.source})" if curve.source else repr(curve.name)
+
+
+def _load_any(path) -> list[AFMCurve]:
     if isinstance(path, (str, os.PathLike)):
         p = pathlib.Path(path)
         if p.is_dir():
@@ -762,4 +821,4 @@ def load_afm(path: str | os.PathLike | Iterable) -> list[AFMCurve]:
         if not p.exists():
             raise FileNotFoundError(f"{p}: no such file or directory")
         return _load_file(p)
-    return [c for item in path for c in load_afm(item)]
+    return [c for item in path for c in _load_any(item)]

@@ -317,6 +317,11 @@ def report_markdown(report: dict) -> str:
             f"- {report['n_unreadable']} unreadable file(s) skipped: "
             + "; ".join(f"{u['file']} ({u['error']})" for u in report["unreadable_files"])
         )
+    if report.get("n_duplicate_measurements"):
+        lines.append(
+            f"- {report['n_duplicate_measurements']} measurement(s) read twice, fitted once: "
+            + "; ".join(f"{d['dropped']} = {d['kept']}" for d in report["duplicate_measurements"])
+        )
     lines += [
         f"- curves: {report['n_fitted']} fitted, {report['n_skipped']} skipped (no peaks); "
         f"{report['n_peaks']} peaks; {report['n_parameters']} parameters",

@@ -12,7 +12,7 @@ import numpy as np
 from ..afm import VARIANTS, compare_variants, fit_afm, load_afm, prepare_curves
 from ..afm import report as afm_report  # through the module: tests replace plot_overlay there
 from ..afm.fit import UNCERTAINTY_METHODS
-from ..afm.io import TEXT_SUFFIXES, VENDOR_SUFFIXES, curve_files
+from ..afm.io import TEXT_SUFFIXES, VENDOR_SUFFIXES, curve_files, drop_duplicate_measurements
 from ..params import PolymerParams
 from ..study import rundir
 from .common import EXIT, CLIError, add_command, first_line
@@ -55,7 +55,8 @@ def add_parser(sub):
     p.add_argument(
         "--strict",
         action="store_true",
-        help="fail on an unreadable file in a folder (default: skip it with a warning)",
+        help="fail on an unreadable file in a folder, or on a measurement read twice (a JPK "
+        "text export beside its .jpk-force; default: skip it with a warning)",
     )
     p.add_argument("--quiet", action="store_true", help="no stage messages, no progress bar")
 
@@ -137,7 +138,7 @@ def _load_curves(args):
             raise CLIError(f"no such AFM file or folder: {f}")
         if not p.is_dir():
             try:
-                curves += load_afm(p)
+                curves += load_afm(p, duplicates="keep")
             except readable as err:
                 raise CLIError(first_line(err)) from None
             continue
@@ -149,7 +150,7 @@ def _load_curves(args):
             )
         for g in files:
             try:
-                curves += load_afm(g)
+                curves += load_afm(g, duplicates="keep")
             except readable as err:
                 if args.strict:
                     raise CLIError(f"{first_line(err)} (--strict: no file is skipped)") from None
@@ -159,7 +160,16 @@ def _load_curves(args):
         raise CLIError(
             f"no readable curves in {', '.join(args.files)} ({len(unreadable)} file(s) skipped)"
         )
-    return curves, unreadable
+    # one measurement saved in two formats (a JPK text export and its .jpk-force) is one curve
+    curves, duplicates = drop_duplicate_measurements(curves)
+    for d in duplicates:
+        if args.strict:
+            raise CLIError(
+                f"{d['dropped']} is the measurement of {d['kept']}, read twice "
+                "(--strict: each measurement once)"
+            )
+        warn(args, f"{d['dropped']} is the measurement of {d['kept']}, read twice: kept once")
+    return curves, unreadable, duplicates
 
 
 def _fit(args, curves):
@@ -236,7 +246,7 @@ def _replace_contents(folder: RunFolder):
 def run(args, argv):
     folder = RunFolder.checked(args, "fit", describe_run=False)
     out = folder.out
-    curves, unreadable = _load_curves(args)
+    curves, unreadable, duplicates = _load_curves(args)
     if args.max_curves is not None:
         curves = curves[: args.max_curves]
     folder.info = {
@@ -244,6 +254,7 @@ def run(args, argv):
         "files": args.files,
         "n_curves": len(curves),
         "unreadable_files": unreadable,
+        "duplicate_measurements": duplicates,
         "status": "running",
         **rundir.provenance(argv),
     }
@@ -251,6 +262,8 @@ def run(args, argv):
     report = fit.report
     report["n_unreadable"] = len(unreadable)
     report["unreadable_files"] = unreadable
+    report["n_duplicate_measurements"] = len(duplicates)
+    report["duplicate_measurements"] = duplicates
     _replace_contents(folder)
     afm_report.save_report(report, out)
     afm_report.plot_overlay(fit, path=out / "overlay.png")
