@@ -14,7 +14,6 @@ What a page's example reads is put where the page says it is, before the block r
   command.
 """
 
-import os
 import re
 import runpy
 import shlex
@@ -70,9 +69,7 @@ def test_examples_that_start_workers_are_guarded():
 
 
 def _lay_out_inputs(where, page, code, tmp_path):
-    """Make what the block reads, in `tmp_path`, and return the folder to run it in."""
-    work = tmp_path / "work"
-    work.mkdir()
+    """Make what the block reads, beside and in the working folder `tmp_path / "work"`."""
     if "../Fodis/" in code:
         if not AFM_DIR.is_dir():
             pytest.skip(f"{where} reads the Fodis curves; no copy at {AFM_DIR}")
@@ -85,20 +82,16 @@ def _lay_out_inputs(where, page, code, tmp_path):
             assert command in page.read_text(encoding="utf-8"), (
                 f"{where}: `{command}` not on the page"
             )
-            cwd = os.getcwd()
-            os.chdir(work)
-            try:
-                assert sbhl(shlex.split(command)[1:]) == 0
-            finally:
-                os.chdir(cwd)
-    return work
+            assert sbhl(shlex.split(command)[1:]) == 0  # in the test's working folder
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("where,page,code", BLOCKS, ids=[where for where, _, _ in BLOCKS])
 def test_example_runs(where, page, code, tmp_path, monkeypatch):
-    work = _lay_out_inputs(where, page, code, tmp_path)
+    work = tmp_path / "work"
+    work.mkdir()
     monkeypatch.chdir(work)
+    _lay_out_inputs(where, page, code, tmp_path)
     monkeypatch.setenv("MPLBACKEND", "Agg")
     script = work / "example.py"
     script.write_text(code, encoding="utf-8")

@@ -765,10 +765,9 @@ def load_afm(path: str | os.PathLike | Iterable, *, duplicates: str = "drop") ->
         return curves
     kept, dropped = drop_duplicate_measurements(curves)
     for d in dropped:
-        message = f"{d['dropped']} is the measurement of {d['kept']}, read twice"
         if duplicates == "error":
-            raise ValueError(message)
-        warnings.warn(f"{message}: kept once", stacklevel=2)
+            raise ValueError(read_twice(d))
+        warnings.warn(f"{read_twice(d)}: kept once", stacklevel=2)
     return kept
 
 
@@ -804,6 +803,11 @@ def drop_duplicate_measurements(curves) -> tuple[list, list[dict]]:
         else:
             dropped.append({"kept": _where(twin), "dropped": _where(c)})
     return kept, dropped
+
+
+def read_twice(duplicate: dict) -> str:
+    """What one entry of `drop_duplicate_measurements` says, as a line for the user."""
+    return f"{duplicate['dropped']} is the measurement of {duplicate['kept']}, read twice"
 
 
 def _where(curve: AFMCurve) -> str:

@@ -12,7 +12,13 @@ import numpy as np
 from ..afm import VARIANTS, compare_variants, fit_afm, load_afm, prepare_curves
 from ..afm import report as afm_report  # through the module: tests replace plot_overlay there
 from ..afm.fit import UNCERTAINTY_METHODS
-from ..afm.io import TEXT_SUFFIXES, VENDOR_SUFFIXES, curve_files, drop_duplicate_measurements
+from ..afm.io import (
+    TEXT_SUFFIXES,
+    VENDOR_SUFFIXES,
+    curve_files,
+    drop_duplicate_measurements,
+    read_twice,
+)
 from ..params import PolymerParams
 from ..study import rundir
 from .common import EXIT, CLIError, add_command, first_line
@@ -164,11 +170,8 @@ def _load_curves(args):
     curves, duplicates = drop_duplicate_measurements(curves)
     for d in duplicates:
         if args.strict:
-            raise CLIError(
-                f"{d['dropped']} is the measurement of {d['kept']}, read twice "
-                "(--strict: each measurement once)"
-            )
-        warn(args, f"{d['dropped']} is the measurement of {d['kept']}, read twice: kept once")
+            raise CLIError(f"{read_twice(d)} (--strict: each measurement once)")
+        warn(args, f"{read_twice(d)}: kept once")
     return curves, unreadable, duplicates
 
 
