@@ -35,6 +35,23 @@ def tree_allclose(a, b, *, rtol: float = 0.0, atol: float = 0.0, scale: float = 
         np.testing.assert_allclose(x, y, rtol=rtol, atol=tol, err_msg=where)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """One persistent compilation cache for all of a test run, in the run's temporary
+    folder: both xdist workers (they share the parent of their base folders), the `sbhl`
+    commands called in-process and their subprocesses find a program the other compiled,
+    and nothing is written to the user's own cache (~/.cache/sbhl-jax)."""
+    from sbhl_jax.runs import host
+
+    base = tmp_path_factory.getbasetemp()
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "xla-cache"
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SBHL_CACHE_DIR", str(folder))
+    host.enable_compilation_cache(folder)
+    yield folder
+    mp.undo()
+
+
 @pytest.fixture
 def params():
     return sb.PolymerParams()
