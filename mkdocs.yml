@@ -80,6 +80,7 @@ nav:
       - The paper's timing: model/timing.md
       - Runs on disk: model/runs.md
       - AFM curves and fitting: model/afm.md
+      - Derivatives: model/derivatives.md
   - API reference:
       - Polymer: api/polymer.md
       - Chain: api/chain.md

@@ -205,6 +205,7 @@ class Trial(eqx.Module):
     released_force: jax.Array  # pN, sum of force drops by events
     integration_error: jax.Array  # max trapezoid correction |g1 - g0| dt/2 without events
     dissipated: jax.Array  # pN·nm, energy released by the step's events
+    work_shift: jax.Array  # pN·nm, 0 with a tangent: the work's moving boundaries (see trial_step)
     n_events: jax.Array  # events applied
     n_regularised: jax.Array  # attached polymers past z_reg
     finite: jax.Array  # bool: all forces and integrals finite
@@ -543,6 +544,7 @@ class _Events(eqx.Module):
     released_events: jax.Array  # [E] pN, force drops f1 - f2
     released_force: jax.Array  # pN, their sum
     dissipated: jax.Array  # pN·nm, energy released
+    work_shift: jax.Array  # pN·nm, 0: the external work's moving-boundary term
     max_overshoot: jax.Array  # max I - θ (-inf if none)
     double_event: jax.Array  # bool: some polymer owed two sacrificial events
 
@@ -554,11 +556,28 @@ def _crossing(i0, i1, theta):
     return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
 
 
-def _apply_events(state, tables, dense: _Advance, slot, x, x0, active, lc, params, kernel):
+def _moving_boundary(v):
+    """Zero, with the tangent of `v` (MODEL.md, "Derivatives").
+
+    An event is applied at the end of the step it falls in, but it happened at the
+    interpolated crossing t*, and t* moves with the parameters. `v` is what the event's
+    lateness changes to first order (a rate or force jump times the time or extension
+    from t* to the step's end); adding `_moving_boundary(v)` to a quantity leaves its
+    value bit for bit and gives its derivative the moving-boundary term, as if the event
+    had been applied at t*."""
+    v = jnp.where(jnp.isfinite(v), v, 0.0)
+    return v - jax.lax.stop_gradient(v)
+
+
+def _apply_events(
+    state, tables, dense: _Advance, slot, x, x0, dt, active, lc, params, kernel, boundaries
+):
     """The work of a rupture, on the event slots `slot` ([E], P: none) alone: a sacrificial
     bond breaks (N_b -= 1, La += the next hidden loop, the integral reset, the next
     threshold), the end bond breaks (detached), the new force and rates, the force
-    drop, the dissipated energy W(x, La) - W(x, La'), and the log's crossings."""
+    drop, the dissipated energy W(x, La) - W(x, La'), and the log's crossings.
+    `boundaries` (static): add the derivatives' moving-boundary terms, which need the
+    step's length `dt` (s); without them the traced program is the primal's alone."""
     m = state.available_length.shape[0]
     valid = slot < m
 
@@ -586,28 +605,53 @@ def _apply_events(state, tables, dense: _Advance, slot, x, x0, active, lc, param
 
     e_released = jnp.where(e_any, e_f1 - f2, 0.0)
     released = jnp.sum(e_released)
+    frac_s = _crossing(e_is0, e_is, e_theta)
+    frac_e = _crossing(e_ie0, e_ie, e_theta_e)
+    x_s, x_e = e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)
+    # the derivatives' moving boundaries (values unchanged, see `_moving_boundary`): the
+    # energy released at the crossing x* rather than at the step's end (dW/dx = f, so
+    # the difference is the force drop times x* - x); the reset integral has run at the
+    # new rate since t*, and the end bond's at the new rate rather than the old
+    sg = jax.lax.stop_gradient
+    x_star = jnp.where(e_ev_e, x_e, x_s)
+    late_s = (1.0 - frac_s) * dt  # s from the loop's release to the step's end
+    dtype = e_is.dtype
+    g1_e = take(dense.rate_e).astype(dtype)
     u_old = wlc_energy(e_x, e_la, params)
     u_new = jnp.where(att_new, wlc_energy(e_x, la_new, params), 0.0)
-    dissipated = jnp.sum(jnp.where(e_any, u_old - u_new, 0.0))
+    released_energy = u_old - u_new
+    work_shift = jnp.zeros((), dtype)
+    if boundaries:
+        # the force drops at x* rather than at the step's end: the work done up to the step's
+        # end changes by the drop times x* - x, and so does the energy the event released
+        shift = jnp.where(e_any, _moving_boundary(sg(e_released) * (x_star - e_x)), 0.0)
+        released_energy = released_energy + shift
+        work_shift = jnp.sum(shift)
+    dissipated = jnp.sum(jnp.where(e_any, released_energy, 0.0))
     over = jnp.maximum(
         jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
     )
     max_overshoot = jnp.max(over, initial=-jnp.inf)
     double = jnp.any(e_ev_s & (nb_new > 0) & (e_is - e_theta >= e_theta_next))
-    frac_s = _crossing(e_is0, e_is, e_theta)
-    frac_e = _crossing(e_ie0, e_ie, e_theta_e)
+    integral_s = jnp.where(e_ev_s, 0.0, e_is)
+    integral_e = e_ie
+    if boundaries:
+        since_s = _moving_boundary(sg(g2_s.astype(dtype)) * late_s)
+        end_rate_jump = _moving_boundary(sg(g2_e.astype(dtype) - g1_e) * late_s)
+        integral_s = jnp.where(e_ev_s, since_s, e_is)
+        integral_e = e_ie + jnp.where(e_ev_s & att_new, end_rate_jump, 0.0)
     values = BondState(
         available_length=la_new,
         n_intact=nb_new,
         attached=att_new,
-        integral_s=jnp.where(e_ev_s, 0.0, e_is),
-        integral_e=e_ie,
+        integral_s=integral_s,
+        integral_e=integral_e,
         rate_s=g2_s,
         rate_e=g2_e,
         theta_now=jnp.where(e_ev_s, e_theta_next, e_theta),
         # [E, 2]: (sacrificial, end) crossing as a fraction of the step, and its extension
         event_time=jnp.stack([frac_s, frac_e], axis=-1),
-        event_extension=jnp.stack([e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)], -1),
+        event_extension=jnp.stack([x_s, x_e], -1),
     )
     return _Events(
         values=values,
@@ -618,6 +662,7 @@ def _apply_events(state, tables, dense: _Advance, slot, x, x0, active, lc, param
         released_events=e_released,
         released_force=released,
         dissipated=dissipated,
+        work_shift=work_shift,
         max_overshoot=max_overshoot,
         double_event=double,
     )
@@ -653,6 +698,7 @@ def trial_step(
     extension_start=None,
     precision: str = "float64",
     n_active: int | None = None,
+    boundaries: bool = False,
 ) -> Trial:
     """Advance the rate integrals over one step ending at `extension` (nm; scalar or [P]).
 
@@ -683,6 +729,9 @@ def trial_step(
             log's interpolation; None: `extension`.
         precision: "float64" or "mixed", as the state was made with.
         n_active: Static slot count P, a multiple of the block size; None: every slot.
+        boundaries: Static: give the derivatives the moving-boundary terms of events
+            applied at the step's end rather than at their crossings (MODEL.md,
+            "Derivatives"); the values are the same either way.
 
     Returns:
         A `Trial`: the candidate state (integrals and rates advanced, events not yet
@@ -712,7 +761,9 @@ def trial_step(
     active = state.attached & jnp.broadcast_to(loading, shape)
     dense = _advance(state, tables, x, active, dt, force, lc, params, kernel)
     found = event_slots(dense.event, c, budget)
-    ev = _apply_events(state, tables, dense, found.slots, x, x0, active, lc, params, kernel)
+    ev = _apply_events(
+        state, tables, dense, found.slots, x, x0, dt, active, lc, params, kernel, boundaries
+    )
     # the dense fields (integrals and rates) are the P advanced slots; the rest is the
     # state's. Events beyond the budgets are not applied: the candidate keeps their
     # integrals over threshold, so they fire next step
@@ -732,6 +783,7 @@ def trial_step(
         released_force=ev.released_force,
         integration_error=dense.integration_error,
         dissipated=ev.dissipated,
+        work_shift=ev.work_shift,
         n_events=jnp.sum(ev.hit_s, dtype=jnp.int32) + jnp.sum(ev.hit_e, dtype=jnp.int32),
         n_regularised=dense.n_regularised,
         finite=dense.finite,
@@ -806,7 +858,9 @@ def after_reads(accept, trial: Trial, *more):
     return accept & ~(total > jnp.inf)
 
 
-def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0):
+def commit(
+    state: BondState, trial: Trial, tables: BondTables, time, accept, dt=0.0, boundaries=False
+):
     """The new state: the trial's candidate with its events applied and logged, if `accept`.
 
     Dense arrays are selected by masking (over the trial's P advanced slots, in place);
@@ -822,6 +876,8 @@ def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=
         time: Time (s) at the step's end.
         accept: Bool scalar: apply the trial (False leaves `state` as it was).
         dt: Step length (s), for the log's interpolated crossing times.
+        boundaries: Static: the trial was made with `boundaries=True`; the end-bond
+            integrals of its event slots then carry their moving-boundary terms.
 
     Returns:
         The new `BondState`: where `accept`, the trial's integrals and rates, its
@@ -862,7 +918,11 @@ def commit(state: BondState, trial: Trial, tables: BondTables, time, accept, dt=
         n_intact=put(state.n_intact, ev.n_intact),
         attached=put(state.attached, ev.attached),
         integral_s=put(keep(cand.integral_s, state.integral_s), ev.integral_s),
-        integral_e=keep(cand.integral_e, state.integral_e),
+        integral_e=(
+            put(keep(cand.integral_e, state.integral_e), ev.integral_e)
+            if boundaries
+            else keep(cand.integral_e, state.integral_e)  # no event changes its value
+        ),
         rate_s=put(keep(cand.rate_s, state.rate_s), ev.rate_s),
         rate_e=put(keep(cand.rate_e, state.rate_e), ev.rate_e),
         theta_now=put(state.theta_now, ev.theta_now),

@@ -93,6 +93,8 @@ class PullResult(eqx.Module):
         force: [T] pN, summed over polymers, after the step's events.
         n_attached: [T] polymers still bound.
         dissipated: [T] pN·nm, cumulative energy released by ruptures.
+        work: [T] pN·nm, cumulative work of the pulling (trapezoid of the force over
+            each step, before its events).
         events: The per-polymer rupture log (`EventLog`).
         n_steps: Valid entries in the [T] arrays.
         n_trials: Trial steps, accepted and rejected.
@@ -106,6 +108,7 @@ class PullResult(eqx.Module):
     force: jax.Array  # [T] pN, summed over polymers, after the step's events
     n_attached: jax.Array  # [T] polymers still bound
     dissipated: jax.Array  # [T] pN·nm, cumulative energy released by ruptures
+    work: jax.Array  # [T] pN·nm, cumulative work done by the pulling
     events: EventLog
     n_steps: jax.Array  # valid entries in the [T] arrays
     n_trials: jax.Array  # trial steps, accepted and rejected
@@ -129,12 +132,15 @@ class _Carry(eqx.Module):
     n_forced: jax.Array
     n_reg: jax.Array
     dissipated: jax.Array
+    work: jax.Array
+    force: jax.Array  # pN, total force after the last accepted step's events
     result: jax.Array
     out_time: jax.Array
     out_extension: jax.Array
     out_force: jax.Array
     out_attached: jax.Array
     out_dissipated: jax.Array
+    out_work: jax.Array
     level: jax.Array  # index into the slot prefixes that hold every attached polymer
 
 
@@ -168,6 +174,7 @@ def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
     n_att0 = jnp.sum(bonds0.attached, dtype=jnp.int32)
     rates = jnp.abs(jnp.diff(protocol.extensions)) / jnp.diff(protocol.times)
     dt_cap = jnp.minimum(solver.dt_max, solver.max_displacement_step / jnp.max(rates))
+    dt_cap = jax.lax.stop_gradient(dt_cap)  # step control, not a function of the speed
 
     def buf(v, dt_=dtype):
         return jnp.zeros((n,), dt_).at[0].set(v)
@@ -183,25 +190,33 @@ def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
         n_forced=jnp.asarray(0, jnp.int32),
         n_reg=jnp.asarray(0, jnp.int32),
         dissipated=jnp.asarray(0.0, dtype),
+        work=jnp.asarray(0.0, dtype),
+        force=f0,
         result=jnp.asarray(int(RESULTS.successful), jnp.int32),
         out_time=buf(t0),
         out_extension=buf(x0),
         out_force=buf(f0),
         out_attached=buf(n_att0, jnp.int32),
         out_dissipated=buf(0.0),
+        out_work=buf(0.0),
         level=narrowest(bonds0.attached, prefixes),
     )
     return carry, dt_cap
 
 
-def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end):
+def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end, boundaries):
     """The loop body `body(carry, n_active)`: one trial step at the first `n_active`
     slots (a level's prefix), judged by the step controller, committed if accepted and
-    recorded in the outputs."""
+    recorded in the outputs. `boundaries`: `trial_step`'s moving-boundary terms."""
     n = solver.max_steps
 
     def body(c: _Carry, n_active: int):
-        t1 = jnp.minimum(c.t + c.dt, protocol.next_breakpoint(c.t))
+        # the step times are the controller's, not functions of the parameters (their
+        # derivatives would be step-control noise); a step that lands on a breakpoint of
+        # the protocol keeps the breakpoint's derivative, as the protocol moves it
+        t_next = jax.lax.stop_gradient(c.t + c.dt)
+        bp = protocol.next_breakpoint(c.t)
+        t1 = jnp.where(t_next < bp, t_next, bp)
         dt = t1 - c.t
         x1 = protocol(t1)
         trial = trial_step(
@@ -214,14 +229,16 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end):
             extension_start=c.x,
             precision=solver.precision,
             n_active=n_active,
+            boundaries=boundaries,
         )
         v = judge(trial, tables.max_event_blocks, solver)
         too_coarse = v.too_coarse
         at_floor = dt <= solver.dt_min
         accept = after_reads((~too_coarse | at_floor) & trial.finite, trial)
-        bonds = commit(c.bonds, trial, tables, t1, accept, dt)
+        bonds = commit(c.bonds, trial, tables, t1, accept, dt, boundaries)
         n_att = c.n_attached - jnp.sum(trial.hit_e, dtype=jnp.int32)
         diss = c.dissipated + trial.dissipated
+        work = c.work + 0.5 * (c.force + trial.force_before) * (x1 - c.x) + trial.work_shift
         i = jnp.where(accept, c.n_out, n)  # out-of-range index: the write is dropped
 
         def rec(buf, v):
@@ -243,7 +260,7 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end):
         return _Carry(
             t=t_new,
             x=jnp.where(accept, x1, c.x),
-            dt=next_dt(dt, v.used, accept, dt_cap, solver),
+            dt=jax.lax.stop_gradient(next_dt(dt, v.used, accept, dt_cap, solver)),
             bonds=bonds,
             n_attached=att_new,
             n_out=n_out,
@@ -251,12 +268,15 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end):
             n_forced=c.n_forced + (accept & too_coarse),
             n_reg=c.n_reg + jnp.where(accept, trial.n_regularised, 0),
             dissipated=jnp.where(accept, diss, c.dissipated),
+            work=jnp.where(accept, work, c.work),
+            force=jnp.where(accept, trial.force_after, c.force),
             result=result.astype(jnp.int32),
             out_time=rec(c.out_time, t1),
             out_extension=rec(c.out_extension, x1),
             out_force=rec(c.out_force, trial.force_after),
             out_attached=rec(c.out_attached, n_att),
             out_dissipated=rec(c.out_dissipated, diss),
+            out_work=rec(c.out_work, work),
             level=narrowest(bonds.attached, prefixes),
         )
 
@@ -289,6 +309,7 @@ def _result(c: _Carry, inverse, tables: BondTables, params: PolymerParams) -> Pu
         force=pad(c.out_force),
         n_attached=pad(c.out_attached),
         dissipated=pad(c.out_dissipated),
+        work=pad(c.out_work),
         events=_event_log(jax.tree.map(lambda a: a[inverse], c.bonds), tables, params),
         n_steps=c.n_out,
         n_trials=c.n_trials,
@@ -298,8 +319,16 @@ def _result(c: _Carry, inverse, tables: BondTables, params: PolymerParams) -> Pu
     )
 
 
-def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: SolverParams):
-    """The whole pull, one traced program: a `lax.while_loop` for each slot prefix."""
+def _run(
+    tables: BondTables,
+    params: PolymerParams,
+    protocol: Protocol,
+    solver: SolverParams,
+    boundaries: bool = False,
+):
+    """The whole pull, one traced program: a `lax.while_loop` for each slot prefix.
+    `boundaries` (static): the steps carry the derivatives' moving-boundary terms
+    (`trial_step`); the numbers are the same either way."""
     t0 = protocol.times[0]
     x0 = protocol(t0)
     # the run works on the slots sorted longest first, in a sequence of loops over
@@ -313,7 +342,7 @@ def _run(tables: BondTables, params: PolymerParams, protocol: Protocol, solver: 
     def cond(c: _Carry):
         return (c.t < t_end) & (c.n_attached > 0) & (c.result == RESULTS.successful)
 
-    body = _step_body(by_length, params, protocol, solver, dt_cap, prefixes, t_end)
+    body = _step_body(by_length, params, protocol, solver, dt_cap, prefixes, t_end, boundaries)
     c, bonds = carry, carry.bonds
     for k, p in enumerate(prefixes):
         c, bonds = _level_loop(c, bonds, k, p, cond, body)
@@ -340,9 +369,60 @@ def _event_log(bonds: BondState, tables: BondTables, params: PolymerParams) -> E
     return EventLog(time=t, extension=x, force=f)
 
 
-@jax.jit
-def _pull_jit(tables, params, protocol, solver):
+@eqx.filter_custom_jvp
+def _pull_program(tables, params, protocol, solver):
+    """`_run`, with the pathwise derivatives of MODEL.md's "Derivatives"."""
     return _run(tables, params, protocol, solver)
+
+
+def _none(x):
+    return x is None
+
+
+@_pull_program.def_jvp
+def _pull_program_jvp(primals, tangents):
+    """Tangents through the pull, expressed as J·t so that reverse mode can transpose them.
+
+    J is the Jacobian with respect to the perturbed inputs alone (the bond tables' lengths,
+    the polymer parameters, the protocol; never the solver's settings), one column per
+    perturbed number, computed by forward mode through the loop with the moving-boundary
+    terms (`_run(..., boundaries=True)`): k perturbed numbers cost one run carrying k
+    tangents, for `jax.jvp` and `jax.grad` alike. The values returned are those of the
+    plain program, bit for bit. Entries that did not happen (NaN in the event log) have
+    derivative 0."""
+    out = _run(*primals)
+    p_leaves, p_def = jax.tree.flatten(primals[:3], is_leaf=_none)
+    t_leaves = jax.tree.leaves(tangents[:3], is_leaf=_none)
+    idx = [i for i, t in enumerate(t_leaves) if t is not None]
+    if not idx:
+        return out, jax.tree.map(lambda _: None, out)
+    vals = [jnp.asarray(p_leaves[i]) for i in idx]
+
+    def run(*perturbed):
+        leaves = list(p_leaves)
+        for i, v in zip(idx, perturbed, strict=True):
+            leaves[i] = v
+        return _run(*jax.tree.unflatten(p_def, leaves), primals[3], boundaries=True)
+
+    sizes = [v.size for v in vals]
+    k, offsets = sum(sizes), np.cumsum([0, *sizes])
+    eye = jnp.eye(k, dtype=jnp.result_type(*vals))
+    basis = [
+        eye[:, o : o + n].reshape(k, *v.shape).astype(v.dtype)
+        for v, o, n in zip(vals, offsets, sizes, strict=False)
+    ]
+    jac = jax.vmap(lambda *b: jax.jvp(run, tuple(vals), b)[1])(*basis)
+    t_in = jnp.concatenate([jnp.ravel(t_leaves[i]) for i in idx]).astype(eye.dtype)
+
+    def contract(j, y):
+        if not jnp.issubdtype(jnp.result_type(y), jnp.floating):
+            return None
+        return jnp.tensordot(t_in, jnp.where(jnp.isfinite(y), j, 0.0), axes=1)
+
+    return out, jax.tree.map(contract, jac, out)
+
+
+_pull_jit = jax.jit(_pull_program)
 
 
 def pull(
@@ -363,6 +443,10 @@ def pull(
     constant-speed pull. The run stops at the protocol's end or when every
     polymer has detached. thresholds: "deterministic" (θ = 1, the paper) or
     "stochastic" (θ ~ Exp(1), needs `key`).
+
+    Differentiable (`jax.jvp`, `jax.jacfwd`, `jax.grad`) with respect to `params`, the
+    population's arrays, `speed` and `protocol`: the pathwise derivative under fixed
+    thresholds (MODEL.md, "Derivatives"); the values are the same either way.
 
     Args:
         population: The polymers (`Population`, shape [..., P]).
@@ -400,7 +484,7 @@ def pull(
             )
         k = int(res.n_steps)
         res = eqx.tree_at(
-            lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated),
+            lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work),
             res,
             (
                 res.time[:k],
@@ -408,6 +492,7 @@ def pull(
                 res.force[:k],
                 res.n_attached[:k],
                 res.dissipated[:k],
+                res.work[:k],
             ),
         )
     return res
