@@ -35,7 +35,7 @@ def tree_allclose(a, b, *, rtol: float = 0.0, atol: float = 0.0, scale: float = 
         np.testing.assert_allclose(x, y, rtol=rtol, atol=tol, err_msg=where)
 
 
-@pytest.fixture(scope="session", autouse=True)
+@pytest.fixture(scope="package", autouse=True)  # the whole tests folder
 def compilation_cache(tmp_path_factory):
     """One persistent compilation cache for all of a test run, in the run's temporary
     folder: both xdist workers (they share the parent of their base folders), the `sbhl`

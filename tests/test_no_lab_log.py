@@ -19,9 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PERIOD, TICKET = "ses" + "sion", "is" + "sue"
 
 PATTERNS = [
-    # a working period, numbered or not ("in <period> 8", "this <period>'s machine"); not
-    # pytest's fixture scope of that name, written as a quoted string
-    re.compile(rf"(?<![\"'])\b{PERIOD}s?\b", re.I),
+    # a working period, numbered or not ("in <period> 8", "this <period>'s machine")
+    re.compile(rf"\b{PERIOD}s?\b", re.I),
     # a ticket by number: "<ticket> 12", "<ticket>s 4 and 5", "<ticket> #12", "#12"
     re.compile(rf"\b{TICKET}s? #?\d+", re.I),
     re.compile(r"(?<![\w&/#])#\d+\b"),
@@ -88,7 +87,6 @@ def test_the_patterns_find_what_they_should_and_nothing_else():
         f"an {TICKET} with the solver",
         "colour '#'",
         "&#12;",
-        f'@pytest.fixture(scope="{PERIOD}")',
     ]
     for text in should:
         assert any(p.search(text) for p in PATTERNS), text

@@ -2,6 +2,8 @@
 `jax.grad` of functions of `sb.pull` against central differences with the same thresholds,
 at tolerances tight enough that the differences are not step-control noise."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,17 +13,7 @@ from conftest import tree_allclose
 import sbhl_jax as sb
 
 #: Every float field of `PolymerParams`; the speed comes after them.
-NAMES = (
-    "kT",
-    "persistence_length",
-    "alpha0",
-    "beta0",
-    "alpha_end",
-    "dx_break",
-    "dx_form",
-    "dx_end",
-    "z_reg",
-)
+NAMES = tuple(f.name for f in dataclasses.fields(sb.PolymerParams) if isinstance(f.default, float))
 
 
 def tight(tol=1e-6):
