@@ -67,12 +67,12 @@ STEPS = {"beta0": 1e-2, "dx_form": 1e-2, "kT": 1e-2}
 
 
 def central(f, x):
-    """Central differences, one column per entry of x, relative steps `STEPS` (else 1e-3)."""
-    cols = []
-    for i, name in enumerate((*NAMES, "speed")):
-        dx = STEPS.get(name, 1e-3) * x[i]
-        cols.append((f(x.at[i].add(dx)) - f(x.at[i].add(-dx))) / (2 * dx))
-    return np.stack([np.asarray(c) for c in cols], axis=1)
+    """Central differences, one column per entry of x, relative steps `STEPS` (else 1e-3):
+    the 2k pulls as one vmapped program."""
+    dx = jnp.array([STEPS.get(name, 1e-3) for name in (*NAMES, "speed")]) * x
+    y = jax.vmap(f)(jnp.concatenate([x + jnp.diag(dx), x - jnp.diag(dx)]))
+    k = x.size
+    return np.asarray((y[:k] - y[k:]) / (2 * dx[:, None])).T
 
 
 def assert_derivatives_close(jac, ref, x, rel):

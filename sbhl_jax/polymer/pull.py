@@ -121,6 +121,17 @@ class PullResult(eqx.Module):
         return self.n_trials - (self.n_steps - 1)
 
 
+class _Records(eqx.Module):
+    """The recorded accepted steps: [rows] each (the whole run's, or a window of it)."""
+
+    time: jax.Array
+    extension: jax.Array
+    force: jax.Array
+    attached: jax.Array
+    dissipated: jax.Array
+    work: jax.Array
+
+
 class _Carry(eqx.Module):
     t: jax.Array
     x: jax.Array
@@ -135,13 +146,19 @@ class _Carry(eqx.Module):
     work: jax.Array
     force: jax.Array  # pN, total force after the last accepted step's events
     result: jax.Array
-    out_time: jax.Array
-    out_extension: jax.Array
-    out_force: jax.Array
-    out_attached: jax.Array
-    out_dissipated: jax.Array
-    out_work: jax.Array
+    window: _Records  # the accepted steps from row `base` on, copied into the run's records
+    base: jax.Array  # by `_flush` when the window is full or the level's loop ends
     level: jax.Array  # index into the slot prefixes that hold every attached polymer
+
+
+def window_rows(max_steps: int) -> int:
+    """Rows of the step loop's record window: the power of two nearest √max_steps (at least
+    16, at most max_steps). Under `vmap` a loop copies all it carries at every step (the
+    lanes that are done keep their values by a select), so the loop over steps carries this
+    window, not the `max_steps` rows of the records: a step copies the window, a flush
+    every window's worth of steps copies the records, about 2√max_steps rows per step
+    instead of max_steps."""
+    return int(min(max_steps, max(16, 2 ** round(np.log2(np.sqrt(max_steps))))))
 
 
 def _longest_first(tables: BondTables):
@@ -165,8 +182,9 @@ def slot_prefixes(tables: BondTables, solver: SolverParams) -> tuple:
 
 
 def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
-    """(the carry at t0, at extension x0 (nm), every bond intact; dt_cap (s), the speed
-    bound on dt: at most `max_displacement_step` of extension per step)."""
+    """(the carry at t0, at extension x0 (nm), every bond intact; the records, holding the
+    first row; dt_cap (s), the speed bound on dt: at most `max_displacement_step` of
+    extension per step)."""
     dtype = tables.contour_length.dtype
     bonds0 = init_bonds(tables, params, x0, solver.precision)
     n = solver.max_steps
@@ -176,9 +194,17 @@ def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
     dt_cap = jnp.minimum(solver.dt_max, solver.max_displacement_step / jnp.max(rates))
     dt_cap = jax.lax.stop_gradient(dt_cap)  # step control, not a function of the speed
 
-    def buf(v, dt_=dtype):
-        return jnp.zeros((n,), dt_).at[0].set(v)
+    def first_row(rows):
+        return _Records(
+            time=jnp.zeros((rows,), dtype).at[0].set(t0),
+            extension=jnp.zeros((rows,), dtype).at[0].set(x0),
+            force=jnp.zeros((rows,), dtype).at[0].set(f0),
+            attached=jnp.zeros((rows,), jnp.int32).at[0].set(n_att0),
+            dissipated=jnp.zeros((rows,), dtype),
+            work=jnp.zeros((rows,), dtype),
+        )
 
+    w = window_rows(n)
     carry = _Carry(
         t=t0,
         x=x0,
@@ -193,15 +219,13 @@ def _initial_carry(tables, params, protocol, solver, prefixes, t0, x0):
         work=jnp.asarray(0.0, dtype),
         force=f0,
         result=jnp.asarray(int(RESULTS.successful), jnp.int32),
-        out_time=buf(t0),
-        out_extension=buf(x0),
-        out_force=buf(f0),
-        out_attached=buf(n_att0, jnp.int32),
-        out_dissipated=buf(0.0),
-        out_work=buf(0.0),
+        window=first_row(w),
+        base=jnp.asarray(0, jnp.int32),
         level=narrowest(bonds0.attached, prefixes),
     )
-    return carry, dt_cap
+    # the records have a window's rows beyond max_steps, so that a flush never
+    # writes past their end (dynamic_update_slice would move it back); cut in `_result`
+    return carry, first_row(n + w), dt_cap
 
 
 def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end, boundaries):
@@ -239,7 +263,8 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end, bounda
         n_att = c.n_attached - jnp.sum(trial.hit_e, dtype=jnp.int32)
         diss = c.dissipated + trial.dissipated
         work = c.work + 0.5 * (c.force + trial.force_before) * (x1 - c.x) + trial.work_shift
-        i = jnp.where(accept, c.n_out, n)  # out-of-range index: the write is dropped
+        w = c.window.time.shape[0]
+        i = jnp.where(accept, c.n_out - c.base, w)  # out-of-range index: the write is dropped
 
         def rec(buf, v):
             return buf.at[i].set(v, mode="drop")
@@ -271,45 +296,77 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end, bounda
             work=jnp.where(accept, work, c.work),
             force=jnp.where(accept, trial.force_after, c.force),
             result=result.astype(jnp.int32),
-            out_time=rec(c.out_time, t1),
-            out_extension=rec(c.out_extension, x1),
-            out_force=rec(c.out_force, trial.force_after),
-            out_attached=rec(c.out_attached, n_att),
-            out_dissipated=rec(c.out_dissipated, diss),
-            out_work=rec(c.out_work, work),
+            window=_Records(
+                time=rec(c.window.time, t1),
+                extension=rec(c.window.extension, x1),
+                force=rec(c.window.force, trial.force_after),
+                attached=rec(c.window.attached, n_att),
+                dissipated=rec(c.window.dissipated, diss),
+                work=rec(c.window.work, work),
+            ),
+            base=c.base,
             level=narrowest(bonds.attached, prefixes),
         )
 
     return body
 
 
-def _level_loop(c: _Carry, bonds: BondState, k: int, p: int, cond, body):
+def _flush(c: _Carry, records: _Records):
+    """(the carry with its window emptied, from row `n_out` on; the records with the
+    window's rows written at row `base`). Rows of the window past `n_out` are stale: they
+    land past the last accepted step, where the next flush or `_result`'s padding
+    overwrites them."""
+    records = jax.tree.map(
+        lambda r, w: jax.lax.dynamic_update_slice(r, w, (c.base,)), records, c.window
+    )
+    return eqx.tree_at(lambda c: c.base, c, c.n_out), records
+
+
+def _level_loop(c: _Carry, records: _Records, bonds: BondState, k: int, p: int, cond, body):
     """Level `k`'s loop: steps at the first `p` slots while the run goes on and its
-    attached polymers need them. The loop carries the bond state of the prefix alone
-    (`bond_prefix`); (its last carry, `bonds` with the prefix written back)."""
+    attached polymers need them, in windows of steps (`window_rows`), each copied into the
+    records when it is full or the loop ends. The loop carries the bond state of the
+    prefix alone (`bond_prefix`); (its last carry, the records, `bonds` with the prefix
+    written back)."""
     c = eqx.tree_at(lambda c: c.bonds, c, bond_prefix(bonds, p))
-    c = jax.lax.while_loop(lambda c: cond(c) & (c.level == k), lambda c: body(c, p), c)
-    return c, with_prefix(bonds, c.bonds)
+    w = c.window.time.shape[0]
+
+    def steps(c):
+        def more(c):
+            return cond(c) & (c.level == k) & (c.n_out - c.base < w)
+
+        return jax.lax.while_loop(more, lambda c: body(c, p), c)
+
+    def window(cr):
+        return _flush(steps(cr[0]), cr[1])
+
+    c, records = jax.lax.while_loop(
+        lambda cr: cond(cr[0]) & (cr[0].level == k), window, (c, records)
+    )
+    return c, records, with_prefix(bonds, c.bonds)
 
 
-def _result(c: _Carry, inverse, tables: BondTables, params: PolymerParams) -> PullResult:
-    """The outputs of the final carry (bonds in sorted slot order, `inverse` the
-    permutation back to `tables`' order), padded with the last valid value, so padded
+def _result(
+    c: _Carry, records: _Records, inverse, tables: BondTables, params: PolymerParams
+) -> PullResult:
+    """The outputs of the final carry and records (bonds in sorted slot order, `inverse`
+    the permutation back to `tables`' order), padded with the last valid value, so padded
     outputs plot and reduce sanely."""
-    n = c.out_time.shape[0]
+    n = records.time.shape[0] - c.window.time.shape[0]  # max_steps
     valid = jnp.arange(n) < c.n_out
     last = c.n_out - 1
 
     def pad(a):
+        a = a[:n]
         return jnp.where(valid, a, a[last])
 
     return PullResult(
-        time=pad(c.out_time),
-        extension=pad(c.out_extension),
-        force=pad(c.out_force),
-        n_attached=pad(c.out_attached),
-        dissipated=pad(c.out_dissipated),
-        work=pad(c.out_work),
+        time=pad(records.time),
+        extension=pad(records.extension),
+        force=pad(records.force),
+        n_attached=pad(records.attached),
+        dissipated=pad(records.dissipated),
+        work=pad(records.work),
         events=_event_log(jax.tree.map(lambda a: a[inverse], c.bonds), tables, params),
         n_steps=c.n_out,
         n_trials=c.n_trials,
@@ -336,7 +393,7 @@ def _run(
     # the next); the event log comes back in the population's own order
     by_length, inverse = _longest_first(tables)
     prefixes = slot_prefixes(by_length, solver)
-    carry, dt_cap = _initial_carry(by_length, params, protocol, solver, prefixes, t0, x0)
+    carry, records, dt_cap = _initial_carry(by_length, params, protocol, solver, prefixes, t0, x0)
     t_end = protocol.end_time
 
     def cond(c: _Carry):
@@ -345,8 +402,8 @@ def _run(
     body = _step_body(by_length, params, protocol, solver, dt_cap, prefixes, t_end, boundaries)
     c, bonds = carry, carry.bonds
     for k, p in enumerate(prefixes):
-        c, bonds = _level_loop(c, bonds, k, p, cond, body)
-    return _result(eqx.tree_at(lambda c: c.bonds, c, bonds), inverse, tables, params)
+        c, records, bonds = _level_loop(c, records, bonds, k, p, cond, body)
+    return _result(eqx.tree_at(lambda c: c.bonds, c, bonds), records, inverse, tables, params)
 
 
 def _event_log(bonds: BondState, tables: BondTables, params: PolymerParams) -> EventLog:
