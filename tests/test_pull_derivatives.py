@@ -165,3 +165,57 @@ def test_bundle_work_and_mean_rupture_force_match_central_differences():
     np.testing.assert_allclose(
         float(plain.work[-1]), stored + float(plain.dissipated[-1]), rtol=1e-6
     )
+
+
+def bell_mean_first_rupture_force(x, n_bonds, available_length, speed):
+    """E[F₁] = ∫₀^∞ S(F) dF (pN) of a polymer's first rupture at constant speed, from the
+    hazards of the AFM likelihood (`afm.losses.bond_hazards`, formation off): its N
+    sacrificial bonds and its end bond survive to force F with S = exp(-(N H_s + H_e)),
+    both integrals from F = 0. Gauss-Legendre, 64 nodes on each of 8 pieces of 0-600 pN
+    (S(600) < 1e-300 here; 900 pN changes nothing). x = (α0, Δx_f)."""
+    from sbhl_jax.afm.losses import bond_hazards
+
+    params = sb.PolymerParams(formation=False, alpha0=x[0], dx_break=x[1])
+    nodes, weights = np.polynomial.legendre.leggauss(64)
+    edges = np.linspace(0.0, 600.0, 9)
+    mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * (edges[1:] - edges[:-1])
+    f = jnp.asarray((mid[:, None] + half[:, None] * nodes).ravel())
+    w = jnp.asarray((half[:, None] * weights).ravel())
+    h_s, h_e = bond_hazards(jnp.zeros_like(f), f, available_length, params, speed, jnp.inf)
+    return jnp.sum(w * jnp.exp(-(n_bonds * h_s + h_e)))
+
+
+@pytest.mark.slow
+def test_mean_first_rupture_force_derivatives_match_the_afm_likelihoods_bell_mean():
+    """2 000 identical polymers (one loop of 20 nm, L0 = 80 nm) pulled at 10³ nm/s with
+    stochastic thresholds: the mean of their first rupture forces and its pathwise
+    derivatives with respect to α0 and Δx_f (`jax.jacfwd` through the pull) agree with the
+    analytic Bell mean of the AFM likelihood's hazards and its `jax.grad` within 3 Monte
+    Carlo standard errors (the polymers are independent: the error of a mean of their
+    derivatives is their standard deviation over √2000). Measured: the mean 102.79 pN
+    against 102.31, ∂/∂α0 -72.17 against -72.02 pN·s, ∂/∂Δx_f -430.3 against -427.0 pN/nm
+    (z = 0.75, -0.46, -0.99; with 1 000 and 4 000 polymers |z| stays below 1.8)."""
+    m, n_bonds, lc, hidden, speed = 2000, 1, 100.0, 20.0, 1e3
+    pop = sb.Population(
+        contour_length=jnp.full((m,), lc), hidden_lengths=jnp.full((m, n_bonds), hidden)
+    )
+    x0 = jnp.array([sb.PolymerParams().alpha0, sb.PolymerParams().dx_break])
+    # every first rupture lies below 500 pN, where S = 1e-200
+    x_max = float(sb.wlc_extension(jnp.asarray(500.0), lc - hidden, sb.PolymerParams()))
+
+    def first_rupture_forces(x):
+        params = sb.PolymerParams(formation=False, alpha0=x[0], dx_break=x[1])
+        key = jax.random.PRNGKey(0)
+        res = sb.pull(pop, params, speed, x_max, thresholds="stochastic", key=key, solver=tight())
+        time = jnp.where(jnp.isfinite(res.events.time), res.events.time, jnp.inf)
+        first = jnp.argmin(time, axis=1)  # the loop's or the end bond's, whichever came first
+        return jnp.take_along_axis(res.events.force, first[:, None], axis=1)[:, 0]
+
+    derivatives, forces = jax.jacfwd(lambda x: (first_rupture_forces(x),) * 2, has_aux=True)(x0)
+    derivatives, forces = np.asarray(derivatives), np.asarray(forces)  # [m, 2], [m]
+    assert np.all(np.isfinite(forces))
+    mean, grad = jax.value_and_grad(bell_mean_first_rupture_force)(x0, n_bonds, lc - hidden, speed)
+    sim = np.concatenate([[forces.mean()], derivatives.mean(axis=0)])
+    se = np.concatenate([[forces.std()], derivatives.std(axis=0)]) / np.sqrt(m)
+    z = (sim - np.concatenate([[mean], grad])) / se
+    assert np.all(np.abs(z) < 3.0), (sim, np.concatenate([[mean], grad]), z)
