@@ -896,12 +896,17 @@ def commit(
     accept = jnp.zeros((2,), bool).at[jnp.arange(2)].set(accept, unique_indices=True)[0]
     slot = jnp.where(accept, trial.slots, m)  # m: dropped
 
+    # the event slots are distinct (the rest are m, dropped): unique_indices lets a
+    # tangent be scattered like its value, where a scatter that may collide is
+    # differentiated through a scatter of ids and selects over the whole log (8 passes
+    # over [P, N+1] a step; 4x the run at 10^4 polymers)
     def put(dense, values, where=None):
         idx = slot if where is None else jnp.where(where, slot, m)
-        return dense.at[idx].set(values.astype(dense.dtype), mode="drop")
+        return dense.at[idx].set(values.astype(dense.dtype), mode="drop", unique_indices=True)
 
     def put_log(log, column, values, hit):
-        return log.at[jnp.where(hit, slot, m), column].set(values, mode="drop")
+        idx = jnp.where(hit, slot, m)
+        return log.at[idx, column].set(values, mode="drop", unique_indices=True)
 
     frac, x_ev = ev.event_time, ev.event_extension
     t_s, t_e = time - (1.0 - frac[:, 0]) * dt, time - (1.0 - frac[:, 1]) * dt

@@ -266,8 +266,8 @@ def _step_body(tables, params, protocol, solver, dt_cap, prefixes, t_end, bounda
         w = c.window.time.shape[0]
         i = jnp.where(accept, c.n_out - c.base, w)  # out-of-range index: the write is dropped
 
-        def rec(buf, v):
-            return buf.at[i].set(v, mode="drop")
+        def rec(buf, v):  # one row: unique, so its tangent is a plain scatter too
+            return buf.at[i].set(v, mode="drop", unique_indices=True)
 
         n_out = c.n_out + accept
         n_trials = c.n_trials + 1
@@ -468,6 +468,8 @@ def _pull_program_jvp(primals, tangents):
         eye[:, o : o + n].reshape(k, *v.shape).astype(v.dtype)
         for v, o, n in zip(vals, offsets, sizes, strict=False)
     ]
+    # the values are the plain run's: those of the pass with the tangents differ in the
+    # last bits (another program, its sums fused otherwise)
     jac = jax.vmap(lambda *b: jax.jvp(run, tuple(vals), b)[1])(*basis)
     t_in = jnp.concatenate([jnp.ravel(t_leaves[i]) for i in idx]).astype(eye.dtype)
 
