@@ -170,6 +170,22 @@ def test_bad_input_is_named(params):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("max_steps", [2, 40])
+def test_a_full_output_keeps_the_first_steps_of_the_longer_run(max_steps):
+    """The step loop records into a window of rows (`window_rows`: 2 rows at max_steps 2,
+    16 at 40) copied into the records when full: a run that fills its `max_steps` rows ends
+    `output_full` with exactly the first rows of the same pull given room (797 steps)."""
+    pop = sb.sample_population(jax.random.PRNGKey(2), 5, 3)
+    whole = sb.pull(pop, speed=1e3, x_max=300.0)
+    solver = sb.SolverParams(max_steps=max_steps)
+    cut = sb.pull(pop, speed=1e3, x_max=300.0, solver=solver, throw=False)
+    assert sb.RESULTS(int(cut.result)) == sb.RESULTS.output_full
+    assert int(cut.n_steps) == max_steps < int(whole.n_steps)
+    for name in ("time", "extension", "force", "n_attached", "dissipated", "work"):
+        np.testing.assert_array_equal(getattr(cut, name), getattr(whole, name)[:max_steps])
+
+
+@pytest.mark.slow
 def test_pull_on_shrinking_prefixes_changes_no_number(params):
     """A bundle pull works on the slots (longest first) that hold every attached polymer
     (MODEL.md, "Slot layout"): the same forces and event log, in the population's order,
