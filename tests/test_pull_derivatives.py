@@ -11,6 +11,7 @@ import pytest
 from conftest import tree_allclose
 
 import sbhl_jax as sb
+from sbhl_jax.afm.losses import bond_hazards
 
 #: Every float field of `PolymerParams`; the speed comes after them.
 NAMES = tuple(f.name for f in dataclasses.fields(sb.PolymerParams) if isinstance(f.default, float))
@@ -173,8 +174,6 @@ def bell_mean_first_rupture_force(x, n_bonds, available_length, speed):
     sacrificial bonds and its end bond survive to force F with S = exp(-(N H_s + H_e)),
     both integrals from F = 0. Gauss-Legendre, 64 nodes on each of 8 pieces of 0-600 pN
     (S(600) < 1e-300 here; 900 pN changes nothing). x = (α0, Δx_f)."""
-    from sbhl_jax.afm.losses import bond_hazards
-
     params = sb.PolymerParams(formation=False, alpha0=x[0], dx_break=x[1])
     nodes, weights = np.polynomial.legendre.leggauss(64)
     edges = np.linspace(0.0, 600.0, 9)

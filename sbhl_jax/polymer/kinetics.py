@@ -608,38 +608,36 @@ def _apply_events(
     frac_s = _crossing(e_is0, e_is, e_theta)
     frac_e = _crossing(e_ie0, e_ie, e_theta_e)
     x_s, x_e = e_x0 + frac_s * (e_x - e_x0), e_x0 + frac_e * (e_x - e_x0)
-    # the derivatives' moving boundaries (values unchanged, see `_moving_boundary`): the
-    # energy released at the crossing x* rather than at the step's end (dW/dx = f, so
-    # the difference is the force drop times x* - x); the reset integral has run at the
-    # new rate since t*, and the end bond's at the new rate rather than the old
-    sg = jax.lax.stop_gradient
-    x_star = jnp.where(e_ev_e, x_e, x_s)
-    late_s = (1.0 - frac_s) * dt  # s from the loop's release to the step's end
-    dtype = e_is.dtype
-    g1_e = take(dense.rate_e).astype(dtype)
     u_old = wlc_energy(e_x, e_la, params)
     u_new = jnp.where(att_new, wlc_energy(e_x, la_new, params), 0.0)
     released_energy = u_old - u_new
-    work_shift = jnp.zeros((), dtype)
+    integral_s = jnp.where(e_ev_s, 0.0, e_is)
+    integral_e = e_ie
+    work_shift = jnp.zeros((), e_is.dtype)
     if boundaries:
-        # the force drops at x* rather than at the step's end: the work done up to the step's
-        # end changes by the drop times x* - x, and so does the energy the event released
+        # the derivatives' moving boundaries (values unchanged, see `_moving_boundary`):
+        # the force drops at the crossing x* rather than at the step's end, so the work up
+        # to the step's end and the energy the event released change by the drop times
+        # x* - x (dW/dx = f); the reset integral has run at the new rate since t*, and the
+        # end bond's at the new rate rather than the old
+        sg = jax.lax.stop_gradient
+        dtype = e_is.dtype
+        x_star = jnp.where(e_ev_e, x_e, x_s)
+        late_s = (1.0 - frac_s) * dt  # s from the loop's release to the step's end
+        g1_e = take(dense.rate_e).astype(dtype)
         shift = jnp.where(e_any, _moving_boundary(sg(e_released) * (x_star - e_x)), 0.0)
         released_energy = released_energy + shift
         work_shift = jnp.sum(shift)
+        since_s = _moving_boundary(sg(g2_s.astype(dtype)) * late_s)
+        end_rate_jump = _moving_boundary(sg(g2_e.astype(dtype) - g1_e) * late_s)
+        integral_s = jnp.where(e_ev_s, since_s, e_is)
+        integral_e = e_ie + jnp.where(e_ev_s & att_new, end_rate_jump, 0.0)
     dissipated = jnp.sum(jnp.where(e_any, released_energy, 0.0))
     over = jnp.maximum(
         jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
     )
     max_overshoot = jnp.max(over, initial=-jnp.inf)
     double = jnp.any(e_ev_s & (nb_new > 0) & (e_is - e_theta >= e_theta_next))
-    integral_s = jnp.where(e_ev_s, 0.0, e_is)
-    integral_e = e_ie
-    if boundaries:
-        since_s = _moving_boundary(sg(g2_s.astype(dtype)) * late_s)
-        end_rate_jump = _moving_boundary(sg(g2_e.astype(dtype) - g1_e) * late_s)
-        integral_s = jnp.where(e_ev_s, since_s, e_is)
-        integral_e = e_ie + jnp.where(e_ev_s & att_new, end_rate_jump, 0.0)
     values = BondState(
         available_length=la_new,
         n_intact=nb_new,

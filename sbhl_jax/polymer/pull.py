@@ -331,18 +331,16 @@ def _level_loop(c: _Carry, records: _Records, bonds: BondState, k: int, p: int, 
     c = eqx.tree_at(lambda c: c.bonds, c, bond_prefix(bonds, p))
     w = c.window.time.shape[0]
 
-    def steps(c):
-        def more(c):
-            return cond(c) & (c.level == k) & (c.n_out - c.base < w)
+    def on_level(c):
+        return cond(c) & (c.level == k)
 
-        return jax.lax.while_loop(more, lambda c: body(c, p), c)
+    def room(c):
+        return on_level(c) & (c.n_out - c.base < w)
 
-    def window(cr):
-        return _flush(steps(cr[0]), cr[1])
+    def window(cr):  # steps until the window is full or the level's loop ends, then flush
+        return _flush(jax.lax.while_loop(room, lambda c: body(c, p), cr[0]), cr[1])
 
-    c, records = jax.lax.while_loop(
-        lambda cr: cond(cr[0]) & (cr[0].level == k), window, (c, records)
-    )
+    c, records = jax.lax.while_loop(lambda cr: on_level(cr[0]), window, (c, records))
     return c, records, with_prefix(bonds, c.bonds)
 
 
