@@ -57,6 +57,10 @@ from .runs.simulate import SimulationResult as SimulationResult
 from .runs.simulate import simulate as simulate
 from .runs.simulate import simulate_batch as simulate_batch
 from .runs.simulate import stack_configs as stack_configs
+from .study.derivatives import Calibration as Calibration
+from .study.derivatives import Sensitivity as Sensitivity
+from .study.derivatives import calibrate as calibrate
+from .study.derivatives import sensitivity as sensitivity
 from .study.metrics import crack_metrics as crack_metrics
 
 

@@ -380,10 +380,12 @@ def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicPara
     return t_break, t_end
 
 
-def step(state: DynState, tables: BondTables, config) -> DynState:
-    """One Newmark trial step with the quasistatic solver's event rules."""
+def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynState:
+    """One Newmark trial step with the quasistatic solver's event rules. `boundaries`
+    (static): the events carry the derivatives' moving-boundary terms."""
     p = config.dynamic
-    t1 = jnp.minimum(state.t + state.dt, state.t_end)
+    # the steps are the controller's: they carry no derivative (MODEL.md, "Derivatives")
+    t1 = jax.lax.stop_gradient(jnp.minimum(state.t + state.dt, state.t_end))
     dt = t1 - state.t
     nm = _newmark_trial(state, tables, config, t1)
     u1, converged = nm.u, nm.converged
@@ -391,7 +393,13 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     # `unload_hysteresis` from its largest displacement: the ringing that every
     # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
     kt = kinetics_trial(
-        state.bonds, tables, config, u1, dt, u1 > state.u_peak - p.unload_hysteresis
+        state.bonds,
+        tables,
+        config,
+        u1,
+        dt,
+        u1 > state.u_peak - p.unload_hysteresis,
+        boundaries=boundaries,
     )
     trial = kt.trial
     used, coarse_motion = _motion_used(state, nm, trial, dt, config)
@@ -399,7 +407,7 @@ def step(state: DynState, tables: BondTables, config) -> DynState:
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
     ok = converged & finite & (~(kt.verdicts.too_coarse | coarse_motion) | at_floor)
 
-    acc = account_step(state, kt, tables, config, u1, t1, ok)
+    acc = account_step(state, kt, tables, config, u1, t1, ok, boundaries=boundaries)
     n_att = jnp.sum(acc.attached_per_block, dtype=jnp.int32)
     t_break, t_end = _phase_end(state, ok, acc.history, acc.attached_per_block, t1, p)
 
@@ -491,12 +499,14 @@ def _thin_when_full(out, n_out, dt_out, rows: int) -> dict:
     }
 
 
-def run_chunk(state: DynState, tables: BondTables, config, n_trials) -> DynState:
+def run_chunk(
+    state: DynState, tables: BondTables, config, n_trials, boundaries: bool = False
+) -> DynState:
     """Advance at most `n_trials` (an int or a traced integer) dynamic trial steps, or to
-    the end of the phase."""
+    the end of the phase. `boundaries` (static): the derivatives' terms (`step`)."""
     stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
 
     def cond(s):
         return running(s, config) & (s.n_trials < stop_at)
 
-    return jax.lax.while_loop(cond, lambda s: step(s, tables, config), state)
+    return jax.lax.while_loop(cond, lambda s: step(s, tables, config, boundaries), state)

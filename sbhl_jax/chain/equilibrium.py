@@ -16,7 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..polymer.kinetics import BondState, BondTables
+from ..polymer.kinetics import BondState, BondTables, moving_boundary
 from ..polymer.wlc import wlc_energy, wlc_force, wlc_force_tangent
 from .config import ChainConfig
 from .fibril import (
@@ -105,14 +105,17 @@ class Equilibrium(eqx.Module):
 
 
 def newton_equilibrium(
-    u_guess, history, bonds, tables, config: ChainConfig, width=None
+    u_guess, history, bonds, tables, config: ChainConfig, width=None, implicit=False
 ) -> Equilibrium:
     """Solve R(u) = 0 for u_1..u_{n-1} with u_0 = u_guess[0] (Newton, tridiagonal tangent).
 
     Each iteration evaluates residual and tangent once; the last evaluation's polymer
     forces and tangent come back with the answer (the step's kinetics and energy use them).
     `width`: only the first `width` columns of polymers are evaluated (the caller
-    guarantees that every polymer past them is detached).
+    guarantees that every polymer past them is detached). `implicit` (static): give u the
+    derivative of the implicit function theorem, du = -J⁻¹ ∂R, whatever the iterations
+    did (a solve that converged in no iteration would otherwise pass on its guess's);
+    the value is unchanged bit for bit.
     """
     fib, sol = config.fibril, config.solver
 
@@ -140,6 +143,11 @@ def newton_equilibrium(
     u, r, scale, tangent, f_poly, it = jax.lax.while_loop(
         cond, body, (u_guess, *init, jnp.asarray(0))
     )
+    if implicit:
+        # one more Newton correction, of value exactly zero (`moving_boundary`) and
+        # tangent -J⁻¹ (J du + ∂R): with it, du is the implicit function's derivative
+        delta = jax.lax.linalg.tridiagonal_solve(*tangent, -r[:, None])[:, 0]
+        u = u.at[1:].add(moving_boundary(delta))
     finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r)])
     converged = (err_of(r, scale) <= sol.newton_rtol) & jnp.all(finite)
     return Equilibrium(u, converged, it, finite, f_poly, tangent)

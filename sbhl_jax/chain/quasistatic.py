@@ -30,14 +30,16 @@ from ..polymer.kinetics import (
     bond_prefix,
     halving_ladder,
     init_bonds,
+    moving_boundary,
     narrowest,
+    rate_slopes,
     with_prefix,
 )
 from ..polymer.step_control import next_dt
 from .config import ChainConfig
 from .equilibrium import energy_account, newton_equilibrium, strains
 from .fibril import SpringHistory, init_history
-from .layout import active_slots, attached_per_block
+from .layout import active_slots, attached_per_block, per_slot
 from .stepping import ENERGY_FIELDS as ENERGY_FIELDS
 from .stepping import (
     MODE_QUASISTATIC,
@@ -258,6 +260,40 @@ def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
     return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), settle
 
 
+def redistribution_boundaries(bonds, trial, tables, tangent, u1, dt, accept, config, width=None):
+    """`bonds` with the derivatives' moving-boundary terms of the load the step's ruptures
+    pass on (values unchanged, `moving_boundary`; the tangent runs alone).
+
+    A rupture at t* sheds its force onto the chain, which settles by δu = -J⁻¹ δr; every
+    other polymer then loads at its rate's slope times δu from t* on. The solver settles
+    the chain at the step's end, whose time carries no derivative: as t* moves, each
+    integral gains dg/dx · δu_b(t1 - t*), whose tangent is the one the step misses. One
+    tridiagonal solve gives all events' terms at once, the released forces weighted by
+    their lateness."""
+    sg = jax.lax.stop_gradient
+    n = config.fibril.n_blocks
+    frac = trial.event_values.event_time
+    late = (1.0 - jnp.where(trial.hit_e, frac[:, 1], frac[:, 0])) * dt
+    dr = _per_fibril_block(trial, tables, n, sg(trial.released_events) * late, "sum")[1:]
+    lower, diag, upper = jax.tree.map(sg, tangent)
+    dw = -jax.lax.linalg.tridiagonal_solve(lower, diag, upper, dr[:, None])[:, 0]
+    w = per_slot(jnp.concatenate([jnp.zeros((1,), dw.dtype), dw]), tables, width)
+    slope_s, slope_e = jax.tree.map(
+        sg, rate_slopes(bonds, tables, per_slot(sg(u1), tables, width), config.polymer)
+    )
+    m = w.shape[0]
+
+    def shifted(integral, slope):
+        term = jnp.where(accept & bonds.attached[:m], moving_boundary(slope * w), 0.0)
+        return integral.at[:m].add(term.astype(integral.dtype))
+
+    return dataclasses.replace(
+        bonds,
+        integral_s=shifted(bonds.integral_s, slope_s),
+        integral_e=shifted(bonds.integral_e, slope_e),
+    )
+
+
 class QSVerdict(eqx.Module):
     """What the step control says of a quasistatic trial step."""
 
@@ -269,15 +305,19 @@ class QSVerdict(eqx.Module):
     to_switch: jax.Array  # the largest spring strain reached (1 - δ) ε_y (mode "auto")
 
 
-def _trial(state: QSState, tables, config: ChainConfig, t1, width=None):
+def _trial(state: QSState, tables, config: ChainConfig, t1, width=None, boundaries=False):
     """(equilibrium, kinetics) of the trial step to t1: the edge block at u_0 = v_0 t1,
-    Newton from the predicted displacements, the polymers' rate integrals at them."""
+    Newton from the predicted displacements, the polymers' rate integrals at them.
+    `boundaries` (static): the derivatives' terms (implicit equilibrium, moving
+    boundaries of the events)."""
     load = config.loading
     dt = t1 - state.t
     # the last step's ruptures move the equilibrium by `settle`; the loading by v·dt
     guess = state.u + state.settle + state.velocity * dt
     guess = guess.at[0].set(load.speed * t1)
-    eq = newton_equilibrium(guess, state.history, state.bonds, tables, config, width)
+    eq = newton_equilibrium(
+        guess, state.history, state.bonds, tables, config, width, implicit=boundaries
+    )
     # each polymer loads when its block moves forward
     kt = kinetics_trial(
         state.bonds,
@@ -289,6 +329,8 @@ def _trial(state: QSState, tables, config: ChainConfig, t1, width=None):
         polymer_force=eq.polymer_force,
         u0=state.u,
         width=width,
+        boundaries=boundaries,
+        jump=state.settle if boundaries else None,
     )
     return eq, kt
 
@@ -327,19 +369,30 @@ def _outcomes(state: QSState, v: QSVerdict, runaway, n_att, config: ChainConfig)
     ]
 
 
-def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) -> QSState:
+def step(
+    state: QSState, tables: BondTables, config: ChainConfig, width=None, boundaries=False
+) -> QSState:
     """One trial step: accepted (and recorded when an output time is due) or rejected.
 
     `width` (static): the polymer columns the step works on; every attached polymer must
-    lie in them (`run_chunk` picks the narrowest of `column_levels` that holds them)."""
+    lie in them (`run_chunk` picks the narrowest of `column_levels` that holds them).
+    `boundaries` (static): the derivatives' terms (`_trial`)."""
     sol, load, fib = config.solver, config.loading, config.fibril
-    t1 = jnp.minimum(state.t + state.dt, load.duration)
+    # the steps are the controller's: they carry no derivative (MODEL.md, "Derivatives")
+    t1 = jax.lax.stop_gradient(jnp.minimum(state.t + state.dt, load.duration))
     dt = t1 - state.t
-    eq, kt = _trial(state, tables, config, t1, width)
+    eq, kt = _trial(state, tables, config, t1, width, boundaries)
     u1, trial = eq.u, kt.trial
     v = _verdict(state, eq, kt, dt, config)
 
-    acc = account_step(state, kt, tables, config, u1, t1, v.accept, width)
+    acc = account_step(state, kt, tables, config, u1, t1, v.accept, width, boundaries)
+    if boundaries:
+        acc = dataclasses.replace(
+            acc,
+            bonds=redistribution_boundaries(
+                acc.bonds, trial, tables, eq.tangent, u1, dt, v.accept, config, width
+            ),
+        )
     relax_energy, settle = relaxation(trial, tables, eq.tangent, fib.n_blocks)
     relax = state.dissipated_relaxation + relax_energy
     # when its last polymer let go, interpolated within the step as the event log is
@@ -420,7 +473,12 @@ def step(state: QSState, tables: BondTables, config: ChainConfig, width=None) ->
 
 
 def run_chunk(
-    state: QSState, tables: BondTables, config: ChainConfig, n_trials, level=None
+    state: QSState,
+    tables: BondTables,
+    config: ChainConfig,
+    n_trials,
+    level=None,
+    boundaries: bool = False,
 ) -> QSState:
     """Advance at most `n_trials` trial steps (an int or a traced integer), or to the end
     of the run.
@@ -430,6 +488,7 @@ def run_chunk(
     narrower level (the caller goes on with that level's program, from the same step
     whatever the chunk size, so the numbers do not depend on it). None: every column,
     never ending early (batches under vmap, whose runs narrow at different steps).
+    `boundaries` (static): the steps carry the derivatives' terms (`study.derivatives`).
     """
     stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
     width = None if level is None else column_levels(tables, config)[level]
@@ -439,7 +498,7 @@ def run_chunk(
         return go if level is None else go & (s.level == level)
 
     def loop(s):
-        return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width), s)
+        return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width, boundaries), s)
 
     if level is None:
         return loop(state)

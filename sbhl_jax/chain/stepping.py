@@ -138,13 +138,27 @@ class KineticsTrial(eqx.Module):
 
 
 def kinetics_trial(
-    bonds, tables, config, u1, dt, loading_block, *, polymer_force=None, u0=None, width=None
+    bonds,
+    tables,
+    config,
+    u1,
+    dt,
+    loading_block,
+    *,
+    polymer_force=None,
+    u0=None,
+    width=None,
+    boundaries=False,
+    jump=None,
 ) -> KineticsTrial:
     """Advance every polymer's rate integrals to its block's displacement u1 [n];
     `loading_block` [n] says which blocks load. `polymer_force` [w, n] (pN): the forces
     at u1 from the last Newton evaluation, reused so the kinetics evaluate no WLC; `u0`
     [n]: the step's start, for the log. `width`: only the first `width` columns of
-    polymers (all the attached ones) advance."""
+    polymers (all the attached ones) advance. `boundaries` (static): the events carry the
+    derivatives' moving-boundary terms (`kinetics.trial_step`; the tangent runs of
+    `study.derivatives`), and `jump` [n] (nm) is how far the last step's ruptures settled
+    each block."""
 
     def to_slots(a):
         return per_slot(a, tables, width)
@@ -160,6 +174,8 @@ def kinetics_trial(
         extension_start=None if u0 is None else to_slots(u0),
         precision=config.solver.precision,
         n_active=active_slots(tables, width),
+        boundaries=boundaries,
+        extension_jump=None if jump is None else to_slots(jump),
     )
     return KineticsTrial(trial, judge(trial, tables.max_event_blocks, config.solver))
 
@@ -176,14 +192,23 @@ class StepAccount(eqx.Module):
 
 
 def account_step(
-    state: ChainState, kt: KineticsTrial, tables, config, u1, t1, accept, width=None
+    state: ChainState,
+    kt: KineticsTrial,
+    tables,
+    config,
+    u1,
+    t1,
+    accept,
+    width=None,
+    boundaries=False,
 ) -> StepAccount:
     """Commit the events (where accepted) and advance the spring history and the energy
-    account over the step from `state` to the displacements u1 [n] at t1."""
+    account over the step from `state` to the displacements u1 [n] at t1. `boundaries`
+    (static): the trial was made with them (`kinetics_trial`)."""
     fib = config.fibril
     r_pre = reaction_force(u1, state.history, state.bonds, tables, config, width)
     accept = after_reads(accept, kt.trial, r_pre)  # the same flag, after the reads
-    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t)
+    bonds = commit(state.bonds, kt.trial, tables, t1, accept, t1 - state.t, boundaries)
     history = update_history(strains(u1, fib), state.history, fib)
     r_post = reaction_force(u1, history, bonds, tables, config, width)
     work = state.external_work + 0.5 * (state.reaction + r_pre) * (u1[0] - state.u[0])

@@ -556,28 +556,89 @@ def _crossing(i0, i1, theta):
     return jnp.clip((theta - i0) / jnp.where(rise > 0, rise, 1.0), 0.0, 1.0)
 
 
-def _moving_boundary(v):
+def moving_boundary(v):
     """Zero, with the tangent of `v` (MODEL.md, "Derivatives").
 
     An event is applied at the end of the step it falls in, but it happened at the
     interpolated crossing t*, and t* moves with the parameters. `v` is what the event's
     lateness changes to first order (a rate or force jump times the time or extension
-    from t* to the step's end); adding `_moving_boundary(v)` to a quantity leaves its
+    from t* to the step's end); adding `moving_boundary(v)` to a quantity leaves its
     value bit for bit and gives its derivative the moving-boundary term, as if the event
     had been applied at t*."""
     v = jnp.where(jnp.isfinite(v), v, 0.0)
     return v - jax.lax.stop_gradient(v)
 
 
+def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams):
+    """(dg_s/dx, dg_e/dx), each [m] (1/(s·nm)), of the first m = len(x) slots at
+    extensions x (nm) with their La: how each integrand of Eqs. (A1.7-A1.8) moves when
+    its polymer is stretched (float64; zero where detached). A chain's derivatives use it
+    for the load that a rupture passes on to the other polymers (`study.derivatives`)."""
+    m = x.shape[0]
+    la, nb, att = state.available_length[:m], state.n_intact[:m], state.attached[:m]
+    lc = tables.contour_length[:m]
+
+    def rates(x):
+        f = jnp.where(att, wlc_force(x, la.astype(x.dtype), params), 0.0)
+        return _rates(f, nb, att, lc, params, x.dtype)
+
+    # the rates are elementwise in x: a tangent of ones gives the Jacobian's diagonal
+    return jax.jvp(rates, (x,), (jnp.ones_like(x),))[1]
+
+
+def _event_boundaries(hits, fracs, xs, released, rates, integrals, dt, jump):
+    """The derivatives' moving boundaries of the event slots (values unchanged, see
+    `moving_boundary`): (x_s, x_e, energy shift, I_s, I_e).
+
+    The force drops at the crossing x* rather than at the step's end, so the work up to
+    the step's end and the energy the event released change by the drop times x* - x
+    (dW/dx = f); the reset integral has run at the new rate since t*, and the end bond's
+    at the new rate rather than the old. Where the slots were moved by `jump` (nm) at the
+    step's start (a chain's settlement after the last step's ruptures), the crossing lies
+    on the path from x0 + jump to x, not from x0: its extension gains the tangent of
+    (1 - frac) jump."""
+    sg = jax.lax.stop_gradient
+    (ev_s, ev_e, att_new), (frac_s, frac_e), (x_s, x_e, x) = hits, fracs, xs
+    (g2_s, g2_e, g1_e), (i_s, i_e) = rates, integrals
+    if jump is not None:
+        x_s = x_s + moving_boundary((1.0 - frac_s) * jump)
+        x_e = x_e + moving_boundary((1.0 - frac_e) * jump)
+    dtype = i_s.dtype
+    x_star = jnp.where(ev_e, x_e, x_s)
+    late_s = (1.0 - frac_s) * dt  # s from the loop's release to the step's end
+    shift = jnp.where(ev_s | ev_e, moving_boundary(sg(released) * (x_star - x)), 0.0)
+    since_s = moving_boundary(sg(g2_s.astype(dtype)) * late_s)
+    end_rate_jump = moving_boundary(sg(g2_e.astype(dtype) - g1_e.astype(dtype)) * late_s)
+    integral_s = jnp.where(ev_s, since_s, i_s)
+    integral_e = i_e + jnp.where(ev_s & att_new, end_rate_jump, 0.0)
+    return x_s, x_e, shift, integral_s, integral_e
+
+
 def _apply_events(
-    state, tables, dense: _Advance, slot, x, x0, dt, active, lc, params, kernel, boundaries
+    state,
+    tables,
+    dense: _Advance,
+    slot,
+    x,
+    x0,
+    dt,
+    active,
+    lc,
+    params,
+    kernel,
+    boundaries,
+    jump=None,
 ):
     """The work of a rupture, on the event slots `slot` ([E], P: none) alone: a sacrificial
     bond breaks (N_b -= 1, La += the next hidden loop, the integral reset, the next
     threshold), the end bond breaks (detached), the new force and rates, the force
     drop, the dissipated energy W(x, La) - W(x, La'), and the log's crossings.
     `boundaries` (static): add the derivatives' moving-boundary terms, which need the
-    step's length `dt` (s); without them the traced program is the primal's alone."""
+    step's length `dt` (s); without them the traced program is the primal's alone.
+    `jump` ([M] nm or None): how far each slot was moved at the step's start by the last
+    step's ruptures (a chain's settlement), which the interpolation from x0 spreads over
+    the step; with `boundaries`, the crossings' extensions get the tangent of a start
+    past the jump."""
     m = state.available_length.shape[0]
     valid = slot < m
 
@@ -615,23 +676,13 @@ def _apply_events(
     integral_e = e_ie
     work_shift = jnp.zeros((), e_is.dtype)
     if boundaries:
-        # the derivatives' moving boundaries (values unchanged, see `_moving_boundary`):
-        # the force drops at the crossing x* rather than at the step's end, so the work up
-        # to the step's end and the energy the event released change by the drop times
-        # x* - x (dW/dx = f); the reset integral has run at the new rate since t*, and the
-        # end bond's at the new rate rather than the old
-        sg = jax.lax.stop_gradient
-        dtype = e_is.dtype
-        x_star = jnp.where(e_ev_e, x_e, x_s)
-        late_s = (1.0 - frac_s) * dt  # s from the loop's release to the step's end
-        g1_e = take(dense.rate_e).astype(dtype)
-        shift = jnp.where(e_any, _moving_boundary(sg(e_released) * (x_star - e_x)), 0.0)
+        x_s, x_e, shift, integral_s, integral_e = _event_boundaries(
+            (e_ev_s, e_ev_e, att_new), (frac_s, frac_e), (x_s, x_e, e_x),
+            e_released, (g2_s, g2_e, take(dense.rate_e)), (e_is, e_ie), dt,
+            None if jump is None else take(jump),
+        )  # fmt: skip
         released_energy = released_energy + shift
         work_shift = jnp.sum(shift)
-        since_s = _moving_boundary(sg(g2_s.astype(dtype)) * late_s)
-        end_rate_jump = _moving_boundary(sg(g2_e.astype(dtype) - g1_e) * late_s)
-        integral_s = jnp.where(e_ev_s, since_s, e_is)
-        integral_e = e_ie + jnp.where(e_ev_s & att_new, end_rate_jump, 0.0)
     dissipated = jnp.sum(jnp.where(e_any, released_energy, 0.0))
     over = jnp.maximum(
         jnp.where(e_ev_s, e_is - e_theta, -jnp.inf), jnp.where(e_ev_e, e_ie - e_theta_e, -jnp.inf)
@@ -697,6 +748,7 @@ def trial_step(
     precision: str = "float64",
     n_active: int | None = None,
     boundaries: bool = False,
+    extension_jump=None,
 ) -> Trial:
     """Advance the rate integrals over one step ending at `extension` (nm; scalar or [P]).
 
@@ -759,8 +811,9 @@ def trial_step(
     active = state.attached & jnp.broadcast_to(loading, shape)
     dense = _advance(state, tables, x, active, dt, force, lc, params, kernel)
     found = event_slots(dense.event, c, budget)
+    jump = None if extension_jump is None else jnp.broadcast_to(extension_jump, shape)
     ev = _apply_events(
-        state, tables, dense, found.slots, x, x0, dt, active, lc, params, kernel, boundaries
+        state, tables, dense, found.slots, x, x0, dt, active, lc, params, kernel, boundaries, jump
     )
     # the dense fields (integrals and rates) are the P advanced slots; the rest is the
     # state's. Events beyond the budgets are not applied: the candidate keeps their
