@@ -36,13 +36,17 @@ def _run_small(name, subprocess_env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm"])
+@pytest.mark.parametrize(
+    "name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm", "04_gradients"]
+)
 def test_notebook_runs_small(name, subprocess_env):
     # 03: 8 synthetic and 8 real curves, ~45 s on 2 cores, most of it compiling the fit
     _run_small(name, subprocess_env)
 
 
-@pytest.mark.parametrize("name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm"])
+@pytest.mark.parametrize(
+    "name", ["01_polymer_constitutive", "02_crack_propagation", "03_fit_afm", "04_gradients"]
+)
 def test_notebook_committed_without_outputs(name):
     cells = json.loads((NOTEBOOKS / f"{name}.ipynb").read_text())["cells"]
     code = [c for c in cells if c["cell_type"] == "code"]

@@ -147,3 +147,39 @@ def test_bad_metrics_and_repeated_paths_are_refused():
         sb.sensitivity(reduced_config(), KEY, wrt=["polymer.alpha0", "polymer.alpha0"])
     with pytest.raises(TypeError, match="ChainConfig"):
         sb.sensitivity(dataclasses.asdict, KEY)
+
+
+@pytest.mark.slow
+def test_calibration_by_gradient_recovers_the_parameters_of_a_run():
+    """Two parameters from two targets: the initiation time and the dissipated energy of a
+    run at lc_max x 0.9 and v_0 x 1.15 (the same key), found from the defaults by Newton
+    steps on the sensitivities (one parameter for one target at paper scale:
+    experiments/gradient_timing.py)."""
+    config = reduced_config().resolved()
+    wrt = ("population.lc_max", "loading.speed")
+    truth = [config.population.lc_max * 0.9, config.loading.speed * 1.15]
+    target = sb.crack_metrics(sb.simulate(with_values(config, wrt, truth), KEY))
+    fit = sb.calibrate(
+        config,
+        KEY,
+        {
+            "initiation_time": target["initiation_time"],
+            "dissipated_energy": target["energy_dissipated"],
+        },
+        wrt,
+        rtol=1e-4,
+    )
+    assert fit.converged and fit.runs <= 5
+    np.testing.assert_allclose([fit.parameters[p] for p in wrt], truth, rtol=0.01)
+
+
+def test_calibrate_refuses_what_it_cannot_solve_before_any_work():
+    config = reduced_config()
+    with pytest.raises(ValueError, match="2 targets need as many parameters"):
+        sb.calibrate(config, KEY, {"initiation_time": 0.1, "stable_speed": 1e4}, ["loading.speed"])
+    with pytest.raises(ValueError, match="has no derivative"):
+        sb.calibrate(config, KEY, {"peak_interface_force": 100.0}, ["loading.speed"])
+    with pytest.raises(ValueError, match="finite and > 0"):
+        sb.calibrate(config, KEY, {"initiation_time": -1.0}, ["loading.speed"])
+    with pytest.raises(ValueError, match="max_runs"):
+        sb.calibrate(config, KEY, {"initiation_time": 0.1}, ["loading.speed"], max_runs=0)

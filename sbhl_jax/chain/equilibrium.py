@@ -12,6 +12,8 @@ with s_j = A σ(ε_j), ε_j = (u_j - u_{j+1})/a (tension positive).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -65,10 +67,11 @@ def spring_stiffness(u, history, fibril):
     return fibril.area * spring_tangent(strains(u, fibril), history, fibril) / fibril.block_length
 
 
-def evaluate(u, history, bonds, tables, config: ChainConfig, width=None):
+def evaluate(u, history, bonds, tables, config: ChainConfig, width=None, stiffness=False):
     """Residual R_i (i = 1..n-1), its force scale, the tridiagonal tangent, and the
     force [w, n] of every polymer of the first `width` columns (for the kinetics of the
-    step; all polymers past them must be detached), in one pass."""
+    step; all polymers past them must be detached), in one pass; `stiffness` (static):
+    and each polymer's tangent [w, n] (pN/nm) too."""
     fib = config.fibril
     s = spring_forces(u, history, fib)
     s_k = spring_stiffness(u, history, fib)
@@ -84,6 +87,8 @@ def evaluate(u, history, bonds, tables, config: ChainConfig, width=None):
     diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - 1e-12 * fib.stiffness
     lower = jnp.concatenate([zero, s_k[1:]])  # dR_i/du_{i-1}
     upper = jnp.concatenate([s_k[1:], zero])  # dR_i/du_{i+1}
+    if stiffness:
+        return r, scale, (lower, diag, upper), f_poly, k_poly
     return r, scale, (lower, diag, upper), f_poly
 
 
@@ -117,6 +122,8 @@ def newton_equilibrium(
     did (a solve that converged in no iteration would otherwise pass on its guess's);
     the value is unchanged bit for bit.
     """
+    if implicit:
+        return _implicit_equilibrium(u_guess, history, bonds, tables, config, width)
     fib, sol = config.fibril, config.solver
 
     def err_of(r, scale):
@@ -143,14 +150,29 @@ def newton_equilibrium(
     u, r, scale, tangent, f_poly, it = jax.lax.while_loop(
         cond, body, (u_guess, *init, jnp.asarray(0))
     )
-    if implicit:
-        # one more Newton correction, of value exactly zero (`moving_boundary`) and
-        # tangent -J⁻¹ (J du + ∂R): with it, du is the implicit function's derivative
-        delta = jax.lax.linalg.tridiagonal_solve(*tangent, -r[:, None])[:, 0]
-        u = u.at[1:].add(moving_boundary(delta))
     finite = jnp.isfinite(u) & jnp.concatenate([jnp.ones((1,), bool), jnp.isfinite(r)])
     converged = (err_of(r, scale) <= sol.newton_rtol) & jnp.all(finite)
     return Equilibrium(u, converged, it, finite, f_poly, tangent)
+
+
+def _implicit_equilibrium(u_guess, history, bonds, tables, config: ChainConfig, width=None):
+    """`newton_equilibrium`'s answer, its values bit for bit, with the derivatives of the
+    implicit function theorem: du = -J⁻¹ ∂R, and the polymer forces' by the chain rule.
+
+    The iterations carry no tangent (a solve that converged in no iteration would pass on
+    its guess's, and each carried iteration costs a pass over every polymer per tangent);
+    one evaluation at the answer gives ∂R (the parameters', the bonds' and the history's
+    part) and the polymer forces' partial derivatives, and a correction of value exactly
+    zero (`moving_boundary`) gives u the tangent -J⁻¹ ∂R and the forces k du."""
+    sg = jax.lax.stop_gradient
+    eq = newton_equilibrium(*jax.tree.map(sg, (u_guess, history, bonds, tables, config)), width)
+    u = sg(eq.u).at[0].set(u_guess[0])  # the edge's tangent (v_0 t) is the loading's
+    r, _, _, f_poly, k_poly = evaluate(u, history, bonds, tables, config, width, stiffness=True)
+    lower, diag, upper = jax.tree.map(sg, eq.tangent)
+    delta = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -r[:, None])[:, 0]
+    du = jnp.concatenate([jnp.zeros((1,), u.dtype), moving_boundary(delta)])
+    force = sg(eq.polymer_force) + moving_boundary(f_poly) + moving_boundary(sg(k_poly) * du)
+    return dataclasses.replace(eq, u=u + du, polymer_force=force)
 
 
 class Energy(eqx.Module):

@@ -235,7 +235,7 @@ def _program(kind: str, state, tables, config, n_trials, level):
         return quasistatic.run_chunk(state, tables, config, n_trials, level, boundaries=True)
     if kind == "dynamic":
         return dynamic.run_chunk(state, tables, config, n_trials, boundaries=True)
-    return programs._start_dynamic(state, tables, config)
+    return programs.start_dynamic(state, tables, config)
 
 
 @functools.partial(jax.jit, static_argnames=("paths",))
@@ -244,7 +244,7 @@ def _setup_tangents(key, config, values, basis, paths):
     out_spec = []
 
     def f(v):
-        floats, others, spec = _split(programs._setup(key, with_values(config, paths, v)))
+        floats, others, spec = _split(programs.setup(key, with_values(config, paths, v)))
         out_spec.append(spec)
         return floats, others
 
