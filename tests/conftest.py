@@ -74,19 +74,17 @@ def afm_dir():
 
 
 @pytest.fixture(scope="package")  # the whole tests folder
-def subprocess_env(compilation_cache):
+def subprocess_env(tmp_path_factory):
     """Environment for tests that run the package in a subprocess: this checkout on the path,
-    and the test run's one JAX compilation cache (`compilation_cache`), shared with the tests
-    in process and every subprocess, so each program compiles once."""
+    and one JAX compilation cache shared by those subprocesses, so each program compiles once."""
     import os
 
-    cache = compilation_cache
+    cache = tmp_path_factory.mktemp("jax_cache")
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ)
     env.update(
         PYTHONPATH=str(root) + os.pathsep + env.get("PYTHONPATH", ""),
         JAX_COMPILATION_CACHE_DIR=str(cache),
-        SBHL_CACHE_DIR=str(cache),
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         MPLBACKEND="Agg",

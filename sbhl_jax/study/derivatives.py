@@ -336,7 +336,8 @@ def sensitivity(
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
     the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying k
-    tangents costs about what k + 1 runs cost in one program.
+    tangents costs about 1 + 1.8 k plain runs (the paper's chain; central differences
+    take 2 k).
 
     Args:
         config: The run's configuration; None: `ChainConfig()`.
@@ -377,7 +378,7 @@ def sensitivity(
     basis = jnp.eye(len(paths), dtype=values.dtype)
     (tables, state), (d_tables, d_state) = _split_setup(key, config, values, basis, paths)
 
-    def run(kind, level=None):
+    def run(kind):
         def chunk(pair):
             s, ds = pair
             lv = int(s.level) if kind == "quasistatic" else None
@@ -447,6 +448,8 @@ def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivit
         derivatives[m], elasticities[m] = row, el
         if m in NOT_DEFINED or not np.isfinite(value):
             reasons[m] = _reason(m, name, res)
+        elif not all(np.isfinite(d) for d in row.values()):
+            reasons[m] = "a tangent of the run is not finite where its value is: please report it"
     return Sensitivity(
         derivatives=derivatives,
         elasticities=elasticities,
