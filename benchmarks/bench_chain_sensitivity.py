@@ -18,14 +18,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import sbhl_jax as sb  # noqa: E402
-
-PATHS = (
-    "population.lc_max",
-    "loading.speed",
-    "polymer.dx_end",
-    "polymer.persistence_length",
-    "polymer.alpha_end",
-)
+from sbhl_jax.study.derivatives import TIMING_PATHS  # noqa: E402
 
 
 def timed(fn, repeat):
@@ -55,7 +48,9 @@ def main(argv=None):
     print(f"plain run: first call {first:.1f} s, run {plain:.2f} s (median of {args.repeat})")
     for k in (int(s) for s in args.tangents.split(",")):
         first, t = timed(
-            lambda k=k: sb.sensitivity(config, key, wrt=PATHS[:k], metrics=("initiation_time",)),
+            lambda k=k: sb.sensitivity(
+                config, key, wrt=TIMING_PATHS[:k], metrics=("initiation_time",)
+            ),
             args.repeat,
         )
         print(

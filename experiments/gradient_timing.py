@@ -24,17 +24,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.study.derivatives import with_values  # noqa: E402
+from sbhl_jax.study.derivatives import TIMING_PATHS, with_values  # noqa: E402
 
 TARGET = 0.106  # s, the paper's time to instability
-
-PATHS = (
-    "population.lc_max",
-    "loading.speed",
-    "polymer.dx_end",
-    "polymer.persistence_length",
-    "polymer.alpha_end",
-)
 
 
 def main(argv=None):
@@ -46,14 +38,14 @@ def main(argv=None):
     ap.add_argument("--out", default="results/gradients")
     args = ap.parse_args(argv)
     base = sb.ChainConfig().resolved()
-    rows = {p: {"tangent": [], "central": []} for p in PATHS}
+    rows = {p: {"tangent": [], "central": []} for p in TIMING_PATHS}
     walls = []
     for seed in range(args.seeds):
         key = jax.random.PRNGKey(seed)
         t0 = time.perf_counter()
-        sens = sb.sensitivity(base, key, wrt=PATHS, metrics=("initiation_time",))
+        sens = sb.sensitivity(base, key, wrt=TIMING_PATHS, metrics=("initiation_time",))
         walls.append(time.perf_counter() - t0)
-        for p in PATHS:
+        for p in TIMING_PATHS:
             theta = sens.parameters[p]
             up, down = (
                 sb.crack_metrics(
@@ -93,7 +85,7 @@ def main(argv=None):
     (out / "gradients.json").write_text(json.dumps(result, indent=2))
     print("| parameter | d ln t_init / d ln p, one run carrying tangents | central differences |")
     print("|---|---|---|")
-    for p in PATHS:
+    for p in TIMING_PATHS:
         t, c = np.mean(rows[p]["tangent"]), np.mean(rows[p]["central"])
         print(f"| {p} | {t:+.4f} | {c:+.4f} |")
     print(f"\nsensitivity runs (5 parameters): {', '.join(f'{w:.1f} s' for w in walls)}")

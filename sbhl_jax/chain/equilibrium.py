@@ -166,12 +166,12 @@ def _implicit_equilibrium(u_guess, history, bonds, tables, config: ChainConfig, 
     zero (`moving_boundary`) gives u the tangent -J⁻¹ ∂R and the forces k du."""
     sg = jax.lax.stop_gradient
     eq = newton_equilibrium(*jax.tree.map(sg, (u_guess, history, bonds, tables, config)), width)
-    u = sg(eq.u).at[0].set(u_guess[0])  # the edge's tangent (v_0 t) is the loading's
+    # eq was solved from stopped inputs: its values carry no tangent
+    u = eq.u.at[0].set(u_guess[0])  # the edge's tangent (v_0 t) is the loading's
     r, _, _, f_poly, k_poly = evaluate(u, history, bonds, tables, config, width, stiffness=True)
-    lower, diag, upper = jax.tree.map(sg, eq.tangent)
-    delta = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -r[:, None])[:, 0]
+    delta = jax.lax.linalg.tridiagonal_solve(*eq.tangent, -r[:, None])[:, 0]
     du = jnp.concatenate([jnp.zeros((1,), u.dtype), moving_boundary(delta)])
-    force = sg(eq.polymer_force) + moving_boundary(f_poly) + moving_boundary(sg(k_poly) * du)
+    force = eq.polymer_force + moving_boundary(f_poly) + moving_boundary(sg(k_poly) * du)
     return dataclasses.replace(eq, u=u + du, polymer_force=force)
 
 

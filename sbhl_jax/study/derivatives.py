@@ -80,6 +80,16 @@ NOT_DEFINED = {
 #: The metrics of `sensitivity` by default.
 DEFAULT_METRICS = ("initiation_time", "stable_speed", "dissipated_energy")
 
+#: The five parameters that move the initiation time of the paper's chain
+#: (docs/model/timing.md), in the order of its table.
+TIMING_PATHS = (
+    "population.lc_max",
+    "loading.speed",
+    "polymer.dx_end",
+    "polymer.persistence_length",
+    "polymer.alpha_end",
+)
+
 #: The groups of a ChainConfig whose float fields `wrt` may name.
 GROUPS = ("fibril", "population", "polymer", "loading", "dynamic")
 
@@ -180,6 +190,11 @@ def _field(config: ChainConfig, path: str):
     if path in REFUSED:
         raise ValueError(f"sensitivity: wrt path {path!r}: {REFUSED[path]}")
     return part, name
+
+
+def _values(config: ChainConfig, paths) -> np.ndarray:
+    """The values of the fields at `paths` (checked by `_field`)."""
+    return np.array([float(getattr(*_field(config, p))) for p in paths])
 
 
 def _check(config: ChainConfig, wrt, metrics) -> tuple[tuple, tuple]:
@@ -371,9 +386,7 @@ def sensitivity(
         raise ValueError(f"sensitivity: method must be one of {METHODS}, got {method!r}")
     config = config.resolved()
     key = jax.random.PRNGKey(0) if key is None else key
-    theta = np.array(
-        [float(getattr(getattr(config, p.split(".")[0]), p.split(".")[1])) for p in paths]
-    )
+    theta = _values(config, paths)
     values = jnp.asarray(theta)
     basis = jnp.eye(len(paths), dtype=values.dtype)
     (tables, state), (d_tables, d_state) = _split_setup(key, config, values, basis, paths)
@@ -548,9 +561,7 @@ def calibrate(
         raise ValueError(f"calibrate: rtol must be in (0, 1), got {rtol!r}")
     config = config.resolved()
     goal = np.array([float(targets[m]) for m in metrics])
-    theta = np.array(
-        [float(getattr(getattr(config, p.split(".")[0]), p.split(".")[1])) for p in paths]
-    )
+    theta = _values(config, paths)
     history = []
     for _ in range(max_runs):
         current = with_values(config, paths, [float(t) for t in theta])
