@@ -77,6 +77,7 @@ nav:
       - Dynamic solver and switching: model/dynamic.md
       - Outcomes and batches: model/outcomes.md
       - Crack metrics: model/metrics.md
+      - How the crack grows: model/crack_growth.md
       - The paper's timing: model/timing.md
       - Runs on disk: model/runs.md
       - AFM curves and fitting: model/afm.md

@@ -21,6 +21,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from . import wake as _wake
+
 #: The scalar entries of `crack_metrics` that run directories and studies tabulate.
 SCALAR_METRICS = (
     "initiation_time",
@@ -34,6 +36,10 @@ SCALAR_METRICS = (
     "energy_dissipated_critical",
     "initiation_toughness",
     "instability_time",
+    "window_speed",
+    "wake_ratio",
+    "critical_length_wake",
+    "stable_acceleration",
 )
 
 
@@ -248,12 +254,54 @@ def _dynamic_speed(result, t_j, c_j, onset, last):
     return _speed(t_j[first:], c_j[first:]) if t_j[-1] >= switch else np.nan
 
 
+def _growth(result, t, t_b, c_b, initiation, crit_len, config, speed_window, profile_half_width):
+    """The entries of `crack_metrics` on how the crack grows (`wake` module)."""
+    reasons = {}
+    speed, why = _wake.window_speed(c_b, t_b, speed_window)
+    if why:
+        reasons["window_speed"] = why
+    ea = v0 = np.nan
+    if config is None:
+        reasons["wake_ratio"] = reasons["wake_stretch_max"] = (
+            "needs the run's V0 and EA: crack_metrics(result, config=...)"
+        )
+    else:
+        ea = float(config.fibril.modulus) * float(config.fibril.area)
+        v0 = float(config.loading.speed)
+        if why:
+            reasons["wake_ratio"] = f"no window speed: {why}"
+    has_force = getattr(result, "interface_force", None) is not None
+    force = _valid(result, "interface_force") if has_force else np.full(len(t), np.nan)
+    ratio, crit_wake, stretch = _wake.wake(c_b, t_b, t, force, initiation, speed, ea, v0)
+    if not len(c_b):
+        reasons["critical_length_wake"] = "no block detached in this run"
+    accel = _wake.segment_acceleration(c_b, t_b, crit_len)
+    if not np.isfinite(accel):
+        reasons["stable_acceleration"] = (
+            f"fewer than {2 * _wake.MIN_ARRIVALS} blocks arrived in the stable regime"
+        )
+    return {
+        "speed_profile": _wake.speed_profile(c_b, t_b, profile_half_width),
+        "window_speed": speed,
+        "wake_ratio": ratio,
+        "critical_length_wake": crit_wake,
+        "wake_stretch_max": stretch,
+        "stable_acceleration": accel,
+        "stable_linear": bool(accel <= _wake.LINEAR_TOLERANCE) if np.isfinite(accel) else None,
+        "reasons": reasons,
+    }
+
+
 def crack_metrics(
     result,
     kappa: float = 3.0,
     min_points: int = 3,
     window: int = 1,
     method: str = "breakpoint",
+    *,
+    config=None,
+    speed_window=_wake.SPEED_WINDOW,
+    profile_half_width: float = _wake.PROFILE_HALF_WIDTH,
 ) -> dict:
     """Metrics of one run (or a list per run for a batched result), SPEC 8.
 
@@ -270,6 +318,10 @@ def crack_metrics(
             a speed is fitted.
         window: "runaway": jumps in the running speed.
         method: "breakpoint" or "runaway".
+        config: The run's `ChainConfig`: its V0 and EA give `wake_ratio` and
+            `wake_stretch_max` (NaN with a reason without it).
+        speed_window: (low, high) crack lengths, nm, of `window_speed`.
+        profile_half_width: nm, half-width of each point's window in `speed_profile`.
 
     Returns:
         A dict (a list of dicts, one per run, for a batched result) with
@@ -283,19 +335,42 @@ def crack_metrics(
         of the jumps from the critical size to the end), dynamic_speed (nm/s, the same
         over the jumps of a dynamic phase, from the crack length at the switch; NaN
         without one), the curves dissipated_vs_time and dissipated_vs_crack ((time or
-        crack length, dissipated energy) pairs of arrays), and method.
+        crack length, dissipated energy) pairs of arrays), and method. How the crack
+        grows (`wake` module): speed_profile ((crack lengths nm, local speeds nm/s)),
+        window_speed (nm/s over `speed_window`), wake_ratio (window_speed·F_init/(V0·EA)),
+        critical_length_wake (nm, the crack length maximising F(c)·c/EA),
+        wake_stretch_max (nm, that maximum), stable_acceleration (the first segment's
+        speed over its last third over that over its first third), stable_linear
+        (stable_acceleration <= `wake.LINEAR_TOLERANCE`; None where it is NaN), and
+        reasons (metric -> why it is NaN, for these).
 
     Raises:
-        ValueError: `method` is neither "breakpoint" nor "runaway".
+        ValueError: `method` is neither "breakpoint" nor "runaway"; `speed_window` is
+            not (low, high) with 0 <= low < high; `profile_half_width` is not > 0.
     """
     if method not in METHODS:
         raise ValueError(f"crack_metrics: method must be one of {METHODS}, got {method!r}")
+    speed_window = _wake.check_window(speed_window)
+    if not float(profile_half_width) > 0 or not np.isfinite(profile_half_width):
+        raise ValueError(
+            f"crack_metrics: profile_half_width must be finite and > 0 nm, got {profile_half_width!r}"
+        )
+    growth = {
+        "config": config,
+        "speed_window": speed_window,
+        "profile_half_width": profile_half_width,
+    }
     n_out = np.asarray(result.n_outputs)
     if n_out.ndim:
         return [
             crack_metrics(
-                jax.tree.map(lambda a, i=i: a[i], result), kappa, min_points, window, method
-            )
+                jax.tree.map(lambda a, i=i: a[i], result),
+                kappa,
+                min_points,
+                window,
+                method,
+                **growth,
+            )  # fmt: skip
             for i in range(n_out.shape[0])
         ]
     t = _valid(result, "time")
@@ -328,6 +403,7 @@ def crack_metrics(
         return float(curve[min(np.searchsorted(t, when), k - 1)])
 
     return {
+        **_growth(result, t, t_b, c_b, initiation, crit_len, **growth),
         "initiation_time": initiation,
         "stable_speed": float(speed),
         "critical_length": crit_len,

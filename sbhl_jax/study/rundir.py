@@ -27,6 +27,7 @@ import numpy as np
 from .._version import __version__
 from ..outcome import ENDINGS
 from ..polymer.pull import EventLog, PullResult
+from ..runs import runfile
 from ..runs.runfile import tomllib
 from ..runs.simulate import SimulationResult
 from . import plotting
@@ -45,6 +46,10 @@ UNITS = {
     "energy_dissipated_critical": "pN·nm",
     "initiation_toughness": "pN·nm",
     "instability_time": "s",
+    "window_speed": "nm/s",
+    "wake_ratio": "1",
+    "critical_length_wake": "nm",
+    "stable_acceleration": "1",
 }
 
 
@@ -124,7 +129,6 @@ def git_commit() -> dict:
 def provenance(argv) -> dict:
     import jax
 
-
     return {
         "package_version": __version__,
         "git": git_commit(),
@@ -202,10 +206,13 @@ def index(tree, i):
     return jax.tree.map(lambda a: a[i], tree)
 
 
-def scalar_metrics(res, kappa=3.0, window=1, method="breakpoint") -> dict:
-    m = crack_metrics(res, kappa=kappa, window=window, method=method)
+def scalar_metrics(res, kappa=3.0, window=1, method="breakpoint", config=None) -> dict:
+    """The `SCALARS` of one run, its dynamic onset, whether its stable regime is linear,
+    and its ending; `config` (the run's `ChainConfig`) gives the wake ratio."""
+    m = crack_metrics(res, kappa=kappa, window=window, method=method, config=config)
     out = {k: m[k] for k in SCALARS}
     out["dynamic_onset"] = m["dynamic_onset"]
+    out["stable_linear"] = m["stable_linear"]
     ending = getattr(res, "ending", None)
     # how the run ended (ENDINGS); run folders written before it existed have none
     out["ending"] = None if ending is None else ENDINGS(int(np.asarray(ending))).name
@@ -276,6 +283,18 @@ def draw_simulation(out, res: SimulationResult, seeds, title: str = "") -> list[
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return [plotting.save(fig, pathlib.Path(out) / "simulation.png")]
+
+
+def run_config(run_dir):
+    """The `ChainConfig` a chain run's folder holds (config.toml); None where it cannot be
+    rebuilt from it (no such file, or one this version does not read)."""
+    path = pathlib.Path(run_dir) / "config.toml"
+    if not path.is_file():
+        return None
+    try:
+        return runfile.build("simulate", "paper", files=[path])
+    except (OSError, ValueError, TypeError):
+        return None
 
 
 def case_title(run_dir, info) -> str:
@@ -388,8 +407,8 @@ def draw_sweep(out, param: str, values, rows_by_value) -> list[pathlib.Path]:
 # ---------------------------------------------------------------------------- report
 
 
-def metrics_of_simulation(res, seeds, kappa, window, method="breakpoint") -> dict:
-    rows = [scalar_metrics(index(res, i), kappa, window, method) for i in range(len(seeds))]
+def metrics_of_simulation(res, seeds, kappa, window, method="breakpoint", config=None) -> dict:
+    rows = [scalar_metrics(index(res, i), kappa, window, method, config) for i in range(len(seeds))]
     return {
         "method": method,
         "kappa": kappa,
@@ -397,6 +416,39 @@ def metrics_of_simulation(res, seeds, kappa, window, method="breakpoint") -> dic
         "per_seed": dict(zip(map(str, seeds), rows, strict=True)),
         "summary": summarise(rows),
     }
+
+
+#: The metrics `sbhl report` prints for a chain run.
+REPORTED = (
+    "initiation_time",
+    "stable_speed",
+    "critical_length",
+    "peak_f_avg",
+    "energy_dissipated",
+    "window_speed",
+    "wake_ratio",
+    "critical_length_wake",
+)
+#: Below this wake ratio the report says the fibril's compliance does not pace the crack.
+WAKE_RATIO_LOW = 0.5
+
+
+def _growth_notes(row) -> list[str]:
+    """What the report says of a run whose stable regime accelerates or whose crack is not
+    paced by the fibril's compliance (docs/model/crack_growth.md)."""
+    notes = []
+    if row["stable_linear"] is False:
+        notes.append(
+            f"the stable regime is not linear: its speed grows {row['stable_acceleration']:.3g}x "
+            "from its first third to its last; quote window_speed, not stable_speed"
+        )
+    ratio = row["wake_ratio"]
+    if ratio is not None and np.isfinite(ratio) and ratio < WAKE_RATIO_LOW:
+        notes.append(
+            f"wake ratio {ratio:.3g} < {WAKE_RATIO_LOW}: the interface fails nearly uniformly, "
+            "the crack is not paced by the fibril's compliance"
+        )
+    return notes
 
 
 def metrics_of_pull(res, seeds) -> dict:
@@ -460,10 +512,14 @@ def write_sweep_tables(run_dir, meta, rows_by_value, kappa, window, method="brea
 
 
 def _summary_line(s: dict, unit: str) -> str:
-    """"mean ± std unit (n = N)" over seeds; one seed has no spread to show."""
+    """ "mean ± std unit (n = N)" over seeds; one seed has no spread to show; a ratio
+    (unit "1") no unit."""
+    unit = "" if unit == "1" else f" {unit}"
+    if s["n"] == 0:
+        return "NaN in every seed"
     if s["n"] == 1:
-        return f"{_fmt(s['mean'])} {unit}  (one seed)"
-    return f"{_fmt(s['mean'])} ± {_fmt(s['std'])} {unit}  (n = {s['n']})"
+        return f"{_fmt(s['mean'])}{unit}  (one seed)"
+    return f"{_fmt(s['mean'])} ± {_fmt(s['std'])}{unit}  (n = {s['n']})"
 
 
 def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> list[pathlib.Path]:
@@ -492,18 +548,14 @@ def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> li
     seeds = info["seeds"]
     if kind == "simulate":
         res = simulation_result(load_npz(run_dir / "results.npz"), *info["lengths"])
-        metrics = metrics_of_simulation(res, seeds, kappa, window, method)
+        metrics = metrics_of_simulation(res, seeds, kappa, window, method, run_config(run_dir))
         write_json(run_dir / "metrics.json", metrics)
         pngs = draw_simulation(run_dir, res, seeds, case_title(run_dir, info))
-        for k in (
-            "initiation_time",
-            "stable_speed",
-            "critical_length",
-            "peak_f_avg",
-            "energy_dissipated",
-        ):
+        for k in REPORTED:
             stream.write(f"{k:>28}: {_summary_line(metrics['summary'][k], UNITS[k])}\n")
         for seed, row in metrics["per_seed"].items():
+            for line in _growth_notes(row):
+                stream.write(f"seed {seed}: {line}\n")
             if row["ending"] is not None:
                 stream.write(f"seed {seed} ended: {ENDINGS[row['ending']].message}\n")
     elif kind == "pull":
