@@ -108,7 +108,7 @@ def study_metrics(
         for seed in range(seeds):
             res = runcache.load_run(cache, cfg, seed)
             m = sb.crack_metrics(
-                res, kappa=kappa, min_points=min_points, window=window, method=method
+                res, kappa=kappa, min_points=min_points, window=window, method=method, config=cfg
             )
             length = float(res.fibril_length)
             rows.append(
@@ -120,6 +120,7 @@ def study_metrics(
                     **{key: m[key] for key in SCALARS},
                     "dissipated_per_length": m["energy_dissipated"] / length,
                     "dynamic_onset": m["dynamic_onset"],
+                    "stable_linear": m["stable_linear"],
                 }
             )
             if seed == 0:
@@ -177,7 +178,15 @@ def draw(fig_id, study, rows, curves, seeds, out):
     for ax, (key, label) in zip(axes[1:], keys, strict=True):
         means = [summary[str(v)][key]["mean"] for v in vals]
         ci = [summary[str(v)][key]["ci95"] for v in vals]
-        ax.errorbar(vals, means, yerr=ci, color="tab:red", marker="o", capsize=3)
+        ax.errorbar(vals, means, yerr=ci, color="tab:red", marker="o", capsize=3, label=key)
+        also = {"stable_speed": "window_speed", "critical_length": "critical_length_wake"}
+        if key in also:  # the crack-growth metric beside the breakpoint fit's
+            means = [summary[str(v)][also[key]]["mean"] for v in vals]
+            ci = [summary[str(v)][also[key]]["ci95"] for v in vals]
+            ax.errorbar(
+                vals, means, yerr=ci, color="tab:blue", marker="s", capsize=3, label=also[key]
+            )
+            ax.legend(frameon=False, fontsize=7)
         ax.set_xlabel(study["param"])
         ax.set_ylabel(label)
         ax.set_title(f"{seeds} seeds, mean ± 95 % interval", fontsize=8)

@@ -91,6 +91,16 @@ TRENDS = (
     ("T4", "stable speed, D 20 → 25", "−20-30 % per +5/nm", 9, 20.0, 25.0, "stable_speed", -1, -0.25, 1e-3, "µm/s"),
     ("T5", "stable speed, φ 0 → 1 (D = 10)", "+23 %", 10, 0.0, 1.0, "stable_speed", +1, 0.23, 1e-3, "µm/s"),
     ("T5", "critical size, φ 0 → 1", "slightly smaller", 10, 0.0, 1.0, "critical_length", -1, None, 1.0, "nm"),
+    # the same effects in the crack-growth metrics (docs/model/crack_growth.md): the speed
+    # over 20-200 nm of crack and the crack length where the wake stretch peaks
+    ("T1", "window speed, N 0 → 8", "−4-5 %", 6, 0, 8, "window_speed", -1, -0.045, 1e-3, "µm/s"),
+    ("T1", "window speed saturates for N ≥ 4", "yes", 6, None, None, "window_speed", 0, None, 1e-3, "µm/s"),
+    ("T1", "wake critical size, N 0 → 8", "510 → 600 nm (+18 %)", 6, 0, 8, "critical_length_wake", +1, 0.18, 1.0, "nm"),
+    ("T4", "wake critical size, D 10 → 25", "larger", 9, 10.0, 25.0, "critical_length_wake", +1, None, 1.0, "nm"),
+    ("T4", "window speed, D 10 → 15", "−20-30 % per +5/nm", 9, 10.0, 15.0, "window_speed", -1, -0.25, 1e-3, "µm/s"),
+    ("T4", "window speed, D 20 → 25", "−20-30 % per +5/nm", 9, 20.0, 25.0, "window_speed", -1, -0.25, 1e-3, "µm/s"),
+    ("T5", "window speed, φ 0 → 1 (D = 10)", "+23 %", 10, 0.0, 1.0, "window_speed", +1, 0.23, 1e-3, "µm/s"),
+    ("T5", "wake critical size, φ 0 → 1", "slightly smaller", 10, 0.0, 1.0, "critical_length_wake", -1, None, 1.0, "nm"),
     # the effects 8 seeds did not resolve, rerun with as many seeds as resolve them
     # (parametric_study.py --fig 6 --values 0 4 8 --seeds 24 --out results/fig6_24seeds, and
     # --fig 9 --values 5 25 --seeds 36 --out results/fig9_36seeds)
@@ -145,8 +155,12 @@ def linearity(m):
 SPEED = ("stable_speed", "stable speed (µm/s)", 1e-3)
 CRIT = ("critical_length", "critical size (nm)", 1.0)
 INIT = ("initiation_time", "initiation (s)", 1.0)
+WINDOW = ("window_speed", "window speed 20-200 nm (µm/s)", 1e-3)
+WAKE = ("wake_ratio", "wake ratio", 1.0)
+CRIT_WAKE = ("critical_length_wake", "wake critical size (nm)", 1.0)
+ACCEL = ("stable_acceleration", "first segment's speed-up", 1.0)
 FIGURE_TABLES = (
-    (6, "N at D = 25/nm, φ = 1", [SPEED, CRIT, INIT]),
+    (6, "N at D = 25/nm, φ = 1", [SPEED, CRIT, INIT, WINDOW, WAKE, CRIT_WAKE, ACCEL]),
     (
         7,
         "N at D = 15/nm, φ = 1",
@@ -164,8 +178,8 @@ FIGURE_TABLES = (
             ("edge_displacement_at_failure", "u0 at failure (nm)", 1.0),
         ],
     ),
-    (9, "D at N = 8, φ = 1", [INIT, SPEED, CRIT]),
-    (10, "φ at D = 10/nm, N = 8", [SPEED, CRIT]),
+    (9, "D at N = 8, φ = 1", [INIT, SPEED, CRIT, WINDOW, WAKE, CRIT_WAKE, ACCEL]),
+    (10, "φ at D = 10/nm, N = 8", [SPEED, CRIT, WINDOW, WAKE, CRIT_WAKE, ACCEL]),
     (
         "L",
         "chain length (blocks of 20 nm) at D = 25/nm, N = 8, φ = 1",
@@ -173,6 +187,10 @@ FIGURE_TABLES = (
             SPEED,
             CRIT,
             INIT,
+            WINDOW,
+            WAKE,
+            CRIT_WAKE,
+            ACCEL,
             ("dissipated_per_length", "dissipated per length (1e5 pN·nm/nm)", 1e-5),
             ("peak_f_avg", "peak f_avg (pN/nm)", 1.0),
         ],

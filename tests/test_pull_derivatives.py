@@ -184,7 +184,21 @@ def bell_mean_first_rupture_force(x, n_bonds, available_length, speed):
     return jnp.sum(w * jnp.exp(-(n_bonds * h_s + h_e)))
 
 
+@pytest.fixture
+def no_cache_write():
+    """No persistent-cache entry for the programs a test compiles. In two full-suite runs
+    XLA crashed (a segmentation fault in `put_executable_and_time`, serialising the
+    executable) writing the program of the test below, which passes alone and which no
+    other test compiles; the cause is not established."""
+    option = "jax_persistent_cache_min_compile_time_secs"
+    old = getattr(jax.config, option)
+    jax.config.update(option, 1e9)
+    yield
+    jax.config.update(option, old)
+
+
 @pytest.mark.slow
+@pytest.mark.usefixtures("no_cache_write")
 def test_mean_first_rupture_force_derivatives_match_the_afm_likelihoods_bell_mean():
     """2 000 identical polymers (one loop of 20 nm, L0 = 80 nm) pulled at 10³ nm/s with
     stochastic thresholds: the mean of their first rupture forces and its pathwise
