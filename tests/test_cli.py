@@ -218,6 +218,9 @@ def test_report_redraws_without_rerunning(reference, tmp_path, monkeypatch, caps
     assert json.loads((run / "metrics.json").read_text()) == before
     out = capsys.readouterr().out
     assert "initiation_time" in out
+    for name in ("window_speed", "wake_ratio", "critical_length_wake", "stable_acceleration"):
+        assert name in out  # how the crack grows (docs/model/crack_growth.md)
+    assert np.isfinite(before["per_seed"]["0"]["critical_length_wake"])
     # one seed: a mean without a spread (no "± 0 (n = 1)")
     assert "(one seed)" in out and "±" not in out
     # the summary says how each seed's run ended

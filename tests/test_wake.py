@@ -182,3 +182,16 @@ def test_the_window_speed_follows_the_wake_controlled_speed():
     for cfg in (wake_paced_config(modulus_factor=0.5), wake_paced_config(density_factor=2.0)):
         v2, v_wake2 = speeds(cfg)
         assert v2 / v == pytest.approx(v_wake2 / v_wake, rel=0.15)
+
+
+def test_the_report_says_where_a_regime_accelerates_or_the_wake_does_not_pace():
+    from sbhl_jax.study.rundir import growth_notes
+
+    paced = {"stable_linear": True, "stable_acceleration": 1.1, "wake_ratio": 0.95}
+    assert growth_notes(paced) == []
+    notes = growth_notes({"stable_linear": False, "stable_acceleration": 2.8, "wake_ratio": 0.3})
+    assert len(notes) == 2
+    assert "not linear: its speed grows 2.8x" in notes[0] and "window_speed" in notes[0]
+    assert "wake ratio 0.3 < 0.5" in notes[1]
+    unknown = {"stable_linear": None, "stable_acceleration": None, "wake_ratio": None}
+    assert growth_notes(unknown) == []

@@ -428,12 +428,13 @@ REPORTED = (
     "window_speed",
     "wake_ratio",
     "critical_length_wake",
+    "stable_acceleration",
 )
 #: Below this wake ratio the report says the fibril's compliance does not pace the crack.
 WAKE_RATIO_LOW = 0.5
 
 
-def _growth_notes(row) -> list[str]:
+def growth_notes(row) -> list[str]:
     """What the report says of a run whose stable regime accelerates or whose crack is not
     paced by the fibril's compliance (docs/model/crack_growth.md)."""
     notes = []
@@ -554,7 +555,7 @@ def report(run_dir, kappa=3.0, window=1, stream=None, method="breakpoint") -> li
         for k in REPORTED:
             stream.write(f"{k:>28}: {_summary_line(metrics['summary'][k], UNITS[k])}\n")
         for seed, row in metrics["per_seed"].items():
-            for line in _growth_notes(row):
+            for line in growth_notes(row):
                 stream.write(f"seed {seed}: {line}\n")
             if row["ending"] is not None:
                 stream.write(f"seed {seed} ended: {ENDINGS[row['ending']].message}\n")
