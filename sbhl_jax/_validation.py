@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from ._cache import use_default_cache
+
 
 def is_concrete(value) -> bool:
     """True when `value` holds numbers we can look at (not a JAX tracer)."""
@@ -128,10 +130,12 @@ def check_choice(owner: str, name: str, value, choices) -> None:
 
 
 def require_x64() -> None:
-    """Public entry points need float64: Bell rates overflow float32."""
+    """Public entry points need float64: Bell rates overflow float32. Every entry point
+    passes here before it compiles: the place to apply the default compilation cache."""
     if not jax.config.jax_enable_x64:
         raise RuntimeError(
             "sbhl_jax computes in float64 (the exponentials of the Bell rates "
             "overflow float32). Enable it before any JAX work: "
             "`jax.config.update('jax_enable_x64', True)` or JAX_ENABLE_X64=1."
         )
+    use_default_cache()

@@ -110,6 +110,15 @@ def test_bad_fibril_params():
         sb.FibrilParams(n_blocks=1)
     with pytest.raises(TypeError, match="unknown"):
         sb.FibrilParams(modulus=3.0)
+    # a yield strain at or past the failure strain: named before the failure-strain solve
+    order = r"failure_strain_unmineralized \(.*\) must exceed yield_strain"
+    for kw in (
+        {"yield_strain": 0.2},
+        {"yield_strain": 0.3},
+        {"failure_strain_unmineralized": 0.05},
+    ):
+        with pytest.raises(ValueError, match=order):
+            sb.FibrilParams(**kw)
 
 
 def test_closed_form_virgin_work_matches_quadrature():

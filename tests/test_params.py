@@ -206,3 +206,46 @@ def test_pull_waypoints_checked(waypoints, message):
         PullParams(waypoints=waypoints)
     assert message in str(err.value)
     assert PullParams(waypoints=(100.0, 40.0, 300.0)).waypoints == (100.0, 40.0, 300.0)
+
+
+DEFAULT_CACHE_RUN = """
+import jax
+jax.config.update("jax_enable_x64", True)
+import sbhl_jax as sb
+before = jax.config.jax_compilation_cache_dir
+sb.sample_population(jax.random.PRNGKey(0), 2, 2)  # an entry point
+print("CACHE", before, jax.config.jax_compilation_cache_dir)
+"""
+
+
+@pytest.mark.parametrize(
+    "env, expect",
+    [
+        ({"SBHL_CACHE_DIR": "{tmp}/sbhl"}, "None {tmp}/sbhl"),  # the library's default
+        ({"SBHL_CACHE_DIR": "off"}, "None None"),  # switched off
+        # a cache the user configured is left as it is
+        (
+            {"SBHL_CACHE_DIR": "{tmp}/sbhl", "JAX_COMPILATION_CACHE_DIR": "{tmp}/own"},
+            "{tmp}/own {tmp}/own",
+        ),
+    ],
+)
+def test_entry_points_turn_the_default_cache_on_unless_off_or_configured(env, expect, tmp_path):
+    """In a new process: the first entry point turns on the persistent compilation cache in
+    the default folder; `SBHL_CACHE_DIR=off` and a configured cache are respected."""
+    import os
+    import subprocess
+    import sys
+
+    full = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    full.update({k: v.format(tmp=tmp_path) for k, v in env.items()})
+    out = subprocess.run(
+        [sys.executable, "-c", DEFAULT_CACHE_RUN],
+        env=full,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = out.stdout.split("CACHE", 1)[1].strip()
+    assert line == expect.format(tmp=tmp_path)

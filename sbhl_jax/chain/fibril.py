@@ -200,6 +200,12 @@ class FibrilParams(eqx.Module):
             if not np.isfinite(v):
                 raise ValueError(f"FibrilParams.{k} must be finite, got {show(v)}")
         ey = vals["yield_strain"]
+        # __check_init__'s rule, here before the bisection divides by their difference
+        if vals["failure_strain_unmineralized"] <= ey:
+            raise ValueError(
+                "FibrilParams.failure_strain_unmineralized "
+                f"({show(vals['failure_strain_unmineralized'])}) must exceed yield_strain ({show(ey)})"
+            )
         w0 = energy_to_failure(
             vals["modulus_unmineralized"],
             ey,

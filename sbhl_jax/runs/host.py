@@ -4,31 +4,10 @@ entry point set up before XLA starts."""
 from __future__ import annotations
 
 import os
-import pathlib
 
-
-def default_cache_dir() -> pathlib.Path:
-    """Where compiled programs are kept: $SBHL_CACHE_DIR, else ~/.cache/sbhl-jax/xla."""
-    env = os.environ.get("SBHL_CACHE_DIR")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "sbhl-jax" / "xla"
-
-
-def enable_compilation_cache(path=None) -> pathlib.Path | None:
-    """Turn on JAX's persistent compilation cache (for entry points and workers; the library
-    never sets it at import). `SBHL_CACHE_DIR=off` disables it. Returns the folder used."""
-    import jax
-
-    if os.environ.get("SBHL_CACHE_DIR", "").lower() == "off":
-        return None
-    folder = pathlib.Path(path) if path is not None else default_cache_dir()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return None  # a read-only home: run without the cache rather than fail
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    # the chain programs take seconds to compile; tiny helpers are not worth a file
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return folder
+# where compiled programs are kept, and turning the cache on (the base module `_cache`,
+# whose default every public entry point applies)
+from .._cache import default_cache_dir, enable_compilation_cache  # noqa: F401
 
 
 def pin_to_core(core: int) -> bool:
