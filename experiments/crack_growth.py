@@ -54,16 +54,12 @@ def one_run(n_blocks, length, seed):
     wall = time.perf_counter() - t0
     m = sb.crack_metrics(res, config=cfg)
     ea = float(cfg.fibril.modulus) * float(cfg.fibril.area)
-    k = int(res.n_outputs)
-    t, force = np.asarray(res.time)[:k], np.asarray(res.interface_force)[:k]
-    f_init = float(np.interp(m["initiation_time"], t, force))
     slip = m["edge_displacement_at_failure"] - m["edge_displacement_at_peak"]
-    row = {name: m[name] for name, _ in COLUMNS if name in m}
+    row = {name: m[name] for name, _ in COLUMNS if name in m}  # wake_speed among them
     c, v = m["speed_profile"]
     row.update(
         profile={f"{x:g}": float(v[np.argmin(np.abs(c - x))]) for x in PROFILE_AT if x <= c[-1]},
-        f_init=f_init,
-        wake_speed=cfg.loading.speed * ea / f_init,
+        f_init=m["initiation_force"],
         slip=slip,
         transfer_length=float(np.sqrt(2 * ea * slip / m["peak_f_avg"])),
         length=length,

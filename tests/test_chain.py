@@ -72,6 +72,7 @@ def synthetic(times, cracks, f=None, inst=np.nan):
         time=np.asarray(times),
         crack_length=np.asarray(cracks),
         f_avg=np.asarray(f),
+        interface_force=100.0 * np.asarray(f),
         edge_displacement=1000 * np.asarray(times),
         n_attached=np.where(np.asarray(cracks) >= 100, 0, 5),
         n_outputs=k,

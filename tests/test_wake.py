@@ -57,6 +57,8 @@ def test_a_linear_history_is_recovered_and_flagged_linear():
     np.testing.assert_allclose(c, C)
     np.testing.assert_allclose(local, v, rtol=1e-9)
     assert m["window_speed"] == pytest.approx(v, rel=1e-9)
+    assert m["initiation_force"] == pytest.approx(f0, rel=1e-12)
+    assert m["wake_speed"] == pytest.approx(v, rel=1e-12)
     assert m["wake_ratio"] == pytest.approx(1.0, rel=1e-9)
     assert m["stable_acceleration"] == pytest.approx(1.0, rel=1e-9)
     assert m["stable_linear"] is True
@@ -110,6 +112,7 @@ def test_the_wake_stretch_peaks_where_force_times_length_does():
 def test_without_the_config_the_wake_ratio_is_nan_with_a_reason():
     m = sb.crack_metrics(history(0.01 + C / 2e4))
     assert np.isnan(m["wake_ratio"]) and np.isnan(m["wake_stretch_max"])
+    assert np.isnan(m["wake_speed"]) and "config=" in m["reasons"]["wake_speed"]
     assert "config=" in m["reasons"]["wake_ratio"]
     assert np.isfinite(m["window_speed"]) and np.isfinite(m["critical_length_wake"])
 
@@ -176,7 +179,7 @@ def test_the_window_speed_follows_the_wake_controlled_speed():
     def speeds(cfg):
         m = sb.crack_metrics(sb.simulate(cfg, key, throw=False), config=cfg)
         assert m["reasons"] == {}, m["reasons"]
-        return m["window_speed"], m["window_speed"] / m["wake_ratio"]  # v, V0·EA/F_init
+        return m["window_speed"], cfg.loading.speed * ea_of(cfg) / m["initiation_force"]
 
     v, v_wake = speeds(wake_paced_config())
     for cfg in (wake_paced_config(modulus_factor=0.5), wake_paced_config(density_factor=2.0)):

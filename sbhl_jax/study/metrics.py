@@ -262,7 +262,7 @@ def _growth(result, t, t_b, c_b, initiation, crit_len, config, speed_window, pro
         reasons["window_speed"] = why
     ea = v0 = np.nan
     if config is None:
-        reasons["wake_ratio"] = reasons["wake_stretch_max"] = (
+        reasons["wake_speed"] = reasons["wake_ratio"] = reasons["wake_stretch_max"] = (
             "needs the run's V0 and EA: crack_metrics(result, config=...)"
         )
     else:
@@ -270,11 +270,11 @@ def _growth(result, t, t_b, c_b, initiation, crit_len, config, speed_window, pro
         v0 = float(config.loading.speed)
         if why:
             reasons["wake_ratio"] = f"no window speed: {why}"
-    has_force = getattr(result, "interface_force", None) is not None
-    force = _valid(result, "interface_force") if has_force else np.full(len(t), np.nan)
-    ratio, crit_wake, stretch = _wake.wake(c_b, t_b, t, force, initiation, speed, ea, v0)
+    force = _valid(result, "interface_force")
+    f_init, wake_speed, crit_wake, stretch = _wake.wake(c_b, t_b, t, force, initiation, ea, v0)
     if not len(c_b):
-        reasons["critical_length_wake"] = "no block detached in this run"
+        for name in ("initiation_force", "wake_speed", "critical_length_wake"):
+            reasons.setdefault(name, "no block detached in this run")
     accel = _wake.segment_acceleration(c_b, t_b, crit_len)
     if not np.isfinite(accel):
         reasons["stable_acceleration"] = (
@@ -283,7 +283,9 @@ def _growth(result, t, t_b, c_b, initiation, crit_len, config, speed_window, pro
     return {
         "speed_profile": _wake.speed_profile(c_b, t_b, profile_half_width),
         "window_speed": speed,
-        "wake_ratio": ratio,
+        "initiation_force": f_init,
+        "wake_speed": wake_speed,
+        "wake_ratio": float(np.float64(speed) / wake_speed),
         "critical_length_wake": crit_wake,
         "wake_stretch_max": stretch,
         "stable_acceleration": accel,
@@ -337,7 +339,8 @@ def crack_metrics(
         without one), the curves dissipated_vs_time and dissipated_vs_crack ((time or
         crack length, dissipated energy) pairs of arrays), and method. How the crack
         grows (`wake` module): speed_profile ((crack lengths nm, local speeds nm/s)),
-        window_speed (nm/s over `speed_window`), wake_ratio (window_speed·F_init/(V0·EA)),
+        window_speed (nm/s over `speed_window`), initiation_force (pN, F_int at
+        initiation), wake_speed (nm/s, V0·EA/F_init), wake_ratio (window_speed / wake_speed),
         critical_length_wake (nm, the crack length maximising F(c)·c/EA),
         wake_stretch_max (nm, that maximum), stable_acceleration (the first segment's
         speed over its last third over that over its first third), stable_linear

@@ -107,16 +107,18 @@ def segment_acceleration(c_b, t_b, crit_len: float) -> float:
     return least_squares_speed(c[-k:], t[-k:]) / least_squares_speed(c[:k], t[:k])
 
 
-def wake(c_b, t_b, time, force, initiation: float, speed: float, ea: float, v0: float):
-    """(wake ratio v·F_init/(V0·EA), crack length nm maximising the wake stretch F(c)·c/EA,
-    that stretch's maximum nm). F is the interface force (pN) at the output rows `time`,
-    read at each arrival by linear interpolation; `ea` pN, `v0` nm/s (NaN: unknown)."""
+def wake(c_b, t_b, time, force, initiation: float, ea: float, v0: float):
+    """(F_init pN, the wake-controlled speed V0·EA/F_init nm/s, crack length nm maximising
+    the wake stretch F(c)·c/EA, that stretch's maximum nm). F is the interface force (pN)
+    at the output rows `time`, read at initiation and at each arrival by linear
+    interpolation; `ea` pN, `v0` nm/s (NaN: unknown)."""
     c_b, t_b = np.asarray(c_b, float), np.asarray(t_b, float)
     time, force = np.asarray(time, float), np.asarray(force, float)
     if not len(c_b) or not len(time):
-        return np.nan, np.nan, np.nan
+        return np.nan, np.nan, np.nan, np.nan
     f_init = float(np.interp(initiation, time, force))
-    ratio = speed * f_init / (v0 * ea)
     stretch = np.interp(t_b, time, force) * c_b  # pN·nm: EA times the wake's stretch
     i = int(np.argmax(stretch))
-    return float(ratio), float(c_b[i]), float(stretch[i] / ea)
+    with np.errstate(divide="ignore"):  # no force at initiation: an unbounded speed
+        wake_speed = float(np.float64(v0 * ea) / f_init)
+    return f_init, wake_speed, float(c_b[i]), float(stretch[i] / ea)
