@@ -8,6 +8,7 @@ says what the physics did by the end of a successful chain run.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Sequence
 
 import jax.numpy as jnp
@@ -120,3 +121,24 @@ class ENDINGS(enum.IntEnum):
             5: "the solver failed (see result and dynamic_result)",
             6: "stopped at a quasistatic instability (DynamicParams.mode = 'quasistatic')",
         }[int(self)]
+
+
+def budget_hint(knob: str, limit: int, t_reached: float, t_start: float, t_end: float) -> str:
+    """What to raise when a trial-step budget ran out: "raise KNOB to about N", with N the
+    budget scaled by the time the run still had to cover (at the pace it kept), a quarter
+    over that and rounded up to two significant digits.
+
+    knob: the field to raise ("SolverParams.max_trials"); limit: its value; t_reached,
+    t_start, t_end: s, where the run stopped, began, and would have ended.
+    """
+    covered = float(t_reached) - float(t_start)
+    span = float(t_end) - float(t_start)
+    if not (covered > 0.0 and span > covered):
+        return f"{limit:,} trial steps ran out at t = {t_reached:.6g} s: raise {knob}"
+    need = 1.25 * limit * span / covered
+    digits = 10 ** max(int(math.floor(math.log10(need))) - 1, 0)
+    need = int(math.ceil(need / digits) * digits)
+    return (
+        f"{limit:,} trial steps reached t = {t_reached:.6g} s of {t_end:.6g} s: "
+        f"raise {knob} to about {need:,}"
+    )

@@ -22,6 +22,11 @@ def _fit(curves, peaks, **kw):
         return sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, **kw)
 
 
+#: One curve count for the fits below: on one grid they share their compiled programs
+#: (the unconverged fit takes the hierarchical fit's 24 curves for the same reason).
+N = 16
+
+
 def _sawtooth(seed, n, **kw):
     kw = {"extent": 260.0, **kw}  # one grid: replicate fits share one compilation
     return sb.afm.synthetic_sawtooth(jax.random.PRNGKey(seed), n, TRUE, **kw)
@@ -30,7 +35,7 @@ def _sawtooth(seed, n, **kw):
 @pytest.mark.slow
 def test_default_intervals_cover_under_correlated_noise_and_model_error():
     """AR(1) noise (ρ = 0.9) and a persistence length per curve (log-normal, spread 0.1),
-    fitted with one shared b: over 40 replicate data sets of 12 curves, the default
+    fitted with one shared b: over 40 replicate data sets of 16 curves, the default
     (sandwich, curve-clustered) 68 % intervals cover the truth in 55-80 % of the fits,
     pooled over the five parameters, and b's in more than half; the Hessian's, which
     treat every sample as independent, cover b in under a third (experiments/afm_coverage.py
@@ -39,7 +44,7 @@ def test_default_intervals_cover_under_correlated_noise_and_model_error():
     ratio = []
     for r in range(40):
         curves, peaks, _ = _sawtooth(
-            1000 + r, 12, noise=10.0, noise_correlation=0.9, persistence_spread=0.1
+            1000 + r, N, noise=10.0, noise_correlation=0.9, persistence_spread=0.1
         )
         res = _fit(curves, peaks)
         assert res.uncertainty_method == "sandwich"
@@ -63,7 +68,7 @@ def test_sandwich_matches_leave_one_curve_out_refits():
     optimum), 16 curves. For b, α0, Δx_f the variances agree within 15 %; for the end bond
     (one event per curve, so leaving a curve out moves α_e, Δx_e non-linearly) the exact
     jackknife lies between the uncorrected sandwich (CR1), which is too small, and CR3."""
-    n = 16
+    n = N
     curves, peaks, _ = _sawtooth(7, n, noise_correlation=0.5, persistence_spread=0.1)
     res = _fit(curves, peaks)
     shifts = []
@@ -88,7 +93,7 @@ def test_bootstrap_over_curves_agrees_with_the_sandwich():
     variance; with 100 resamples σ itself is uncertain by ~7 %); for the end bond the
     bootstrap, like exact leave-one-out refits, is below the one-step jackknife (CR3),
     which is conservative there."""
-    curves, peaks, _ = _sawtooth(11, 14, noise_correlation=0.9, persistence_spread=0.1)
+    curves, peaks, _ = _sawtooth(11, N, noise_correlation=0.9, persistence_spread=0.1)
     res = _fit(curves, peaks, uncertainty="bootstrap", n_bootstrap=100, seed=3)
     assert res.uncertainty_method == "bootstrap"
     assert res.report["bootstrap"]["n_not_converged"] == 0
@@ -125,10 +130,10 @@ def test_force_offsets_are_recovered_per_curve():
     """A known baseline offset per curve (N(0, 8 pN)) is fitted jointly with the shared
     parameters: the errors in units of their own standard errors (from the block-arrow
     Hessian: each curve's block and the globals' covariance; white noise here, so the
-    Hessian's) pass a χ²(10) test at the 1 % level, the fitted offsets correlated with the true ones (r > 0.95); the
+    Hessian's) pass a χ²(16) test at the 1 % level, the fitted offsets correlated with the true ones (r > 0.95); the
     shared-b fit without offsets is worse by AIC and BIC."""
-    curves, peaks, _ = _sawtooth(31, 10)
-    offs = 8.0 * np.random.default_rng(0).standard_normal(10)
+    curves, peaks, _ = _sawtooth(31, N)
+    offs = 8.0 * np.random.default_rng(0).standard_normal(N)
     shifted = [
         sb.afm.AFMCurve(extension=c.extension, force=c.force + o, name=c.name, speed=c.speed)
         for c, o in zip(curves, offs, strict=True)
@@ -137,7 +142,7 @@ def test_force_offsets_are_recovered_per_curve():
     k = res.batch.peak_mask.shape[1]
     free = afm_solve.free_locals(res.problem, res.theta_l)
     se = []
-    for c in range(10):  # Var = A⁻¹ + A⁻¹Bᵀ Cov_g B A⁻¹: the globals' uncertainty included
+    for c in range(N):  # Var = A⁻¹ + A⁻¹Bᵀ Cov_g B A⁻¹: the globals' uncertainty included
         f = free[c]
         a_inv = np.linalg.inv(res.hessians[c][5:, 5:][np.ix_(f, f)])
         b = res.hessians[c][:5, 5:][:, f]
@@ -147,7 +152,7 @@ def test_force_offsets_are_recovered_per_curve():
     from scipy import stats
 
     chi2 = float(np.sum(((res.offsets - offs) / np.asarray(se)) ** 2))
-    assert stats.chi2.sf(chi2, 10) > 0.01, chi2
+    assert stats.chi2.sf(chi2, N) > 0.01, chi2
     assert np.corrcoef(res.offsets, offs)[0, 1] > 0.95
     plain = _fit(shifted, peaks).report
     assert res.report["aic"] < plain["aic"] and res.report["bic"] < plain["bic"]
@@ -155,10 +160,10 @@ def test_force_offsets_are_recovered_per_curve():
 
 @pytest.mark.slow
 def test_cross_validated_pit_is_uniform_for_the_true_model_and_not_for_a_wrong_one():
-    """5-fold cross-validation over 20 curves drawn from the model: the held-out PIT is
+    """5-fold cross-validation over 16 curves drawn from the model: the held-out PIT is
     uniform (KS p > 0.01). The same curves fitted at a pulling speed 10x too low for half of
     them (a model that cannot describe both halves): PIT far from uniform (p < 0.01)."""
-    curves, peaks, _ = _sawtooth(41, 20, speeds=(1e3,))
+    curves, peaks, _ = _sawtooth(41, N, speeds=(1e3,))
     res = _fit(curves, peaks, cv_folds=5)
     cv = res.report["cross_validation"]
     assert cv["folds"] == 5 and cv["n_ruptures"] == sum(len(p) for p in peaks)
@@ -222,7 +227,7 @@ def test_unconverged_fit_has_no_uncertainty_by_any_method():
 
     from sbhl_jax.afm.report import report_markdown
 
-    curves, peaks, _ = _sawtooth(5, 8)
+    curves, peaks, _ = _sawtooth(5, 24)  # the hierarchical fit's size
     said = []
     res = _fit(
         curves,

@@ -10,6 +10,7 @@ with the reason, and `sbhl report` saying what failed.
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -112,6 +113,11 @@ def test_failed_simulate_marks_run_json_and_report_says_why(tmp_path, env, capsy
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith("sbhl simulate: error: the run failed: RuntimeError: ")
     assert "max_trials" in last and "--overwrite" in last and "--resume" not in last
+    # the budget that would reach the loading's end, scaled by the time covered
+    assert re.search(
+        r"300 trial steps reached t = \S+ s of 0\.\d+ s: raise SolverParams\.max_trials to about [\d,]+",
+        last,
+    ), last
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "failed" and "max_trials" in info["error"]
     assert not (out / "results.npz").exists()

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sbhl_jax.outcome import RESULTS, step_result
+from sbhl_jax.outcome import RESULTS, budget_hint, step_result
 
 S = int(RESULTS.successful)
 TRUE, FALSE = jnp.asarray(True), jnp.asarray(False)
@@ -51,3 +51,15 @@ def test_conditions_broadcast_over_a_batch_and_trace():
     want = [RESULTS.not_converged, RESULTS.nonfinite, RESULTS.output_full, S]
     np.testing.assert_array_equal(rule(previous, high, low), want)
     np.testing.assert_array_equal(jax.jit(jax.vmap(rule))(previous, high, low), want)
+
+
+def test_the_budget_hint_scales_the_limit_by_the_time_left_to_cover():
+    """300 trial steps covered 0.1 of 0.3 s: 3x the limit, a quarter over, two digits."""
+    hint = budget_hint("SolverParams.max_trials", 300, 0.1, 0.0, 0.3)
+    assert hint.endswith("raise SolverParams.max_trials to about 1,200"), hint
+    assert "300 trial steps reached t = 0.1 s of 0.3 s" in hint
+    # from a start time other than 0 (a pull's protocol), and rounded up, never down
+    assert budget_hint("k", 1000, 1.5, 1.0, 2.0).endswith("to about 2,500")
+    assert budget_hint("k", 7, 0.3, 0.0, 1.0).endswith("to about 30")
+    # no time covered: the knob alone, no number made up
+    assert budget_hint("k", 50, 0.0, 0.0, 1.0) == "50 trial steps ran out at t = 0 s: raise k"

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validation import is_concrete, require_x64
-from ..outcome import RESULTS, step_result
+from ..outcome import RESULTS, budget_hint, step_result
 from ..params import PolymerParams, SolverParams, check_thresholds
 from .kinetics import (
     BondState,
@@ -536,9 +536,12 @@ def pull(
     if is_concrete(res.n_steps):
         code = RESULTS(int(res.result))
         if throw and code != RESULTS.successful:
-            raise RuntimeError(
-                f"sb.pull stopped at t = {float(res.time[int(res.n_steps) - 1]):.6g} s: {code.message}"
-            )
+            t = float(res.time[int(res.n_steps) - 1])
+            hint = ""
+            if code == RESULTS.max_trials_reached:
+                t0, t1 = float(protocol.times[0]), float(protocol.end_time)
+                hint = "; " + budget_hint("SolverParams.max_trials", solver.max_trials, t, t0, t1)
+            raise RuntimeError(f"sb.pull stopped at t = {t:.6g} s: {code.message}{hint}")
         k = int(res.n_steps)
         res = eqx.tree_at(
             lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work),

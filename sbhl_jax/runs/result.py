@@ -12,7 +12,7 @@ from ..chain.config import ChainConfig
 from ..chain.dynamic import DynState
 from ..chain.equilibrium import Energy
 from ..chain.quasistatic import ENERGY_FIELDS, QSState
-from ..outcome import ENDINGS, FAILURES, RESULTS
+from ..outcome import ENDINGS, FAILURES, RESULTS, budget_hint
 
 
 class SimulationResult(eqx.Module):
@@ -262,9 +262,13 @@ def _ending(state: QSState, config, dyn: DynState | None, active) -> jax.Array:
     return jnp.where(active & ~_failed(state.result), dyn_end, qs_end)
 
 
-def raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | None = None):
+def raise_on_failure(
+    result: SimulationResult, state: QSState, dyn: DynState | None = None, config=None
+):
     """Raise for the first run of `result` that failed (a non-finite state: FloatingPointError;
-    the trial-step limit or a failed dynamic phase: RuntimeError), naming its step and block."""
+    the trial-step limit or a failed dynamic phase: RuntimeError), naming its step and block;
+    for the quasistatic trial-step limit, with `config` (a ChainConfig), the budget that
+    would reach the loading's end (`outcome.budget_hint`)."""
     codes = np.atleast_1d(np.asarray(result.result))
     blocks = np.atleast_1d(np.asarray(state.fail_block))
     times = np.atleast_1d(np.asarray(state.fail_time))
@@ -276,7 +280,7 @@ def raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | N
                 f"block {int(blocks[i])}"
             )
         if code == RESULTS.max_trials_reached:
-            raise RuntimeError(f"run {i}: {RESULTS(code).message}")
+            raise RuntimeError(f"run {i}: {RESULTS(code).message}{_qs_budget(config, state, i)}")
     if dyn is None:
         return
     codes = np.atleast_1d(np.asarray(result.dynamic_result))
@@ -289,4 +293,31 @@ def raise_on_failure(result: SimulationResult, state: QSState, dyn: DynState | N
             raise err(
                 f"run {i}, dynamic phase: {RESULTS(code).message} at dynamic step "
                 f"{int(trials[i])}, t = {times[i]:.9g} s, block {int(blocks[i])}"
+                + (_dyn_budget(dyn, i) if code == RESULTS.max_trials_reached else "")
             )
+
+
+def _at(x, i):
+    return float(np.atleast_1d(np.asarray(x))[i] if np.ndim(x) else x)
+
+
+def _qs_budget(config, state: QSState, i: int) -> str:
+    """ "; " and the max_trials that would reach the loading's end, at the pace kept."""
+    if config is None:
+        return ""
+    limit = int(config.solver.max_trials)
+    t = _at(state.t, i)
+    return "; " + budget_hint(
+        "SolverParams.max_trials", limit, t, 0.0, _at(config.loading.duration, i)
+    )
+
+
+def _dyn_budget(dyn: DynState, i: int) -> str:
+    """ "; " and the pace of the dynamic phase that ran out of steps (its end is not known
+    ahead: a spring's failure, the settle window, a detachment)."""
+    n = int(np.atleast_1d(np.asarray(dyn.n_trials))[i])
+    dt = _at(dyn.dt, i)
+    return (
+        f"; {n:,} dynamic steps, the last of {dt:.3g} s: raise DynamicParams.max_steps "
+        "(the phase ends at a spring's failure plus settle_time, or at detachment)"
+    )

@@ -40,7 +40,7 @@ def finish(state, config, dyn, throw: bool) -> SimulationResult:
     """The result of a run's last states, raising for a failed run where `throw`."""
     res = to_result(state, config, dyn)
     if throw:
-        raise_on_failure(res, state, dyn)
+        raise_on_failure(res, state, dyn, config)
     return res
 
 
