@@ -3,10 +3,13 @@
 Prints the seconds of preprocessing, of the first fit (compilation included) and
 of a second fit of the same curves (compiled), each split into its two optimiser
 stages and the report (covariance, rupture statistics); compilation is estimated as
-first minus second call.
+first minus second call; and the fitted b with its ±.
+`python benchmarks/bench_afm_fit.py [variant]` (default: the default variant,
+hierarchical+offset).
 """
 
 import pathlib
+import sys
 import time
 import warnings
 
@@ -24,10 +27,11 @@ with warnings.catch_warnings():
     prepared = sb.afm.prepare_curves(curves)
 t1 = time.perf_counter()
 start = sb.PolymerParams(formation=False, persistence_length=0.4)
-res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
+variant = sys.argv[1] if len(sys.argv) > 1 else sb.afm.fit.DEFAULT_VARIANT
+res = sb.fit_afm(prepared.curves, start=start, speed=500.0, variant=variant)
 t2 = time.perf_counter()
 first = res.report
-res = sb.fit_afm(prepared.curves, start=start, speed=500.0)
+res = sb.fit_afm(prepared.curves, start=start, speed=500.0, variant=variant)
 t3 = time.perf_counter()
 
 
@@ -39,6 +43,11 @@ def split(rep, total):
     )
 
 
+b = res.uncertainty["persistence_length"]
+print(
+    f"variant {variant}: b = {float(res.params.persistence_length):.3g} ± {b['plus_minus']:.2g} nm, "
+    f"σ(ln b) = {b['std_log']:.3g} ({res.uncertainty_method})"
+)
 print(f"load + preprocess {len(curves)} curves: {t1 - t0:.1f} s")
 print(
     f"fit (first call, with compilation): {t2 - t1:.1f} s; iterations "

@@ -3,7 +3,7 @@
 Replicate data sets of synthetic sawtooth curves (`sb.afm.synthetic_sawtooth`) with
 correlated noise (AR(1), ρ = 0.9 at 0.5 nm spacing) and model error (each curve's own
 persistence length, log-normal with spread 0.1 about b), fitted with one shared b
-(the default variant). For each parameter and each covariance method, the fraction
+(variant "shared"). For each parameter and each covariance method, the fraction
 of replicates whose nominal 68 % interval (log θ ± 1 σ) holds the true value (b: the
 population median). Prints the table. `python experiments/afm_coverage.py [replicates]
 [curves] [bootstrap resamples]` (default 100 12 0; bootstrap resamples > 0 adds its column).
@@ -33,7 +33,7 @@ def replicate(r, n_curves, n_boot, speeds=(1e2, 1e3, 1e4)):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = sb.fit_afm(
-            curves, peaks, start=TRUE, noise=NOISE, uncertainty="bootstrap" if n_boot else "sandwich",
+            curves, peaks, start=TRUE, noise=NOISE, variant="shared", uncertainty="bootstrap" if n_boot else "sandwich",
             n_bootstrap=max(n_boot, 2), seed=r,
         )  # fmt: skip
     truth = np.log([float(getattr(TRUE, n)) for n in NAMES])

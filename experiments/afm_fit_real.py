@@ -187,7 +187,7 @@ def run(name, curves, speed):
     fits = {}
     for points in ("branches", "curve"):
         t0 = time.perf_counter()
-        res = sb.fit_afm(prepared.curves, start=START, speed=speed, points=points)
+        res = sb.fit_afm(prepared.curves, start=START, speed=speed, points=points, variant="shared")
         fits[points] = (res, time.perf_counter() - t0)
     per_peak = sb.afm.fit_per_peak(prepared.curves, min_points=MIN_POINTS)
     samples = branch_samples(prepared.curves)

@@ -31,7 +31,7 @@ if __name__ == "__main__":
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = sb.fit_afm(curves, peaks, start=TRUE, noise=10.0)
+            res = sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, variant="shared")
         rows[label] = (res, time.perf_counter() - t0)
     print(f"\n{N} curves, {sum(len(p) for p in peaks)} ruptures; error (fitted/true - 1) and σ(log), sandwich\n")
     print("| parameter | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows))

@@ -24,7 +24,7 @@ START = sb.PolymerParams(
 t0 = time.perf_counter()
 curves, peaks, info = sb.afm.synthetic_curves(jax.random.PRNGKey(0), N_CURVES, TRUE)
 t1 = time.perf_counter()
-res = sb.fit_afm(curves, peaks, start=START, noise=10.0)
+res = sb.fit_afm(curves, peaks, start=START, noise=10.0, variant="shared")  # one b drew them
 t2 = time.perf_counter()
 print(
     f"{N_CURVES} curves ({sum(len(p) for p in peaks)} peaks, {info['early_detachment']} "

@@ -167,7 +167,9 @@ def test_synthetic_recovery_reduced():
         dx_end=0.075,
     )
     with pytest.warns(UserWarning, match="flat"):
-        res = sb.fit_afm(curves + [flat], peaks + [np.array([])], start=start, noise=10.0)
+        res = sb.fit_afm(
+            curves + [flat], peaks + [np.array([])], start=start, noise=10.0, variant="shared"
+        )
     assert res.report["n_skipped"] == 1 and res.report["n_fitted"] == 10
     assert res.report["converged"]
     for n in NAMES:
@@ -278,8 +280,11 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     start = sb.PolymerParams(
         formation=False, persistence_length=0.2, alpha0=0.15, dx_break=0.5, alpha_end=0.2, dx_end=0.075
     )  # fmt: skip
-    res = sb.fit_afm(curves, peaks, start=start, noise=10.0)
+    # 4 curves: too few for the curve-clustered sandwich, and said so
+    with pytest.warns(UserWarning, match="the ± reported is the Hessian's"):
+        res = sb.fit_afm(curves, peaks, start=start, noise=10.0, variant="shared")
     rep = res.report
+    assert res.uncertainty_method == "hessian" and rep["variant"] == "shared"
     assert rep["converged"] and rep["method"] == "newton"
     assert rep["iterations"] + rep["iterations_stage1"] < 100
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0.0)
@@ -357,7 +362,8 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
         h = afm_solve._hessians_jit(log_g, at(l1), batch, kT, jnp.asarray(1.0))
         assert np.all(np.isfinite(np.asarray(h))), l1
 
-    res = sb.fit_afm(curves, peaks, start=TRUE, noise=5.0)
+    with pytest.warns(UserWarning, match="Hessian"):
+        res = sb.fit_afm(curves, peaks, start=TRUE, noise=5.0, variant="shared")
     assert all(np.isfinite(float(getattr(res.params, n))) for n in NAMES)
     assert np.all(np.isfinite(res.covariance))
     z = np.concatenate(

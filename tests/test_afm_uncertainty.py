@@ -17,6 +17,9 @@ TRUTH = np.log([float(getattr(TRUE, n)) for n in NAMES])
 
 
 def _fit(curves, peaks, **kw):
+    """The shared variant unless a test names another: these tests are about the
+    uncertainty of the one-b model (the default variant is hierarchical+offset)."""
+    kw = {"variant": "shared", **kw}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         return sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, **kw)

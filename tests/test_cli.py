@@ -356,13 +356,13 @@ def _fit_cli(tmp_path, *extra):
 @pytest.mark.slow
 @_NO_AFM_DATA
 def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, capsys):
-    """`sbhl fit` with the issue-15 flags on 8 CNGA1 curves: the report names the variant and
-    the uncertainty method, carries the bootstrap and the cross-validated PIT, and the
-    overlay is drawn; a 1-fold cross-validation is refused."""
+    """`sbhl fit` on 8 CNGA1 curves with the uncertainty and cross-validation flags and the
+    default variant: the report names the variant (hierarchical+offset) and the uncertainty
+    method, carries the bootstrap and the cross-validated PIT, and the overlay is drawn; a
+    1-fold cross-validation is refused."""
     rep, out = _fit_cli(
-        tmp_path, "--variant", "hierarchical+offset", "--uncertainty", "bootstrap",
-        "--n-bootstrap", "3", "--cv-folds", "3",
-    )  # fmt: skip
+        tmp_path, "--uncertainty", "bootstrap", "--n-bootstrap", "3", "--cv-folds", "3"
+    )
     assert rep["variant"] == "hierarchical+offset" and rep["uncertainty_method"] == "bootstrap"
     assert rep["bootstrap"]["n_resamples"] == 3
     assert (

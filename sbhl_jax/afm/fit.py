@@ -59,6 +59,13 @@ from .uncertainty import bootstrap, cross_validate
 #: The covariance methods of `fit_afm(uncertainty=...)`.
 UNCERTAINTY_METHODS = ("sandwich", "hessian", "bootstrap")
 
+#: The variant `fit_afm` and `sbhl fit` fit unless told: b per curve about a fitted
+#: log-normal population, and a force offset per curve. The real curves prefer it: it has
+#: the lowest AIC and BIC of the four on CNGA1 and on the JPK curves (docs/fitting.md,
+#: the variant table), and on two disjoint halves of CNGA1 its estimates agree within
+#: 0.6 combined standard deviations for every global parameter (tests/test_afm_real.py).
+DEFAULT_VARIANT = "hierarchical+offset"
+
 
 @dataclasses.dataclass(frozen=True)
 class AFMFitResult:
@@ -102,7 +109,7 @@ class AFMFitResult:
     covariance: np.ndarray
     batch: CurveBatch = dataclasses.field(repr=False)
     hessians: np.ndarray | None = dataclasses.field(default=None, repr=False)
-    variant: str = "shared"
+    variant: str = DEFAULT_VARIANT
     persistence_lengths: np.ndarray | None = None
     offsets: np.ndarray | None = None
     spread: float | None = None
@@ -179,7 +186,7 @@ def fit_afm(
     gtol: float = 1e-3,
     method: str = "newton",
     points: str = "curve",
-    variant: str = "shared",
+    variant: str = DEFAULT_VARIANT,
     uncertainty: str = "sandwich",
     n_bootstrap: int = 200,
     cv_folds: int = 0,
@@ -205,9 +212,11 @@ def fit_afm(
     plateaus and tail included); "branches" (prepared curves only), the rising branches
     with x > 0, the samples `fit_per_peak` fits. variant: the model (`VARIANTS`): "shared"
     (one b), "offset" (a force baseline offset per curve), "hierarchical" (b_c per curve,
-    log-normal about the fitted median b with fitted spread s), "hierarchical+offset".
+    log-normal about the fitted median b with fitted spread s), "hierarchical+offset" (the
+    default, `DEFAULT_VARIANT`: the variant real curves prefer).
     uncertainty: the method behind `.uncertainty` and the report's ±: "sandwich" (robust,
-    clustered by curve; the default; the Hessian's where there are fewer curves than 6),
+    clustered by curve; the default; with 5 curves or fewer it cannot be formed and the
+    Hessian's is reported with a warning: it counts every sample as independent),
     "hessian", or "bootstrap" (n_bootstrap resamples of whole curves, each refit
     warm-started; `progress` draws a bar). cv_folds: K > 1 adds the K-fold cross-validated
     predictive check over curves (`uncertainty.cross_validate`) to the report; seed: its
@@ -236,9 +245,9 @@ def fit_afm(
         spring_in_series: Include each curve's cantilever in the loading rate.
         max_iter: Trial steps (Newton) or iterations (L-BFGS) per stage.
         gtol: Stop at a scaled gradient below this.
-        method: "newton" or "lbfgs" (variant "shared" only).
+        method: "newton" or "lbfgs" (with variant="shared" only).
         points: "curve" or "branches" (prepared curves only).
-        variant: "shared", "offset", "hierarchical" or "hierarchical+offset".
+        variant: "shared", "offset", "hierarchical" or "hierarchical+offset" (default).
         uncertainty: "sandwich", "hessian" or "bootstrap".
         n_bootstrap: Bootstrap resamples (>= 2 with "bootstrap").
         cv_folds: 0 (off) or K >= 2 folds of the cross-validation.
@@ -326,7 +335,10 @@ def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds):
     if variant not in VARIANTS:
         raise ValueError(f"fit_afm: variant must be one of {sorted(VARIANTS)}, got {variant!r}")
     if method == "lbfgs" and variant != "shared":
-        raise ValueError("fit_afm: method='lbfgs' fits only variant='shared'")
+        raise ValueError(
+            f"fit_afm: method='lbfgs' fits only variant='shared', got variant={variant!r} "
+            "(pass variant='shared')"
+        )
     if uncertainty not in UNCERTAINTY_METHODS:
         raise ValueError(
             f"fit_afm: uncertainty must be one of {UNCERTAINTY_METHODS}, got {uncertainty!r}"
@@ -609,6 +621,8 @@ def _with_uncertainty(result: AFMFitResult, uncertainty, converged, notes) -> AF
     if uncertainty not in result.covariances:
         method_used = "hessian"
         notes.append(f"uncertainty: {uncertainty!r} not available, the Hessian's is reported")
+        if converged:
+            warnings.warn(hessian_fallback_warning(len(result.names), uncertainty), stacklevel=4)
     log_g, pr = result.theta_g, result.problem
     at_bound = (log_g <= np.asarray(pr.lo) + 1e-9) | (log_g >= np.asarray(pr.hi) - 1e-9)
     return dataclasses.replace(
@@ -617,6 +631,17 @@ def _with_uncertainty(result: AFMFitResult, uncertainty, converged, notes) -> AF
             result.covariances[method_used], log_g, at_bound, available=bool(converged)
         ),
         uncertainty_method=method_used,
+    )
+
+
+def hessian_fallback_warning(n_curves: int, uncertainty: str) -> str:
+    """What `fit_afm` warns where its ± is the Hessian's in place of `uncertainty`."""
+    return (
+        f"fit_afm: the {uncertainty} covariance needs more curves than the "
+        f"{len(GLOBAL_NAMES)} global parameters ({n_curves} fitted): the ± reported is the "
+        "Hessian's, which counts every sample as independent; on curves with correlated "
+        "noise it is several times too small (synthetic AR(1) sets: it covered b in under a "
+        "third of the fits). Fit 6 curves or more for a curve-clustered ±"
     )
 
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..afm import VARIANTS, compare_variants, fit_afm, load_afm, prepare_curves
 from ..afm import report as afm_report  # through the module: tests replace plot_overlay there
-from ..afm.fit import UNCERTAINTY_METHODS
+from ..afm.fit import DEFAULT_VARIANT, UNCERTAINTY_METHODS
 from ..afm.io import (
     TEXT_SUFFIXES,
     VENDOR_SUFFIXES,
@@ -72,9 +72,10 @@ def _add_model_args(p):
     p.add_argument(
         "--variant",
         metavar="{" + ",".join(FIT_VARIANTS) + "}",
-        default="shared",
+        default=DEFAULT_VARIANT,
         help="model: one b (shared), a force offset per curve, b per curve about a fitted "
-        "log-normal population (hierarchical), or both (default shared)",
+        f"log-normal population (hierarchical), or both (default {DEFAULT_VARIANT}: the "
+        "variant real curves prefer by AIC and BIC)",
     )
     p.add_argument(
         "--uncertainty",
