@@ -365,9 +365,12 @@ def test_fit_bad_file_is_one_line_exit_2(tmp_path, capsys, name):
         (["--speed", "0"], "--speed must be finite and > 0 nm/s, got 0.0"),
         (["--speed", "-500"], "--speed must be finite and > 0 nm/s, got -500.0"),
         (["--speed", "nan"], "--speed must be finite and > 0 nm/s, got nan"),
+        (["--speed", "100,fast"], "--speed must be a number or one per FILE, comma-separated"),
+        (["--speed", "100,1000"], "--speed gives 2 speeds for 1 FILEs: give one, or one per FILE"),
+        (["--speed", "100,-1"], "--speed must be finite and > 0 nm/s, got -1.0"),
         (["--max-iter", "-1"], "--max-iter must be >= 0"),
         (["--max-curves", "0"], "--max-curves must be >= 1"),
-        # the issue-15 options, refused the same way (one line, exit 2, nothing on disk)
+        # the uncertainty options, refused the same way (one line, exit 2, nothing on disk)
         (["--n-bootstrap", "0"], "--n-bootstrap must be >= 2, got 0"),
         (["--n-bootstrap", "1"], "--n-bootstrap must be >= 2, got 1"),
         (["--cv-folds", "1"], "--cv-folds must be 0 (off) or >= 2, got 1"),
@@ -561,3 +564,29 @@ def test_report_of_a_running_pull_says_run_it_again(tmp_path, capsys):
     assert cli.main(["report", str(tmp_path)]) == 2
     line = one_error_line(capsys.readouterr().err, "report")
     assert "the pull run is 'running', not complete: run it again with --overwrite" in line
+
+
+def test_fit_speed_per_file_reaches_the_curves_that_do_not_say_theirs(tmp_path):
+    """`--speed 100,10000` gives each FILE its own speed (a folder's curves take its value);
+    a curve whose file states its speed keeps it."""
+    from sbhl_jax.afm import AFMCurve
+    from sbhl_jax.afm.io import save_csv
+    from sbhl_jax.cli import fit as cli_fit
+
+    x = np.linspace(0.0, 100.0, 50)
+
+    def curve(name, speed=None):  # three measurements, not one read thrice
+        return AFMCurve(extension=x, force=np.sin(x) + ord(name[-1]), name=name, speed=speed)
+
+    slow = save_csv(curve("slow"), tmp_path / "slow.csv")
+    folder = tmp_path / "fast"
+    folder.mkdir()
+    save_csv(curve("fast-a"), folder / "a.csv")
+    save_csv(curve("fast-b", speed=3000.0), folder / "b.csv")  # its file says 3000
+    args = cli.parser().parse_args(["fit", str(slow), str(folder), "--speed", "100,10000"])
+    cli_fit.check_args(args)
+    curves, _, _ = cli_fit._load_curves(args)
+    assert {c.name: c.speed for c in curves} == {"slow": 100.0, "fast-a": 1e4, "fast-b": 3000.0}
+    one = cli.parser().parse_args(["fit", str(slow), str(folder), "--speed", "250"])
+    cli_fit.check_args(one)
+    assert one.speeds == [250.0, 250.0]

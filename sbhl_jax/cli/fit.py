@@ -29,6 +29,7 @@ Apache-2.0; the README's "AFM force curves" says more):
   sbhl fit "../Fodis/Datasets/TXT universal import files/104_CNGA1_selected.txt" --max-curves 8 --out runs/fit
   sbhl fit "../Fodis/Datasets/JPK example files/jpk-force" --out runs/jpk   # a folder (--strict)
   sbhl fit my_curve.csv --speed 1000 --out runs/mine --overwrite
+  sbhl fit slow.csv fast.csv --speed 100,10000 --out runs/two   # a speed per file
 
 exit status: 0 converged, 2 bad input, 3 not converged (uncertainties unavailable), 1 failed
 """
@@ -47,7 +48,10 @@ def add_parser(sub):
     p.add_argument("files", nargs="+", help="AFM curve files or folders (sb.load_afm)")
     p.add_argument("--out", default=None, help="run directory (default: runs/fit-<time>)")
     p.add_argument(
-        "--speed", type=float, default=500.0, help="nm/s where a file does not say (default 500)"
+        "--speed",
+        default="500",
+        help="nm/s where a file does not say: one value, or one per FILE in their order, "
+        "comma-separated (a folder's curves take its value; default 500)",
     )
     p.add_argument("--max-curves", type=int, default=None, help="fit the first N curves only")
     p.add_argument(
@@ -112,8 +116,7 @@ def _add_model_args(p):
 
 def check_args(args) -> None:
     """The options of `sbhl fit`, checked before any work (CLIError: exit status 2)."""
-    if not (math.isfinite(args.speed) and args.speed > 0):
-        raise CLIError(f"--speed must be finite and > 0 nm/s, got {args.speed}")
+    args.speeds = _speeds(args.speed, len(args.files))
     if args.max_iter < 0:
         raise CLIError(f"--max-iter must be >= 0, got {args.max_iter}")
     if args.max_curves is not None and args.max_curves < 1:
@@ -134,18 +137,41 @@ def check_args(args) -> None:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
 
 
+def _speeds(text, n_files: int) -> list[float]:
+    """The --speed of each FILE (nm/s): one value for all, or one per FILE."""
+    try:
+        speeds = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise CLIError(
+            f"--speed must be a number or one per FILE, comma-separated, got {text!r}"
+        ) from None
+    for v in speeds:
+        if not (math.isfinite(v) and v > 0):
+            raise CLIError(f"--speed must be finite and > 0 nm/s, got {v}")
+    if len(speeds) not in (1, n_files):
+        raise CLIError(
+            f"--speed gives {len(speeds)} speeds for {n_files} FILEs: give one, or one per FILE"
+        )
+    return speeds * n_files if len(speeds) == 1 else speeds
+
+
+def _with_speed(curves, speed: float):
+    """`curves`, each with `speed` (nm/s) where its file did not say one."""
+    return [c if c.speed is not None else dataclasses.replace(c, speed=speed) for c in curves]
+
+
 def _load_curves(args):
     """The curves of every file and folder named; a folder's unreadable files are skipped with a
     warning each (or refused with --strict), a named file that cannot be read is refused."""
     readable = (ValueError, ImportError, OSError)  # the loaders wrap everything else into these
     curves, unreadable = [], []
-    for f in args.files:
+    for f, speed in zip(args.files, args.speeds, strict=True):
         p = pathlib.Path(f)
         if not p.exists():
             raise CLIError(f"no such AFM file or folder: {f}")
         if not p.is_dir():
             try:
-                curves += load_afm(p, duplicates="keep")
+                curves += _with_speed(load_afm(p, duplicates="keep"), speed)
             except readable as err:
                 raise CLIError(first_line(err)) from None
             continue
@@ -157,7 +183,7 @@ def _load_curves(args):
             )
         for g in files:
             try:
-                curves += load_afm(g, duplicates="keep")
+                curves += _with_speed(load_afm(g, duplicates="keep"), speed)
             except readable as err:
                 if args.strict:
                     raise CLIError(f"{first_line(err)} (--strict: no file is skipped)") from None
@@ -180,7 +206,7 @@ def _fit(args, curves):
     """The fit of `curves` with the options of `args` (and the variant table with
     --compare-variants). ValueError: curves the fit cannot use."""
     options = dict(
-        speed=args.speed,
+        speed=args.speeds[0],  # every curve has its own by now
         max_iter=args.max_iter,
         points=args.points,
         start=PolymerParams(formation=False, persistence_length=0.4),
