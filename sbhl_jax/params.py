@@ -15,6 +15,7 @@ from ._validation import (
     check_choice,
     check_count,
     check_int,
+    check_number,
     check_open_interval,
     check_positive,
     is_concrete,
@@ -26,6 +27,7 @@ BOLTZMANN_PN_NM = 1.380649e-2
 
 THRESHOLD_MODES = ("deterministic", "stochastic")
 STEP_CONTROLS = ("predictive", "halving")
+KINETICS = ("bell", "dhs")  # the rate law of the sacrificial and end bonds (PolymerParams)
 PRECISIONS = ("float64", "mixed")  # the kinetics kernel's Bell factors (SolverParams.precision)
 
 
@@ -45,10 +47,19 @@ class PolymerParams(eqx.Module):
         dx_end: Δx_e, end-bond transition-state distance, nm.
         z_reg: Past x/La = z_reg, Eq. (1) is continued by its tangent; in (0, 1).
         formation: Static: keep the forming term k_form N_f in I_s (A1.7).
+        kinetics: Static: the rate law of the sacrificial and end bonds: "bell"
+            (A1.1, A1.3; the paper's) or "dhs" (Dudko, Hummer & Szabo 2006, PRL 96,
+            108101: a barrier of height ΔG and shape `nu`; `kinetics.k_break`).
+            Forming (A1.2) stays Bell's.
+        nu: DHS barrier shape, in (0, 1]: 1/2 a cusp, 2/3 linear-cubic, 1 Bell's
+            rate exactly (used with kinetics="dhs").
+        barrier_break: ΔG of the sacrificial bond, kT (kinetics="dhs").
+        barrier_end: ΔG of the end bond, kT (kinetics="dhs").
 
     Raises:
-        ValueError: a rate, distance, `kT` or `persistence_length` is not finite
-            and positive, or `z_reg` is not in (0, 1).
+        ValueError: a rate, distance, barrier, `kT` or `persistence_length` is not
+            finite and positive, `z_reg` is not in (0, 1), `nu` is not in (0, 1], or
+            `kinetics` is none of `KINETICS`.
         TypeError: a numeric field is not a number.
     """
 
@@ -62,6 +73,11 @@ class PolymerParams(eqx.Module):
     dx_end: float = 0.15  # Δx_e, end-bond transition-state distance, nm
     z_reg: float = 0.99  # past x/La = z_reg, Eq. (1) is continued by its tangent
     formation: bool = eqx.field(default=True, static=True)  # keep k_form in I_s
+    # the DHS rate law; a run file leaves them out while they hold their defaults (Bell's)
+    kinetics: str = eqx.field(default="bell", static=True, metadata={"omit_at_default": True})
+    nu: float = eqx.field(default=1.0, metadata={"omit_at_default": True})  # DHS shape
+    barrier_break: float = eqx.field(default=20.0, metadata={"omit_at_default": True})  # kT
+    barrier_end: float = eqx.field(default=20.0, metadata={"omit_at_default": True})  # kT
 
     def __check_init__(self):
         for name in (
@@ -73,9 +89,16 @@ class PolymerParams(eqx.Module):
             "dx_break",
             "dx_form",
             "dx_end",
+            "barrier_break",
+            "barrier_end",
         ):
             check_positive("PolymerParams", name, getattr(self, name))
         check_open_interval("PolymerParams", "z_reg", self.z_reg, 0.0, 1.0)
+        check_choice("PolymerParams", "kinetics", self.kinetics, KINETICS)
+        if is_concrete(self.nu):
+            check_number("PolymerParams", "nu", self.nu)
+            if not 0.0 < float(self.nu) <= 1.0:  # NaN fails too
+                raise ValueError(f"PolymerParams.nu must lie in (0, 1], got {show(self.nu)}")
 
     @classmethod
     def at_temperature(cls, temperature: float, **kwargs) -> PolymerParams:

@@ -1,5 +1,7 @@
 """Bond kinetics (paper appendix A1) against the analytic Bell-Evans results."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -324,3 +326,126 @@ def test_one_halving_ladder_gives_both_solvers_their_levels():
                     assert column_levels(tables, config) == expected, (width, n, n_levels, floor)
                     n_distinct += len(expected) > 2
     assert n_distinct > 1000  # the cases reach past a single halving
+
+
+# ---------------------------------------------------------------- the DHS rate law
+
+
+def dhs_rate(f, k0, dx, barrier, nu, kT):
+    """Dudko, Hummer & Szabo (PRL 96, 108101, 2006), Eq. (1), written out for NumPy:
+    k0 (1 - ν F Δx/ΔG)^(1/ν - 1) exp{ΔG/kT [1 - (1 - ν F Δx/ΔG)^(1/ν)]}, ΔG = barrier·kT."""
+    dg = barrier * kT
+    u = 1.0 - nu * f * dx / dg
+    return k0 * u ** (1.0 / nu - 1.0) * np.exp(dg / kT * (1.0 - u ** (1.0 / nu)))
+
+
+def dhs_params(nu, **kw):
+    return sb.PolymerParams(formation=False, alpha_end=1e-200, kinetics="dhs", nu=nu, **kw)
+
+
+def test_dhs_at_nu_one_is_bell_and_otherwise_the_published_law():
+    """ν = 1 gives Bell's rates to rounding, over loading and unloading forces and past
+    the force that would remove the barrier; ν = 1/2 and 2/3 give Eq. (1) of Dudko et al.
+    up to the force where its rate peaks, and a rate that never falls past it."""
+    f = np.linspace(-50.0, 800.0, 2001)
+    bell = sb.PolymerParams()
+    one = sb.PolymerParams(kinetics="dhs", nu=1.0)
+    for k in (sb.k_break, sb.k_end):
+        np.testing.assert_allclose(np.asarray(k(f, one)), np.asarray(k(f, bell)), rtol=1e-13)
+    for nu in (0.5, 2.0 / 3.0):
+        p = sb.PolymerParams(kinetics="dhs", nu=nu, barrier_break=15.0, barrier_end=25.0)
+        for k, k0, dx, g in (
+            (sb.k_break, p.alpha0, p.dx_break, 15.0),
+            (sb.k_end, p.alpha_end, p.dx_end, 25.0),
+        ):
+            f_c = g * p.kT / (nu * dx)  # no barrier left
+            u_peak = ((1.0 - nu) / g) ** nu  # where Eq. (1)'s rate peaks, d k/d u = 0
+            below = f < 0.999 * (1.0 - u_peak) * f_c
+            ours = np.asarray(k(f, p))
+            np.testing.assert_allclose(
+                ours[below], dhs_rate(f[below], k0, dx, g, nu, p.kT), rtol=1e-12
+            )
+            assert np.all(np.diff(ours) >= 0.0) and np.all(np.isfinite(ours))
+
+
+@pytest.mark.parametrize("nu", [0.5, 2.0 / 3.0, 1.0])
+def test_dhs_derivatives_match_central_differences(nu):
+    """d log k_break / d(ν, ΔG, Δx, F) by jax.grad against central differences (h = 1e-6
+    relative), at ν = 1 too, where the law switches to Bell's continuation past the barrier."""
+
+    def log_k(theta):
+        nu_, g, dx, f = theta
+        p = sb.PolymerParams(kinetics="dhs", nu=nu_, barrier_break=g, dx_break=dx)
+        return jnp.log(sb.k_break(f, p))
+
+    theta = jnp.array([nu, 20.0, 0.25, 120.0])
+    grad = np.asarray(jax.grad(log_k)(theta))
+    for i in range(4):
+        h = 1e-6 * float(theta[i])
+        # one-sided below ν = 1 (the law is not defined above it)
+        up = theta.at[i].add(0.0 if (i == 0 and nu == 1.0) else h)
+        down = theta.at[i].add(-h)
+        fd = (float(log_k(up)) - float(log_k(down))) / float(up[i] - down[i])
+        assert grad[i] == pytest.approx(fd, rel=1e-5, abs=1e-9), (i, grad[i], fd)
+
+
+def _dhs_deterministic_force(rate, p):
+    """F* where ∫_0^F* k_break(F)/r dF = 1 (θ = 1, one bond), by quadrature and a root."""
+    from scipy import integrate, optimize
+
+    def hazard(f):
+        k = lambda x: dhs_rate(x, p.alpha0, p.dx_break, p.barrier_break, p.nu, p.kT)  # noqa: E731
+        return integrate.quad(k, 0.0, f, epsabs=0.0, epsrel=1e-12)[0] / rate - 1.0
+
+    return optimize.brentq(hazard, 1.0, 0.99 * p.barrier_break * p.kT / (p.nu * p.dx_break))
+
+
+@pytest.mark.parametrize("nu", [0.5, 2.0 / 3.0])
+def test_dhs_rupture_at_the_force_its_hazard_integral_gives(nu):
+    """One bond under a constant loading rate of 10³ pN/s: the pull's rupture force is the
+    root of the DHS hazard integral (SciPy quadrature) within 5e-3, as Bell's is above;
+    a DHS bond of the same k0 and Δx breaks at a force other than Bell's."""
+    rate = 1e3
+    p = dhs_params(nu)
+    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
+    res = sb.pull(
+        pop, p, protocol=force_ramp(rate, 300.0, L0, p), solver=sb.SolverParams(max_steps=20_000)
+    )
+    ev = res.events.flat()
+    assert list(ev["kind"]) == ["sacrificial"]
+    expected = _dhs_deterministic_force(rate, p)
+    assert abs(ev["force"][0] / expected - 1) < 5e-3
+    assert abs(expected / f_star(rate, p) - 1) > 0.02
+
+
+def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_them():
+    for kw, message in (
+        ({"kinetics": "kramers"}, "PolymerParams.kinetics must be one of ['bell', 'dhs']"),
+        ({"nu": 0.0}, "PolymerParams.nu must lie in (0, 1], got 0.0"),
+        ({"nu": 1.5}, "PolymerParams.nu must lie in (0, 1], got 1.5"),
+        ({"nu": float("nan")}, "PolymerParams.nu must lie in (0, 1], got nan"),
+        ({"barrier_break": -1.0}, "PolymerParams.barrier_break must be finite and > 0"),
+        ({"barrier_end": float("inf")}, "PolymerParams.barrier_end must be finite and > 0"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            sb.PolymerParams(**kw)
+    curve = sb.afm.AFMCurve(extension=np.linspace(1.0, 100.0, 50), force=np.zeros(50), name="c")
+    with pytest.raises(ValueError, match="the AFM likelihood fits Bell's law only"):
+        sb.fit_afm([curve], [np.array([50.0])], start=dhs_params(0.5))
+
+
+@pytest.mark.parametrize("precision, rtol", [("float64", 1e-13), ("mixed", 1e-6)])
+def test_dhs_pull_at_nu_one_ruptures_where_bell_does(single_bond_params, precision, rtol):
+    """The same pull with kinetics="dhs", ν = 1 and with Bell's law: the same events, at
+    the same forces, times and extensions: to rounding in float64 (measured: bit for bit);
+    within the mixed kernel's float32 tolerance in "mixed" (measured 1.2e-9: its float32
+    DHS exponent ΔG [1 - u] carries ΔG times float32's rounding)."""
+    rate = 1e3
+    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
+    proto = force_ramp(rate, 300.0, L0, single_bond_params)
+    solver = sb.SolverParams(max_steps=20_000, precision=precision)
+    bell = sb.pull(pop, single_bond_params, protocol=proto, solver=solver).events.flat()
+    dhs = sb.pull(pop, dhs_params(1.0), protocol=proto, solver=solver).events.flat()
+    assert list(dhs["kind"]) == list(bell["kind"]) == ["sacrificial"]
+    for field in ("force", "time", "extension"):
+        np.testing.assert_allclose(dhs[field], bell[field], rtol=rtol)

@@ -76,7 +76,7 @@ def test_solver_params_reject_bad_values(kwargs, field):
 def test_params_are_pytrees_that_vmap_and_differentiate():
     p = sb.PolymerParams()
     leaves = jax.tree_util.tree_leaves(p)
-    assert len(leaves) == 9  # every number is a leaf; `formation` is static
+    assert len(leaves) == 12  # every number is a leaf; `formation` and `kinetics` are static
     batched = jax.vmap(lambda b: sb.wlc_force(10.0, 100.0, eqx_replace(p, b)))(
         jnp.array([0.1, 0.2])
     )

@@ -13,8 +13,14 @@ from conftest import tree_allclose
 import sbhl_jax as sb
 from sbhl_jax.afm.losses import bond_hazards
 
-#: Every float field of `PolymerParams`; the speed comes after them.
-NAMES = tuple(f.name for f in dataclasses.fields(sb.PolymerParams) if isinstance(f.default, float))
+#: Every float field of `PolymerParams` that Bell's law reads (the DHS fields act only
+#: with kinetics="dhs"); the speed comes after them.
+DHS_FIELDS = ("nu", "barrier_break", "barrier_end")
+NAMES = tuple(
+    f.name
+    for f in dataclasses.fields(sb.PolymerParams)
+    if isinstance(f.default, float) and f.name not in DHS_FIELDS
+)
 
 
 def tight(tol=1e-6):
@@ -232,3 +238,26 @@ def test_mean_first_rupture_force_derivatives_match_the_afm_likelihoods_bell_mea
     se = np.concatenate([[forces.std()], derivatives.std(axis=0)]) / np.sqrt(m)
     z = (sim - np.concatenate([[mean], grad])) / se
     assert np.all(np.abs(z) < 3.0), (sim, np.concatenate([[mean], grad]), z)
+
+
+def test_derivatives_in_the_dhs_barrier_match_central_differences():
+    """kinetics="dhs": d(rupture forces)/d(ν, ΔG_break) of one polymer (N = 4, 10³ nm/s,
+    tolerances 1e-6) by jax.jacfwd against central differences (h = 1e-3 relative), within
+    1e-3 relative (measured: 4e-5 at worst); the end bond's force moves with ΔG_break too,
+    through the loading history the loops leave it."""
+    pop = sb.sample_population(jax.random.PRNGKey(3), 1, 4)
+    solver = dataclasses.replace(tight(), precision="float64")
+
+    def forces(theta):
+        p = sb.PolymerParams(
+            formation=False, kinetics="dhs", nu=theta[0], barrier_break=theta[1], barrier_end=25.0
+        )
+        return finite(sb.pull(pop, p, 1e3, 400.0, solver=solver).events.force)
+
+    theta = jnp.array([0.5, 20.0])
+    jac = np.asarray(jax.jacfwd(forces)(theta))
+    assert np.all(np.asarray(forces(theta)) > 0.0)  # every loop and the end bond broke
+    for i in range(2):
+        h = 1e-3 * float(theta[i])
+        fd = (forces(theta.at[i].add(h)) - forces(theta.at[i].add(-h))) / (2.0 * h)
+        np.testing.assert_allclose(jac[:, i], np.asarray(fd), rtol=1e-3)

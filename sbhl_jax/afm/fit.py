@@ -394,6 +394,13 @@ def _check_values(speed, noise, bounds, start):
     unknown = set(bounds) - set(GLOBAL_NAMES)
     if unknown:
         raise ValueError(f"fit_afm: bounds for unknown parameters {sorted(unknown)}")
+    if start is not None and start.kinetics != "bell":
+        # the hazard integrals of the likelihood (losses.hazard_integral) are exact
+        # quadratures of Bell's exponential; another law needs its own
+        raise ValueError(
+            f"fit_afm: start.kinetics is {start.kinetics!r}; the AFM likelihood fits Bell's "
+            "law only (kinetics='bell')"
+        )
     return bounds, PolymerParams(formation=False) if start is None else start
 
 

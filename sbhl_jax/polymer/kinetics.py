@@ -2,7 +2,11 @@
 
 Rates (A1.1-A1.3), with F the polymer force of Eq. (1):
   k_break = α0 exp(F Δx_f / kT),  k_form = β0 exp(-F Δx_b / kT),
-  k_end   = α_e exp(F Δx_e / kT).
+  k_end   = α_e exp(F Δx_e / kT);
+or, with PolymerParams(kinetics="dhs"), for breaking and the end bond the rate of
+Dudko, Hummer & Szabo (PRL 96, 108101, 2006) for a barrier ΔG (kT) of shape ν:
+  k = k0 u^(1/ν - 1) exp{ΔG [1 - u^(1/ν)]},  u = 1 - ν F Δx / (ΔG kT),
+Bell's at ν = 1 (`dhs_log_factor`).
 Integrals (A1.7-A1.8), trapezoidal in time, advanced only while the polymer is
 being stretched (no rupture on unloading, paper Fig. 5):
   I_s += (k_break N_b - k_form N_f) dt,  N_f = Lc/b - 2 N_b   (reset after each event)
@@ -46,12 +50,39 @@ MAX_BELL_EXPONENT = 700.0
 MAX_BELL_EXPONENT_F32 = 80.0
 
 
-def _bell(rate0, force, distance, params: PolymerParams):
+def dhs_log_factor(y, barrier, nu):
+    """log(k / k0) of the DHS rate law at the Bell exponent y = F Δx / kT, for a barrier
+    ΔG = `barrier` (kT) of shape `nu` in (0, 1]: (1/ν - 1) log u + ΔG [1 - u^(1/ν)] with
+    u = 1 - ν y / ΔG; y itself (Bell's exponent, to rounding) at ν = 1.
+
+    The law holds while the barrier stands (u > 0). For ν < 1 its rate peaks at
+    u* = ((1 - ν)/ΔG)^ν, just short of the force that removes the barrier, and falls to 0
+    after it, which no bond does: past u* the rate is held at that peak (k0 e^ΔG times a
+    factor near 1: for ΔG = 20, a rupture within nanoseconds). At ν = 1 the law is Bell's
+    for every force, u < 0 included."""
+    u = 1.0 - nu * y / barrier
+    below_one = nu < 1.0
+    # every power and log on a positive base in both branches of each `where`, so that
+    # the derivatives (with respect to ν too) are those of the law itself, and finite
+    u_peak = jnp.where(below_one, jnp.where(below_one, (1.0 - nu) / barrier, 1.0) ** nu, 0.0)
+    law = below_one | (u > 0.0)  # at ν = 1 past the barrier: Bell's exponent, y
+    u_safe = jnp.where(law, jnp.where(below_one, jnp.maximum(u, u_peak), u), 1.0)
+    log_k = (1.0 / nu - 1.0) * jnp.log(u_safe) + barrier * (1.0 - u_safe ** (1.0 / nu))
+    return jnp.where(law, log_k, y)
+
+
+def _bell(rate0, force, distance, params: PolymerParams, barrier=None):
+    """rate0 exp(F Δx / kT) (Bell), or the DHS law of `barrier` (kT) where
+    params.kinetics is "dhs" and a barrier is given; the exponent clipped."""
     # the parameters take the force's precision, so a float32 kernel stays float32
     dtype = jnp.result_type(force, float)
     cap = MAX_BELL_EXPONENT_F32 if dtype == jnp.float32 else MAX_BELL_EXPONENT
     beta = jnp.asarray(distance / params.kT, dtype)
-    return jnp.asarray(rate0, dtype) * jnp.exp(jnp.minimum(force * beta, cap))
+    exponent = force * beta
+    if barrier is not None and params.kinetics == "dhs":
+        nu = jnp.asarray(params.nu, dtype)
+        exponent = dhs_log_factor(exponent, jnp.asarray(barrier, dtype), nu)
+    return jnp.asarray(rate0, dtype) * jnp.exp(jnp.minimum(exponent, cap))
 
 
 def k_break(force, params: PolymerParams):
@@ -64,10 +95,11 @@ def k_break(force, params: PolymerParams):
 
     Returns:
         The rate (1/s), of the shape and dtype of `force`: `alpha0` exp(F `dx_break` / kT),
+        or with kinetics="dhs" `alpha0` exp(`dhs_log_factor`) of barrier `barrier_break`,
         the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
         `MAX_BELL_EXPONENT_F32` (float32).
     """
-    return _bell(params.alpha0, force, params.dx_break, params)
+    return _bell(params.alpha0, force, params.dx_break, params, params.barrier_break)
 
 
 def k_form(force, params: PolymerParams):
@@ -96,10 +128,11 @@ def k_end(force, params: PolymerParams):
 
     Returns:
         The rate (1/s), of the shape and dtype of `force`: `alpha_end` exp(F `dx_end` / kT),
+        or with kinetics="dhs" `alpha_end` exp(`dhs_log_factor`) of barrier `barrier_end`,
         the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
         `MAX_BELL_EXPONENT_F32` (float32).
     """
-    return _bell(params.alpha_end, force, params.dx_end, params)
+    return _bell(params.alpha_end, force, params.dx_end, params, params.barrier_end)
 
 
 def sacrificial_rate(force, n_intact, contour_length, params: PolymerParams):

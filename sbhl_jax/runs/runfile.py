@@ -174,6 +174,12 @@ def _section_values(obj) -> dict:
     return vals
 
 
+def _at_default(obj, f: dataclasses.Field) -> bool:
+    """True when field `f` of `obj` holds its default value."""
+    v = getattr(obj, f.name)
+    return v == f.default if isinstance(v, str) else float(v) == float(f.default)
+
+
 def _solved_failure_strain(fib: FibrilParams) -> bool:
     return float(fib.failure_strain_mineralized) == float(fib._solve_failure_strain())
 
@@ -335,6 +341,8 @@ def to_toml(config, header: str = "") -> str:
         lines += ["", f"[{name}]"]
         vals = _section_values(obj)
         for f in dataclasses.fields(obj):
+            if f.metadata.get("omit_at_default") and _at_default(obj, f):
+                continue  # a run file written before the field existed reads the same
             if f.name in vals:
                 if vals[f.name] is not None:
                     lines.append(f"{f.name} = {_toml_value(vals[f.name])}")
