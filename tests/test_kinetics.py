@@ -19,6 +19,14 @@ def force_ramp(rate, f_max, la, params, n=4001):
     return sb.Protocol(t, sb.wlc_extension(rate * t, la, params))
 
 
+def ramp_events(params, rate, precision="mixed"):
+    """The events of one polymer (L0 + one loop) pulled so that it feels F = rate·t."""
+    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
+    solver = sb.SolverParams(max_steps=20_000, precision=precision)
+    res = sb.pull(pop, params, protocol=force_ramp(rate, 300.0, L0, params), solver=solver)
+    return res.events.flat()
+
+
 def f_star(rate, params):
     """Deterministic rupture force under a constant loading rate (theta = 1)."""
     return (
@@ -29,11 +37,7 @@ def f_star(rate, params):
 @pytest.mark.parametrize("rate", [1e2, 1e3, 1e4])
 def test_rupture_at_analytic_force_under_constant_loading_rate(rate, single_bond_params):
     p = single_bond_params
-    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
-    res = sb.pull(
-        pop, p, protocol=force_ramp(rate, 300.0, L0, p), solver=sb.SolverParams(max_steps=20_000)
-    )
-    ev = res.events.flat()
+    ev = ramp_events(p, rate)
     assert list(ev["kind"]) == ["sacrificial"]
     expected = f_star(rate, p)
     assert 40.0 < expected < 200.0
@@ -407,11 +411,7 @@ def test_dhs_rupture_at_the_force_its_hazard_integral_gives(nu):
     a DHS bond of the same k0 and Δx breaks at a force other than Bell's."""
     rate = 1e3
     p = dhs_params(nu)
-    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
-    res = sb.pull(
-        pop, p, protocol=force_ramp(rate, 300.0, L0, p), solver=sb.SolverParams(max_steps=20_000)
-    )
-    ev = res.events.flat()
+    ev = ramp_events(p, rate)
     assert list(ev["kind"]) == ["sacrificial"]
     expected = _dhs_deterministic_force(rate, p)
     assert abs(ev["force"][0] / expected - 1) < 5e-3
@@ -440,12 +440,8 @@ def test_dhs_pull_at_nu_one_ruptures_where_bell_does(single_bond_params, precisi
     the same forces, times and extensions: to rounding in float64 (measured: bit for bit);
     within the mixed kernel's float32 tolerance in "mixed" (measured 1.2e-9: its float32
     DHS exponent ΔG [1 - u] carries ΔG times float32's rounding)."""
-    rate = 1e3
-    pop = sb.Population(contour_length=[L0 + LOOP], hidden_lengths=[[LOOP]])
-    proto = force_ramp(rate, 300.0, L0, single_bond_params)
-    solver = sb.SolverParams(max_steps=20_000, precision=precision)
-    bell = sb.pull(pop, single_bond_params, protocol=proto, solver=solver).events.flat()
-    dhs = sb.pull(pop, dhs_params(1.0), protocol=proto, solver=solver).events.flat()
+    bell = ramp_events(single_bond_params, 1e3, precision)
+    dhs = ramp_events(dhs_params(1.0), 1e3, precision)
     assert list(dhs["kind"]) == list(bell["kind"]) == ["sacrificial"]
     for field in ("force", "time", "extension"):
         np.testing.assert_allclose(dhs[field], bell[field], rtol=rtol)

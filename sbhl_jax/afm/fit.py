@@ -629,7 +629,7 @@ def _with_uncertainty(result: AFMFitResult, uncertainty, converged, notes) -> AF
         method_used = "hessian"
         notes.append(f"uncertainty: {uncertainty!r} not available, the Hessian's is reported")
         if converged:
-            warnings.warn(hessian_fallback_warning(len(result.names), uncertainty), stacklevel=4)
+            warnings.warn(_hessian_fallback_warning(len(result.names), uncertainty), stacklevel=4)
     log_g, pr = result.theta_g, result.problem
     at_bound = (log_g <= np.asarray(pr.lo) + 1e-9) | (log_g >= np.asarray(pr.hi) - 1e-9)
     return dataclasses.replace(
@@ -641,14 +641,15 @@ def _with_uncertainty(result: AFMFitResult, uncertainty, converged, notes) -> AF
     )
 
 
-def hessian_fallback_warning(n_curves: int, uncertainty: str) -> str:
+def _hessian_fallback_warning(n_curves: int, uncertainty: str) -> str:
     """What `fit_afm` warns where its ± is the Hessian's in place of `uncertainty`."""
     return (
         f"fit_afm: the {uncertainty} covariance needs more curves than the "
         f"{len(GLOBAL_NAMES)} global parameters ({n_curves} fitted): the ± reported is the "
         "Hessian's, which counts every sample as independent; on curves with correlated "
         "noise it is several times too small (synthetic AR(1) sets: it covered b in under a "
-        "third of the fits). Fit 6 curves or more for a curve-clustered ±"
+        f"third of the fits). Fit {len(GLOBAL_NAMES) + 1} curves or more for a "
+        "curve-clustered ±"
     )
 
 

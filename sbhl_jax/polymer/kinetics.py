@@ -71,7 +71,7 @@ def dhs_log_factor(y, barrier, nu):
     return jnp.where(law, log_k, y)
 
 
-def _bell(rate0, force, distance, params: PolymerParams, barrier=None):
+def _rate(rate0, force, distance, params: PolymerParams, barrier=None):
     """rate0 exp(F Δx / kT) (Bell), or the DHS law of `barrier` (kT) where
     params.kinetics is "dhs" and a barrier is given; the exponent clipped."""
     # the parameters take the force's precision, so a float32 kernel stays float32
@@ -99,7 +99,7 @@ def k_break(force, params: PolymerParams):
         the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
         `MAX_BELL_EXPONENT_F32` (float32).
     """
-    return _bell(params.alpha0, force, params.dx_break, params, params.barrier_break)
+    return _rate(params.alpha0, force, params.dx_break, params, params.barrier_break)
 
 
 def k_form(force, params: PolymerParams):
@@ -115,7 +115,7 @@ def k_form(force, params: PolymerParams):
         the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
         `MAX_BELL_EXPONENT_F32` (float32).
     """
-    return _bell(params.beta0, -force, params.dx_form, params)
+    return _rate(params.beta0, -force, params.dx_form, params)
 
 
 def k_end(force, params: PolymerParams):
@@ -132,7 +132,7 @@ def k_end(force, params: PolymerParams):
         the exponent clipped at `MAX_BELL_EXPONENT` (float64) or
         `MAX_BELL_EXPONENT_F32` (float32).
     """
-    return _bell(params.alpha_end, force, params.dx_end, params, params.barrier_end)
+    return _rate(params.alpha_end, force, params.dx_end, params, params.barrier_end)
 
 
 def sacrificial_rate(force, n_intact, contour_length, params: PolymerParams):

@@ -280,44 +280,35 @@ def raise_on_failure(
                 f"block {int(blocks[i])}"
             )
         if code == RESULTS.max_trials_reached:
-            raise RuntimeError(f"run {i}: {RESULTS(code).message}{_qs_budget(config, state, i)}")
+            hint = "" if config is None else "; " + _qs_budget(config, state, i)
+            raise RuntimeError(f"run {i}: {RESULTS(code).message}{hint}")
     if dyn is None:
         return
     codes = np.atleast_1d(np.asarray(result.dynamic_result))
     blocks = np.atleast_1d(np.asarray(dyn.fail_block))
     times = np.atleast_1d(np.asarray(dyn.fail_time))
     trials = np.atleast_1d(np.asarray(dyn.n_trials))
+    steps = np.atleast_1d(np.asarray(dyn.dt))
     for i, code in enumerate(codes):
         if code > 0:
             err = FloatingPointError if code == RESULTS.nonfinite else RuntimeError
+            # the phase's end is not known ahead (a spring's failure plus settle_time, or a
+            # detachment): the knob and the step it had reached, no number made up
+            hint = (
+                f"; the last step {steps[i]:.3g} s: raise DynamicParams.max_steps (the phase "
+                "ends at a spring's failure plus settle_time, or at detachment)"
+                if code == RESULTS.max_trials_reached
+                else ""
+            )
             raise err(
                 f"run {i}, dynamic phase: {RESULTS(code).message} at dynamic step "
-                f"{int(trials[i])}, t = {times[i]:.9g} s, block {int(blocks[i])}"
-                + (_dyn_budget(dyn, i) if code == RESULTS.max_trials_reached else "")
+                f"{int(trials[i])}, t = {times[i]:.9g} s, block {int(blocks[i])}{hint}"
             )
 
 
-def _at(x, i):
-    return float(np.atleast_1d(np.asarray(x))[i] if np.ndim(x) else x)
-
-
 def _qs_budget(config, state: QSState, i: int) -> str:
-    """ "; " and the max_trials that would reach the loading's end, at the pace kept."""
-    if config is None:
-        return ""
-    limit = int(config.solver.max_trials)
-    t = _at(state.t, i)
-    return "; " + budget_hint(
-        "SolverParams.max_trials", limit, t, 0.0, _at(config.loading.duration, i)
-    )
-
-
-def _dyn_budget(dyn: DynState, i: int) -> str:
-    """ "; " and the pace of the dynamic phase that ran out of steps (its end is not known
-    ahead: a spring's failure, the settle window, a detachment)."""
-    n = int(np.atleast_1d(np.asarray(dyn.n_trials))[i])
-    dt = _at(dyn.dt, i)
-    return (
-        f"; {n:,} dynamic steps, the last of {dt:.3g} s: raise DynamicParams.max_steps "
-        "(the phase ends at a spring's failure plus settle_time, or at detachment)"
-    )
+    """The max_trials that would reach the loading's end for run `i`, at the pace kept
+    (`outcome.budget_hint`); a batch's runs share one duration."""
+    t = float(np.atleast_1d(np.asarray(state.t))[i])
+    duration = float(np.max(np.asarray(config.loading.duration)))
+    return budget_hint("SolverParams.max_trials", int(config.solver.max_trials), t, 0.0, duration)
