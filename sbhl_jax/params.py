@@ -323,6 +323,9 @@ class DynamicParams(eqx.Module):
         newton_max_iter: Static: most Newton iterations per step.
         strain_step: Most |Δε| in one step of a spring at |ε| >= (1 - δ) ε_y.
         displacement_step: Most |Δu| of any free block in one step, nm.
+        jump_tol: Most strain a step may end past a jump of a spring's law (the
+            slip at yield and at each tooth, failure at ε_f, buckling); a step that
+            ends farther is retried to land `jump_tol`/2 past it.
         local_error_tol: Zienkiewicz-Xie local error estimate per step, nm
             (inf: off).
         unload_hysteresis: nm a block must retreat before its polymers unload.
@@ -363,6 +366,9 @@ class DynamicParams(eqx.Module):
     newton_max_iter: int = eqx.field(default=25, static=True)
     strain_step: float = 1e-3  # most |Δε| in one step of a spring at |ε| >= (1 - δ) ε_y
     displacement_step: float = 0.1  # nm, most |Δu| of any free block in one step
+    # most strain a step may end past a jump of a spring's law; a run file written without
+    # it (and one at its default) reads the same
+    jump_tol: float = eqx.field(default=1e-5, metadata={"omit_at_default": True})
     local_error_tol: float = float("inf")  # nm, Zienkiewicz-Xie estimate per step (off)
     unload_hysteresis: float = 0.01  # nm a block must retreat before its polymers unload
     switch_margin: float = 0.02  # δ: switch at (1 - δ) ε_y
@@ -393,6 +399,7 @@ class DynamicParams(eqx.Module):
             "newton_utol",
             "strain_step",
             "displacement_step",
+            "jump_tol",
             "unload_hysteresis",
             "settle_time",
             "output_interval",

@@ -218,8 +218,10 @@ def test_switch_near_yield_fibril_breaks_first():
     u = np.asarray(res.block_displacement[:k])
     dyn = mode == 1
     assert np.all(u[-1, 1:] < np.max(u[dyn][:, 1:], axis=0))  # blocks 1.. unload
+    # steps land within jump_tol past the slips and the failure (measured 3.0e-4 of W;
+    # 7.7e-4 where a step may end anywhere past them)
     w = float(res.energy["external_work"][k - 1])
-    assert abs(float(res.energy["balance_error"][k - 1])) <= 1e-3 * w
+    assert abs(float(res.energy["balance_error"][k - 1])) <= 5e-4 * w
 
 
 def test_kinetic_energy_counts_free_blocks():

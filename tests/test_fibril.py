@@ -130,3 +130,47 @@ def test_closed_form_virgin_work_matches_quadrature():
             eps = np.linspace(0.0, e_end, 200_001)
             sig, _ = drive(eps, p)
             assert float(virgin_work(e_end, p)) == pytest.approx(np.trapezoid(sig, eps), rel=2e-5)
+
+
+def _first_drop(eps0, eps1, history, p, n=40_001):
+    """Where a strain path from eps0 to eps1, with the history updated along it, first
+    sees the stress fall by more than a tenth of σ_y between neighbouring points: the
+    law's jumps, found on the law itself (None: no jump)."""
+
+    def step(h, e):
+        e = jnp.atleast_1d(e)
+        return update_history(e, h, p), spring_stress(e, h, p)[0]
+
+    path = np.linspace(eps0, eps1, n)
+    _, sig = jax.lax.scan(step, history, jnp.asarray(path))
+    sig = np.asarray(sig)
+    falls = np.abs(np.diff(sig)) > 0.1 * float(p.modulus * p.yield_strain)
+    falls &= np.abs(sig[1:]) < np.abs(sig[:-1])
+    return path[1 + np.argmax(falls)] if falls.any() else None
+
+
+@pytest.mark.parametrize("max_strain", [0.0, 0.05, 0.085, 0.15, 0.199])
+@pytest.mark.parametrize("buckled", [False, True])
+def test_law_jumps_are_where_the_law_drops(max_strain, buckled):
+    """`law_jumps` names the first slip, failure or buckling a step crosses, and how far
+    past it the step ends, as a fine scan of the law along the step finds them: within
+    two points of the scan (8e-7 of strain)."""
+    from sbhl_jax.chain.fibril import SpringHistory, law_jumps
+
+    p = sb.FibrilParams(mineralization=0.0)
+    history = SpringHistory(
+        max_strain=jnp.array([max_strain]),
+        buckled=jnp.array([buckled]),
+        broken=jnp.array([False]),
+    )
+    eps_p = max_strain - float(spring_stress(jnp.array([max_strain]), history, p)[0]) / p.modulus
+    starts = {max_strain, max_strain - 0.01, eps_p - p.yield_strain + 0.003}
+    for eps0 in sorted(starts):
+        for eps1 in (eps0 + 0.03, eps0 - 0.03, eps0 + 0.001):
+            past, travelled = law_jumps(jnp.array([eps0]), jnp.array([eps1]), history, p)
+            assert float(travelled[0]) == pytest.approx(abs(eps1 - eps0), rel=1e-12)
+            drop = _first_drop(eps0, eps1, history, p)
+            expected = 0.0 if drop is None else abs(eps1 - drop)
+            assert float(past[0]) == pytest.approx(expected, abs=1.6e-6), (eps0, eps1, drop)
+    broken = SpringHistory(history.max_strain, history.buckled, jnp.array([True]))
+    assert float(law_jumps(jnp.array([0.0]), jnp.array([0.3]), broken, p)[0][0]) == 0.0

@@ -23,7 +23,10 @@ touches |ε| >= (1 - δ) ε_y (yield, the teeth, buckling) may change its strain
 by more than `strain_step`, and no free block move by more than
 `displacement_step` in one step. This resolves the fast motions (a yielding
 spring's recoil, a fibril breaking: Δt ≈ 1e-12 s) and lets the step grow to
-`dt_max` while the motion is slow. The next step is sized from the largest
+`dt_max` while the motion is slow. A step that ends more than `jump_tol` past a
+jump of a spring's law (a slip, failure, buckling: `fibril.law_jumps`) is retried
+to end just past it, as a bond rupture is located, and a buckled spring's lost
+force leaves the acceleration the next step starts from. The next step is sized from the largest
 fraction of an allowance the last one used (motion, and the rate integrals'
 trapezoid correction, which grows as Δt²: `step_control.predictive_dt`). The Zienkiewicz-Xie local error estimate,
 e = |β - 1/6| Δt² |a_{t+Δt} - a_t|, is available (`local_error_tol`) but off by
@@ -47,8 +50,8 @@ from ..outcome import RESULTS
 from ..params import DynamicParams
 from ..polymer.kinetics import BondState, BondTables
 from ..polymer.step_control import predictive_dt
-from .equilibrium import energy_account, evaluate, strains
-from .fibril import SpringHistory, spring_tangent
+from .equilibrium import energy_account, evaluate, spring_forces, strains
+from .fibril import SpringHistory, law_jumps, spring_tangent
 from .quasistatic import QSState
 from .stepping import (
     MODE_DYNAMIC,
@@ -366,6 +369,48 @@ def _motion_used(state: DynState, nm: NewmarkTrial, trial, dt, config):
     return jnp.where(jnp.isfinite(used), used, jnp.inf), coarse_motion
 
 
+def _buckling_release(u1, before: SpringHistory, after: SpringHistory, config):
+    """The change of acceleration (nm/s²) as the history's update takes a buckled
+    spring's compressive force away at u1: the next Newmark step must start from the
+    acceleration of the forces that act, or it books the force lost as work done over
+    half a step (at paper scale 1e4 pN·nm a buckling)."""
+    fib = config.fibril
+    ds = spring_forces(u1, after, fib) - spring_forces(u1, before, fib)
+    zero = jnp.zeros((1,), ds.dtype)
+    net = jnp.concatenate([zero, ds]) - jnp.concatenate([ds, zero])  # Δs_{i-1} - Δs_i
+    return (net / fib.block_mass).at[0].set(0.0)
+
+
+def _landing(state: DynState, u1, dt, config):
+    """The step (s) that ends `jump_tol`/2 past the earliest jump of a spring's law that
+    the trial step from `state` to `u1` passed by more than `jump_tol` (inf: none did).
+    Strain moves about linearly within a step, so the retried step lands near there;
+    one that stops short of the jump is accepted, and its successor crosses it by less."""
+    tol, fib = config.dynamic.jump_tol, config.fibril
+    past, travelled = law_jumps(strains(state.u, fib), strains(u1, fib), state.history, fib)
+    fraction = (travelled - past + 0.5 * tol) / jnp.maximum(travelled, 1e-300)
+    return dt * jnp.min(jnp.where(past > tol, fraction, jnp.inf))
+
+
+def _next_dt(dt, used, converged, accepted, land, p: DynamicParams):
+    """The next trial step (s): sized from the allowance the step used
+    (`step_control.predictive_dt`), and no longer than `land` after a step rejected for
+    passing a jump of a spring's law."""
+    sized = predictive_dt(
+        dt,
+        jnp.where(converged, used, 0.0),  # an unconverged step says nothing: halve
+        accepted,
+        p.dt_max,
+        growth=p.growth,
+        safety=SAFETY,
+        dt_min=p.dt_min,
+        floor_accepted=True,
+    )
+    # a rejection for the jump alone (`used` <= 1) would only halve: go to the jump
+    landed = jnp.maximum(jnp.minimum(land, jnp.where(used > 1.0, sized, jnp.inf)), p.dt_min)
+    return jnp.where(~accepted & (land < dt), landed, sized)
+
+
 def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicParams):
     """(t_break, t_end): the first spring failure, and where the phase ends (s)."""
     broke_now = (
@@ -405,6 +450,9 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     used, coarse_motion = _motion_used(state, nm, trial, dt, config)
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
+    # a step that passed a jump of a spring's law by more than `jump_tol` is retried
+    land = jnp.where(converged & finite, _landing(state, u1, dt, config), jnp.inf)
+    coarse_motion = coarse_motion | (land < dt)
     ok = converged & finite & (~(kt.verdicts.too_coarse | coarse_motion) | at_floor)
 
     acc = account_step(state, kt, tables, config, u1, t1, ok, boundaries=boundaries)
@@ -438,7 +486,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         t=t1,
         u=u1,
         velocity=nm.velocity,
-        acceleration=nm.acceleration,
+        acceleration=nm.acceleration + _buckling_release(u1, state.history, acc.history, config),
         u_peak=jnp.maximum(state.u_peak, u1),
         history=acc.history,
         external_work=acc.external_work,
@@ -458,16 +506,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
     return dataclasses.replace(
         new,
-        dt=predictive_dt(
-            dt,
-            jnp.where(converged, used, 0.0),  # an unconverged step says nothing: halve
-            ok,
-            p.dt_max,
-            growth=p.growth,
-            safety=SAFETY,
-            dt_min=p.dt_min,
-            floor_accepted=True,
-        ),
+        dt=_next_dt(dt, used, converged, ok, land, p),
         bonds=acc.bonds,
         block_detach_time=detach_times(state, ok, acc.attached_per_block, t1),
         t_break=t_break,

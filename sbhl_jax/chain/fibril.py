@@ -336,6 +336,33 @@ def spring_tangent(strain, history: SpringHistory, p: FibrilParams):
     )
 
 
+def law_jumps(strain0, strain1, history: SpringHistory, p: FibrilParams):
+    """(strain past, strain travelled): per spring, how far a step from `strain0` to
+    `strain1` ends beyond the first jump of its law that it crosses (0 where it crosses
+    none), and |strain1 - strain0|.
+
+    The jumps are where the force drops at fixed strain: the slip at yield and at each
+    tooth above it and failure at ε_f, on the virgin curve (above ε_max), and buckling,
+    where the current elastic line reaches -σ_y, or at ε = 0 where that lies in tension
+    (after which the spring keeps no compressive strength). A broken spring has none. A dynamic step that ends far past a
+    jump books the force it drops as if it had been carried across the whole step (the
+    energy balance errs by about force × strain past × a); `dynamic.step` lands there.
+    """
+    e_mod, eps_y, tooth = p.modulus, p.yield_strain, p.tooth
+    above = jnp.maximum(strain0, history.max_strain)
+    tooth_ahead = eps_y + (jnp.floor((above - eps_y) / tooth) + 1.0) * tooth
+    ahead = jnp.minimum(jnp.where(above < eps_y, eps_y, tooth_ahead), p.failure_strain)
+    past_tension = jnp.where(strain1 > ahead, strain1 - ahead, 0.0)
+    # the elastic line through (ε_max, σ(ε_max)) reaches -σ_y at ε_p - ε_y; the spring
+    # buckles there, or at ε = 0 where that lies in tension (`update_history`)
+    eps_p = history.max_strain - _virgin(history.max_strain, p) / e_mod
+    buckle = jnp.minimum(eps_p - eps_y, 0.0)
+    crossing = ~history.buckled & (strain0 > buckle) & (strain1 < buckle)
+    past_buckling = jnp.where(crossing, buckle - strain1, 0.0)
+    past = jnp.where(history.broken, 0.0, jnp.maximum(past_tension, past_buckling))
+    return past, jnp.abs(strain1 - strain0)
+
+
 def update_history(strain, history: SpringHistory, p: FibrilParams) -> SpringHistory:
     """History after a converged step at `strain`."""
     sigma_y = p.modulus * p.yield_strain
