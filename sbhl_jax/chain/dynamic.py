@@ -313,6 +313,17 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
     p, load, fib = config.dynamic, config.loading, config.fibril
     u0_next = load.speed * t1
     evaluate_free, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
+    # Newton starts from the chain translated with the edge: near the answer for slow
+    # motion, and not thrown off by the aliased accelerations of ringing at steps above
+    # 1/ω (the constant-acceleration predictor can land Newton on a spurious, buckled
+    # branch of the spring law there); at steps that resolve the chain's fastest mode,
+    # Δt ω_max < 0.2 with ω_max = 2 sqrt(k/m) (a fibril's recoil), it starts from that
+    # predictor, which is then within O(Δt³) of the answer (1.2 iterations a step after
+    # the paper-scale failure instead of 2)
+    dt = t1 - state.t
+    translated = state.u[1:] + (u0_next - state.u[0])
+    predicted = state.u[1:] + dt * state.velocity[1:] + 0.5 * dt**2 * state.acceleration[1:]
+    resolved = dt * 2.0 * jnp.sqrt(fib.stiffness / fib.block_mass) < 0.2
     uf, vf, af, converged, iters, worst = newmark_step(
         evaluate_free,
         state.u[1:],
@@ -322,11 +333,7 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         fib.block_mass,
         p,
         trust=trust,
-        # Newton starts from the chain translated with the edge: near the answer for
-        # slow motion, and not thrown off by the aliased accelerations of ringing at
-        # steps above 1/ω (the constant-acceleration predictor can land Newton on a
-        # spurious, buckled branch of the spring law there)
-        guess=state.u[1:] + (u0_next - state.u[0]),
+        guess=jnp.where(resolved, predicted, translated),
     )
     return NewmarkTrial(
         u=jnp.concatenate([u0_next[None], uf]),
