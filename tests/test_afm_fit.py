@@ -54,6 +54,55 @@ def test_hazard_integral_matches_quadrature_in_extension():
         assert float(h) == pytest.approx(ref, rel=1e-5)
 
 
+def _dhs(nu):
+    return sb.PolymerParams(formation=False, kinetics="dhs", nu=nu, barrier_end=25.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("nu", [0.5, 2.0 / 3.0])
+def test_dhs_hazards_and_ruptures_match_quadrature(nu):
+    """Under the DHS law the likelihood's hazard integrals (the ω-substitution with the
+    law's ratio to Bell's at the nodes) agree with scipy.quad of k_break along Eq. (1)
+    within 1e-9 (measured 5e-11; from 50 to 400 pN, a hazard of 4e3, 1.7e-3), and a
+    predicted rupture is where the quadrature's hazard reaches its threshold."""
+    from sbhl_jax.polymer.kinetics import k_break, k_end
+
+    p, la, v = _dhs(nu), 150.0, 1e3
+
+    def hazard(f_a, f_b, rate):
+        xa, xb = (float(sb.wlc_extension(jnp.asarray(f), la, p)) for f in (f_a, f_b))
+        g = lambda x: float(rate(sb.wlc_force(jnp.asarray(x), la, p), p))  # noqa: E731
+        return quad(g, xa, xb, epsabs=0, epsrel=1e-12, limit=400)[0] / v
+
+    for f_a, f_b in [(0.0, 100.0), (30.0, 180.0)]:
+        h_s, h_e = losses.bond_hazards(jnp.array(f_a), jnp.array(f_b), jnp.array(la), p, v, jnp.inf)
+        assert float(h_s) == pytest.approx(hazard(f_a, f_b, k_break), rel=1e-9)
+        assert float(h_e) == pytest.approx(hazard(f_a, f_b, k_end), rel=1e-9)
+    # two loops, then the end bond: N_b ∫ k_break dt = θ on the first segment
+    lengths = jnp.array([la, la + 20.0, la + 40.0])
+    f_star, _ = losses.predicted_ruptures(p, lengths, jnp.array([0.7, 1.3]), 0.9, v)
+    assert 2.0 * hazard(0.0, float(f_star[0]), k_break) == pytest.approx(0.7, rel=1e-8)
+    log_k = losses._log_rate(p.alpha0, f_star, p.dx_break, p.barrier_break, p)
+    np.testing.assert_allclose(log_k, np.log(np.asarray(k_break(f_star, p))), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_dhs_likelihood_at_nu_one_is_bells():
+    """kinetics="dhs" with ν = 1 gives Bell's hazards, rupture forces and negative
+    log-likelihood, to rounding."""
+    lengths = jnp.array([150.0, 170.0, 190.0])
+    x = jnp.array([40.0, 90.0, 150.0])
+    mask = jnp.array([True, True, True])
+    bell, dhs = (losses.rupture_nll(q, lengths, x, mask, 1e3) for q in (TRUE, _dhs(1.0)))
+    assert float(dhs) == pytest.approx(float(bell), rel=1e-13)
+    th = (jnp.array([0.7, 1.3]), 0.9, 1e3)
+    np.testing.assert_allclose(
+        losses.predicted_ruptures(_dhs(1.0), lengths, *th)[0],
+        losses.predicted_ruptures(TRUE, lengths, *th)[0],
+        rtol=1e-12,
+    )
+
+
 def test_predicted_ruptures_match_pull():
     """Threshold condition solved per segment = the adaptive simulator's events (θ = 1)."""
     pop = sb.sample_population(jax.random.PRNGKey(3), 1, 4)

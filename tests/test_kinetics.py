@@ -430,7 +430,7 @@ def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_them():
         with pytest.raises(ValueError, match=re.escape(message)):
             sb.PolymerParams(**kw)
     curve = sb.afm.AFMCurve(extension=np.linspace(1.0, 100.0, 50), force=np.zeros(50), name="c")
-    with pytest.raises(ValueError, match="the AFM likelihood fits Bell's law only"):
+    with pytest.raises(ValueError, match="fit_afm fits Bell's law only"):
         sb.fit_afm([curve], [np.array([50.0])], start=dhs_params(0.5))
 
 

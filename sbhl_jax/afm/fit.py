@@ -395,11 +395,11 @@ def _check_values(speed, noise, bounds, start):
     if unknown:
         raise ValueError(f"fit_afm: bounds for unknown parameters {sorted(unknown)}")
     if start is not None and start.kinetics != "bell":
-        # the hazard integrals of the likelihood (losses.hazard_integral) are exact
-        # quadratures of Bell's exponential; another law needs its own
+        # the losses take the DHS law (losses.rupture_nll, bond_hazards), but the fit's
+        # global parameters are Bell's five: ν and the barriers would be held, unfitted
         raise ValueError(
-            f"fit_afm: start.kinetics is {start.kinetics!r}; the AFM likelihood fits Bell's "
-            "law only (kinetics='bell')"
+            f"fit_afm: start.kinetics is {start.kinetics!r}; fit_afm fits Bell's law only "
+            "(kinetics='bell'); the DHS likelihood is sbhl_jax.afm.losses.rupture_nll"
         )
     return bounds, PolymerParams(formation=False) if start is None else start
 

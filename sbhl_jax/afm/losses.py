@@ -13,6 +13,9 @@ with k_p = dF/dx of Eq. (1) and k_c the cantilever in series (inf: none), and
 the Bell factor is absorbed by the substitution ω = exp(a (F - F_b)),
 a = Δx/kT, so that the Gauss-Legendre nodes see only the smooth 1/k_p:
   H = ∫ r0 e^{aF} g(F) dF = (r0/a) e^{a F_b} ∫_{ω_a}^1 g(F_b + ln(ω)/a) dω.
+Under the DHS law (`PolymerParams(kinetics="dhs")`) the nodes see g times the law's
+ratio to Bell's, k/(r0 e^{aF}) = exp(`kinetics.dhs_log_factor` - aF) <= 1, as smooth
+below the force that removes the barrier.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PolymerParams
+from ..polymer.kinetics import dhs_log_factor
 from ..polymer.wlc import wlc_extension, wlc_force, wlc_tangent
 
 #: Cap of the Bell exponent F Δx/kT (and of log H) in the losses: e^200 = 7e86. The
@@ -93,6 +97,22 @@ def _log_bell(rate0, force, distance, params: PolymerParams):
     return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_LOSS_EXPONENT)
 
 
+def _dhs_over_bell(force, distance, barrier, params: PolymerParams):
+    """log of the DHS law's ratio to Bell's at `force` (pN), barrier `barrier` (kT):
+    `dhs_log_factor` - F Δx/kT, <= 0."""
+    y = force * distance / params.kT
+    return dhs_log_factor(y, barrier, params.nu) - y
+
+
+def _log_rate(rate0, force, distance, barrier, params: PolymerParams):
+    """log k(F) (1/s) of a bond: Bell's, or the DHS law of `barrier` (kT) where
+    params.kinetics is "dhs"; the exponent capped at `MAX_LOSS_EXPONENT`."""
+    y = force * distance / params.kT
+    if params.kinetics == "dhs":
+        y = dhs_log_factor(y, barrier, params.nu)
+    return jnp.log(rate0) + jnp.minimum(y, MAX_LOSS_EXPONENT)
+
+
 def _compliance(force, available_length, params: PolymerParams):
     """1/k_p (nm/pN) of Eq. (1) at tension `force` >= 0: `wlc_tangent` at z(F), in fewer operations.
 
@@ -114,19 +134,27 @@ def bond_hazards(f_start, f_end, available_length, params: PolymerParams, speed,
     """
     rates = jnp.stack([jnp.asarray(params.alpha0), jnp.asarray(params.alpha_end)])
     distances = jnp.stack([jnp.asarray(params.dx_break), jnp.asarray(params.dx_end)])
+    barriers = jnp.stack([jnp.asarray(params.barrier_break), jnp.asarray(params.barrier_end)])
     h = jax.vmap(
-        lambda r, d: hazard_integral(f_start, f_end, r, d, available_length, params, speed, k_c)
-    )(rates, distances)
+        lambda r, d, g: hazard_integral(
+            f_start, f_end, r, d, available_length, params, speed, k_c, barrier=g
+        )
+    )(rates, distances, barriers)
     return h[0], h[1]
 
 
-def hazard_integral(f_start, f_end, rate0, distance, available_length, params, speed, k_c):
-    """∫ r0 exp(F Δx/kT) dt (dimensionless) while F rises from f_start to f_end (pN).
+def hazard_integral(
+    f_start, f_end, rate0, distance, available_length, params, speed, k_c, barrier=None
+):
+    """∫ k(F) dt (dimensionless) while F rises from f_start to f_end (pN), k = r0 exp(F Δx/kT)
+    (Bell), or the DHS law of `barrier` (kT; default `params.barrier_break`) where
+    params.kinetics is "dhs".
 
     Along one worm-like-chain segment of available length La (nm) pulled at
     `speed` (nm/s) through a cantilever of stiffness k_c (pN/nm; inf: none):
     the cumulative hazard of Eqs. (A1.7-A1.8) with formation off.
     """
+    barrier = params.barrier_break if barrier is None else barrier
     a = jnp.asarray(distance / params.kT)[..., None]
     span = jnp.maximum(f_end - f_start, 0.0)[..., None]
     # piece p covers [f_end - (P - p) ΔF/P, f_end - (P - p - 1) ΔF/P]
@@ -139,6 +167,8 @@ def hazard_integral(f_start, f_end, rate0, distance, available_length, params, s
     g = (_compliance(force, la, params) + 1.0 / k_c) / jnp.asarray(speed, dtype=float)[
         ..., None, None
     ]
+    if params.kinetics == "dhs":  # static: Bell's program carries none of it
+        g = g * jnp.exp(_dhs_over_bell(force, distance, barrier, params))
     inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)  # [..., pieces]
     log_h = _log_bell(rate0, top, distance, params) - jnp.log(a)
     return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_LOSS_EXPONENT)) * inner, axis=-1)
@@ -160,7 +190,8 @@ def rupture_nll(
     speed,
     spring_constant=jnp.inf,
 ):
-    """Negative log-likelihood of one curve's rupture extensions under Bell kinetics (A1).
+    """Negative log-likelihood of one curve's rupture extensions under Bell kinetics (A1),
+    or the DHS law where params.kinetics is "dhs".
 
     available_length [K] nm: L_k of each segment; rupture_extension [K] nm: where
     the k-th peak breaks (the last valid one is the end bond); peak_mask [K]:
@@ -182,10 +213,10 @@ def rupture_nll(
     log_dtdx = jnp.log1p(k_p / k_c) - jnp.log(speed)
     is_end = peak_mask & (k == n - 1)
     is_loop = peak_mask & (k < n - 1)
-    log_rate_s = jnp.log(jnp.maximum(n_intact, 1.0)) + _log_bell(
-        params.alpha0, f_b, params.dx_break, params
+    log_rate_s = jnp.log(jnp.maximum(n_intact, 1.0)) + _log_rate(
+        params.alpha0, f_b, params.dx_break, params.barrier_break, params
     )
-    log_rate_e = _log_bell(params.alpha_end, f_b, params.dx_end, params)
+    log_rate_e = _log_rate(params.alpha_end, f_b, params.dx_end, params.barrier_end, params)
     log_density = jnp.where(is_loop, log_rate_s, 0.0) + jnp.where(is_end, log_rate_e, 0.0)
     log_density = log_density + jnp.where(peak_mask, log_dtdx, 0.0)
     return survival - jnp.sum(log_density)
