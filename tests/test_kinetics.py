@@ -404,6 +404,7 @@ def _dhs_deterministic_force(rate, p):
     return optimize.brentq(hazard, 1.0, 0.99 * p.barrier_break * p.kT / (p.nu * p.dx_break))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("nu", [0.5, 2.0 / 3.0])
 def test_dhs_rupture_at_the_force_its_hazard_integral_gives(nu):
     """One bond under a constant loading rate of 10³ pN/s: the pull's rupture force is the
@@ -434,6 +435,7 @@ def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_them():
         sb.fit_afm([curve], [np.array([50.0])], start=dhs_params(0.5))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("precision, rtol", [("float64", 1e-13), ("mixed", 1e-6)])
 def test_dhs_pull_at_nu_one_ruptures_where_bell_does(single_bond_params, precision, rtol):
     """The same pull with kinetics="dhs", ν = 1 and with Bell's law: the same events, at

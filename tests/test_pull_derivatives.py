@@ -240,6 +240,7 @@ def test_mean_first_rupture_force_derivatives_match_the_afm_likelihoods_bell_mea
     assert np.all(np.abs(z) < 3.0), (sim, np.concatenate([[mean], grad]), z)
 
 
+@pytest.mark.slow
 def test_derivatives_in_the_dhs_barrier_match_central_differences():
     """kinetics="dhs": d(rupture forces)/d(ν, ΔG_break) of one polymer (N = 4, 10³ nm/s,
     tolerances 1e-6) by jax.jacfwd against central differences (h = 1e-3 relative), within
