@@ -14,7 +14,7 @@ the Bell factor is absorbed by the substitution ω = exp(a (F - F_b)),
 a = Δx/kT, so that the Gauss-Legendre nodes see only the smooth 1/k_p:
   H = ∫ r0 e^{aF} g(F) dF = (r0/a) e^{a F_b} ∫_{ω_a}^1 g(F_b + ln(ω)/a) dω.
 Under the DHS law (`PolymerParams(kinetics="dhs")`) the nodes see g times the law's
-ratio to Bell's, k/(r0 e^{aF}) = exp(`kinetics.dhs_log_factor` - aF) <= 1, as smooth
+ratio to Bell's, k/(r0 e^{aF}) = exp(`kinetics.log_rate_factor` - aF) <= 1, as smooth
 below the force that removes the barrier.
 """
 
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PolymerParams
-from ..polymer.kinetics import dhs_log_factor
+from ..polymer.kinetics import log_rate_factor
 from ..polymer.wlc import wlc_extension, wlc_force, wlc_tangent
 
 #: Cap of the Bell exponent F Δx/kT (and of log H) in the losses: e^200 = 7e86. The
@@ -97,19 +97,11 @@ def _log_bell(rate0, force, distance, params: PolymerParams):
     return jnp.log(rate0) + jnp.minimum(force * distance / params.kT, MAX_LOSS_EXPONENT)
 
 
-def _dhs_over_bell(force, distance, barrier, params: PolymerParams):
-    """log of the DHS law's ratio to Bell's at `force` (pN), barrier `barrier` (kT):
-    `dhs_log_factor` - F Δx/kT, <= 0."""
-    y = force * distance / params.kT
-    return dhs_log_factor(y, barrier, params.nu) - y
-
-
 def _log_rate(rate0, force, distance, barrier, params: PolymerParams):
     """log k(F) (1/s) of a bond: Bell's, or the DHS law of `barrier` (kT) where
-    params.kinetics is "dhs"; the exponent capped at `MAX_LOSS_EXPONENT`."""
-    y = force * distance / params.kT
-    if params.kinetics == "dhs":
-        y = dhs_log_factor(y, barrier, params.nu)
+    params.kinetics is "dhs" (`kinetics.log_rate_factor`); the exponent capped at
+    `MAX_LOSS_EXPONENT`."""
+    y = log_rate_factor(force * distance / params.kT, params, barrier)
     return jnp.log(rate0) + jnp.minimum(y, MAX_LOSS_EXPONENT)
 
 
@@ -168,7 +160,8 @@ def hazard_integral(
         ..., None, None
     ]
     if params.kinetics == "dhs":  # static: Bell's program carries none of it
-        g = g * jnp.exp(_dhs_over_bell(force, distance, barrier, params))
+        y = force * distance / params.kT
+        g = g * jnp.exp(log_rate_factor(y, params, barrier) - y)  # the law over Bell's, <= 1
     inner = (1.0 - w_a) * jnp.sum(GL_WEIGHTS * g, axis=-1)  # [..., pieces]
     log_h = _log_bell(rate0, top, distance, params) - jnp.log(a)
     return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_LOSS_EXPONENT)) * inner, axis=-1)

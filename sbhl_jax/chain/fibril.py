@@ -344,9 +344,10 @@ def law_jumps(strain0, strain1, history: SpringHistory, p: FibrilParams):
     The jumps are where the force drops at fixed strain: the slip at yield and at each
     tooth above it and failure at ε_f, on the virgin curve (above ε_max), and buckling,
     where the current elastic line reaches -σ_y, or at ε = 0 where that lies in tension
-    (after which the spring keeps no compressive strength). A broken spring has none. A dynamic step that ends far past a
-    jump books the force it drops as if it had been carried across the whole step (the
-    energy balance errs by about force × strain past × a); `dynamic.step` lands there.
+    (after which the spring keeps no compressive strength). A broken spring has none.
+    A dynamic step that ends far past a jump books the force it drops as if it had been
+    carried across the whole step (the energy balance errs by about force × strain past
+    × a); `dynamic.step` lands there.
     """
     e_mod, eps_y, tooth = p.modulus, p.yield_strain, p.tooth
     above = jnp.maximum(strain0, history.max_strain)

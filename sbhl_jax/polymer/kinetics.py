@@ -71,17 +71,24 @@ def dhs_log_factor(y, barrier, nu):
     return jnp.where(law, log_k, y)
 
 
+def log_rate_factor(y, params: PolymerParams, barrier=None):
+    """log(k / k0) at the Bell exponent y = F Δx / kT: y itself (Bell), or
+    `dhs_log_factor` of `barrier` (kT) where params.kinetics is "dhs" and a barrier is
+    given (forming has none: it stays Bell's). Not clipped; ν and the barrier take y's
+    precision. The one place the rate law is chosen, for the kinetics and the AFM losses."""
+    if barrier is None or params.kinetics != "dhs":
+        return y
+    return dhs_log_factor(y, jnp.asarray(barrier, y.dtype), jnp.asarray(params.nu, y.dtype))
+
+
 def _rate(rate0, force, distance, params: PolymerParams, barrier=None):
-    """rate0 exp(F Δx / kT) (Bell), or the DHS law of `barrier` (kT) where
-    params.kinetics is "dhs" and a barrier is given; the exponent clipped."""
+    """rate0 exp(`log_rate_factor`) (Bell's, or the DHS law of `barrier`, kT); the
+    exponent clipped."""
     # the parameters take the force's precision, so a float32 kernel stays float32
     dtype = jnp.result_type(force, float)
     cap = MAX_BELL_EXPONENT_F32 if dtype == jnp.float32 else MAX_BELL_EXPONENT
     beta = jnp.asarray(distance / params.kT, dtype)
-    exponent = force * beta
-    if barrier is not None and params.kinetics == "dhs":
-        nu = jnp.asarray(params.nu, dtype)
-        exponent = dhs_log_factor(exponent, jnp.asarray(barrier, dtype), nu)
+    exponent = log_rate_factor(force * beta, params, barrier)
     return jnp.asarray(rate0, dtype) * jnp.exp(jnp.minimum(exponent, cap))
 
 
