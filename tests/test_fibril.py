@@ -9,16 +9,21 @@ import sbhl_jax as sb
 from sbhl_jax.chain.fibril import GPA, init_history, spring_stress, update_history
 
 
-def drive(strains, p):
-    """Follow a strain path step by step, updating the history; return stresses."""
-    h = init_history(1)
+@jax.jit  # one program for every path of the same length
+def _scan_law(history, path, p):
+    """(history at the end, stress at each strain of `path`), the history updated from
+    point to point."""
 
     def step(h, e):
         e = jnp.atleast_1d(e)
-        s = spring_stress(e, h, p)
-        return update_history(e, h, p), s[0]
+        return update_history(e, h, p), spring_stress(e, h, p)[0]
 
-    h, sig = jax.lax.scan(step, h, jnp.asarray(strains))
+    return jax.lax.scan(step, history, path)
+
+
+def drive(strains, p):
+    """Follow a strain path step by step, updating the history; return stresses."""
+    h, sig = _scan_law(init_history(1), jnp.asarray(strains), p)
     return np.asarray(sig), h
 
 
@@ -137,13 +142,8 @@ def _first_drop(eps0, eps1, history, p, n=40_001):
     sees the stress fall by more than a tenth of σ_y between neighbouring points: the
     law's jumps, found on the law itself (None: no jump)."""
 
-    def step(h, e):
-        e = jnp.atleast_1d(e)
-        return update_history(e, h, p), spring_stress(e, h, p)[0]
-
     path = np.linspace(eps0, eps1, n)
-    _, sig = jax.lax.scan(step, history, jnp.asarray(path))
-    sig = np.asarray(sig)
+    sig = np.asarray(_scan_law(history, jnp.asarray(path), p)[1])
     falls = np.abs(np.diff(sig)) > 0.1 * float(p.modulus * p.yield_strain)
     falls &= np.abs(sig[1:]) < np.abs(sig[:-1])
     return path[1 + np.argmax(falls)] if falls.any() else None

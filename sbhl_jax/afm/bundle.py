@@ -19,7 +19,6 @@ implicit solver with a singular Jacobian.
 
 from __future__ import annotations
 
-import diffrax
 import jax
 import jax.numpy as jnp
 
@@ -37,12 +36,14 @@ def _state_forces(x, la_table, params):
 #: 1/s, the largest rate the master equation sees (see the module docstring)
 MAX_RATE = 1e9
 
-#: implicit, L-stable (the rates are stiff)
-SOLVER = diffrax.Kvaerno5()
-
 
 def _one_polymer(la_table, n_bonds, exists, params, speed, times, rtol, atol):
-    """p_k at `times` for one polymer: [T, N+1]."""
+    """p_k at `times` for one polymer: [T, N+1], by an implicit, L-stable solver
+    (Kvaerno5: the rates are stiff)."""
+    # imported here, not with the package: diffrax brings lineax and optimistix, half a
+    # second of every process's start-up, and only this function needs them
+    import diffrax
+
     n_states = la_table.shape[0]
     k = jnp.arange(n_states)
     n_intact = jnp.maximum(n_bonds - k, 0).astype(float)
@@ -59,7 +60,7 @@ def _one_polymer(la_table, n_bonds, exists, params, speed, times, rtol, atol):
     p0 = jnp.zeros((n_states,)).at[0].set(jnp.where(exists, 1.0, 0.0))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
-        SOLVER,
+        diffrax.Kvaerno5(),
         t0=0.0,
         t1=times[-1],
         dt0=None,
