@@ -543,16 +543,11 @@ def pull(
                 hint = "; " + budget_hint("SolverParams.max_trials", solver.max_trials, t, t0, t1)
             raise RuntimeError(f"sb.pull stopped at t = {t:.6g} s: {code.message}{hint}")
         k = int(res.n_steps)
+        fields = (res.time, res.extension, res.force, res.n_attached, res.dissipated, res.work)
         res = eqx.tree_at(
             lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work),
             res,
-            (
-                res.time[:k],
-                res.extension[:k],
-                res.force[:k],
-                res.n_attached[:k],
-                res.dissipated[:k],
-                res.work[:k],
-            ),
+            # cut on the host: a device slice compiles a program for every new length
+            tuple(jnp.asarray(np.asarray(a)[:k]) for a in fields),
         )
     return res

@@ -143,11 +143,12 @@ def compile_levels(state, tables, config, chunk_size, executor):
     """{level: future of its compiled chunk program} for the state's column level and
     every narrower one, compiled on `executor`'s threads, the state's own first.
 
-    A run to full detachment passes through every level. Submitted together, on a pool
-    of one thread per core, they compile beside the run's first chunks instead of
-    stalling it at each level change. (Side by side they compile no faster than one
-    after another with jaxlib 0.10, whose compile of one program keeps 1.7 cores busy;
-    MODEL.md, "Slot layout".)"""
+    A run to full detachment passes through every level. The state's own level is built
+    alone, so the first chunk starts as early as it can; the narrower ones are built after
+    it, beside the run's first chunks instead of stalling it at each level change. (Two
+    builds side by side are no faster: a compile with jaxlib 0.10 keeps 1.7 cores busy,
+    MODEL.md, "Slot layout"; and tracing holds the interpreter: with a warm cache a level
+    traced beside the first holds back the first chunk, by 1.4 s of a paper-scale run.)"""
     first = int(state.level)
     n_levels = len(quasistatic.column_levels(tables, config))
 
@@ -156,7 +157,13 @@ def compile_levels(state, tables, config, chunk_size, executor):
             state, tables, config, n_trials=chunk_size, level=k
         ).compile()
 
-    return {k: executor.submit(build, k) for k in range(first, n_levels)}
+    own = executor.submit(build, first)
+
+    def after_own(k):
+        own.result()  # the others wait: traced beside it, they would hold back the first chunk
+        return build(k)
+
+    return {first: own, **{k: executor.submit(after_own, k) for k in range(first + 1, n_levels)}}
 
 
 @contextlib.contextmanager

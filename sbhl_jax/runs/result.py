@@ -167,6 +167,26 @@ def dynamic_active(dyn: DynState):
 def to_result(state: QSState, config: ChainConfig, dyn: DynState | None = None) -> SimulationResult:
     """The result of a run (or a batch) from its last quasistatic state and, where it had
     one, its last dynamic state (jnp throughout: it traces, and batches broadcast)."""
+    return SimulationResult(**_result_arrays(state, config, dyn), **_lengths(config))
+
+
+def assemble_result(state: QSState, config: ChainConfig, dyn: DynState | None = None):
+    """`to_result` for concrete states, as one compiled program (`_result_program`): run
+    op by op, its forty-odd small operations would each compile, 1.5 s of a new process's
+    first result."""
+    return SimulationResult(**_result_program(state, config, dyn), **_lengths(config))
+
+
+def _lengths(config: ChainConfig) -> dict:
+    """The result's static lengths (nm): the fibril's and a block's (a batch's first)."""
+    return {
+        "fibril_length": float(np.ravel(np.asarray(config.fibril.length))[0]),
+        "block_length": float(np.ravel(np.asarray(config.fibril.block_length))[0]),
+    }
+
+
+def _result_arrays(state: QSState, config: ChainConfig, dyn: DynState | None) -> dict:
+    """Every field of `SimulationResult` but its static lengths (`to_result`)."""
     if dyn is None:
         n_valid = state.n_out
         o = _pad_rows(state.out, n_valid)
@@ -177,7 +197,7 @@ def to_result(state: QSState, config: ChainConfig, dyn: DynState | None = None) 
     last = state if dyn is None else dyn  # the phase the run ended in
     active = None if dyn is None else dynamic_active(dyn)
     nan = jnp.full_like(state.t, jnp.nan)
-    return SimulationResult(
+    return dict(
         time=o.time,
         edge_displacement=o.edge_displacement,
         crack_length=o.crack_length,
@@ -204,16 +224,18 @@ def to_result(state: QSState, config: ChainConfig, dyn: DynState | None = None) 
         ending=_ending(state, config, dyn, active),
         event_time=_block_major(last.bonds.event_time, config),
         event_extension=_block_major(last.bonds.event_extension, config),
-        fibril_length=float(np.ravel(np.asarray(config.fibril.length))[0]),
-        block_length=float(np.ravel(np.asarray(config.fibril.block_length))[0]),
     )
+
+
+_result_program = jax.jit(_result_arrays)
 
 
 def _block_major(log, config: ChainConfig):
     """[..., width·n, K] slot log (slot j·n + b, `chain_tables`) -> [..., n·width, K] by
     block: row b·width + j is block b's j-th longest polymer."""
-    n, w = config.fibril.n_blocks, config.slots_per_block
+    n = config.fibril.n_blocks
     lead, k = log.shape[:-2], log.shape[-1]
+    w = log.shape[-2] // n  # the config's slots_per_block, read where the config is traced
     return jnp.swapaxes(log.reshape(lead + (w, n, k)), -3, -2).reshape(lead + (n * w, k))
 
 

@@ -22,7 +22,7 @@ from . import programs
 from .checkpoint import open_checkpoint
 from .driver import chain_phases, quasistatic_done, run_chain
 from .result import SimulationResult as SimulationResult
-from .result import raise_on_failure, to_result
+from .result import assemble_result, raise_on_failure
 
 
 def check_config(config: ChainConfig):
@@ -38,7 +38,7 @@ def check_config(config: ChainConfig):
 
 def finish(state, config, dyn, throw: bool) -> SimulationResult:
     """The result of a run's last states, raising for a failed run where `throw`."""
-    res = to_result(state, config, dyn)
+    res = assemble_result(state, config, dyn)
     if throw:
         raise_on_failure(res, state, dyn, config)
     return res
