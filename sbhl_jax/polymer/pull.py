@@ -547,7 +547,8 @@ def pull(
         res = eqx.tree_at(
             lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work),
             res,
-            # cut on the host: a device slice compiles a program for every new length
-            tuple(jnp.asarray(np.asarray(a)[:k]) for a in fields),
+            # cut on the host: a device slice compiles a program for every new length (a
+            # field under jax.jvp or jax.grad is a tracer while n_steps is not: sliced)
+            tuple(jnp.asarray(np.asarray(a)[:k]) if is_concrete(a) else a[:k] for a in fields),
         )
     return res
