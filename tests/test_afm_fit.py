@@ -451,3 +451,64 @@ def test_items_that_are_not_curves_are_a_type_error_before_any_work(curves, says
         with pytest.raises(TypeError, match="sb.load_afm") as err:
             call(curves)
         assert says in str(err.value), str(err.value)
+
+
+def _model_curves(params, n, seed):
+    """n model curves (5 loops each, θ ~ Exp(1)) drawn under `params` at 1e2-1e5 nm/s in
+    turn, with 10 pN noise on `GRID`: (curves, rupture extensions)."""
+    rng = np.random.default_rng(seed)
+    la = rng.uniform(40, 50, (n, 1)) + np.array([0.0, 15, 32, 52, 72]) + rng.uniform(0, 4, (n, 5))
+    theta = jax.random.exponential(jax.random.PRNGKey(seed), (n, 5))
+    speeds = np.tile([1e2, 1e3, 1e4, 1e5], n // 4 + 1)[:n]
+
+    def one(la_c, th, v):
+        _, x_star = losses.predicted_ruptures(params, la_c, th[:4], th[4], v)
+        return x_star, losses.model_force(
+            jnp.asarray(GRID), la_c, x_star, jnp.ones(5, bool), params
+        )
+
+    x_star, f = jax.jit(jax.vmap(one))(jnp.asarray(la), theta, jnp.asarray(speeds))
+    f = np.asarray(f) + 10.0 * rng.standard_normal(f.shape)
+    curves = [
+        sb.afm.AFMCurve(extension=GRID, force=f[i], name=f"dhs-{i}", speed=float(speeds[i]))
+        for i in range(n)
+    ]
+    return curves, [np.asarray(x) for x in x_star]
+
+
+@pytest.mark.slow
+def test_a_dhs_fit_recovers_the_barriers_with_bells_parameters():
+    """Curves drawn under the DHS law (ν = 1/2, ΔG = 15 kT for both bonds), fitted from 2x
+    off (the barriers from 30 kT): the fit adds the barriers to the globals, holds ν, and
+    every global lies within 3 reported σ of the truth (measured: b 0.1 %, ΔG_f 0.5 %)."""
+    from sbhl_jax.afm.problem import DHS_NAMES, GLOBAL_NAMES
+
+    truth = sb.PolymerParams(
+        formation=False, kinetics="dhs", nu=0.5, barrier_break=15.0, barrier_end=15.0
+    )
+    curves, peaks = _model_curves(truth, 12, 5)
+    start = sb.PolymerParams(
+        formation=False, kinetics="dhs", nu=0.5, persistence_length=0.2, alpha0=0.15,
+        barrier_break=30.0, barrier_end=30.0,
+    )  # fmt: skip
+    res = sb.fit_afm(curves, peaks, start=start, noise=10.0, variant="shared")
+    rep = res.report
+    assert rep["converged"] and res.uncertainty_method == "sandwich"
+    assert rep["kinetics"] == {"law": "dhs", "nu": 0.5}
+    assert res.params.kinetics == "dhs" and float(res.params.nu) == 0.5
+    assert tuple(res.uncertainty) == GLOBAL_NAMES + DHS_NAMES
+    assert [row["parameter"] for row in rep["table"]] == list(GLOBAL_NAMES + DHS_NAMES)
+    for n in GLOBAL_NAMES + DHS_NAMES:
+        err = np.log(float(getattr(res.params, n)) / float(getattr(truth, n)))
+        assert abs(err) < 3.0 * res.uncertainty[n]["std_log"], (n, err, res.uncertainty[n])
+    assert float(res.params.persistence_length) == pytest.approx(0.1, rel=0.02)
+    assert float(res.params.barrier_break) == pytest.approx(15.0, rel=0.1)
+
+
+def test_a_dhs_start_at_nu_one_and_unknown_bounds_are_refused_before_work():
+    c = sb.afm.AFMCurve(extension=np.linspace(1, 100, 200), force=np.zeros(200), name="c0")
+    bell_like = sb.PolymerParams(formation=False, kinetics="dhs", nu=1.0)
+    with pytest.raises(ValueError, match="nu = 1, which is Bell's law"):
+        sb.fit_afm([c], [np.array([50.0])], start=bell_like)
+    with pytest.raises(ValueError, match=r"unknown parameters \['barrier'\]"):
+        sb.fit_afm([c], [np.array([50.0])], bounds={"barrier": (1.0, 2.0)})

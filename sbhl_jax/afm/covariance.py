@@ -104,9 +104,10 @@ def sandwich_covariance(h, g, free_l, n_g=5, correction="jackknife"):
     return root_inv @ meat @ root_inv
 
 
-def uncertainty_table(cov, log_g, at_bound, available=True):
-    """Per global parameter: std of its log, the ± in its unit, whether it is at a bound,
-    whether it is available (False, with NaN values, where the fit did not converge)."""
+def uncertainty_table(cov, log_g, at_bound, available=True, names=GLOBAL_NAMES):
+    """Per global parameter (`names`, the order of log θ_g): std of its log, the ± in its
+    unit, whether it is at a bound, whether it is available (False, with NaN values, where
+    the fit did not converge)."""
     std_log = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     if not available:
         std_log = np.full_like(std_log, np.nan)
@@ -118,7 +119,7 @@ def uncertainty_table(cov, log_g, at_bound, available=True):
             "at_bound": bool(b),
             "available": bool(available) and bool(np.isfinite(s)),
         }
-        for n, s, v, b in zip(GLOBAL_NAMES, std_log, values, at_bound, strict=True)
+        for n, s, v, b in zip(names, std_log, values, at_bound, strict=True)
     }
 
 
@@ -126,5 +127,5 @@ def bell_correlations(cov):
     """{"alpha0/dx_break": corr, "alpha_end/dx_end": corr} of the log parameters."""
     d = np.sqrt(np.clip(np.diag(cov), 1e-300, None))
     corr = cov / np.outer(d, d)
-    idx = {n: i for i, n in enumerate(GLOBAL_NAMES)}
+    idx = {n: i for i, n in enumerate(GLOBAL_NAMES)}  # Bell's five lead under every law
     return {f"{a}/{b}": float(corr[idx[a], idx[b]]) for a, b in BELL_PAIRS}

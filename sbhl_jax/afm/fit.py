@@ -43,7 +43,6 @@ from .newton import RESULTS
 from .preprocess import PreparedCurve, branch_points, prepare_curve
 from .problem import (
     DEFAULT_BOUNDS,
-    GLOBAL_NAMES,
     VARIANTS,
     CurveBatch,
     Problem,
@@ -235,7 +234,9 @@ def fit_afm(
             (peaks=None).
         peaks: Per curve, the rupture extensions (nm, increasing; the last the
             detachment); None: from preprocessing.
-        start: Initial parameters; None: the paper's (formation off).
+        start: Initial parameters; None: the paper's (formation off). Its rate law is
+            the fit's: kinetics="dhs" adds the barriers (`problem.DHS_NAMES`) to the
+            fitted globals and holds its ν (ν = 1, Bell's law, is refused).
         speed: Pulling speed (nm/s) where a curve does not say; > 0.
         noise: σ of the force noise (pN), > 0; None: estimated per curve.
         bounds: Bounds of global parameters, merged into the defaults
@@ -262,8 +263,8 @@ def fit_afm(
         ValueError: an option is out of its choices (`method`, `variant`, "lbfgs" with
             a variant other than "shared", `uncertainty`, `n_bootstrap`, `cv_folds`,
             `points`, "branches" with `peaks`), no curves, peak lists not one per
-            curve, invalid peaks, `speed` or `noise` not > 0, or bounds for unknown
-            parameters.
+            curve, invalid peaks, `speed` or `noise` not > 0, bounds for unknown
+            parameters, or a start of kinetics="dhs" with ν = 1.
         TypeError: a curve is not an `AFMCurve` or `PreparedCurve`.
     """
     require_x64()
@@ -390,16 +391,17 @@ def _check_values(speed, noise, bounds, start):
         raise ValueError(f"fit_afm: speed must be > 0 nm/s, got {speed!r}")
     if noise is not None and not noise > 0:
         raise ValueError(f"fit_afm: noise must be > 0 pN or None, got {noise!r}")
-    bounds = {**DEFAULT_BOUNDS, **(bounds or {})}
-    unknown = set(bounds) - set(GLOBAL_NAMES)
+    unknown = set(bounds or {}) - set(DEFAULT_BOUNDS)
     if unknown:
         raise ValueError(f"fit_afm: bounds for unknown parameters {sorted(unknown)}")
-    if start is not None and start.kinetics != "bell":
-        # the losses take the DHS law (losses.rupture_nll, bond_hazards), but the fit's
-        # global parameters are Bell's five: ν and the barriers would be held, unfitted
+    bounds = {**DEFAULT_BOUNDS, **(bounds or {})}
+    if start is not None and start.kinetics == "dhs" and float(start.nu) == 1.0:
+        # at ν = 1 the DHS rate is Bell's at every force: the barriers would have no
+        # effect on the likelihood, a singular Hessian
         raise ValueError(
-            f"fit_afm: start.kinetics is {start.kinetics!r}; fit_afm fits Bell's law only "
-            "(kinetics='bell'); the DHS likelihood is sbhl_jax.afm.losses.rupture_nll"
+            "fit_afm: start has kinetics='dhs' with nu = 1, which is Bell's law at every "
+            "force (the barriers do not enter); fit kinetics='bell', or pick nu = 1/2 (cusp) "
+            "or 2/3 (linear-cubic)"
         )
     return bounds, PolymerParams(formation=False) if start is None else start
 
@@ -525,7 +527,7 @@ def _covariances(problem: Problem, opt: _Optimum, say):
     """
     n_c = problem.batch.peak_mask.shape[0]
     free_loc = free_locals(problem, np.asarray(opt.theta_l))
-    n_g = len(GLOBAL_NAMES)
+    n_g = len(problem.names)
     notes = []
     if n_c <= n_g:
         notes.append(
@@ -558,7 +560,7 @@ def _result(problem: Problem, opt: _Optimum, curves, variant, covariances) -> AF
     batch, layout = problem.batch, problem.layout
     theta_np = np.asarray(opt.theta_l)
     n_k = batch.peak_mask.shape[1]
-    params = params_from_log(opt.log_g, problem.kT)
+    params = params_from_log(opt.log_g, problem.model)
     params = jax.tree_util.tree_map(lambda a: float(a) if isinstance(a, jax.Array) else a, params)
     km = np.asarray(batch.peak_mask)
     xr = np.asarray(batch.rupture_extension)
@@ -603,7 +605,7 @@ def _bootstrap_stage(result: AFMFitResult, converged, n_bootstrap, seed, progres
     """The bootstrap (`uncertainty.bootstrap`), its covariance into `result.covariances`;
     skipped (NaN) where the fit did not converge. Returns its numbers, or None."""
     if not converged:
-        n_g = len(GLOBAL_NAMES)
+        n_g = len(result.problem.names)
         result.covariances["bootstrap"] = np.full((n_g, n_g), np.nan)
         notes.append("bootstrap skipped: its refits would start from a fit that did not converge")
         say("bootstrap skipped: the fit did not converge")
@@ -629,26 +631,35 @@ def _with_uncertainty(result: AFMFitResult, uncertainty, converged, notes) -> AF
         method_used = "hessian"
         notes.append(f"uncertainty: {uncertainty!r} not available, the Hessian's is reported")
         if converged:
-            warnings.warn(_hessian_fallback_warning(len(result.names), uncertainty), stacklevel=4)
+            warnings.warn(
+                _hessian_fallback_warning(
+                    len(result.names), len(result.problem.names), uncertainty
+                ),
+                stacklevel=4,
+            )
     log_g, pr = result.theta_g, result.problem
     at_bound = (log_g <= np.asarray(pr.lo) + 1e-9) | (log_g >= np.asarray(pr.hi) - 1e-9)
     return dataclasses.replace(
         result,
         uncertainty=uncertainty_table(
-            result.covariances[method_used], log_g, at_bound, available=bool(converged)
+            result.covariances[method_used],
+            log_g,
+            at_bound,
+            available=bool(converged),
+            names=pr.names,
         ),
         uncertainty_method=method_used,
     )
 
 
-def _hessian_fallback_warning(n_curves: int, uncertainty: str) -> str:
+def _hessian_fallback_warning(n_curves: int, n_globals: int, uncertainty: str) -> str:
     """What `fit_afm` warns where its ± is the Hessian's in place of `uncertainty`."""
     return (
         f"fit_afm: the {uncertainty} covariance needs more curves than the "
-        f"{len(GLOBAL_NAMES)} global parameters ({n_curves} fitted): the ± reported is the "
+        f"{n_globals} global parameters ({n_curves} fitted): the ± reported is the "
         "Hessian's, which counts every sample as independent; on curves with correlated "
         "noise it is several times too small (synthetic AR(1) sets: it covered b in under a "
-        f"third of the fits). Fit {len(GLOBAL_NAMES) + 1} curves or more for a "
+        f"third of the fits). Fit {n_globals + 1} curves or more for a "
         "curve-clustered ±"
     )
 

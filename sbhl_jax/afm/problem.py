@@ -1,7 +1,7 @@
 """The fitting problem of `fit_afm`: curves packed into a batch, the per-curve loss, bounds.
 
-Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e) (`GLOBAL_NAMES`), fitted in log
-space within bounds; per-curve nuisance parameters θ_l: the L_k (one per peak)
+Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e) (`GLOBAL_NAMES`), and under the DHS
+law the barriers (ΔG_f, ΔG_e) (`DHS_NAMES`), fitted in log space within bounds; per-curve nuisance parameters θ_l: the L_k (one per peak)
 and, by model variant (`VARIANTS`, a `Layout`), a force baseline offset f_c
 and/or a log persistence length log b_c drawn about the population mean. A
 `Problem` holds everything a (re)fit of the same curves needs; the solvers are
@@ -23,8 +23,17 @@ from ..polymer.wlc import wlc_extension
 from .curves import AFMCurve
 from .losses import force_curve_loss, rupture_nll
 
-#: The fitted global parameters, in the order of the log-space vector.
+#: The fitted global parameters, in the order of the log-space vector (Bell's law).
 GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
+
+#: The globals the DHS law adds (`PolymerParams(kinetics="dhs")`): the barriers ΔG (kT) of
+#: the sacrificial and end bonds; its shape ν is the fit's choice, held.
+DHS_NAMES = ("barrier_break", "barrier_end")
+
+
+def global_names(kinetics: str = "bell") -> tuple:
+    """The fitted global parameters under a rate law, in the order of log θ_g."""
+    return GLOBAL_NAMES + (DHS_NAMES if kinetics == "dhs" else ())
 
 
 #: Default bounds (nm, 1/s): wide, physical ranges; a fit that ends on one says so.
@@ -34,6 +43,8 @@ DEFAULT_BOUNDS = {
     "dx_break": (0.01, 5.0),
     "alpha_end": (1e-10, 1e4),
     "dx_end": (0.01, 5.0),
+    "barrier_break": (1.0, 200.0),
+    "barrier_end": (1.0, 200.0),
 }
 
 
@@ -93,8 +104,8 @@ class Problem:
 
     batch: CurveBatch
     layout: Layout
-    kT: float
-    lo: jax.Array  # [5] log bounds of θ_g
+    model: PolymerParams  # kT, the rate law and its ν; the fitted fields are log θ_g's
+    lo: jax.Array  # [n_g] log bounds of θ_g, in `names` order
     hi: jax.Array
     lo_l: jax.Array  # [C, K + n_extra] bounds of θ_l
     hi_l: jax.Array
@@ -103,24 +114,35 @@ class Problem:
     max_iter: int
     gtol: float
 
+    @property
+    def names(self) -> tuple:
+        """The fitted global parameters, in the order of log θ_g (`global_names`)."""
+        return global_names(self.model.kinetics)
 
-def params_from_log(log_g, kT):
-    """PolymerParams (formation off) from the log global parameters, in `GLOBAL_NAMES` order."""
+
+def fit_model(start: PolymerParams) -> PolymerParams:
+    """What a fit holds of `start`: kT, the rate law and ν, formation off (the fitted
+    fields keep the defaults; `params_from_log` sets them)."""
+    return PolymerParams(kT=start.kT, kinetics=start.kinetics, nu=start.nu, formation=False)
+
+
+def params_from_log(log_g, model):
+    """PolymerParams (formation off) from the log global parameters, in `global_names`
+    order. model: kT (pN·nm; Bell's law) or the `fit_model` PolymerParams whose kT,
+    kinetics and ν the result takes."""
+    if not isinstance(model, PolymerParams):
+        model = PolymerParams(kT=model, formation=False)
     v = jnp.exp(log_g)
-    return PolymerParams(
-        kT=kT,
-        persistence_length=v[0],
-        alpha0=v[1],
-        dx_break=v[2],
-        alpha_end=v[3],
-        dx_end=v[4],
-        formation=False,
-    )
+    values = {n: v[i] for i, n in enumerate(global_names(model.kinetics))}
+    # Bell's: the other fields the paper's constants, as the program has always had them
+    law = {} if model.kinetics == "bell" else {"kinetics": model.kinetics, "nu": model.nu}
+    return PolymerParams(kT=model.kT, formation=False, **values, **law)
 
 
-def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, kT, spread=1.0, layout=SHARED):
+def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, layout=SHARED):
     """(force-curve loss, rupture NLL, prior of log b_c) of one curve (no leading C axis).
 
+    model: kT or the fit's `fit_model` (`params_from_log`).
     theta_l = [log L_1..K, f_c (offset variants), log b_c (hierarchical variants)].
     The offset is a baseline of the measured force, not a tension: the rupture NLL
     sees the chain's own force.
@@ -130,10 +152,10 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, kT, spread=1.0, layout
     offset = theta_l[k] if layout.offset else 0.0
     if layout.hierarchical:
         u = theta_l[k + int(layout.offset)]
-        params = params_from_log(log_g.at[0].set(u), kT)
+        params = params_from_log(log_g.at[0].set(u), model)
         prior = 0.5 * ((u - log_g[0]) / spread) ** 2 + jnp.log(spread)
     else:
-        params = params_from_log(log_g, kT)
+        params = params_from_log(log_g, model)
         prior = jnp.zeros(())
     la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
     fl = force_curve_loss(
@@ -157,22 +179,31 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, kT, spread=1.0, layout
     return fl, nll, prior
 
 
-def curve_loss(log_g, theta_l, batch_c: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=SHARED):
+def curve_loss(
+    log_g, theta_l, batch_c: CurveBatch, model, nll_weight=1.0, spread=1.0, layout=SHARED
+):
     """Loss of one curve (the fields of `batch_c` without the leading C axis).
 
     nll_weight = 0: the force-curve loss alone (stage 1 of the fit: b and L_k);
     a traced weight, not a Python branch, so that every stage shares one compilation.
     """
-    fl, nll, prior = curve_loss_terms(log_g, theta_l, batch_c, kT, spread, layout)
+    fl, nll, prior = curve_loss_terms(log_g, theta_l, batch_c, model, spread, layout)
     return fl + nll_weight * nll + prior
 
 
 def total_loss(
-    log_g, theta_l, batch: CurveBatch, kT, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
+    log_g,
+    theta_l,
+    batch: CurveBatch,
+    model,
+    nll_weight=1.0,
+    spread=1.0,
+    layout=SHARED,
+    weights=None,
 ):
     """Σ over curves of weight x `curve_loss` (vmapped; weights default 1)."""
     per = jax.vmap(curve_loss, in_axes=(None, 0, 0, None, None, None, None))(
-        log_g, theta_l, batch, kT, nll_weight, spread, layout
+        log_g, theta_l, batch, model, nll_weight, spread, layout
     )
     return jnp.sum(per if weights is None else weights * per)
 
@@ -276,14 +307,15 @@ def make_problem(
 ):
     """The `Problem` of `batch` from the start parameters and the bounds of θ_g.
 
-    bounds: {name: (lo, hi)} for every name of `GLOBAL_NAMES`. The L_k start from
+    bounds: {name: (lo, hi)} for every name of `global_names(start.kinetics)`. The L_k start from
     the data (`initial_available_lengths`), held to x_k/L_k in [Z_RUPTURE_MIN, z_reg];
     the offsets start at 0 and the log b_c at log b of `start`. Returns (problem,
     log θ_g of `start`).
     """
-    lo = jnp.log(jnp.array([bounds[n][0] for n in GLOBAL_NAMES]))
-    hi = jnp.log(jnp.array([bounds[n][1] for n in GLOBAL_NAMES]))
-    log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in GLOBAL_NAMES]))
+    names = global_names(start.kinetics)
+    lo = jnp.log(jnp.array([bounds[n][0] for n in names]))
+    hi = jnp.log(jnp.array([bounds[n][1] for n in names]))
+    log_g0 = jnp.log(jnp.array([float(getattr(start, n)) for n in names]))
     if np.any(np.asarray(log_g0 < lo) | np.asarray(log_g0 > hi)):
         raise ValueError("fit_afm: the start parameters lie outside the bounds")
     xr = np.asarray(batch.rupture_extension)
@@ -307,7 +339,7 @@ def make_problem(
     problem = Problem(
         batch=batch,
         layout=layout,
-        kT=float(start.kT),
+        model=fit_model(start),
         lo=lo,
         hi=hi,
         lo_l=with_extra(lo_la, extra_lo),

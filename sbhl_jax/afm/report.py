@@ -86,14 +86,14 @@ def information_criteria(result):
     b = result.batch
     spread = 1.0 if result.spread is None else result.spread
     fl, nll, _ = _terms_jit(
-        jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), b, pr.kT, spread, pr.layout
+        jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), b, pr.model, spread, pr.layout
     )
     n_pts = np.asarray(b.point_mask).sum(axis=1)
     const = float(np.sum(n_pts * np.log(np.asarray(b.noise) * np.sqrt(2.0 * np.pi))))
     data_nll = float(np.sum(fl) + np.sum(nll)) + const
     n_c = len(result.names)
     n_peaks = int(np.asarray(b.peak_mask).sum())
-    k = len(GLOBAL_NAMES) + n_peaks + n_c * int(pr.layout.offset)
+    k = len(pr.names) + n_peaks + n_c * int(pr.layout.offset)
     k += (n_c + 1) * int(pr.layout.hierarchical)  # b_c and the spread
     n = int(n_pts.sum()) + n_peaks
     return {
@@ -105,9 +105,14 @@ def information_criteria(result):
     }
 
 
-def _terms(log_g, theta_l, batch, kT, spread, layout):
+def _global_names(result) -> tuple:
+    """The fitted global parameters of `result`, in the order of its log θ_g."""
+    return GLOBAL_NAMES if result.problem is None else result.problem.names
+
+
+def _terms(log_g, theta_l, batch, model, spread, layout):
     return jax.vmap(curve_loss_terms, in_axes=(None, 0, 0, None, None, None))(
-        log_g, theta_l, batch, kT, spread, layout
+        log_g, theta_l, batch, model, spread, layout
     )
 
 
@@ -143,7 +148,7 @@ def fit_report(
     methods = {
         m: {
             n: float(np.sqrt(max(c[i, i], 0.0))) if np.isfinite(c[i, i]) else None
-            for i, n in enumerate(GLOBAL_NAMES)
+            for i, n in enumerate(_global_names(result))
         }
         for m, c in result.covariances.items()
     }
@@ -153,14 +158,17 @@ def fit_report(
     }
     notes = list(notes) + _correlation_notes(corr)
     ic = information_criteria(result) if result.problem is not None else {}
+    law = result.params.kinetics
     rep = {
         "variant": result.variant,
+        # the DHS law's shape ν, held by the fit (Bell's reports carry no entry)
+        **({"kinetics": {"law": law, "nu": float(result.params.nu)}} if law != "bell" else {}),
         "n_curves": len(result.names) + len(skipped),
         "n_fitted": len(result.names),
         "n_skipped": len(skipped),
         "skipped": list(skipped),
         "n_peaks": n_peaks,
-        "n_parameters": ic.get("n_parameters", len(GLOBAL_NAMES) + n_peaks),
+        "n_parameters": ic.get("n_parameters", len(_global_names(result)) + n_peaks),
         "table": table,
         "uncertainty_method": result.uncertainty_method,
         "uncertainty_methods_std_log": methods,
@@ -190,7 +198,7 @@ def fit_report(
 def _parameter_table(result, start):
     """The report's rows of the global parameters: value, ±, σ(log10), start, at bound."""
     table = []
-    for name in GLOBAL_NAMES:
+    for name in _global_names(result):
         u = result.uncertainty[name]
         table.append(
             {

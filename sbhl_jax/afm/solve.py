@@ -34,13 +34,13 @@ EM_MAX_ITER = 40
 EM_TOL = 1e-3
 
 
-def _curve_hessians(log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=SHARED):
+def _curve_hessians(log_g, theta_l, batch, model, nll_weight=1.0, spread=1.0, layout=SHARED):
     """Per curve, the Hessian of its loss in (log θ_g, θ_l): [C, 5 + K', 5 + K']."""
     n_g = log_g.shape[0]
 
     def per_curve(theta_l_c, batch_c):
         def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, model, nll_weight, spread, layout)
 
         return jax.hessian(f)(jnp.concatenate([log_g, theta_l_c]))
 
@@ -48,7 +48,7 @@ def _curve_hessians(log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layou
 
 
 def _curve_derivatives(
-    log_g, theta_l, batch, kT, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
+    log_g, theta_l, batch, model, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
 ):
     """Per curve: loss [C], gradient [C, 5 + K'] and Hessian [C, 5 + K', 5 + K'] in (log θ_g, θ_l),
     each times the curve's weight.
@@ -59,7 +59,7 @@ def _curve_derivatives(
 
     def per_curve(theta_l_c, batch_c):
         def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, kT, nll_weight, spread, layout)
+            return curve_loss(theta[:n_g], theta[n_g:], batch_c, model, nll_weight, spread, layout)
 
         def grad_with_value(theta):
             v, g = jax.value_and_grad(f)(theta)
@@ -87,7 +87,7 @@ def _newton_stage(
     free_g,
     free_l,
     batch,
-    kT,
+    model,
     nll_weight,
     max_iter,
     gtol,
@@ -104,8 +104,8 @@ def _newton_stage(
     if weights is not None:
         free_l = free_l & (weights > 0.0)[:, None]
     return arrow_newton(
-        lambda g, la: _curve_derivatives(g, la, batch, kT, nll_weight, spread, layout, weights),
-        lambda g, la: total_loss(g, la, batch, kT, nll_weight, spread, layout, weights),
+        lambda g, la: _curve_derivatives(g, la, batch, model, nll_weight, spread, layout, weights),
+        lambda g, la: total_loss(g, la, batch, model, nll_weight, spread, layout, weights),
         log_g0,
         theta_l0,
         lo_g=lo,
@@ -125,7 +125,7 @@ _hessians_jit = jax.jit(_curve_hessians, static_argnames=("layout",))
 def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spread, free_l=None):
     """One Newton stage of `problem` from (log_g, theta_l): the final `newton.NewtonState`.
 
-    free_g [5] bool: the globals that move; free_l (default: `problem.free_l`) the θ_l.
+    free_g [n_g] bool: the globals that move; free_l (default: `problem.free_l`) the θ_l.
     """
     st = _newton_stage(
         log_g,
@@ -137,7 +137,7 @@ def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spr
         jnp.asarray(free_g),
         problem.free_l if free_l is None else free_l,
         problem.batch,
-        problem.kT,
+        problem.model,
         jnp.asarray(float(nll_weight)),
         jnp.asarray(problem.max_iter),
         jnp.asarray(problem.gtol),
@@ -168,10 +168,10 @@ def free_locals(problem: Problem, theta_l, weights=None):
     return free
 
 
-def _em_spread(problem: Problem, st, weights, n_g=5):
+def _em_spread(problem: Problem, st, weights):
     """Laplace-EM update of s: s² = Σ w_c [(u_c - μ)² + v_c] / Σ w_c, v_c = Var(u_c | data)
     from the curve's local Hessian (the prior's 1/s² included)."""
-    k = problem.batch.peak_mask.shape[1]
+    k, n_g = problem.batch.peak_mask.shape[1], len(problem.names)
     iu = k + int(problem.layout.offset)
     w = np.asarray(weights, dtype=float)
     h = np.asarray(st.hess)[:, n_g:, n_g:]
@@ -220,15 +220,13 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
     stage (and EM update). Returns (state, spread, iterations of stage 1, of the rest,
     seconds of stage 1, EM updates).
     """
-    c = problem.batch.peak_mask.shape[0]
+    c, n_g = problem.batch.peak_mask.shape[0], len(problem.names)
     weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
     t0 = time.perf_counter()
     n1 = 0
     locals_ = _locals_name(problem.layout)
     if stage1:
-        s1 = run_stage(
-            problem, log_g, theta_l, weights, 0.0, [True, False, False, False, False], spread
-        )
+        s1 = run_stage(problem, log_g, theta_l, weights, 0.0, [True] + [False] * (n_g - 1), spread)
         _check_finite(1, s1.theta_g, s1.theta_l)
         log_g, theta_l, n1 = s1.theta_g, s1.theta_l, int(s1.n_iter)
         if say is not None:
@@ -240,13 +238,13 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                 time.perf_counter() - t0,
             )
     t1 = time.perf_counter() - t0
-    st = run_stage(problem, log_g, theta_l, weights, 1.0, [True] * 5, spread)
+    st = run_stage(problem, log_g, theta_l, weights, 1.0, [True] * n_g, spread)
     _check_finite(2, st.theta_g, st.theta_l)
     n2, n_em = int(st.n_iter), 0
     if say is not None:
         _say_stage(
             say,
-            f"stage 2 (all parameters: the 5 globals and {locals_}; force curves and ruptures"
+            f"stage 2 (all parameters: the {n_g} globals and {locals_}; force curves and ruptures"
             f"{f', spread s = {spread:.3g} held' if problem.layout.hierarchical else ''})",
             st,
             problem.gtol,
@@ -267,7 +265,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                 break
             done = abs(np.log(new / spread)) < EM_TOL
             spread = new
-            st = run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * 5, spread)
+            st = run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * n_g, spread)
             _check_finite(2, st.theta_g, st.theta_l)
             n2 += int(st.n_iter)
             if say is not None:
@@ -286,7 +284,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
 
 @jax.jit
 def _minimise(
-    log_g0, log_la0, d_g, d_l, lo, hi, lo_l, hi_l, batch, kT, max_iter, gtol, nll_weight, la_free
+    log_g0, log_la0, d_g, d_l, lo, hi, lo_l, hi_l, batch, model, max_iter, gtol, nll_weight, la_free
 ):
     """L-BFGS (optax) in log space, diagonally preconditioned; log θ_g clipped to [lo, hi].
 
@@ -302,7 +300,7 @@ def _minimise(
         u_g, u_l = u
         u_l = la_free * u_l + (1.0 - la_free) * jax.lax.stop_gradient(u_l)
         return total_loss(
-            jnp.clip(u_g / d_g, lo, hi), jnp.clip(u_l / d_l, lo_l, hi_l), batch, kT, nll_weight
+            jnp.clip(u_g / d_g, lo, hi), jnp.clip(u_l / d_l, lo_l, hi_l), batch, model, nll_weight
         )
 
     opt = optax.lbfgs()  # zoom line search: a backtracking one stalled in stage 3
@@ -337,15 +335,15 @@ def solve_lbfgs(problem: Problem, log_g0, say):
     Returns (log θ_g, log L_k, loss, iterations of stages 1 and 2, of stage 3,
     per-curve Hessians, per-curve gradients at the optimum).
     """
-    batch, kT = problem.batch, problem.kT
+    batch, model, n_g = problem.batch, problem.model, len(problem.names)
     lo, hi, lo_l, hi_l = problem.lo, problem.hi, problem.lo_l, problem.hi_l
 
     def run(log_g, log_la, nll_weight, la_free):
         w = jnp.asarray(nll_weight)
-        h = _hessians_jit(log_g, log_la, batch, kT, w)
+        h = _hessians_jit(log_g, log_la, batch, model, w)
         diag = jnp.abs(jnp.diagonal(h, axis1=-2, axis2=-1))
-        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :5], axis=0), 1.0))
-        d_l = jnp.sqrt(jnp.maximum(diag[:, 5:], 1.0))
+        d_g = jnp.sqrt(jnp.maximum(jnp.sum(diag[:, :n_g], axis=0), 1.0))
+        d_l = jnp.sqrt(jnp.maximum(diag[:, n_g:], 1.0))
         return _minimise(
             log_g,
             log_la,
@@ -356,7 +354,7 @@ def solve_lbfgs(problem: Problem, log_g0, say):
             lo_l,
             hi_l,
             batch,
-            kT,
+            model,
             jnp.asarray(problem.max_iter),
             jnp.asarray(problem.gtol),
             w,
@@ -388,9 +386,9 @@ def solve_lbfgs(problem: Problem, log_g0, say):
     _check_finite(3, log_g, log_la)
     said(3, "all parameters, force curves and ruptures", loss, n_iter)
     grad_fn = jax.jit(
-        jax.vmap(jax.grad(lambda t, bc: curve_loss(t[:5], t[5:], bc, kT)), in_axes=(0, 0))
+        jax.vmap(jax.grad(lambda t, bc: curve_loss(t[:n_g], t[n_g:], bc, model)), in_axes=(0, 0))
     )
-    hess = _hessians_jit(log_g, log_la, batch, kT, jnp.asarray(1.0))
+    hess = _hessians_jit(log_g, log_la, batch, model, jnp.asarray(1.0))
     n_c = log_la.shape[0]
     grad = grad_fn(jnp.concatenate([jnp.tile(log_g, (n_c, 1)), log_la], axis=1), batch)
     return log_g, log_la, float(loss), int(n_iter1 + n_iter2), int(n_iter), hess, grad

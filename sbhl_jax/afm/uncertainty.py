@@ -97,7 +97,7 @@ def held_out_pit(result, log_g, theta_l, curves):
     """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy)."""
     pr = result.problem
     k = pr.batch.peak_mask.shape[1]
-    params = params_from_log(jnp.asarray(log_g), pr.kT)
+    params = params_from_log(jnp.asarray(log_g), pr.model)
     if pr.layout.hierarchical:
         b_c = np.exp(np.asarray(theta_l)[:, k + int(pr.layout.offset)])
     else:

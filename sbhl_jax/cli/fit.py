@@ -19,7 +19,7 @@ from ..afm.io import (
     drop_duplicate_measurements,
     read_twice,
 )
-from ..params import PolymerParams
+from ..params import KINETICS, PolymerParams
 from ..study import rundir
 from .common import EXIT, CLIError, add_command, first_line
 from .lifecycle import RUN_FILES, RunFolder, clear, log, warn
@@ -34,8 +34,9 @@ Apache-2.0; the README's "AFM force curves" says more):
 exit status: 0 converged, 2 bad input, 3 not converged (uncertainties unavailable), 1 failed
 """
 
-#: The choices of --variant, --uncertainty and --points (the library's own).
+#: The choices of --variant, --uncertainty, --points and --kinetics (the library's own).
 FIT_VARIANTS = tuple(VARIANTS)
+FIT_KINETICS = KINETICS
 FIT_UNCERTAINTY = tuple(UNCERTAINTY_METHODS)
 FIT_POINTS = ("curve", "branches")
 
@@ -112,6 +113,20 @@ def _add_model_args(p):
     p.add_argument(
         "--seed", type=int, default=0, help="folds and bootstrap resamples, >= 0 (default 0)"
     )
+    p.add_argument(
+        "--kinetics",
+        metavar="{" + ",".join(FIT_KINETICS) + "}",
+        default="bell",
+        help="rate law of the bonds: Bell's (default) or Dudko-Hummer-Szabo's, which adds the "
+        "barriers ΔG of the sacrificial and end bonds (kT) to the fitted globals",
+    )
+    p.add_argument(
+        "--nu",
+        type=float,
+        default=None,
+        help="shape of the DHS barrier, held: 0.5 (cusp) or 0.6667 (linear-cubic); "
+        "with --kinetics dhs only (default 0.5)",
+    )
 
 
 def check_args(args) -> None:
@@ -126,6 +141,7 @@ def check_args(args) -> None:
         ("variant", FIT_VARIANTS),
         ("uncertainty", FIT_UNCERTAINTY),
         ("points", FIT_POINTS),
+        ("kinetics", FIT_KINETICS),
     ):
         if a[name] not in choices:
             raise CLIError(f"--{name} must be one of {', '.join(choices)}, got {a[name]!r}")
@@ -135,6 +151,12 @@ def check_args(args) -> None:
         raise CLIError(f"--cv-folds must be 0 (off) or >= 2, got {args.cv_folds}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    if args.nu is not None and args.kinetics != "dhs":
+        raise CLIError("--nu is the DHS barrier's shape: give it with --kinetics dhs")
+    if args.kinetics == "dhs" and args.nu is None:
+        args.nu = 0.5
+    if args.nu is not None and not 0.0 < args.nu < 1.0:
+        raise CLIError(f"--nu must lie in (0, 1) (1 is Bell's law: --kinetics bell), got {args.nu}")
 
 
 def _speeds(text, n_files: int) -> list[float]:
@@ -209,7 +231,12 @@ def _fit(args, curves):
         speed=args.speeds[0],  # every curve has its own by now
         max_iter=args.max_iter,
         points=args.points,
-        start=PolymerParams(formation=False, persistence_length=0.4),
+        start=PolymerParams(
+            formation=False,
+            persistence_length=0.4,
+            kinetics=args.kinetics,
+            nu=1.0 if args.nu is None else args.nu,
+        ),
     )
     log(args, f"preprocessing {len(curves)} curves (contact point, baseline, peaks)")
     prepared = prepare_curves(curves).curves
