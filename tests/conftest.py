@@ -74,57 +74,28 @@ def afm_dir():
 
 
 @pytest.fixture(scope="package")  # the whole tests folder
-def subprocess_env(compilation_cache):
+def subprocess_env(tmp_path_factory):
     """Environment for tests that run the package in a subprocess: this checkout on the path,
-    and the test run's one compilation cache (`SBHL_CACHE_DIR`, which the library's entry
-    points turn on), so a program compiled in a test's process or in a subprocess is
-    compiled once for the whole run."""
+    and one JAX compilation cache shared by those subprocesses, so each program compiles once."""
+    import os
+
+    cache = tmp_path_factory.mktemp("jax_cache")
     root = pathlib.Path(__file__).resolve().parents[1]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env = dict(os.environ)
     env.update(
         PYTHONPATH=str(root) + os.pathsep + env.get("PYTHONPATH", ""),
-        SBHL_CACHE_DIR=str(compilation_cache),
+        JAX_COMPILATION_CACHE_DIR=str(cache),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         MPLBACKEND="Agg",
     )
     return env
 
 
-#: Test files by their measured share of a run (worker-seconds on 2 cores, the longest
-#: first). Under `-n 2 --dist loadfile` a file runs on one worker; handing out the long
-#: ones first lets the two workers end together. The order changes no result.
-LONG_FILES = (
-    "test_simulate.py",
-    "test_notebooks.py",
-    "test_examples.py",
-    "test_pull.py",
-    "test_sensitivity.py",
-    "test_afm_uncertainty.py",
-    "test_pull_derivatives.py",
-    "test_kinetics.py",
-    "test_dynamic.py",
-    "test_quasistatic.py",
-    "test_wake.py",
-    "test_afm_fit.py",
-    "test_parallel.py",
-    "test_cli.py",
-    "test_population.py",
-    "test_cli_errors.py",
-)
-
-
-def pytest_configure(config):
-    # xdist's loadfile hands out files by their number of tests unless told to keep the
-    # collection's order (the option exists only where xdist is loaded)
-    if hasattr(config.option, "loadscopereorder"):
-        config.option.loadscopereorder = False
-
-
 def pytest_collection_modifyitems(config, items):
-    """The long files first (`LONG_FILES`); `fit_scale` tests (minutes each on 2 cores) run
-    only with SBHL_FIT_SCALE_TESTS=1. `slow` tests (seconds to a minute: compiling chain programs) run by default, in CI;
+    """`fit_scale` tests (minutes each on 2 cores) run only with SBHL_FIT_SCALE_TESTS=1.
+    `slow` tests (seconds to a minute: compiling chain programs) run by default, in CI;
     `-m "not slow"` leaves them out for a quick check while developing."""
-    rank = {name: i for i, name in enumerate(LONG_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
     if os.environ.get("SBHL_FIT_SCALE_TESTS") == "1":
         return
     skip = pytest.mark.skip(

@@ -419,7 +419,7 @@ def test_dhs_rupture_at_the_force_its_hazard_integral_gives(nu):
     assert abs(expected / f_star(rate, p) - 1) > 0.02
 
 
-def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_them():
+def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_nu_one():
     for kw, message in (
         ({"kinetics": "kramers"}, "PolymerParams.kinetics must be one of ['bell', 'dhs']"),
         ({"nu": 0.0}, "PolymerParams.nu must lie in (0, 1], got 0.0"),
@@ -431,8 +431,9 @@ def test_dhs_parameters_are_checked_and_the_afm_fit_refuses_them():
         with pytest.raises(ValueError, match=re.escape(message)):
             sb.PolymerParams(**kw)
     curve = sb.afm.AFMCurve(extension=np.linspace(1.0, 100.0, 50), force=np.zeros(50), name="c")
-    with pytest.raises(ValueError, match="fit_afm fits Bell's law only"):
-        sb.fit_afm([curve], [np.array([50.0])], start=dhs_params(0.5))
+    # at ν = 1 the law is Bell's at every force: a fit of its barriers is refused
+    with pytest.raises(ValueError, match="nu = 1, which is Bell's law"):
+        sb.fit_afm([curve], [np.array([50.0])], start=dhs_params(1.0))
 
 
 @pytest.mark.slow

@@ -2,7 +2,8 @@
 
 Each notebook's code cells are executed in one namespace in a subprocess (no
 Jupyter needed); the cells hold their own checks (asserts). The subprocess
-shares the test run's compilation cache (`subprocess_env`).
+shares the JAX compilation cache of the command-line tests, whose smoke runs
+compile the same programs.
 """
 
 import json
