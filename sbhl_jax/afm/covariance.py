@@ -93,6 +93,8 @@ def sandwich_covariance(h, g, free_l, n_g=5, correction="jackknife"):
     # CR2: in coordinates where S = I, the leverage of curve c is P_c = S^-1/2 S_c S^-1/2
     # (Σ P_c = I) and its score is scaled by (I - P_c)^-1/2
     w, v = np.linalg.eigh(s_tot)
+    if not np.all(w > 0.0):  # no minimum in some direction (a global at a bound): no CR2
+        return np.full((n_g, n_g), np.nan)
     root_inv = v @ np.diag(w**-0.5) @ v.T
     meat = np.zeros((n_g, n_g))
     for s_c, sc in zip(infos, scores, strict=True):

@@ -171,7 +171,13 @@ def cross_validate(result, folds=5, *, seed=0):
             iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset)
             theta_l[held, iu] = float(st.theta_g[0])
         st_h = run_stage(
-            pr, st.theta_g, jnp.asarray(theta_l), held.astype(float), 0.0, [False] * 5, spread
+            pr,
+            st.theta_g,
+            jnp.asarray(theta_l),
+            held.astype(float),
+            0.0,
+            [False] * len(pr.names),
+            spread,
         )
         u, fo, e = held_out_pit(
             result, np.asarray(st.theta_g), np.asarray(st_h.theta_l), np.nonzero(held)[0]
