@@ -339,12 +339,12 @@ def test_newton_fit_reaches_the_optimum(four_curves):
     assert np.all(np.linalg.eigvalsh(res.covariance) > 0.0)
 
     mask = np.asarray(res.batch.peak_mask)
-    kT = float(TRUE.kT)
+    model = afm_problem.fit_model(TRUE)
 
     def unpack(u):
         return u[:5], jnp.zeros(mask.shape).at[mask].set(u[5:])
 
-    vg = jax.jit(jax.value_and_grad(lambda u: afm_problem.total_loss(*unpack(u), res.batch, kT)))
+    vg = jax.jit(jax.value_and_grad(lambda u: afm_problem.total_loss(*unpack(u), res.batch, model)))
     u_fit = np.concatenate(
         [np.log([float(getattr(res.params, n)) for n in NAMES]), np.asarray(_padded_log_lengths(res))[mask]]
     )  # fmt: skip
@@ -399,16 +399,18 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
         curves, peaks, speed=500.0, noise=5.0, fit_from=0.0, tail=20.0, spring_in_series=False
     )
     log_g = jnp.log(jnp.array([float(getattr(TRUE, n)) for n in NAMES]))
-    kT = float(TRUE.kT)
+    model = afm_problem.fit_model(TRUE)
     log_la = jnp.log(jnp.asarray(afm_problem.initial_available_lengths(batch, TRUE)))
 
     def at(l1):
         return log_la.at[0, :3].set(jnp.log(jnp.array([l1, *la[1:]])))
 
-    fl = [float(afm_problem.total_loss(log_g, at(l1), batch, kT, 0.0)) for l1 in (1e4, 1e8, 1e150)]
+    fl = [
+        float(afm_problem.total_loss(log_g, at(l1), batch, model, 0.0)) for l1 in (1e4, 1e8, 1e150)
+    ]
     assert abs(fl[0] - fl[2]) < 0.1 and abs(fl[1] - fl[2]) < 1e-5  # a plateau to infinity
     for l1 in (xr[0] / float(TRUE.z_reg), xr[0] / afm_problem.Z_RUPTURE_MIN, 2.3e155):
-        h = afm_solve._hessians_jit(log_g, at(l1), batch, kT, jnp.asarray(1.0))
+        h = afm_solve._hessians_jit(log_g, at(l1), batch, model, jnp.asarray(1.0))
         assert np.all(np.isfinite(np.asarray(h))), l1
 
     with pytest.warns(UserWarning, match="Hessian"):
@@ -430,7 +432,7 @@ def test_available_lengths_stay_where_the_loss_is_finite(four_curves):
     hi = jnp.log(jnp.array([afm_problem.DEFAULT_BOUNDS[n][1] for n in NAMES]))
     st = afm_solve._newton_stage(
         log_g, at(2.3e155), lo, hi, lo_l, hi_l, jnp.asarray([True, False, False, False, False]),
-        batch.peak_mask, batch, kT, jnp.asarray(0.0), jnp.asarray(500), jnp.asarray(1e-3),
+        batch.peak_mask, batch, model, jnp.asarray(0.0), jnp.asarray(500), jnp.asarray(1e-3),
     )  # fmt: skip
     assert np.all(np.isfinite(np.asarray(st.theta_l))) and np.isfinite(float(st.theta_g[0]))
     assert np.all(np.asarray(st.theta_l) <= np.asarray(hi_l) + 1e-12)

@@ -126,23 +126,21 @@ def fit_model(start: PolymerParams) -> PolymerParams:
     return PolymerParams(kT=start.kT, kinetics=start.kinetics, nu=start.nu, formation=False)
 
 
-def params_from_log(log_g, model):
+def params_from_log(log_g, model: PolymerParams):
     """PolymerParams (formation off) from the log global parameters, in `global_names`
-    order. model: kT (pN·nm; Bell's law) or the `fit_model` PolymerParams whose kT,
-    kinetics and ν the result takes."""
-    if not isinstance(model, PolymerParams):
-        model = PolymerParams(kT=model, formation=False)
+    order, with the kT, kinetics and ν of the fit's `fit_model`; the other fields the
+    paper's constants."""
     v = jnp.exp(log_g)
     values = {n: v[i] for i, n in enumerate(global_names(model.kinetics))}
-    # Bell's: the other fields the paper's constants, as the program has always had them
-    law = {} if model.kinetics == "bell" else {"kinetics": model.kinetics, "nu": model.nu}
-    return PolymerParams(kT=model.kT, formation=False, **values, **law)
+    return PolymerParams(
+        kT=model.kT, kinetics=model.kinetics, nu=model.nu, formation=False, **values
+    )
 
 
 def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, layout=SHARED):
     """(force-curve loss, rupture NLL, prior of log b_c) of one curve (no leading C axis).
 
-    model: kT or the fit's `fit_model` (`params_from_log`).
+    model: the fit's `fit_model` (`params_from_log`).
     theta_l = [log L_1..K, f_c (offset variants), log b_c (hierarchical variants)].
     The offset is a baseline of the measured force, not a tension: the rupture NLL
     sees the chain's own force.

@@ -543,12 +543,17 @@ def pull(
                 hint = "; " + budget_hint("SolverParams.max_trials", solver.max_trials, t, t0, t1)
             raise RuntimeError(f"sb.pull stopped at t = {t:.6g} s: {code.message}{hint}")
         k = int(res.n_steps)
-        fields = (res.time, res.extension, res.force, res.n_attached, res.dissipated, res.work)
+
+        def per_step(r):
+            return (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work)
+
         res = eqx.tree_at(
-            lambda r: (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work),
+            per_step,
             res,
             # cut on the host: a device slice compiles a program for every new length (a
             # field under jax.jvp or jax.grad is a tracer while n_steps is not: sliced)
-            tuple(jnp.asarray(np.asarray(a)[:k]) if is_concrete(a) else a[:k] for a in fields),
+            tuple(
+                jnp.asarray(np.asarray(a)[:k]) if is_concrete(a) else a[:k] for a in per_step(res)
+            ),
         )
     return res
