@@ -8,7 +8,7 @@ and the ratio to theirs (target <= 1.2 with fewer parameters than their 2 per pe
 the parameter count, AIC and BIC (`sb.afm.compare_variants`); then the K-fold
 cross-validated PIT of the held-out ruptures (K = 5, or the number of curves if
 fewer), its KS statistic and p (goal p > 0.01 on CNGA1 for the best variant), and by
-observed-force tercile the mean PIT (over- or under-predicted forces).
+tercile of the predicted median force the mean PIT (over- or under-predicted forces).
 Writes results/afm_variants/{cnga1,jpk}.json and the overlay with the PIT histogram
 of the best variant. `python experiments/afm_variants_real.py [n_cnga1_curves]`.
 """
@@ -42,7 +42,7 @@ def run(name, curves):
     folds = min(5, len(prepared))
     print(f"\n{folds}-fold cross-validated PIT of the held-out ruptures:\n")
     print(
-        "| variant | KS D | KS p | mean PIT by force tercile (low, mid, high) | b (nm) | spread |"
+        "| variant | KS D | KS p | mean PIT by predicted-median tercile (low, mid, high) | b (nm) | spread |"
     )
     print("|---|---|---|---|---|---|")
     cvs = {}
@@ -56,9 +56,9 @@ def run(name, curves):
             f"{float(res.params.persistence_length):.3f} | {spread} |"
         )
     best = min(cvs, key=lambda v: cvs[v]["ks"][0])
-    print(f"\nbest by CV KS: {best}; its misfit by observed force:")
+    print(f"\nbest by CV KS: {best}; its misfit by predicted median force:")
     for r in cvs[best]["misfit"]:
-        lo, hi = r["force_range_pN"]
+        lo, hi = r["predicted_median_pN"]
         print(
             f"- {lo:.0f}-{hi:.0f} pN ({r['n']}): mean PIT {r['mean_pit']:.2f}, "
             f"{100 * r['below_0.1']:.0f} % < 0.1, {100 * r['above_0.9']:.0f} % > 0.9: {r['reading']}"

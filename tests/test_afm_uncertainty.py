@@ -181,6 +181,79 @@ def test_cross_validated_pit_is_uniform_for_the_true_model_and_not_for_a_wrong_o
     assert bad["ks_pit"][1] < 0.01, bad["ks_pit"]
 
 
+@pytest.mark.slow
+def test_heterogeneous_alpha0_is_recovered_and_passes_the_held_out_check_one_alpha0_fails():
+    """α0_c = α0 exp(s ξ_c), s = 1.5 (barrier heterogeneity across molecules), 16 curves at
+    three speeds. heterogeneity=("alpha0",): the fitted spread within 25 % of the sample's
+    log-sd, the median α0 within 3 σ of the truth, each curve's α0_c tracks its own (r >
+    0.8), and the 5-fold held-out PIT (integrated over the fitted population) is uniform
+    (KS p > 0.05) and calibrated by tercile of the predicted median force. One α0 for all
+    curves on the same data: the held-out check fails (p < 0.01) with a U-shaped PIT
+    histogram (too narrow a predicted spread), and AIC prefers the heterogeneous model
+    though it counts every α0_c."""
+    curves, peaks, info = _sawtooth(5, N, alpha0_spread=1.5)
+    het = _fit(curves, peaks, heterogeneity=("alpha0",), cv_folds=5)
+    rep = het.report
+    assert rep["converged"] and rep["heterogeneity"] == ["alpha0"]
+    s_sample = float(np.std(np.log(info["alpha0"])))
+    assert het.spreads["alpha0"] == pytest.approx(s_sample, rel=0.25)
+    assert rep["alpha0_spread_log"] == het.spreads["alpha0"]
+    i = NAMES.index("alpha0")
+    assert abs(het.theta_g[i] - TRUTH[i]) < 3.0 * het.uncertainty["alpha0"]["std_log"]
+    r = np.corrcoef(np.log(het.curve_values["alpha0"]), np.log(info["alpha0"]))[0, 1]
+    assert r > 0.8, r
+    assert het.curve_params(3).alpha0 == pytest.approx(het.curve_values["alpha0"][3])
+    assert rep["n_parameters"] == 5 + rep["n_peaks"] + N + 1
+    cv = rep["cross_validation"]
+    assert cv["ks_pit"][1] > 0.05, cv["ks_pit"]
+    # calibrated: by tercile of the predicted median force, mean PIT 0.5 (± 2.7 SE of 27)
+    assert all(abs(r["mean_pit"] - 0.5) < 0.15 for r in cv["misfit"]), cv["misfit"]
+    assert sum(cv["pit_histogram"]) == pytest.approx(1.0)
+    one = _fit(curves, peaks, cv_folds=5).report
+    cv1 = one["cross_validation"]
+    assert cv1["ks_pit"][1] < 0.01, cv1["ks_pit"]
+    # one α0 predicts too narrow a spread of rupture forces: a U-shaped PIT histogram
+    assert cv1["pit_histogram"][0] + cv1["pit_histogram"][-1] > 0.3, cv1["pit_histogram"]
+    assert rep["aic"] < one["aic"]
+
+
+def test_the_held_out_pit_over_a_log_normal_prefactor_is_the_integral():
+    """`events.mixture_pit`: 1 - E[exp(-H e^(sξ))] against adaptive quadrature (1e-12), and
+    1 - exp(-H) at s = 0."""
+    from scipy import integrate, stats
+
+    from sbhl_jax.afm.events import mixture_pit
+
+    for h in (1e-6, 1e-3, 0.3, 1.0, 4.0, 30.0, 1e3):
+        assert mixture_pit(h, 0.0) == pytest.approx(1.0 - np.exp(-h), abs=1e-14)
+        for s in (0.05, 0.2, 1.0, 2.5, 4.0):
+            exact = (
+                1.0
+                - integrate.quad(
+                    lambda x: np.exp(-h * np.exp(s * x)) * stats.norm.pdf(x),
+                    -12,
+                    12,
+                    epsabs=1e-14,
+                    limit=200,
+                )[0]
+            )
+            assert mixture_pit(h, s) == pytest.approx(exact, abs=1e-12), (h, s)
+
+
+@pytest.mark.parametrize(
+    "heterogeneity, method, message",
+    [
+        (("dx_break",), "newton", "heterogeneity names rate prefactors.*got 'dx_break'"),
+        (("alpha0", "alpha0"), "newton", "names a parameter twice"),
+        (("alpha0",), "lbfgs", "needs method='newton'"),
+    ],
+)
+def test_bad_heterogeneity_is_named_before_any_work(heterogeneity, method, message):
+    curves, peaks, _ = _sawtooth(5, 2)
+    with pytest.raises(ValueError, match=message):
+        sb.fit_afm(curves, peaks, variant="shared", method=method, heterogeneity=heterogeneity)
+
+
 def _speed_fits(n_curves, seed=51):
     kw = {"n_bonds": 8, "noise": 10.0}
     one, p_one, _ = _sawtooth(seed, n_curves, speeds=(1e3,), **kw)

@@ -356,14 +356,17 @@ def _fit_cli(tmp_path, *extra):
 @pytest.mark.slow
 @_NO_AFM_DATA
 def test_fit_flags_reach_variant_uncertainty_and_cross_validation(tmp_path, capsys):
-    """`sbhl fit` on 8 CNGA1 curves with the uncertainty and cross-validation flags and the
-    default variant: the report names the variant (hierarchical+offset) and the uncertainty
-    method, carries the bootstrap and the cross-validated PIT, and the overlay is drawn; a
-    1-fold cross-validation is refused."""
+    """`sbhl fit` on 8 CNGA1 curves with the uncertainty, cross-validation and heterogeneity
+    flags and the default variant: the report names the variant (hierarchical+offset), the
+    heterogeneous α0 with its spread, and the uncertainty method, carries the bootstrap and
+    the cross-validated PIT, and the overlay is drawn; a 1-fold cross-validation is refused."""
     rep, out = _fit_cli(
-        tmp_path, "--uncertainty", "bootstrap", "--n-bootstrap", "3", "--cv-folds", "3"
-    )
+        tmp_path, "--uncertainty", "bootstrap", "--n-bootstrap", "3", "--cv-folds", "3",
+        "--heterogeneity", "alpha0",
+    )  # fmt: skip
     assert rep["variant"] == "hierarchical+offset" and rep["uncertainty_method"] == "bootstrap"
+    assert rep["heterogeneity"] == ["alpha0"] and rep["alpha0_spread_log"] > 0.0
+    assert "alpha0_spread_std_log" in rep["bootstrap"]
     assert rep["bootstrap"]["n_resamples"] == 3
     assert (
         rep["cross_validation"]["folds"] == 3 and 0.0 <= rep["cross_validation"]["ks_pit"][1] <= 1.0

@@ -387,6 +387,11 @@ def test_fit_bad_file_is_one_line_exit_2(tmp_path, capsys, name):
         (["--nu", "0.5"], "--nu is the DHS barrier's shape: give it with --kinetics dhs"),
         (["--kinetics", "dhs", "--nu", "1"], "--nu must lie in (0, 1) (1 is Bell's law"),
         (["--kinetics", "dhs", "--nu", "nan"], "--nu must lie in (0, 1)"),
+        (
+            ["--heterogeneity", "dx_break"],
+            "--heterogeneity names alpha0, alpha_end, comma-separated; got 'dx_break'",
+        ),
+        (["--heterogeneity", "alpha0,alpha0"], "--heterogeneity names a parameter twice"),
     ],
 )
 def test_fit_bad_options(tmp_path, capsys, option, message):

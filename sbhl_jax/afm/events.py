@@ -24,12 +24,14 @@ _DRAW_SPAN = 800.0
 _DRAW_POINTS = 161
 
 
-def _event_hazards(params, b, la, xr, mask, speed, k_c):
+def _event_hazards(params, values, la, xr, mask, speed, k_c):
     """Per event: the force at its start and at rupture, and the cumulative-hazard curve on a grid.
 
-    b: this curve's persistence length (nm; its own b_c in a hierarchical fit).
+    values: this curve's own values of the globals fitted per curve ({name: scalar}: b_c
+    in a hierarchical fit, α0_c, ...).
     """
-    params = eqx.tree_at(lambda p: p.persistence_length, params, b)
+    for name, v in values.items():
+        params = eqx.tree_at(lambda p, n=name: getattr(p, n), params, v)
     f_a, f_b = segment_forces(xr, la, params)
     n = jnp.sum(mask)
     k = jnp.arange(xr.shape[0])
@@ -52,19 +54,55 @@ def _event_hazards(params, b, la, xr, mask, speed, k_c):
 _event_hazards_batch = jax.jit(jax.vmap(_event_hazards, in_axes=(None, 0, 0, 0, 0, 0, 0)))
 
 
-def event_statistics(params, b_c, la, batch):
-    """Per curve and peak [C, K] (numpy): the chain force at rupture, its PIT value
-    u = 1 - exp(-H), whether it is the end bond, the mask of valid peaks, and the
-    cumulative hazard on a force grid (for drawing model ruptures).
+#: The PIT integrated over a log-normal rate prefactor: the trapezoidal rule on ξ in
+#: [-9, 9] (the normal density below 1e-17 outside), spectrally accurate for this smooth,
+#: rapidly decaying integrand (within 2e-14 of adaptive quadrature for H in 1e-6 to 1e3,
+#: s up to 4; Gauss-Hermite's 64 nodes were off by 3e-8 where the mass sits in a tail).
+_MIXTURE_XI = np.linspace(-9.0, 9.0, 361)
 
-    params: the global parameters; b_c [C]: each curve's persistence length;
-    la [C, K]: the L_k (padding: any finite value).
+
+_MIXTURE_W = np.exp(-0.5 * _MIXTURE_XI**2)
+_MIXTURE_W /= _MIXTURE_W.sum()  # the weights of E[1] = 1 exactly: s = 0 gives 1 - exp(-H)
+
+
+def mixture_pit(h, spread):
+    """u = 1 - E[exp(-H e^(s ξ))], ξ ~ N(0, 1): the PIT of a rupture of cumulative hazard H
+    (at the median prefactor) when the prefactor is log-normal with spread s (hazards are
+    proportional to it, under Bell's law and DHS's alike)."""
+    h = np.asarray(h, dtype=float)
+    return 1.0 - np.sum(_MIXTURE_W * np.exp(-h[..., None] * np.exp(spread * _MIXTURE_XI)), axis=-1)
+
+
+def _medians(grid, u_grid):
+    """Per event, the force (pN) where the predicted rupture CDF on its grid reaches 1/2
+    (NaN where the grid ends below it)."""
+    flat_g, flat_u = grid.reshape(-1, grid.shape[-1]), u_grid.reshape(-1, u_grid.shape[-1])
+    med = np.array(
+        [
+            np.interp(0.5, u, g) if u[-1] >= 0.5 else np.nan
+            for g, u in zip(flat_g, flat_u, strict=True)
+        ]
+    )
+    return med.reshape(grid.shape[:-1])
+
+
+def event_statistics(params, values, la, batch, *, mixture=None):
+    """Per curve and peak [C, K] (numpy): the chain force at rupture, its PIT value
+    u = 1 - exp(-H), the median of its predicted rupture force (pN), whether it is the
+    end bond, the mask of valid peaks, and the cumulative hazard on a force grid (for
+    drawing model ruptures).
+
+    params: the global parameters; values: {name: [C]}, each curve's own value of a global
+    (b_c, α0_c, ...), the others `params`'; la [C, K]: the L_k (padding: any finite
+    value); mixture: {"alpha0" or "alpha_end": s}, a prefactor not known per curve but
+    log-normal with spread s: the PIT of its bond's ruptures integrates over it
+    (`mixture_pit`).
     """
     mask = np.asarray(batch.peak_mask)
     la = np.where(mask, np.asarray(la), 2.0 + 2.0 * np.asarray(batch.rupture_extension))
     f_b, h_obs, grid, h_grid = _event_hazards_batch(
         params,
-        jnp.asarray(b_c, dtype=float),
+        {n: jnp.asarray(v, dtype=float) for n, v in values.items()},
         jnp.asarray(la),
         batch.rupture_extension,
         batch.peak_mask,
@@ -72,11 +110,21 @@ def event_statistics(params, b_c, la, batch):
         batch.spring_constant,
     )
     n = mask.sum(axis=1)
+    is_end = np.arange(mask.shape[1])[None, :] == (n[:, None] - 1)
+    h_obs = np.asarray(h_obs)
+    pit = 1.0 - np.exp(-h_obs)
+    h_grid = np.asarray(h_grid)
+    u_grid = 1.0 - np.exp(-h_grid)
+    for name, s in (mixture or {}).items():
+        bond = is_end if name == "alpha_end" else ~is_end
+        pit = np.where(bond, mixture_pit(h_obs, s), pit)
+        u_grid = np.where(bond[..., None], mixture_pit(h_grid, s), u_grid)
     return {
         "mask": mask,
         "force": np.asarray(f_b),
-        "pit": 1.0 - np.exp(-np.asarray(h_obs)),
-        "is_end": np.arange(mask.shape[1])[None, :] == (n[:, None] - 1),
+        "pit": pit,
+        "predicted_median": _medians(np.asarray(grid), u_grid),
+        "is_end": is_end,
         "grid": np.asarray(grid),
-        "h_grid": np.asarray(h_grid),
+        "h_grid": h_grid,
     }

@@ -43,6 +43,7 @@ from .newton import RESULTS
 from .preprocess import PreparedCurve, branch_points, prepare_curve
 from .problem import (
     DEFAULT_BOUNDS,
+    HETEROGENEOUS,
     VARIANTS,
     CurveBatch,
     Problem,
@@ -89,6 +90,10 @@ class AFMFitResult:
         persistence_lengths: Per fitted curve, b_c (nm), hierarchical variants; else None.
         offsets: Per fitted curve, f_c (pN), variants with an offset; else None.
         spread: s of log b_c (hierarchical variants; else None).
+        spreads: Per global with a value per curve (b_c, and `heterogeneity`), the
+            fitted s of its log (log units); None where there is none.
+        curve_values: Per global with a value per curve, its values [C] (b_c in nm, the
+            rates in 1/s); None where there is none.
         covariances: 5x5 of the log global parameters by each method ("hessian",
             "sandwich", "bootstrap" when run).
         uncertainty_method: The method behind `uncertainty` ("hessian" where the one
@@ -112,6 +117,8 @@ class AFMFitResult:
     persistence_lengths: np.ndarray | None = None
     offsets: np.ndarray | None = None
     spread: float | None = None
+    spreads: dict | None = None
+    curve_values: dict | None = None
     covariances: dict = dataclasses.field(default_factory=dict, repr=False)
     uncertainty_method: str = "hessian"
     theta_g: np.ndarray | None = dataclasses.field(default=None, repr=False)
@@ -119,19 +126,19 @@ class AFMFitResult:
     problem: Problem | None = dataclasses.field(default=None, repr=False)
 
     def curve_params(self, i: int) -> PolymerParams:
-        """The PolymerParams of fitted curve i (its own b_c in a hierarchical variant).
+        """The PolymerParams of fitted curve i (its own b_c, α0_c, ... where the fit has one
+        per curve).
 
         Args:
             i: Index of the fitted curve.
 
         Returns:
-            `params`, with persistence length b_c where the variant fits one per curve.
+            `params`, with the curve's own value of every global fitted per curve.
         """
-        if self.persistence_lengths is None:
-            return self.params
-        return eqx.tree_at(
-            lambda p: p.persistence_length, self.params, float(self.persistence_lengths[i])
-        )
+        p = self.params
+        for name, values in (self.curve_values or {}).items():
+            p = eqx.tree_at(lambda q, n=name: getattr(q, n), p, float(values[i]))
+        return p
 
     def model_force(self, i: int, extension=None):
         """Model force (pN) of fitted curve i at `extension` (nm; default: its data points),
@@ -186,6 +193,7 @@ def fit_afm(
     method: str = "newton",
     points: str = "curve",
     variant: str = DEFAULT_VARIANT,
+    heterogeneity=(),
     uncertainty: str = "sandwich",
     n_bootstrap: int = 200,
     cv_folds: int = 0,
@@ -212,7 +220,10 @@ def fit_afm(
     with x > 0, the samples `fit_per_peak` fits. variant: the model (`VARIANTS`): "shared"
     (one b), "offset" (a force baseline offset per curve), "hierarchical" (b_c per curve,
     log-normal about the fitted median b with fitted spread s), "hierarchical+offset" (the
-    default, `DEFAULT_VARIANT`: the variant real curves prefer).
+    default, `DEFAULT_VARIANT`: the variant real curves prefer). heterogeneity: rate
+    prefactors that vary from curve to curve (`problem.HETEROGENEOUS`: "alpha0",
+    "alpha_end"), each log-normal about its fitted median with a fitted spread, like b_c
+    (barrier heterogeneity); the cross-validation integrates held-out curves over it.
     uncertainty: the method behind `.uncertainty` and the report's ±: "sandwich" (robust,
     clustered by curve; the default; with 5 curves or fewer it cannot be formed and the
     Hessian's is reported with a warning: it counts every sample as independent),
@@ -249,6 +260,8 @@ def fit_afm(
         method: "newton" or "lbfgs" (with variant="shared" only).
         points: "curve" or "branches" (prepared curves only).
         variant: "shared", "offset", "hierarchical" or "hierarchical+offset" (default).
+        heterogeneity: Names of rate prefactors fitted per curve, () (none; default),
+            ("alpha0",), ("alpha_end",) or both.
         uncertainty: "sandwich", "hessian" or "bootstrap".
         n_bootstrap: Bootstrap resamples (>= 2 with "bootstrap").
         cv_folds: 0 (off) or K >= 2 folds of the cross-validation.
@@ -270,12 +283,13 @@ def fit_afm(
     require_x64()
     say = _progress_writer(progress)
     _check_options(method, variant, uncertainty, n_bootstrap, cv_folds)
+    layout = VARIANTS[variant]._replace(heterogeneity=_check_heterogeneity(heterogeneity, method))
     t_start = time.perf_counter()
     inputs = _prepare_inputs(curves, peaks, points, say)
     bounds, start = _check_values(speed, noise, bounds, start)
     sel = _select_curves(*inputs, noise)
     problem, log_g0 = _set_up(
-        sel, variant, start, bounds, noise, speed, fit_from, tail, spring_in_series, max_iter, gtol
+        sel, layout, start, bounds, noise, speed, fit_from, tail, spring_in_series, max_iter, gtol
     )
     opt = _optimise(problem, log_g0, method, variant, t_start, say)
     t_fit = time.perf_counter() - t_start
@@ -325,7 +339,7 @@ class _Optimum(typing.NamedTuple):
     n_iter: int  # iterations after stage 1 (L-BFGS: of its last stage)
     n_iter1: int  # iterations of stage 1 (L-BFGS: of stages 1 and 2)
     converged: bool
-    spread: float | None  # s of log b_c (hierarchical variants)
+    spread: np.ndarray | None  # s of each of `Layout.per_curve` (None: none)
     optimiser: dict  # the optimiser's own numbers, for the report
 
 
@@ -348,6 +362,23 @@ def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds):
         raise ValueError(f"fit_afm: n_bootstrap must be >= 2, got {n_bootstrap!r}")
     if cv_folds == 1 or cv_folds < 0:
         raise ValueError(f"fit_afm: cv_folds must be 0 (off) or >= 2, got {cv_folds!r}")
+
+
+def _check_heterogeneity(heterogeneity, method) -> tuple:
+    """The globals `fit_afm(heterogeneity=...)` fits per curve, checked: a tuple of names
+    of `HETEROGENEOUS`, each once, with method "newton"."""
+    names = (heterogeneity,) if isinstance(heterogeneity, str) else tuple(heterogeneity)
+    for name in names:
+        if name not in HETEROGENEOUS:
+            raise ValueError(
+                f"fit_afm: heterogeneity names rate prefactors fitted per curve, one of "
+                f"{HETEROGENEOUS}; got {name!r}"
+            )
+    if len(set(names)) != len(names):
+        raise ValueError(f"fit_afm: heterogeneity names a parameter twice: {names!r}")
+    if names and method != "newton":
+        raise ValueError(f"fit_afm: heterogeneity={names!r} needs method='newton'")
+    return tuple(n for n in HETEROGENEOUS if n in names)  # θ_l order: HETEROGENEOUS's
 
 
 def _prepare_inputs(curves, peaks, points, say):
@@ -429,7 +460,7 @@ def _select_curves(curves, peaks, curve_noise, curve_points, noise) -> _Selected
 
 
 def _set_up(
-    sel: _Selected, variant, start, bounds, noise, speed, fit_from, tail, spring_in_series,
+    sel: _Selected, layout, start, bounds, noise, speed, fit_from, tail, spring_in_series,
     max_iter, gtol,
 ):  # fmt: skip
     """The selected curves packed (`problem.pack_curves`) and their `Problem`
@@ -444,7 +475,7 @@ def _set_up(
         spring_in_series=spring_in_series,
         point_masks=sel.points,
     )
-    return make_problem(batch, VARIANTS[variant], start, bounds, max_iter=max_iter, gtol=gtol)
+    return make_problem(batch, layout, start, bounds, max_iter=max_iter, gtol=gtol)
 
 
 def _optimise(problem: Problem, log_g0, method, variant, t_start, say) -> _Optimum:
@@ -464,7 +495,7 @@ def _optimise_newton(problem: Problem, log_g0, variant, t_start, say) -> _Optimu
     say(
         f"fitting {batch.peak_mask.shape[0]} curves, {int(np.asarray(batch.peak_mask).sum())} "
         f"peaks, variant {variant}: damped Newton, 2 stages"
-        f"{' then the spread s by Laplace-EM' if layout.hierarchical else ''} "
+        f"{' then the spreads by Laplace-EM' if layout.per_curve else ''} "
         "(the first compiles, ~5-10 s)"
     )
     st, spread, n_iter1, n_iter, t1, n_em = solve(problem, log_g0, problem.theta_l0, say=say)
@@ -492,7 +523,7 @@ def _optimise_newton(problem: Problem, log_g0, variant, t_start, say) -> _Optimu
         n_iter=n_iter,
         n_iter1=n_iter1,
         converged=converged,
-        spread=spread if layout.hierarchical else None,
+        spread=spread if layout.per_curve else None,
         optimiser=optimiser,
     )
 
@@ -565,6 +596,10 @@ def _result(problem: Problem, opt: _Optimum, curves, variant, covariances) -> AF
     km = np.asarray(batch.peak_mask)
     xr = np.asarray(batch.rupture_extension)
     la = np.exp(theta_np[:, :n_k])
+    per_curve = layout.per_curve
+    n0 = n_k + int(layout.offset)
+    values = {n: np.exp(theta_np[:, n0 + j]) for j, n in enumerate(per_curve)}
+    spreads = {n: float(opt.spread[j]) for j, n in enumerate(per_curve)}
     return AFMFitResult(
         params=params,
         uncertainty={},
@@ -576,11 +611,11 @@ def _result(problem: Problem, opt: _Optimum, curves, variant, covariances) -> AF
         batch=batch,
         hessians=np.asarray(opt.hess),
         variant=variant,
-        persistence_lengths=(
-            np.exp(theta_np[:, n_k + int(layout.offset)]) if layout.hierarchical else None
-        ),
+        persistence_lengths=values.get("persistence_length"),
         offsets=theta_np[:, n_k] if layout.offset else None,
-        spread=opt.spread,
+        spread=spreads.get("persistence_length"),
+        spreads=spreads or None,
+        curve_values=values or None,
         covariances=covariances,
         theta_g=np.asarray(opt.log_g),
         theta_l=theta_np,

@@ -3,7 +3,8 @@
 Global parameters θ_g = (b, α0, Δx_f, α_e, Δx_e) (`GLOBAL_NAMES`), and under the DHS
 law the barriers (ΔG_f, ΔG_e) (`DHS_NAMES`), fitted in log space within bounds; per-curve nuisance parameters θ_l: the L_k (one per peak)
 and, by model variant (`VARIANTS`, a `Layout`), a force baseline offset f_c
-and/or a log persistence length log b_c drawn about the population mean. A
+and/or a log persistence length log b_c drawn about the population mean, and
+(`Layout.heterogeneity`) log rate prefactors log α0_c, log α_e,c drawn the same way. A
 `Problem` holds everything a (re)fit of the same curves needs; the solvers are
 in `sbhl_jax.afm.solve`.
 """
@@ -70,19 +71,41 @@ class CurveBatch(eqx.Module):
     spring_constant: jax.Array  # [C] pN/nm (inf: no cantilever in series)
 
 
+#: The rate prefactors that may vary from curve to curve (`Layout.heterogeneity`): a
+#: rupture's hazard is proportional to them, so a held-out curve's PIT integrates over
+#: their log-normal population exactly (`uncertainty.held_out_pit`).
+HETEROGENEOUS = ("alpha0", "alpha_end")
+
+
 class Layout(typing.NamedTuple):
-    """Which per-curve parameters follow the L_k in θ_l: [log L_1..K, f_c?, log b_c?]."""
+    """Which per-curve parameters follow the L_k in θ_l:
+    [log L_1..K, f_c?, log g_c for each global g of `per_curve`]."""
 
     offset: bool = False  # a force baseline offset f_c (pN) per curve
     hierarchical: bool = False  # log b_c per curve, prior N(log b, s²)
+    # further globals drawn per curve (`HETEROGENEOUS`), log g_c ~ N(log g, s_g²): barrier
+    # heterogeneity across molecules (Raible & Reimann, EPL 2006)
+    heterogeneity: tuple = ()
+
+    @property
+    def per_curve(self) -> tuple:
+        """The global parameters with a value per curve, in θ_l order (b first)."""
+        return (("persistence_length",) if self.hierarchical else ()) + tuple(self.heterogeneity)
 
     @property
     def n_extra(self) -> int:
-        return int(self.offset) + int(self.hierarchical)
+        return int(self.offset) + len(self.per_curve)
 
 
 #: The layout of the shared variant: the default of the loss functions.
 SHARED = Layout()
+
+
+def spread_array(layout: Layout, spread) -> jax.Array:
+    """The spreads s of `layout.per_curve` as a float array [max(1, n)] (a scalar: the same
+    for each)."""
+    n = max(1, len(layout.per_curve))
+    return jnp.broadcast_to(jnp.asarray(spread, dtype=float).reshape(-1), (n,))
 
 
 #: The model variants of `fit_afm(variant=...)`.
@@ -138,23 +161,27 @@ def params_from_log(log_g, model: PolymerParams):
 
 
 def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, layout=SHARED):
-    """(force-curve loss, rupture NLL, prior of log b_c) of one curve (no leading C axis).
+    """(force-curve loss, rupture NLL, prior of the per-curve globals) of one curve (no
+    leading C axis).
 
     model: the fit's `fit_model` (`params_from_log`).
-    theta_l = [log L_1..K, f_c (offset variants), log b_c (hierarchical variants)].
-    The offset is a baseline of the measured force, not a tension: the rupture NLL
-    sees the chain's own force.
+    theta_l = [log L_1..K, f_c (offset variants), log g_c for each of `layout.per_curve`].
+    spread: s of each per-curve global, in `layout.per_curve` order (a scalar: the same
+    for all); each log g_c has the prior N(log g, s²). The offset is a baseline of the
+    measured force, not a tension: the rupture NLL sees the chain's own force.
     """
     k = batch_c.peak_mask.shape[0]
     log_la = theta_l[:k]
     offset = theta_l[k] if layout.offset else 0.0
-    if layout.hierarchical:
-        u = theta_l[k + int(layout.offset)]
-        params = params_from_log(log_g.at[0].set(u), model)
-        prior = 0.5 * ((u - log_g[0]) / spread) ** 2 + jnp.log(spread)
-    else:
-        params = params_from_log(log_g, model)
-        prior = jnp.zeros(())
+    names = global_names(model.kinetics)
+    spread = jnp.reshape(jnp.asarray(spread, dtype=float), (-1,))
+    log_c, prior = log_g, jnp.zeros(())
+    for j, name in enumerate(layout.per_curve):
+        i, s = names.index(name), spread[min(j, spread.shape[0] - 1)]
+        u = theta_l[k + int(layout.offset) + j]
+        log_c = log_c.at[i].set(u)
+        prior = prior + 0.5 * ((u - log_g[i]) / s) ** 2 + jnp.log(s)
+    params = params_from_log(log_c, model)
     la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
     fl = force_curve_loss(
         params,
@@ -326,10 +353,11 @@ def make_problem(
         extra_lo.append(-OFFSET_BOUND)
         extra_hi.append(OFFSET_BOUND)
         extra0.append(0.0)
-    if layout.hierarchical:
-        extra_lo.append(float(lo[0]))
-        extra_hi.append(float(hi[0]))
-        extra0.append(float(log_g0[0]))
+    for name in layout.per_curve:  # each log g_c within its global's bounds, from its start
+        i = names.index(name)
+        extra_lo.append(float(lo[i]))
+        extra_hi.append(float(hi[i]))
+        extra0.append(float(log_g0[i]))
 
     def with_extra(base, values):
         return jnp.asarray(np.concatenate([base, np.tile(values, (n_c, 1))], axis=1))

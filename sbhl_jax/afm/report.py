@@ -20,7 +20,7 @@ import numpy as np
 
 from .covariance import CORRELATION_LIMIT, bell_correlations
 from .events import event_statistics
-from .problem import GLOBAL_NAMES, curve_loss_terms
+from .problem import GLOBAL_NAMES, HETEROGENEOUS, curve_loss_terms, spread_array
 
 
 def _padded(result):
@@ -30,10 +30,11 @@ def _padded(result):
     )
 
 
-def _b_per_curve(result):
-    if result.persistence_lengths is not None:
-        return np.asarray(result.persistence_lengths)
-    return np.full(len(result.names), float(result.params.persistence_length))
+def _curve_values(result):
+    """{name: [C]}: each curve's own value of b (the global one where it has none) and of
+    every other global fitted per curve."""
+    b = np.full(len(result.names), float(result.params.persistence_length))
+    return {"persistence_length": b, **(result.curve_values or {})}
 
 
 def rupture_statistics(result, key=None, draws_per_event=20):
@@ -41,7 +42,7 @@ def rupture_statistics(result, key=None, draws_per_event=20):
     from scipy import stats  # optional heavy dependency: imported where it is needed
 
     key = jax.random.PRNGKey(0) if key is None else key
-    ev = event_statistics(result.params, _b_per_curve(result), _padded(result), result.batch)
+    ev = event_statistics(result.params, _curve_values(result), _padded(result), result.batch)
     mask = ev["mask"]
     f_obs = ev["force"][mask]
     u = ev["pit"][mask]
@@ -84,7 +85,7 @@ def information_criteria(result):
     """
     pr = result.problem
     b = result.batch
-    spread = 1.0 if result.spread is None else result.spread
+    spread = spread_array(pr.layout, 1.0 if not result.spreads else list(result.spreads.values()))
     fl, nll, _ = _terms_jit(
         jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), b, pr.model, spread, pr.layout
     )
@@ -94,7 +95,7 @@ def information_criteria(result):
     n_c = len(result.names)
     n_peaks = int(np.asarray(b.peak_mask).sum())
     k = len(pr.names) + n_peaks + n_c * int(pr.layout.offset)
-    k += (n_c + 1) * int(pr.layout.hierarchical)  # b_c and the spread
+    k += (n_c + 1) * len(pr.layout.per_curve)  # each per-curve global's values and spread
     n = int(n_pts.sum()) + n_peaks
     return {
         "data_nll": data_nll,
@@ -103,6 +104,11 @@ def information_criteria(result):
         "aic": 2.0 * data_nll + 2.0 * k,
         "bic": 2.0 * data_nll + k * np.log(n),
     }
+
+
+def _heterogeneity(result) -> tuple:
+    """The rate prefactors `result` fitted per curve (`Layout.heterogeneity`)."""
+    return () if result.problem is None else tuple(result.problem.layout.heterogeneity)
 
 
 def _global_names(result) -> tuple:
@@ -163,6 +169,8 @@ def fit_report(
         "variant": result.variant,
         # the DHS law's shape ν, held by the fit (Bell's reports carry no entry)
         **({"kinetics": {"law": law, "nu": float(result.params.nu)}} if law != "bell" else {}),
+        # the rate prefactors fitted per curve (reports without carry no entry)
+        **({"heterogeneity": list(het)} if (het := _heterogeneity(result)) else {}),
         "n_curves": len(result.names) + len(skipped),
         "n_fitted": len(result.names),
         "n_skipped": len(skipped),
@@ -230,10 +238,11 @@ def _correlation_notes(corr):
 def _add_per_curve_and_refits(rep, result, bootstrap, cross_validation):
     """Into `rep`: the per-curve b_c and f_c quantiles, the bootstrap's and the
     cross-validation's numbers (where the fit has them)."""
-    if result.spread is not None:
-        rep["persistence_length_spread_log"] = float(result.spread)
-        q = np.percentile(result.persistence_lengths, [5, 25, 50, 75, 95])
-        rep["persistence_length_per_curve_quantiles_nm"] = [float(x) for x in q]
+    for name, s in (result.spreads or {}).items():
+        rep[f"{name}_spread_log"] = float(s)
+        q = np.percentile(result.curve_values[name], [5, 25, 50, 75, 95])
+        unit = "nm" if name == "persistence_length" else "per_s"
+        rep[f"{name}_per_curve_quantiles_{unit}"] = [float(x) for x in q]
     if result.offsets is not None:
         q = np.percentile(result.offsets, [5, 25, 50, 75, 95])
         rep["offset_per_curve_quantiles_pN"] = [float(x) for x in q]
@@ -241,6 +250,9 @@ def _add_per_curve_and_refits(rep, result, bootstrap, cross_validation):
         rep["bootstrap"] = {k: bootstrap[k] for k in ("n_resamples", "n_not_converged", "seconds")}
         if bootstrap["spread"] is not None:
             rep["bootstrap"]["spread_std_log"] = float(np.std(np.log(bootstrap["spread"])))
+        for name, s in (bootstrap.get("spreads") or {}).items():
+            if name != "persistence_length":
+                rep["bootstrap"][f"{name}_spread_std_log"] = float(np.std(np.log(s)))
     if cross_validation is not None:
         cv = cross_validation
         rep["cross_validation"] = {
@@ -248,6 +260,7 @@ def _add_per_curve_and_refits(rep, result, bootstrap, cross_validation):
             "n_ruptures": int(cv["pit"].size),
             "ks_pit": cv["ks"],
             "misfit": cv["misfit"],
+            "pit_histogram": cv["pit_histogram"],
             "n_not_converged": cv["n_not_converged"],
             "seconds": cv["seconds"],
             "pit": [float(u) for u in cv["pit"]],
@@ -292,13 +305,63 @@ def _num(value, fmt) -> str:
     return format(value, fmt)
 
 
+def _per_curve_lines(report: dict) -> list:
+    """The report's lines of the per-curve parameters: b_c, heterogeneous rates, offsets."""
+    lines = []
+    if "persistence_length_spread_log" in report:
+        q = report["persistence_length_per_curve_quantiles_nm"]
+        lines.append(
+            f"- hierarchical b: median {report['table'][0]['value']:.4g} nm, spread s = "
+            f"{report['persistence_length_spread_log']:.3g} (log units); per-curve b quartiles "
+            f"{q[1]:.3g}-{q[3]:.3g} nm"
+        )
+    for name in HETEROGENEOUS:
+        if f"{name}_spread_log" in report:
+            q = report[f"{name}_per_curve_quantiles_per_s"]
+            row = next(r for r in report["table"] if r["parameter"] == name)
+            lines.append(
+                f"- heterogeneous {name}: median {row['value']:.4g} 1/s, spread s = "
+                f"{report[f'{name}_spread_log']:.3g} (log units); per-curve quartiles "
+                f"{q[1]:.3g}-{q[3]:.3g} 1/s"
+            )
+    if "offset_per_curve_quantiles_pN" in report:
+        q = report["offset_per_curve_quantiles_pN"]
+        lines.append(f"- per-curve force offsets: quartiles {q[1]:.3g} to {q[3]:.3g} pN")
+    return lines
+
+
+def _cross_validation_lines(cv) -> list:
+    """The report's lines of the cross-validated PIT (none where it was not run)."""
+    lines = []
+    if cv:
+        lines.append(
+            f"- {cv['folds']}-fold cross-validated PIT of {cv['n_ruptures']} held-out ruptures: "
+            f"KS D = {cv['ks_pit'][0]:.3f}, p = {cv['ks_pit'][1]:.3g} (goal p > 0.01)"
+        )
+        lines.append(
+            "  - PIT histogram (tenths, 0.10 each if calibrated): "
+            + " ".join(f"{x:.2f}" for x in cv["pit_histogram"])
+        )
+        for r in cv["misfit"]:
+            lo, hi = r["predicted_median_pN"]
+            lines.append(
+                f"  - predicted median {lo:.0f}-{hi:.0f} pN ({r['n']}): mean PIT "
+                f"{r['mean_pit']:.2f}, "
+                f"{100 * r['below_0.1']:.0f} % below 0.1, {100 * r['above_0.9']:.0f} % above 0.9: "
+                f"{r['reading']}"
+            )
+    return lines
+
+
 def report_markdown(report: dict) -> str:
     """The parameter table and the summary numbers as markdown."""
     methods = report.get("uncertainty_methods_std_log", {})
     names = [m for m in ("sandwich", "bootstrap", "hessian") if m in methods]
     default = report.get("uncertainty_method", "hessian")
     lines = [
-        f"Variant: {report.get('variant', 'shared')}; ± by the {default} covariance.",
+        f"Variant: {report.get('variant', 'shared')}"
+        + "".join(f", heterogeneous {n}" for n in report.get("heterogeneity", ()))
+        + f"; ± by the {default} covariance.",
         "",
         "| parameter | value | ± (1σ) | σ(log10) | "
         + "".join(f"σ(ln) {m} | " for m in names)
@@ -334,16 +397,7 @@ def report_markdown(report: dict) -> str:
         f"- curves: {report['n_fitted']} fitted, {report['n_skipped']} skipped (no peaks); "
         f"{report['n_peaks']} peaks; {report['n_parameters']} parameters",
     ]
-    if "persistence_length_spread_log" in report:
-        q = report["persistence_length_per_curve_quantiles_nm"]
-        lines.append(
-            f"- hierarchical b: median {report['table'][0]['value']:.4g} nm, spread s = "
-            f"{report['persistence_length_spread_log']:.3g} (log units); per-curve b quartiles "
-            f"{q[1]:.3g}-{q[3]:.3g} nm"
-        )
-    if "offset_per_curve_quantiles_pN" in report:
-        q = report["offset_per_curve_quantiles_pN"]
-        lines.append(f"- per-curve force offsets: quartiles {q[1]:.3g} to {q[3]:.3g} pN")
+    lines += _per_curve_lines(report)
     if "bell_correlation" in report:
         lines.append(
             "- Bell-parameter correlations (log): "
@@ -361,19 +415,7 @@ def report_markdown(report: dict) -> str:
         f"(p = {report['ks_pit'][1]:.3g}); KS(observed vs predicted forces) D = "
         f"{report['ks_rupture_force'][0]:.3f} (p = {report['ks_rupture_force'][1]:.3g})",
     ]
-    cv = report.get("cross_validation")
-    if cv:
-        lines.append(
-            f"- {cv['folds']}-fold cross-validated PIT of {cv['n_ruptures']} held-out ruptures: "
-            f"KS D = {cv['ks_pit'][0]:.3f}, p = {cv['ks_pit'][1]:.3g} (goal p > 0.01)"
-        )
-        for r in cv["misfit"]:
-            lo, hi = r["force_range_pN"]
-            lines.append(
-                f"  - forces {lo:.0f}-{hi:.0f} pN ({r['n']}): mean PIT {r['mean_pit']:.2f}, "
-                f"{100 * r['below_0.1']:.0f} % below 0.1, {100 * r['above_0.9']:.0f} % above 0.9: "
-                f"{r['reading']}"
-            )
+    lines += _cross_validation_lines(report.get("cross_validation"))
     if "bootstrap" in report:
         bs = report["bootstrap"]
         lines.append(

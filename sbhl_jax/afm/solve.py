@@ -1,4 +1,4 @@
-"""The solvers of `fit_afm`: damped Newton stages, the spread's Laplace-EM, L-BFGS.
+"""The solvers of `fit_afm`: damped Newton stages, the spreads' Laplace-EM, L-BFGS.
 
 The loss (`problem.total_loss`) is vmapped over padded curves and minimised by
 damped Newton steps on the block-arrow Hessian (`newton.arrow_newton`: exact
@@ -21,7 +21,7 @@ import optax
 import optax.tree_utils as otu
 
 from .newton import RESULTS, arrow_newton
-from .problem import SHARED, Layout, Problem, curve_loss, total_loss
+from .problem import SHARED, Layout, Problem, curve_loss, spread_array, total_loss
 
 #: Floor of the hierarchical spread s (log units): at s -> 0 the prior's curvature 1/s² diverges.
 SPREAD_MIN = 1e-3
@@ -142,7 +142,7 @@ def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spr
         jnp.asarray(problem.max_iter),
         jnp.asarray(problem.gtol),
         jnp.asarray(weights, dtype=float),
-        jnp.asarray(float(spread)),
+        spread_array(problem.layout, spread),
         layout=problem.layout,
     )
     jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
@@ -169,28 +169,35 @@ def free_locals(problem: Problem, theta_l, weights=None):
 
 
 def _em_spread(problem: Problem, st, weights):
-    """Laplace-EM update of s: s² = Σ w_c [(u_c - μ)² + v_c] / Σ w_c, v_c = Var(u_c | data)
-    from the curve's local Hessian (the prior's 1/s² included)."""
+    """Laplace-EM update of the spreads: for each per-curve global g (`Layout.per_curve`),
+    s_g² = Σ w_c [(u_c - μ_g)² + v_c] / Σ w_c, v_c = Var(u_c | data) from the curve's local
+    Hessian (the priors' 1/s² included). Returns [n] (NaN: a local Hessian not positive
+    definite)."""
     k, n_g = problem.batch.peak_mask.shape[1], len(problem.names)
-    iu = k + int(problem.layout.offset)
+    layout = problem.layout
     w = np.asarray(weights, dtype=float)
     h = np.asarray(st.hess)[:, n_g:, n_g:]
     free = free_locals(problem, st.theta_l, w)
-    u = np.asarray(st.theta_l)[:, iu]
-    mu = float(np.asarray(st.theta_g)[0])
-    num, den = 0.0, 0.0
-    for c in np.nonzero(w > 0)[0]:
-        f = free[c]
-        if not f[iu]:
-            v = 0.0
-        else:
-            a = h[c][np.ix_(f, f)] / w[c]
-            v = float(np.linalg.inv(a)[int(np.sum(f[:iu])), int(np.sum(f[:iu]))])
-        num += w[c] * ((u[c] - mu) ** 2 + v)
-        den += w[c]
-    if not num / den >= 0.0:  # a local Hessian that is not positive definite: no optimum
-        return float("nan")
-    return max(float(np.sqrt(num / den)), SPREAD_MIN)
+    theta_l, theta_g = np.asarray(st.theta_l), np.asarray(st.theta_g)
+    out = []
+    for j, name in enumerate(layout.per_curve):
+        iu = k + int(layout.offset) + j
+        u = theta_l[:, iu]
+        mu = float(theta_g[problem.names.index(name)])
+        num, den = 0.0, 0.0
+        for c in np.nonzero(w > 0)[0]:
+            f = free[c]
+            if not f[iu]:
+                v = 0.0
+            else:
+                a = h[c][np.ix_(f, f)] / w[c]
+                v = float(np.linalg.inv(a)[int(np.sum(f[:iu])), int(np.sum(f[:iu]))])
+            num += w[c] * ((u[c] - mu) ** 2 + v)
+            den += w[c]
+        if not num / den >= 0.0:  # a local Hessian that is not positive definite: no optimum
+            return np.full(len(layout.per_curve), np.nan)
+        out.append(max(float(np.sqrt(num / den)), SPREAD_MIN))
+    return np.asarray(out)
 
 
 def _locals_name(layout: Layout) -> str:
@@ -199,7 +206,13 @@ def _locals_name(layout: Layout) -> str:
         "the L_k"
         + (", offsets f_c" if layout.offset else "")
         + (", b_c" if layout.hierarchical else "")
+        + "".join(f", {name}_c" for name in layout.heterogeneity)
     )
+
+
+def _spreads_text(spread) -> str:
+    """The spreads for a progress message: "0.3", or "0.3, 0.5"."""
+    return ", ".join(f"{float(x):.4g}" for x in np.ravel(spread))
 
 
 def _say_stage(say, what, st, gtol, seconds):
@@ -215,13 +228,15 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
     """The fit of `problem` from (log_g, theta_l) with curve weights (default 1).
 
     stage 1 (stage1=True): b and the θ_l from the force curves alone; stage 2:
-    everything; hierarchical variants then alternate stage 2 with the Laplace-EM
-    update of the spread s. say: None, or a function of one progress message per
-    stage (and EM update). Returns (state, spread, iterations of stage 1, of the rest,
-    seconds of stage 1, EM updates).
+    everything; layouts with per-curve globals (`Layout.per_curve`) then alternate stage 2
+    with the Laplace-EM update of their spreads s (`spread`: their start, one per global
+    or one for all). say: None, or a function of one progress message per stage (and EM
+    update). Returns (state, spreads [max(1, n)] (numpy), iterations of stage 1, of the
+    rest, seconds of stage 1, EM updates).
     """
     c, n_g = problem.batch.peak_mask.shape[0], len(problem.names)
     weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
+    spread = np.asarray(spread_array(problem.layout, spread))
     t0 = time.perf_counter()
     n1 = 0
     locals_ = _locals_name(problem.layout)
@@ -245,25 +260,25 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
         _say_stage(
             say,
             f"stage 2 (all parameters: the {n_g} globals and {locals_}; force curves and ruptures"
-            f"{f', spread s = {spread:.3g} held' if problem.layout.hierarchical else ''})",
+            f"{f', spread s = {_spreads_text(spread)} held' if problem.layout.per_curve else ''})",
             st,
             problem.gtol,
             time.perf_counter() - t0 - t1,
         )
-    if problem.layout.hierarchical:
+    if problem.layout.per_curve:
         for n_em in range(1, EM_MAX_ITER + 1):
             t_em = time.perf_counter()
             new = _em_spread(problem, st, weights)
-            if not np.isfinite(new):
+            if not np.all(np.isfinite(new)):
                 # the θ_l are not at a local optimum (e.g. an unconverged stage 2): s stays
                 if say is not None:
                     say(
                         f"spread EM update {n_em}: no update (the per-curve Hessians are not "
-                        f"positive definite: not at an optimum); s = {spread:.4g} kept"
+                        f"positive definite: not at an optimum); s = {_spreads_text(spread)} kept"
                     )
                 n_em -= 1
                 break
-            done = abs(np.log(new / spread)) < EM_TOL
+            done = np.max(np.abs(np.log(new / spread))) < EM_TOL
             spread = new
             st = run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * n_g, spread)
             _check_finite(2, st.theta_g, st.theta_l)
@@ -271,7 +286,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
             if say is not None:
                 _say_stage(
                     say,
-                    f"spread EM update {n_em} (s = {spread:.4g}, then stage 2 again"
+                    f"spread EM update {n_em} (s = {_spreads_text(spread)}, then stage 2 again"
                     f"{', |Δ log s| below tolerance' if done else ''})",
                     st,
                     problem.gtol,
@@ -279,7 +294,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                 )
             if done:
                 break
-    return st, float(spread), n1, n2, t1, n_em
+    return st, spread, n1, n2, t1, n_em
 
 
 @jax.jit

@@ -105,6 +105,7 @@ def synthetic_sawtooth(
     noise: float = 10.0,
     noise_correlation: float = 0.0,
     persistence_spread: float = 0.0,
+    alpha0_spread: float = 0.0,
     spacing: float = 0.5,
     tail: float = 30.0,
     extent: float | None = None,
@@ -118,15 +119,18 @@ def synthetic_sawtooth(
     all loops first), so this is the fit's likelihood up to that conditioning. Curves
     cycle through `speeds` (nm/s). Model error and correlated noise, for testing
     uncertainties: persistence_spread: each curve's b_c = b exp(s ξ_c), ξ_c ~ N(0, 1)
-    (log-normal; the curves are fitted with one b); noise_correlation ρ: the noise is
+    (log-normal; the curves are fitted with one b); alpha0_spread: each curve's
+    α0_c = α0 exp(s ξ_c) likewise (barrier heterogeneity across molecules; a hazard is
+    proportional to α0, so the loops' thresholds are drawn as θ α0/α0_c, exactly);
+    noise_correlation ρ: the noise is
     AR(1), e_j = ρ e_{j-1} + sqrt(1 - ρ²) σ ξ_j (marginal σ = `noise`).
 
     extent (nm): every curve sampled on the same grid up to there (one compiled fit
     shape for replicate data sets; it must exceed the longest contour length + tail);
     default: each curve up to its detachment + `tail`.
 
-    Returns (curves, peaks, info): info["persistence_lengths"] the b_c,
-    info["redrawn"] how many draws were redrawn.
+    Returns (curves, peaks, info): info["persistence_lengths"] the b_c, info["alpha0"]
+    the α0_c, info["redrawn"] how many draws were redrawn.
     """
     if params.formation:
         raise ValueError("synthetic_sawtooth: params.formation must be False (see MODEL.md)")
@@ -143,6 +147,10 @@ def synthetic_sawtooth(
     b_c = float(params.persistence_length) * np.exp(
         persistence_spread * np.asarray(jax.random.normal(k_b, (n_curves,)))
     )
+    # a key of its own (folded from b's), so that the other draws do not change with it
+    r_c = np.exp(
+        alpha0_spread * np.asarray(jax.random.normal(jax.random.fold_in(k_b, 1), (n_curves,)))
+    )
     v = np.array([speeds[i % len(speeds)] for i in range(n_curves)], dtype=float)
     x_star = np.zeros((n_curves, n_bonds + 1))
     todo = np.ones(n_curves, bool)
@@ -154,7 +162,7 @@ def synthetic_sawtooth(
             jax.random.exponential(jax.random.fold_in(k_th, attempt), (n_curves, n_bonds + 1))
         )
         _, xs, h_before = _sample_batch(
-            params, jnp.asarray(b_c), jnp.asarray(table), jnp.asarray(th[:, :-1]),
+            params, jnp.asarray(b_c), jnp.asarray(table), jnp.asarray(th[:, :-1] / r_c[:, None]),
             jnp.asarray(th[:, -1]), jnp.asarray(v),
         )  # fmt: skip
         ok = np.asarray(h_before) < th[:, -1]
@@ -192,5 +200,10 @@ def synthetic_sawtooth(
     return (
         curves,
         peaks,
-        {"persistence_lengths": b_c, "redrawn": redrawn, "available_lengths": table},
+        {
+            "persistence_lengths": b_c,
+            "alpha0": float(params.alpha0) * r_c,
+            "redrawn": redrawn,
+            "available_lengths": table,
+        },
     )

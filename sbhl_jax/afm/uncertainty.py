@@ -12,11 +12,13 @@ resampling unit is the curve:
 - the sandwich covariance clustered by curve is computed by `fit_afm` itself
   (`covariance.sandwich_covariance`).
 - `cross_validate`: K folds of curves; each fold's curves get weight 0, the
-  global parameters (and, hierarchical, the spread) are refitted on the others,
+  global parameters (and the spreads of per-curve globals) are refitted on the others,
   then each held-out curve's own L_k (offset, b_c) are fitted to its force curve
   alone (no rupture term: its ruptures are what is predicted), and each of its
   ruptures is scored by the probability integral transform u = 1 - exp(-H) of
-  the Bell first passage along its loading history (Dawid 1984, prequential PIT).
+  the Bell first passage along its loading history (Dawid 1984, prequential PIT);
+  with a rate prefactor heterogeneous across curves, u is averaged over its fitted
+  log-normal population (the held-out curve's own value is unknown).
   Under a model that predicts new curves, u ~ Uniform(0, 1): the KS test says
   how far off; u near 0 = the rupture came at a lower force than predicted (the
   model over-predicts that force), near 1 = at a higher one.
@@ -62,9 +64,9 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     """Bootstrap over whole curves: `n_resamples` refits with multinomial curve weights.
 
     Each refit starts at the full fit's optimum (warm start) and runs stage 2 (and,
-    hierarchical, the spread's EM). Returns {"samples": [R, 5] log θ_g, "spread":
-    [R] (hierarchical) or None, "covariance": 5x5, "n_resamples", "n_not_converged",
-    "seconds"}.
+    with per-curve globals, the spreads' EM). Returns {"samples": [R, n_g] log θ_g,
+    "spreads": {per-curve global: [R] s} or None, "spread": b's [R] (hierarchical) or None,
+    "covariance": n_g x n_g, "n_resamples", "n_not_converged", "seconds"}.
     """
     pr = result.problem
     c = pr.batch.peak_mask.shape[0]
@@ -72,7 +74,7 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     bar = _Progress(n_resamples, "bootstrap", progress)
     t0 = time.perf_counter()
     samples, spreads, bad = [], [], 0
-    spread0 = result.spread if result.spread is not None else 1.0
+    spread0 = _spread_start(result)
     for r in range(n_resamples):
         w = rng.multinomial(c, np.full(c, 1.0 / c)).astype(float)
         st, spread, *_ = solve(
@@ -83,9 +85,12 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
         spreads.append(spread)
         bar.update(r + 1)
     samples = np.asarray(samples)
+    per_curve = pr.layout.per_curve
+    by_name = {n: np.asarray(spreads)[:, j] for j, n in enumerate(per_curve)} or None
     return {
         "samples": samples,
-        "spread": np.asarray(spreads) if result.spread is not None else None,
+        "spreads": by_name,
+        "spread": by_name.get("persistence_length") if by_name else None,
         "covariance": np.cov(samples, rowvar=False),
         "n_resamples": int(n_resamples),
         "n_not_converged": int(bad),
@@ -93,36 +98,59 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     }
 
 
-def held_out_pit(result, log_g, theta_l, curves):
-    """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy)."""
+def _spread_start(result):
+    """The fit's spreads (`Layout.per_curve` order), where refits start; 1.0: none."""
+    if not result.spreads:
+        return 1.0
+    return np.asarray([result.spreads[n] for n in result.problem.layout.per_curve])
+
+
+def held_out_pit(result, log_g, theta_l, curves, spread=1.0):
+    """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy).
+
+    b_c is each curve's own (fitted to its force curve); a rate prefactor fitted per curve
+    (`Layout.heterogeneity`) is not known for a new curve, so its PIT integrates over the
+    fitted population, log α_c ~ N(log α, s²) (`spread`: s of each of `Layout.per_curve`).
+    """
     pr = result.problem
     k = pr.batch.peak_mask.shape[1]
     params = params_from_log(jnp.asarray(log_g), pr.model)
-    if pr.layout.hierarchical:
-        b_c = np.exp(np.asarray(theta_l)[:, k + int(pr.layout.offset)])
+    layout = pr.layout
+    spread = np.broadcast_to(np.asarray(spread, dtype=float).ravel(), (len(layout.per_curve),))
+    if layout.hierarchical:
+        b_c = np.exp(np.asarray(theta_l)[:, k + int(layout.offset)])
     else:
         b_c = np.full(theta_l.shape[0], float(np.exp(log_g[0])))
-    ev = event_statistics(params, b_c, np.exp(np.asarray(theta_l)[:, :k]), pr.batch)
+    values = {"persistence_length": b_c}
+    mixture = {n: float(spread[layout.per_curve.index(n)]) for n in layout.heterogeneity}
+    ev = event_statistics(
+        params, values, np.exp(np.asarray(theta_l)[:, :k]), pr.batch, mixture=mixture
+    )
     sel = np.zeros(theta_l.shape[0], bool)
     sel[np.asarray(curves, dtype=int)] = True
     m = ev["mask"] & sel[:, None]
-    return ev["pit"][m], ev["force"][m], ev["is_end"][m]
+    return ev["pit"][m], ev["force"][m], ev["is_end"][m], ev["predicted_median"][m]
 
 
-def pit_misfit(pit, force, n_bins=3):
-    """Where a PIT sample departs from uniform: by observed-force tercile, the mean PIT
-    (0.5 if calibrated) and the fractions below 0.1 and above 0.9 (0.1 each if calibrated)."""
-    edges = np.quantile(force, np.linspace(0.0, 1.0, n_bins + 1))
+def pit_misfit(pit, predicted_median, n_bins=3):
+    """Where a PIT sample departs from uniform: by tercile of the predicted median rupture
+    force, the mean PIT (0.5 if calibrated) and the fractions below 0.1 and above 0.9 (0.1
+    each if calibrated). Grouped by what the model predicts, not by the observed force: by
+    observed force even a calibrated model reads low in the weakest third (a weak rupture
+    has a low PIT because it is weak)."""
+    ok = np.isfinite(predicted_median)
+    pit, predicted_median = pit[ok], predicted_median[ok]
+    edges = np.quantile(predicted_median, np.linspace(0.0, 1.0, n_bins + 1))
     rows = []
     for j in range(n_bins):
-        sel = (force >= edges[j]) & (
-            force <= edges[j + 1] if j == n_bins - 1 else force < edges[j + 1]
+        sel = (predicted_median >= edges[j]) & (
+            predicted_median <= edges[j + 1] if j == n_bins - 1 else predicted_median < edges[j + 1]
         )
         u = pit[sel]
         mean = float(np.mean(u)) if u.size else float("nan")
         rows.append(
             {
-                "force_range_pN": [float(edges[j]), float(edges[j + 1])],
+                "predicted_median_pN": [float(edges[j]), float(edges[j + 1])],
                 "n": int(u.size),
                 "mean_pit": mean,
                 "below_0.1": float(np.mean(u < 0.1)) if u.size else float("nan"),
@@ -142,8 +170,10 @@ def pit_misfit(pit, force, n_bins=3):
 def cross_validate(result, folds=5, *, seed=0):
     """K-fold cross-validated PIT of held-out ruptures (see the module docstring).
 
-    Returns {"folds", "pit", "observed_force", "is_end", "fold_of_curve", "ks": (D, p),
-    "misfit": `pit_misfit` rows, "seconds"}.
+    Returns {"folds", "pit", "observed_force", "predicted_median", "is_end",
+    "fold_of_curve", "ks": (D, p), "misfit": `pit_misfit` rows, "pit_histogram": the
+    fractions of the PIT in ten bins of 0.1 (0.1 each if calibrated; a hump: the model's
+    spread too wide, a U: too narrow), "seconds"}.
     """
     from scipy import stats  # optional heavy dependency: imported where it is needed
 
@@ -155,8 +185,8 @@ def cross_validate(result, folds=5, *, seed=0):
     rng = np.random.default_rng(seed)
     fold_of = np.empty(c, int)
     fold_of[rng.permutation(c)] = np.arange(c) % folds
-    spread0 = result.spread if result.spread is not None else 1.0
-    pit, force, is_end, bad = [], [], [], 0
+    spread0 = _spread_start(result)
+    pit, force, is_end, median, bad = [], [], [], [], 0
     for f in range(folds):
         held = fold_of == f
         w_train = (~held).astype(float)
@@ -167,9 +197,9 @@ def cross_validate(result, folds=5, *, seed=0):
         bad += int(st.result) != int(RESULTS.successful)
         # the held-out curves' own θ_l from their force curves alone, from the data-only start
         theta_l = np.where(held[:, None], np.asarray(pr.theta_l0), np.asarray(st.theta_l))
-        if pr.layout.hierarchical:
-            iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset)
-            theta_l[held, iu] = float(st.theta_g[0])
+        for j, name in enumerate(pr.layout.per_curve):  # held-out curves start at the median
+            iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset) + j
+            theta_l[held, iu] = float(st.theta_g[pr.names.index(name)])
         st_h = run_stage(
             pr,
             st.theta_g,
@@ -179,22 +209,26 @@ def cross_validate(result, folds=5, *, seed=0):
             [False] * len(pr.names),
             spread,
         )
-        u, fo, e = held_out_pit(
-            result, np.asarray(st.theta_g), np.asarray(st_h.theta_l), np.nonzero(held)[0]
+        u, fo, e, med = held_out_pit(
+            result, np.asarray(st.theta_g), np.asarray(st_h.theta_l), np.nonzero(held)[0], spread
         )
         pit.append(u)
         force.append(fo)
         is_end.append(e)
+        median.append(med)
     pit, force, is_end = np.concatenate(pit), np.concatenate(force), np.concatenate(is_end)
+    median = np.concatenate(median)
     ks = stats.kstest(pit, "uniform")
     return {
         "folds": int(folds),
         "pit": pit,
         "observed_force": force,
+        "predicted_median": median,
         "is_end": is_end,
         "fold_of_curve": fold_of,
         "ks": (float(ks.statistic), float(ks.pvalue)),
-        "misfit": pit_misfit(pit, force),
+        "misfit": pit_misfit(pit, median),
+        "pit_histogram": (np.histogram(pit, bins=10, range=(0.0, 1.0))[0] / pit.size).tolist(),
         "n_not_converged": int(bad),
         "seconds": time.perf_counter() - t0,
     }

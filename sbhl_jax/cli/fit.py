@@ -19,6 +19,7 @@ from ..afm.io import (
     drop_duplicate_measurements,
     read_twice,
 )
+from ..afm.problem import HETEROGENEOUS
 from ..params import KINETICS, PolymerParams
 from ..study import rundir
 from .common import EXIT, CLIError, add_command, first_line
@@ -121,6 +122,13 @@ def _add_model_args(p):
         "barriers ΔG of the sacrificial and end bonds (kT) to the fitted globals",
     )
     p.add_argument(
+        "--heterogeneity",
+        default="",
+        metavar="NAMES",
+        help="rate prefactors fitted per curve about a fitted log-normal population, "
+        f"comma-separated: {', '.join(HETEROGENEOUS)} (default none: one value for all curves)",
+    )
+    p.add_argument(
         "--nu",
         type=float,
         default=None,
@@ -155,6 +163,14 @@ def check_args(args) -> None:
         raise CLIError("--nu is the DHS barrier's shape: give it with --kinetics dhs")
     if args.kinetics == "dhs" and args.nu is None:
         args.nu = 0.5
+    args.heterogeneity = tuple(n.strip() for n in args.heterogeneity.split(",") if n.strip())
+    for name in args.heterogeneity:
+        if name not in HETEROGENEOUS:
+            raise CLIError(
+                f"--heterogeneity names {', '.join(HETEROGENEOUS)}, comma-separated; got {name!r}"
+            )
+    if len(set(args.heterogeneity)) != len(args.heterogeneity):
+        raise CLIError(f"--heterogeneity names a parameter twice: {','.join(args.heterogeneity)}")
     if args.nu is not None and not 0.0 < args.nu < 1.0:
         raise CLIError(f"--nu must lie in (0, 1) (1 is Bell's law: --kinetics bell), got {args.nu}")
 
@@ -231,6 +247,7 @@ def _fit(args, curves):
         speed=args.speeds[0],  # every curve has its own by now
         max_iter=args.max_iter,
         points=args.points,
+        heterogeneity=args.heterogeneity,
         start=PolymerParams(
             formation=False,
             persistence_length=0.4,
