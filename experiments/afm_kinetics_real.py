@@ -5,7 +5,8 @@ For the CNGA1 curves (speed assumed 500 nm/s) and the 5 JPK curves, the default 
 (b per curve about a log-normal population, a force offset per curve) fitted under each
 law, without and with `heterogeneity=("alpha0",)` (α0_c log-normal about a fitted median
 with a fitted spread s; the held-out PIT integrates over that population): the fitted
-globals, AIC and BIC (every α0_c counted as a parameter), and the 5-fold
+globals, the residual RMS on the per-peak WLC fits' samples as a ratio to theirs, the
+parameter count, AIC and BIC (every α0_c counted as a parameter), and the 5-fold
 cross-validated PIT of the held-out ruptures, its KS p (goal p > 0.01 on CNGA1), the
 mean PIT by tercile of the predicted median force (0.5 each where the model is
 calibrated) and the PIT histogram in tenths (0.1 each; a hump: the predicted spread too
@@ -54,10 +55,13 @@ def main():
         warnings.simplefilter("ignore")
         prepared = sb.afm.prepare_curves(curves).curves
     folds = min(5, len(prepared))
+    samples = sb.afm.variants.branch_samples(prepared)
+    per_peak = sb.afm.fit_per_peak(prepared)
     print(f"{DATASET}: {len(prepared)} curves with peaks, {folds}-fold cross-validation\n")
-    print("| model | b (nm) | α0 (1/s) | s of log α0 | Δx_f (nm) | ΔG_f (kT) | ΔG_e (kT) | AIC "
-          "| BIC | CV KS p | mean PIT by predicted-median tercile | PIT tenths | converged | s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| model | b (nm) | α0 (1/s) | s of log α0 | Δx_f (nm) | ΔG_f (kT) | ΔG_e (kT) | RMS ratio "
+          "| parameters | AIC | BIC | CV KS p | mean PIT by predicted-median tercile | PIT tenths "
+          "| converged | s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = {}
     for law, start in LAWS.items():
         for label, het in HETEROGENEITY.items():
@@ -73,10 +77,13 @@ def main():
             dhs = p.kinetics == "dhs"
             s_a = (res.spreads or {}).get("alpha0")
             name = law + label
+            ratio = sb.afm.variants.branch_rms(res, samples) / per_peak.rms_total
             rows[name] = {
                 **{n: float(getattr(p, n)) for n in res.uncertainty},
                 "alpha0_spread_log": s_a,
                 "plus_minus": {n: u["plus_minus"] for n, u in res.uncertainty.items()},
+                "rms_ratio": ratio,
+                "n_parameters": rep["n_parameters"],
                 "aic": rep["aic"],
                 "bic": rep["bic"],
                 "cv_ks": cv.get("ks_pit"),
@@ -89,7 +96,8 @@ def main():
                 f"| {name} | {float(p.persistence_length):.3f} | {float(p.alpha0):.3g} | "
                 f"{f'{s_a:.2f}' if s_a is not None else '-'} | {float(p.dx_break):.3f} | "
                 f"{f'{float(p.barrier_break):.1f}' if dhs else '-'} | "
-                f"{f'{float(p.barrier_end):.1f}' if dhs else '-'} | {rep['aic']:.1f} | "
+                f"{f'{float(p.barrier_end):.1f}' if dhs else '-'} | {ratio:.3f} | "
+                f"{rep['n_parameters']} | {rep['aic']:.1f} | "
                 f"{rep['bic']:.1f} | {cv['ks_pit'][1]:.2g} | "
                 f"{', '.join(f'{t:.2f}' for t in terc)} | "
                 f"{' '.join(f'{t:.2f}' for t in cv['pit_histogram'])} | {rep['converged']} | "

@@ -217,6 +217,32 @@ def test_heterogeneous_alpha0_is_recovered_and_passes_the_held_out_check_one_alp
     assert rep["aic"] < one["aic"]
 
 
+@pytest.mark.slow
+def test_every_per_curve_global_has_its_column_spread_and_report_line():
+    """hierarchical+offset with both prefactors heterogeneous (named in either order): θ_l
+    holds [log L_k, f_c, log b_c, log α0_c, log α_e,c]; `curve_values`, `spreads` and
+    `curve_params` follow that order; the report counts every per-curve value and spread
+    and writes a line for each."""
+    from sbhl_jax.afm.report import report_markdown
+
+    curves, peaks, _ = _sawtooth(7, N, alpha0_spread=0.5)
+    res = _fit(curves, peaks, variant="hierarchical+offset", heterogeneity=("alpha_end", "alpha0"))
+    order = ("persistence_length", "alpha0", "alpha_end")
+    assert res.problem.layout.per_curve == order
+    assert tuple(res.curve_values) == order and tuple(res.spreads) == order
+    k = res.batch.peak_mask.shape[1]
+    np.testing.assert_array_equal(res.offsets, res.theta_l[:, k])
+    for j, name in enumerate(order):
+        np.testing.assert_array_equal(res.curve_values[name], np.exp(res.theta_l[:, k + 1 + j]))
+        assert float(getattr(res.curve_params(2), name)) == res.curve_values[name][2]
+    assert res.spread == res.spreads["persistence_length"]
+    rep = res.report
+    assert rep["heterogeneity"] == ["alpha0", "alpha_end"]
+    assert rep["n_parameters"] == 5 + rep["n_peaks"] + N + 3 * (N + 1)
+    md = report_markdown(rep)
+    assert "heterogeneous alpha0" in md and "heterogeneous alpha_end" in md
+
+
 def test_the_held_out_pit_over_a_log_normal_prefactor_is_the_integral():
     """`events.mixture_pit`: 1 - E[exp(-H e^(sξ))] against adaptive quadrature (1e-12), and
     1 - exp(-H) at s = 0."""

@@ -73,14 +73,25 @@ def mixture_pit(h, spread):
     return 1.0 - np.sum(_MIXTURE_W * np.exp(-h[..., None] * np.exp(spread * _MIXTURE_XI)), axis=-1)
 
 
-def _medians(grid, u_grid):
-    """Per event, the force (pN) where the predicted rupture CDF on its grid reaches 1/2
-    (NaN where the grid ends below it)."""
-    flat_g, flat_u = grid.reshape(-1, grid.shape[-1]), u_grid.reshape(-1, u_grid.shape[-1])
+def median_hazard(spread) -> float:
+    """H* with `mixture_pit`(H*, s) = 1/2: the cumulative hazard (at the median prefactor)
+    where the predicted rupture CDF reaches one half (ln 2 at s = 0; bisection in log H,
+    the PIT increasing in H)."""
+    lo, hi = np.log(np.log(2.0)) - 12.0 * spread - 1.0, np.log(np.log(2.0)) + 12.0 * spread + 1.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mixture_pit(np.exp(mid), spread) < 0.5 else (lo, mid)
+    return float(np.exp(0.5 * (lo + hi)))
+
+
+def _medians(grid, h_grid, h_star):
+    """Per event, the force (pN) where its cumulative hazard on the grid reaches h_star [C, K]
+    (the predicted median rupture force; NaN where the grid ends below it)."""
+    flat_g, flat_h = grid.reshape(-1, grid.shape[-1]), h_grid.reshape(-1, h_grid.shape[-1])
     med = np.array(
         [
-            np.interp(0.5, u, g) if u[-1] >= 0.5 else np.nan
-            for g, u in zip(flat_g, flat_u, strict=True)
+            np.interp(hs, h, g) if h[-1] >= hs else np.nan
+            for g, h, hs in zip(flat_g, flat_h, np.ravel(h_star), strict=True)
         ]
     )
     return med.reshape(grid.shape[:-1])
@@ -95,8 +106,9 @@ def event_statistics(params, values, la, batch, *, mixture=None):
     params: the global parameters; values: {name: [C]}, each curve's own value of a global
     (b_c, α0_c, ...), the others `params`'; la [C, K]: the L_k (padding: any finite
     value); mixture: {"alpha0" or "alpha_end": s}, a prefactor not known per curve but
-    log-normal with spread s: the PIT of its bond's ruptures integrates over it
-    (`mixture_pit`).
+    log-normal with spread s: the PIT and the predicted median of its bond's ruptures
+    integrate over it (`mixture_pit`, `median_hazard`). "h_grid" is at the median
+    prefactor (`params`), without the mixture.
     """
     mask = np.asarray(batch.peak_mask)
     la = np.where(mask, np.asarray(la), 2.0 + 2.0 * np.asarray(batch.rupture_extension))
@@ -114,16 +126,16 @@ def event_statistics(params, values, la, batch, *, mixture=None):
     h_obs = np.asarray(h_obs)
     pit = 1.0 - np.exp(-h_obs)
     h_grid = np.asarray(h_grid)
-    u_grid = 1.0 - np.exp(-h_grid)
+    h_star = np.full(mask.shape, np.log(2.0))  # where the predicted CDF reaches 1/2
     for name, s in (mixture or {}).items():
         bond = is_end if name == "alpha_end" else ~is_end
-        pit = np.where(bond, mixture_pit(h_obs, s), pit)
-        u_grid = np.where(bond[..., None], mixture_pit(h_grid, s), u_grid)
+        pit = np.where(bond & mask, mixture_pit(np.where(mask, h_obs, 0.0), s), pit)
+        h_star = np.where(bond, median_hazard(s), h_star)
     return {
         "mask": mask,
         "force": np.asarray(f_b),
         "pit": pit,
-        "predicted_median": _medians(np.asarray(grid), u_grid),
+        "predicted_median": _medians(np.asarray(grid), h_grid, h_star),
         "is_end": is_end,
         "grid": np.asarray(grid),
         "h_grid": h_grid,

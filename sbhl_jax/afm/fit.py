@@ -294,6 +294,9 @@ def fit_afm(
     opt = _optimise(problem, log_g0, method, variant, t_start, say)
     t_fit = time.perf_counter() - t_start
     covariances, free_loc, notes = _covariances(problem, opt, say)
+    if opt.optimiser.get("em_converged") is False:
+        notes.append(_EM_NOTE)
+        warnings.warn(f"fit_afm: {_EM_NOTE}", stacklevel=2)
     result = _result(problem, opt, sel.curves, variant, covariances)
     result, boot, cv = _uncertainty_stages(
         result, opt.converged, uncertainty, n_bootstrap, cv_folds, seed, progress, notes, say
@@ -316,6 +319,14 @@ def fit_afm(
         notes=notes,
     )
     return dataclasses.replace(result, report=report)
+
+
+#: What a fit whose spreads' Laplace-EM stopped short of its tolerance says.
+_EM_NOTE = (
+    "the spreads' EM stopped before |Δ log s| < 1e-3 (at its 40-update limit, or at a "
+    "point whose per-curve Hessians are not positive definite): the spreads and the "
+    "per-curve values may not be at their optimum"
+)
 
 
 class _Selected(typing.NamedTuple):
@@ -367,6 +378,8 @@ def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds):
 def _check_heterogeneity(heterogeneity, method) -> tuple:
     """The globals `fit_afm(heterogeneity=...)` fits per curve, checked: a tuple of names
     of `HETEROGENEOUS`, each once, with method "newton"."""
+    if heterogeneity is None:
+        heterogeneity = ()
     names = (heterogeneity,) if isinstance(heterogeneity, str) else tuple(heterogeneity)
     for name in names:
         if name not in HETEROGENEOUS:
@@ -498,7 +511,7 @@ def _optimise_newton(problem: Problem, log_g0, variant, t_start, say) -> _Optimu
         f"{' then the spreads by Laplace-EM' if layout.per_curve else ''} "
         "(the first compiles, ~5-10 s)"
     )
-    st, spread, n_iter1, n_iter, t1, n_em = solve(problem, log_g0, problem.theta_l0, say=say)
+    st, spread, n_iter1, n_iter, t1, n_em, em_ok = solve(problem, log_g0, problem.theta_l0, say=say)
     outcome = RESULTS(int(st.result))
     converged = outcome == RESULTS.successful
     if not converged:
@@ -513,6 +526,7 @@ def _optimise_newton(problem: Problem, log_g0, variant, t_start, say) -> _Optimu
         "grad_norm": float(st.grad_norm),
         "seconds_stage": [t1, time.perf_counter() - t_start - t1],
         "em_updates": n_em,
+        "em_converged": em_ok,
     }
     return _Optimum(
         log_g=st.theta_g,

@@ -174,10 +174,10 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, lay
     log_la = theta_l[:k]
     offset = theta_l[k] if layout.offset else 0.0
     names = global_names(model.kinetics)
-    spread = jnp.reshape(jnp.asarray(spread, dtype=float), (-1,))
+    spread = spread_array(layout, spread)
     log_c, prior = log_g, jnp.zeros(())
     for j, name in enumerate(layout.per_curve):
-        i, s = names.index(name), spread[min(j, spread.shape[0] - 1)]
+        i, s = names.index(name), spread[j]
         u = theta_l[k + int(layout.offset) + j]
         log_c = log_c.at[i].set(u)
         prior = prior + 0.5 * ((u - log_g[i]) / s) ** 2 + jnp.log(s)

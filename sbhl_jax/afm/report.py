@@ -261,6 +261,7 @@ def _add_per_curve_and_refits(rep, result, bootstrap, cross_validation):
             "ks_pit": cv["ks"],
             "misfit": cv["misfit"],
             "pit_histogram": cv["pit_histogram"],
+            "n_without_median": cv["n_without_median"],
             "n_not_converged": cv["n_not_converged"],
             "seconds": cv["seconds"],
             "pit": [float(u) for u in cv["pit"]],

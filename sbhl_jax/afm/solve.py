@@ -232,7 +232,8 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
     with the Laplace-EM update of their spreads s (`spread`: their start, one per global
     or one for all). say: None, or a function of one progress message per stage (and EM
     update). Returns (state, spreads [max(1, n)] (numpy), iterations of stage 1, of the
-    rest, seconds of stage 1, EM updates).
+    rest, seconds of stage 1, EM updates, whether the EM met its tolerance: False where
+    it stopped at EM_MAX_ITER updates or at a point that is no optimum).
     """
     c, n_g = problem.batch.peak_mask.shape[0], len(problem.names)
     weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
@@ -255,7 +256,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
     t1 = time.perf_counter() - t0
     st = run_stage(problem, log_g, theta_l, weights, 1.0, [True] * n_g, spread)
     _check_finite(2, st.theta_g, st.theta_l)
-    n2, n_em = int(st.n_iter), 0
+    n2, n_em, em_converged = int(st.n_iter), 0, True
     if say is not None:
         _say_stage(
             say,
@@ -266,6 +267,7 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
             time.perf_counter() - t0 - t1,
         )
     if problem.layout.per_curve:
+        em_converged = False
         for n_em in range(1, EM_MAX_ITER + 1):
             t_em = time.perf_counter()
             new = _em_spread(problem, st, weights)
@@ -293,8 +295,9 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                     time.perf_counter() - t_em,
                 )
             if done:
+                em_converged = True
                 break
-    return st, spread, n1, n2, t1, n_em
+    return st, spread, n1, n2, t1, n_em, em_converged
 
 
 @jax.jit

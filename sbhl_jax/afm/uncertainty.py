@@ -105,17 +105,20 @@ def _spread_start(result):
     return np.asarray([result.spreads[n] for n in result.problem.layout.per_curve])
 
 
-def held_out_pit(result, log_g, theta_l, curves, spread=1.0):
+def held_out_pit(result, log_g, theta_l, curves, spread=None):
     """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy).
 
     b_c is each curve's own (fitted to its force curve); a rate prefactor fitted per curve
     (`Layout.heterogeneity`) is not known for a new curve, so its PIT integrates over the
-    fitted population, log α_c ~ N(log α, s²) (`spread`: s of each of `Layout.per_curve`).
+    fitted population, log α_c ~ N(log α, s²) (`spread`: s of each of `Layout.per_curve`;
+    None: the fit's). Returns (PIT, observed force, is end bond, predicted median force) of
+    those ruptures.
     """
     pr = result.problem
     k = pr.batch.peak_mask.shape[1]
     params = params_from_log(jnp.asarray(log_g), pr.model)
     layout = pr.layout
+    spread = _spread_start(result) if spread is None else spread
     spread = np.broadcast_to(np.asarray(spread, dtype=float).ravel(), (len(layout.per_curve),))
     if layout.hierarchical:
         b_c = np.exp(np.asarray(theta_l)[:, k + int(layout.offset)])
@@ -132,7 +135,7 @@ def held_out_pit(result, log_g, theta_l, curves, spread=1.0):
     return ev["pit"][m], ev["force"][m], ev["is_end"][m], ev["predicted_median"][m]
 
 
-def pit_misfit(pit, predicted_median, n_bins=3):
+def pit_misfit(pit, *, predicted_median, n_bins=3):
     """Where a PIT sample departs from uniform: by tercile of the predicted median rupture
     force, the mean PIT (0.5 if calibrated) and the fractions below 0.1 and above 0.9 (0.1
     each if calibrated). Grouped by what the model predicts, not by the observed force: by
@@ -140,6 +143,8 @@ def pit_misfit(pit, predicted_median, n_bins=3):
     has a low PIT because it is weak)."""
     ok = np.isfinite(predicted_median)
     pit, predicted_median = pit[ok], predicted_median[ok]
+    if not pit.size:  # no event with a predicted median on its grid: no rows
+        return []
     edges = np.quantile(predicted_median, np.linspace(0.0, 1.0, n_bins + 1))
     rows = []
     for j in range(n_bins):
@@ -227,7 +232,10 @@ def cross_validate(result, folds=5, *, seed=0):
         "is_end": is_end,
         "fold_of_curve": fold_of,
         "ks": (float(ks.statistic), float(ks.pvalue)),
-        "misfit": pit_misfit(pit, median),
+        "misfit": pit_misfit(pit, predicted_median=median),
+        # the events whose predicted CDF stays below 1/2 on its grid: in the KS test, not in
+        # the misfit rows
+        "n_without_median": int(np.sum(~np.isfinite(median))),
         "pit_histogram": (np.histogram(pit, bins=10, range=(0.0, 1.0))[0] / pit.size).tolist(),
         "n_not_converged": int(bad),
         "seconds": time.perf_counter() - t0,
