@@ -241,6 +241,19 @@ def test_every_per_curve_global_has_its_column_spread_and_report_line():
     assert rep["n_parameters"] == 5 + rep["n_peaks"] + N + 3 * (N + 1)
     md = report_markdown(rep)
     assert "heterogeneous alpha0" in md and "heterogeneous alpha_end" in md
+    at_bound = rep["per_curve_at_bound"]  # [curve, global] of the per-curve values on a bound
+    assert all(c in res.names and g in order for c, g in at_bound)
+
+
+def test_the_variant_table_names_the_heterogeneity_of_its_rows():
+    from sbhl_jax.afm.report import variant_table_markdown
+
+    row = {"variant": "shared", "rms_pN": 8.0, "ratio": 1.2, "n_parameters": 9}
+    md = variant_table_markdown(
+        [{**row, "heterogeneity": ["alpha0"], "aic": 10.0, "bic": 12.0}, {**row, "aic": None}]
+    )
+    assert "| shared, heterogeneous alpha0 | 8.00 | 1.200 | 9 |" in md
+    assert "| shared | 8.00 | 1 | 9 | - |" in md
 
 
 def test_the_held_out_pit_over_a_log_normal_prefactor_is_the_integral():

@@ -738,9 +738,17 @@ def _cross_validation_stage(result: AFMFitResult, converged, cv_folds, seed, not
 
 
 def _optimiser_numbers(problem: Problem, opt: _Optimum, free_loc, points, names):
-    """The optimiser's numbers for the report, with the L_k held at a bound."""
+    """The optimiser's numbers for the report, with the L_k and the per-curve globals (b_c,
+    α0_c, ...) held at a bound."""
     n_k = problem.batch.peak_mask.shape[1]
     la_at_bound = np.asarray(problem.batch.peak_mask) & ~free_loc[:, :n_k]
+    layout = problem.layout
+    first = n_k + int(layout.offset)
+    per_curve_at_bound = [
+        [names[i], name]
+        for j, name in enumerate(layout.per_curve)
+        for i in np.nonzero(~free_loc[:, first + j])[0]
+    ]
     return {
         **opt.optimiser,
         "points": points,
@@ -748,4 +756,5 @@ def _optimiser_numbers(problem: Problem, opt: _Optimum, free_loc, points, names)
         "available_lengths_at_bound": [
             [names[i], int(k)] for i, k in zip(*np.nonzero(la_at_bound), strict=True)
         ],
+        **({"per_curve_at_bound": per_curve_at_bound} if layout.per_curve else {}),
     }

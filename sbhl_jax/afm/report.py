@@ -287,13 +287,14 @@ def variant_table_markdown(rows) -> str:
     aic0 = min(r["aic"] for r in fitted) if fitted else 0.0
     bic0 = min(r["bic"] for r in fitted) if fitted else 0.0
     for r in rows:
+        name = r["variant"] + "".join(f", heterogeneous {n}" for n in r.get("heterogeneity", ()))
         if r.get("aic") is None:
             lines.append(
-                f"| {r['variant']} | {r['rms_pN']:.2f} | 1 | {r['n_parameters']} | - | - | - | - |"
+                f"| {name} | {r['rms_pN']:.2f} | 1 | {r['n_parameters']} | - | - | - | - |"
             )
         else:
             lines.append(
-                f"| {r['variant']} | {r['rms_pN']:.2f} | {r['ratio']:.3f} | {r['n_parameters']} | "
+                f"| {name} | {r['rms_pN']:.2f} | {r['ratio']:.3f} | {r['n_parameters']} | "
                 f"{r['aic']:.1f} | {r['bic']:.1f} | {r['aic'] - aic0:.1f} | {r['bic'] - bic0:.1f} |"
             )
     return "\n".join(lines)

@@ -66,6 +66,8 @@ def compare_variants(prepared, *, variants=tuple(VARIANTS), min_points=5, **fit_
         rows.append(
             {
                 "variant": v,
+                # the rate prefactors fitted per curve in every row (fit_kwargs'), if any
+                **({"heterogeneity": rep["heterogeneity"]} if "heterogeneity" in rep else {}),
                 "rms_pN": rms,
                 "ratio": rms / per_peak.rms_total,
                 "n_parameters": rep["n_parameters"],
