@@ -611,8 +611,7 @@ def _result(problem: Problem, opt: _Optimum, curves, variant, covariances) -> AF
     xr = np.asarray(batch.rupture_extension)
     la = np.exp(theta_np[:, :n_k])
     per_curve = layout.per_curve
-    n0 = n_k + int(layout.offset)
-    values = {n: np.exp(theta_np[:, n0 + j]) for j, n in enumerate(per_curve)}
+    values = {n: np.exp(theta_np[:, layout.column(n, n_k)]) for n in per_curve}
     spreads = {n: float(opt.spread[j]) for j, n in enumerate(per_curve)}
     return AFMFitResult(
         params=params,
@@ -743,11 +742,10 @@ def _optimiser_numbers(problem: Problem, opt: _Optimum, free_loc, points, names)
     n_k = problem.batch.peak_mask.shape[1]
     la_at_bound = np.asarray(problem.batch.peak_mask) & ~free_loc[:, :n_k]
     layout = problem.layout
-    first = n_k + int(layout.offset)
     per_curve_at_bound = [
         [names[i], name]
-        for j, name in enumerate(layout.per_curve)
-        for i in np.nonzero(~free_loc[:, first + j])[0]
+        for name in layout.per_curve
+        for i in np.nonzero(~free_loc[:, layout.column(name, n_k)])[0]
     ]
     return {
         **opt.optimiser,

@@ -96,6 +96,10 @@ class Layout(typing.NamedTuple):
     def n_extra(self) -> int:
         return int(self.offset) + len(self.per_curve)
 
+    def column(self, name: str, n_peaks: int) -> int:
+        """The θ_l column of the per-curve global `name`, after the `n_peaks` L_k."""
+        return n_peaks + int(self.offset) + self.per_curve.index(name)
+
 
 #: The layout of the shared variant: the default of the loss functions.
 SHARED = Layout()
@@ -106,6 +110,14 @@ def spread_array(layout: Layout, spread) -> jax.Array:
     for each)."""
     n = max(1, len(layout.per_curve))
     return jnp.broadcast_to(jnp.asarray(spread, dtype=float).reshape(-1), (n,))
+
+
+def fitted_spreads(layout: Layout, spreads: dict | None):
+    """A fit's spreads ({name: s}) in `layout.per_curve` order, where its refits and its
+    loss terms take them; 1.0 where it has none."""
+    if not spreads:
+        return 1.0
+    return np.asarray([spreads[n] for n in layout.per_curve])
 
 
 #: The model variants of `fit_afm(variant=...)`.
@@ -178,7 +190,7 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, lay
     log_c, prior = log_g, jnp.zeros(())
     for j, name in enumerate(layout.per_curve):
         i, s = names.index(name), spread[j]
-        u = theta_l[k + int(layout.offset) + j]
+        u = theta_l[layout.column(name, k)]
         log_c = log_c.at[i].set(u)
         prior = prior + 0.5 * ((u - log_g[i]) / s) ** 2 + jnp.log(s)
     params = params_from_log(log_c, model)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .covariance import CORRELATION_LIMIT, bell_correlations
 from .events import event_statistics
-from .problem import GLOBAL_NAMES, HETEROGENEOUS, curve_loss_terms, spread_array
+from .problem import GLOBAL_NAMES, HETEROGENEOUS, curve_loss_terms, fitted_spreads, spread_array
 
 
 def _padded(result):
@@ -85,7 +85,7 @@ def information_criteria(result):
     """
     pr = result.problem
     b = result.batch
-    spread = spread_array(pr.layout, 1.0 if not result.spreads else list(result.spreads.values()))
+    spread = spread_array(pr.layout, fitted_spreads(pr.layout, result.spreads))
     fl, nll, _ = _terms_jit(
         jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), b, pr.model, spread, pr.layout
     )

@@ -180,8 +180,8 @@ def _em_spread(problem: Problem, st, weights):
     free = free_locals(problem, st.theta_l, w)
     theta_l, theta_g = np.asarray(st.theta_l), np.asarray(st.theta_g)
     out = []
-    for j, name in enumerate(layout.per_curve):
-        iu = k + int(layout.offset) + j
+    for name in layout.per_curve:
+        iu = layout.column(name, k)
         u = theta_l[:, iu]
         mu = float(theta_g[problem.names.index(name)])
         num, den = 0.0, 0.0

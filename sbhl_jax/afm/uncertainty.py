@@ -34,7 +34,7 @@ import numpy as np
 
 from .events import event_statistics
 from .newton import RESULTS
-from .problem import params_from_log
+from .problem import fitted_spreads, params_from_log
 from .solve import run_stage, solve
 
 
@@ -74,7 +74,7 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     bar = _Progress(n_resamples, "bootstrap", progress)
     t0 = time.perf_counter()
     samples, spreads, bad = [], [], 0
-    spread0 = _spread_start(result)
+    spread0 = fitted_spreads(pr.layout, result.spreads)
     for r in range(n_resamples):
         w = rng.multinomial(c, np.full(c, 1.0 / c)).astype(float)
         st, spread, *_ = solve(
@@ -98,13 +98,6 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     }
 
 
-def _spread_start(result):
-    """The fit's spreads (`Layout.per_curve` order), where refits start; 1.0: none."""
-    if not result.spreads:
-        return 1.0
-    return np.asarray([result.spreads[n] for n in result.problem.layout.per_curve])
-
-
 def held_out_pit(result, log_g, theta_l, curves, spread=None):
     """PIT of every rupture of `curves` (indices) under log θ_g and their θ_l (numpy).
 
@@ -118,10 +111,10 @@ def held_out_pit(result, log_g, theta_l, curves, spread=None):
     k = pr.batch.peak_mask.shape[1]
     params = params_from_log(jnp.asarray(log_g), pr.model)
     layout = pr.layout
-    spread = _spread_start(result) if spread is None else spread
+    spread = fitted_spreads(layout, result.spreads) if spread is None else spread
     spread = np.broadcast_to(np.asarray(spread, dtype=float).ravel(), (len(layout.per_curve),))
     if layout.hierarchical:
-        b_c = np.exp(np.asarray(theta_l)[:, k + int(layout.offset)])
+        b_c = np.exp(np.asarray(theta_l)[:, layout.column("persistence_length", k)])
     else:
         b_c = np.full(theta_l.shape[0], float(np.exp(log_g[0])))
     values = {"persistence_length": b_c}
@@ -190,7 +183,7 @@ def cross_validate(result, folds=5, *, seed=0):
     rng = np.random.default_rng(seed)
     fold_of = np.empty(c, int)
     fold_of[rng.permutation(c)] = np.arange(c) % folds
-    spread0 = _spread_start(result)
+    spread0 = fitted_spreads(pr.layout, result.spreads)
     pit, force, is_end, median, bad = [], [], [], [], 0
     for f in range(folds):
         held = fold_of == f
@@ -202,8 +195,8 @@ def cross_validate(result, folds=5, *, seed=0):
         bad += int(st.result) != int(RESULTS.successful)
         # the held-out curves' own θ_l from their force curves alone, from the data-only start
         theta_l = np.where(held[:, None], np.asarray(pr.theta_l0), np.asarray(st.theta_l))
-        for j, name in enumerate(pr.layout.per_curve):  # held-out curves start at the median
-            iu = pr.batch.peak_mask.shape[1] + int(pr.layout.offset) + j
+        for name in pr.layout.per_curve:  # held-out curves start at the median
+            iu = pr.layout.column(name, pr.batch.peak_mask.shape[1])
             theta_l[held, iu] = float(st.theta_g[pr.names.index(name)])
         st_h = run_stage(
             pr,
