@@ -3,9 +3,27 @@
 import os
 import pathlib
 
-import jax
 import numpy as np
 import pytest
+
+#: XLA's CPU settings for the suite, set before XLA starts (the workers and the
+#: subprocesses of the tests inherit them); a flag already in XLA_FLAGS is left as it is.
+#: The suite is bound by compilation (about half its time is XLA compiling hundreds of
+#: small programs, each run for milliseconds), so it takes the CPU code generator that
+#: compiles fastest: without the fusion emitters XLA compiles these programs in about 25 %
+#: less time, and the compiled programs run up to 30 % slower at paper scale, which is why
+#: the library keeps XLA's defaults. Eigen's kernels on one thread: the suite runs one
+#: worker per core (`-n 2`).
+TEST_XLA_FLAGS = {
+    "--xla_cpu_use_fusion_emitters": "false",
+    "--xla_cpu_multi_thread_eigen": "false",
+}
+_flags = os.environ.get("XLA_FLAGS", "")
+os.environ["XLA_FLAGS"] = " ".join(
+    [_flags] + [f"{name}={value}" for name, value in TEST_XLA_FLAGS.items() if name not in _flags]
+).strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

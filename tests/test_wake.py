@@ -153,7 +153,10 @@ def wake_paced_config(modulus_factor=1.0, density_factor=1.0):
     """50 blocks of 20 nm whose fibril is 40x more compliant than the paper's and elastic
     to 50 % strain, at D = 2.5/nm: the load-transfer length sqrt(2·EA·slip/f) is well
     inside the chain, as the paper's is inside a fibril of several µm. Quasistatic, to
-    t = 0.215 s: the crack past the window."""
+    t = 0.2 s: the crack past the window (240-1000 nm), and each variant's run ended
+    before its crack runs away (the softer and the denser chain's cracks accelerate after
+    300 nm; quasistatic steps resolve such a crack one rupture at a time, about 1e-7 s
+    each)."""
     e = 0.025 * modulus_factor
     return sb.ChainConfig(
         fibril=sb.FibrilParams(
@@ -165,7 +168,7 @@ def wake_paced_config(modulus_factor=1.0, density_factor=1.0):
             failure_strain_unmineralized=1.0,
         ),
         population=sb.PopulationParams(density=2.5 * density_factor, n_bonds=2),
-        loading=sb.LoadingParams(duration=0.215),
+        loading=sb.LoadingParams(duration=0.2),
         dynamic=sb.DynamicParams(mode="quasistatic"),
     )
 
@@ -177,7 +180,7 @@ def test_the_window_speed_follows_the_wake_controlled_speed():
     key = jax.random.PRNGKey(0)
 
     def speeds(cfg):
-        m = sb.crack_metrics(sb.simulate(cfg, key, throw=False), config=cfg)
+        m = sb.crack_metrics(sb.simulate(cfg, key), config=cfg)  # each run ends successfully
         assert m["reasons"] == {}, m["reasons"]
         return m["window_speed"], cfg.loading.speed * ea_of(cfg) / m["initiation_force"]
 

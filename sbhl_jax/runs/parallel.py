@@ -35,7 +35,8 @@ from .simulate import simulate
 #: XLA flags of a worker process. They keep Eigen's own kernels on one thread, but they
 #: do not size XLA's CPU thread pool (measured: a worker with only these flags used 1.8
 #: cores); the pool is sized from the process's CPU affinity, so workers are also pinned.
-WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+#: (XLA_FLAGS holds flags only: a word without "--" makes XLA ignore every flag after it.)
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
 
 _POOL: dict = {}  # (workers, cache dir) -> ProcessPoolExecutor, kept for later calls
 _WORKER_READY = False  # this process has been set up as a worker (`_init_worker`)
