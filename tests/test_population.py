@@ -98,3 +98,8 @@ def test_sample_population_bad_counts():
         sb.sample_population(key, 3, 1.5)
     with pytest.raises(ValueError, match="max_polymers"):
         sb.sample_population(key, 10, 2, max_polymers=5)
+    # the parameters passed where the bond count goes, or as a number: named, not int()'s error
+    with pytest.raises(TypeError, match="sample_population.n_bonds must be a number"):
+        sb.sample_population(key, 20, sb.PopulationParams())
+    with pytest.raises(TypeError, match="params must be a PopulationParams, got 3"):
+        sb.sample_population(key, 20, 4, 3)

@@ -159,6 +159,10 @@ def sample_population(
     """
     require_x64()
     params = PopulationParams() if params is None else params
+    if not isinstance(params, PopulationParams):
+        raise TypeError(f"sample_population: params must be a PopulationParams, got {params!r}")
+    check_count("sample_population", "n_polymers", n_polymers)
+    check_count("sample_population", "n_bonds", n_bonds)
     if max_polymers is None:
         if not is_concrete(n_polymers):
             raise ValueError("sample_population: a traced n_polymers needs max_polymers")
@@ -167,8 +171,6 @@ def sample_population(
         if not is_concrete(n_bonds):
             raise ValueError("sample_population: a traced n_bonds needs max_bonds")
         max_bonds = int(n_bonds)
-    check_count("sample_population", "n_polymers", n_polymers)
-    check_count("sample_population", "n_bonds", n_bonds)
     check_count("sample_population", "max_polymers", max_polymers)
     check_count("sample_population", "max_bonds", max_bonds)
     if is_concrete(n_polymers) and int(n_polymers) > max_polymers:
