@@ -6,6 +6,8 @@ import pathlib
 import numpy as np
 import pytest
 
+from sbhl_jax.runs.host import add_xla_flags  # imports jax; XLA starts at its first computation
+
 #: XLA's CPU settings for the suite, set before XLA starts (the workers and the
 #: subprocesses of the tests inherit them); a flag already in XLA_FLAGS is left as it is.
 #: The suite is bound by compilation (about half its time is XLA compiling hundreds of
@@ -18,10 +20,7 @@ TEST_XLA_FLAGS = {
     "--xla_cpu_use_fusion_emitters": "false",
     "--xla_cpu_multi_thread_eigen": "false",
 }
-_flags = os.environ.get("XLA_FLAGS", "")
-os.environ["XLA_FLAGS"] = " ".join(
-    [_flags] + [f"{name}={value}" for name, value in TEST_XLA_FLAGS.items() if name not in _flags]
-).strip()
+add_xla_flags(TEST_XLA_FLAGS)
 
 import jax  # noqa: E402
 

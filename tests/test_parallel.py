@@ -195,3 +195,17 @@ def test_a_script_without_the_main_guard_is_told_what_to_do(tmp_path, subprocess
     assert out.returncode != 0
     assert 'if __name__ == "__main__":' in out.stderr, out.stderr[-2000:]
     assert "RuntimeError: a worker process died" in out.stderr, out.stderr[-2000:]
+
+
+def test_xla_flags_are_added_unless_named_already(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+    flags = host.add_xla_flags(
+        {"--xla_cpu_multi_thread_eigen": "false", "--xla_force_host_platform_device_count": "2"}
+    )
+    # the user's setting kept, the other flag added after it, and only flags in the variable
+    assert flags == "--xla_cpu_multi_thread_eigen=true --xla_force_host_platform_device_count=2"
+    assert all(word.startswith("--") for word in flags.split())
+    monkeypatch.delenv("XLA_FLAGS")
+    assert host.add_xla_flags({"--xla_cpu_multi_thread_eigen": "false"}) == (
+        "--xla_cpu_multi_thread_eigen=false"
+    )

@@ -155,8 +155,8 @@ def wake_paced_config(modulus_factor=1.0, density_factor=1.0):
     inside the chain, as the paper's is inside a fibril of several µm. Quasistatic, to
     t = 0.2 s: the crack past the window (240-1000 nm), and each variant's run ended
     before its crack runs away (the softer and the denser chain's cracks accelerate after
-    300 nm; quasistatic steps resolve such a crack one rupture at a time, about 1e-7 s
-    each)."""
+    300 nm; quasistatic steps resolve such a crack one rupture at a time, in steps of
+    1e-7 to 1e-6 s)."""
     e = 0.025 * modulus_factor
     return sb.ChainConfig(
         fibril=sb.FibrilParams(

@@ -31,3 +31,13 @@ def usable_cores() -> list:
     if hasattr(os, "sched_getaffinity"):
         return sorted(os.sched_getaffinity(0))
     return list(range(os.cpu_count() or 1))
+
+
+def add_xla_flags(flags: dict) -> str:
+    """Add `flags` ({"--xla_name": "value"}) to $XLA_FLAGS, each unless the variable names it
+    already (a flag the user set is kept). Acts only before XLA starts in this process, and
+    on the subprocesses it starts later. Returns the new $XLA_FLAGS."""
+    current = os.environ.get("XLA_FLAGS", "")
+    added = [f"{name}={value}" for name, value in flags.items() if name not in current]
+    os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
+    return os.environ["XLA_FLAGS"]

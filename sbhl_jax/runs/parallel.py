@@ -29,14 +29,20 @@ import time
 
 import numpy as np
 
-from .host import default_cache_dir, enable_compilation_cache, pin_to_core, usable_cores
+from .host import (
+    add_xla_flags,
+    default_cache_dir,
+    enable_compilation_cache,
+    pin_to_core,
+    usable_cores,
+)
 from .simulate import simulate
 
 #: XLA flags of a worker process. They keep Eigen's own kernels on one thread, but they
 #: do not size XLA's CPU thread pool (measured: a worker with only these flags used 1.8
 #: cores); the pool is sized from the process's CPU affinity, so workers are also pinned.
 #: (XLA_FLAGS holds flags only: a word without "--" makes XLA ignore every flag after it.)
-WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
+WORKER_XLA_FLAGS = {"--xla_cpu_multi_thread_eigen": "false"}
 
 _POOL: dict = {}  # (workers, cache dir) -> ProcessPoolExecutor, kept for later calls
 _WORKER_READY = False  # this process has been set up as a worker (`_init_worker`)
@@ -54,9 +60,7 @@ def _init_worker(cache: bool = True, cores=None):
             pin_to_core(cores.get(timeout=5))  # this worker's core, one per worker
         except Exception:  # noqa: BLE001 - an empty queue or a dead manager: run unpinned
             pass
-    flags = os.environ.get("XLA_FLAGS", "")
-    if WORKER_XLA_FLAGS not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + WORKER_XLA_FLAGS).strip()
+    add_xla_flags(WORKER_XLA_FLAGS)
     import jax
 
     jax.config.update("jax_enable_x64", True)
