@@ -115,6 +115,20 @@ def test_vmap_over_populations(params):
 
 
 @pytest.mark.slow
+def test_populations_padded_to_the_same_slots_share_one_program(params):
+    """The compiled pull sees the slots (whole blocks of 32), not the population's size:
+    5 and 30 polymers (32 slots each) run one program; each log has its own polymers."""
+    from sbhl_jax.polymer.pull import _pull_jit
+
+    few = sb.pull(sb.sample_population(jax.random.PRNGKey(4), 5, 3), params, 1e3, 350.0)
+    compiled = _pull_jit._cache_size()
+    many = sb.pull(sb.sample_population(jax.random.PRNGKey(4), 30, 3), params, 1e3, 350.0)
+    assert _pull_jit._cache_size() == compiled
+    assert few.events.time.shape == (5, 4) and many.events.force.shape == (30, 4)
+    assert np.isfinite(few.events.time[:, -1]).all() and np.isfinite(many.events.time[:, -1]).all()
+
+
+@pytest.mark.slow
 def test_deterministic_given_seed(params):
     pop = sb.sample_population(jax.random.PRNGKey(4), 30, 3)
     a = sb.pull(pop, params, 1e3, 350.0, thresholds="stochastic", key=jax.random.PRNGKey(9))

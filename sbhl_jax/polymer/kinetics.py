@@ -32,6 +32,7 @@ jit, vmap and grad.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -194,6 +195,12 @@ class BondTables(eqx.Module):
     def unflatten(self, a):
         """[M, ...] -> [*shape, ...] (padding dropped)."""
         return a[: self.n_real].reshape(self.shape + a.shape[1:])
+
+    def as_slots(self) -> BondTables:
+        """These tables as a population of all M slots (`shape` = (M,)): what a compiled
+        program takes, so that every population padded to the same slots shares one
+        program (the population's own shape is static, and would compile one each)."""
+        return dataclasses.replace(self, shape=(self.n_slots,))
 
 
 class BondState(eqx.Module):

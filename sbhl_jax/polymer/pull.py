@@ -532,7 +532,9 @@ def pull(
     if protocol is None:
         protocol = constant_speed(speed, x_max)
     tables = make_tables(population, thresholds, key, max_event_blocks=solver.max_event_blocks)
-    res = _pull_jit(tables, params, protocol, solver)
+    res = _pull_jit(tables.as_slots(), params, protocol, solver)
+    # the program logs every slot; the population's own shape is cut here
+    res = eqx.tree_at(lambda r: r.events, res, jax.tree.map(_cut(tables.unflatten), res.events))
     if is_concrete(res.n_steps):
         code = RESULTS(int(res.result))
         if throw and code != RESULTS.successful:
@@ -547,13 +549,16 @@ def pull(
         def per_step(r):
             return (r.time, r.extension, r.force, r.n_attached, r.dissipated, r.work)
 
-        res = eqx.tree_at(
-            per_step,
-            res,
-            # cut on the host: a device slice compiles a program for every new length (a
-            # field under jax.jvp or jax.grad is a tracer while n_steps is not: sliced)
-            tuple(
-                jnp.asarray(np.asarray(a)[:k]) if is_concrete(a) else a[:k] for a in per_step(res)
-            ),
-        )
+        res = eqx.tree_at(per_step, res, tuple(_cut(lambda a: a[:k])(a) for a in per_step(res)))
     return res
+
+
+def _cut(index):
+    """`index` (a slice or reshape) applied on the host to a concrete array (a device
+    slice compiles a program for every new length), traced to a tracer (a field under
+    `jax.jvp` or `jax.grad` is one while `n_steps` is not)."""
+
+    def cut(a):
+        return jnp.asarray(index(np.asarray(a))) if is_concrete(a) else index(a)
+
+    return cut
