@@ -15,6 +15,7 @@ from ._validation import (
     check_choice,
     check_count,
     check_int,
+    check_nonnegative,
     check_number,
     check_open_interval,
     check_positive,
@@ -129,11 +130,16 @@ class PopulationParams(eqx.Module):
         hidden_coeff: C: each hidden loop ~ U(0, C·Lc/N).
         min_initial_length: nm; L0 = Lc - sum(loops) must exceed it, else the
             polymer is redrawn.
+        alpha0_spread: σ of ln α0 across polymers: each polymer's sacrificial bonds
+            break at α0·exp(σ z), z ~ N(0, 1) (barrier heterogeneity, Raible &
+            Reimann, EPL 2006; MODEL.md, "Rate heterogeneity"); 0: every polymer α0.
+        alpha_end_spread: σ of ln α_e across polymers, likewise for the end bonds.
+            Both static (a program is compiled per value; no derivative).
 
     Raises:
         ValueError: a length, `density` or `hidden_coeff` is not finite and positive,
-            `n_bonds` is negative, `lc_min` exceeds `lc_max`, or `min_initial_length`
-            is not below `lc_min`.
+            `n_bonds` is negative, `lc_min` exceeds `lc_max`, `min_initial_length`
+            is not below `lc_min`, or a spread is negative or not finite.
         TypeError: a field is not a number (`n_bonds`: not an integer).
     """
 
@@ -143,9 +149,23 @@ class PopulationParams(eqx.Module):
     lc_max: float = 225.0  # contour length upper bound, nm
     hidden_coeff: float = 1.0  # C: each hidden loop ~ U(0, C·Lc/N)
     min_initial_length: float = 1.0  # L0 must exceed this (nm), else redraw
+    # σ of ln α0 and of ln α_e across polymers (log-normal, median the PolymerParams').
+    # Static: whether the polymers carry rate factors at all is decided when a program
+    # is traced (without a spread it is the program of a population without them)
+    alpha0_spread: float = eqx.field(default=0.0, static=True, metadata={"omit_at_default": True})
+    alpha_end_spread: float = eqx.field(
+        default=0.0, static=True, metadata={"omit_at_default": True}
+    )
 
     def __check_init__(self):
         check_positive("PopulationParams", "density", self.density)
+        for name in ("alpha0_spread", "alpha_end_spread"):
+            check_nonnegative("PopulationParams", name, getattr(self, name))
+            if not isinstance(getattr(self, name), int | float):  # static: a plain number
+                raise TypeError(
+                    f"PopulationParams.{name} must be a number (static), "
+                    f"got {show(getattr(self, name))}"
+                )
         check_count("PopulationParams", "n_bonds", self.n_bonds)
         check_int("PopulationParams", "n_bonds", self.n_bonds, 0)
         check_positive("PopulationParams", "lc_min", self.lc_min)

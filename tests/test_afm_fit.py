@@ -201,6 +201,58 @@ def test_bundle_master_equation_matches_stochastic_pull():
     assert mean.max() > 1e4  # a real signal: several hundred polymers at ~100 pN
 
 
+def test_bundle_master_equation_takes_each_polymers_own_rates():
+    """A population with rate factors: each polymer's state probabilities are those of
+    the polymer alone with α0 and α_e times its factors."""
+    from sbhl_jax.afm.bundle import bundle_state_probabilities
+
+    base = sb.sample_population(jax.random.PRNGKey(1), 2, 1)
+    factors = ((0.5, 2.0), (4.0, 0.25))
+    het = sb.Population(
+        base.contour_length,
+        base.hidden_lengths,
+        alpha0_scale=[c0 for c0, _ in factors],
+        alpha_end_scale=[ce for _, ce in factors],
+    )
+    x = np.linspace(1.0, 150.0, 40)
+    p = bundle_state_probabilities(het, TRUE, 1000.0, x)
+    for i, (c0, ce) in enumerate(factors):
+        own = sb.PolymerParams(
+            formation=False, alpha0=TRUE.alpha0 * c0, alpha_end=TRUE.alpha_end * ce
+        )
+        one = jax.tree.map(lambda a, i=i: a[i : i + 1], base)
+        np.testing.assert_allclose(
+            p[i], bundle_state_probabilities(one, own, 1000.0, x)[0], rtol=1e-9, atol=1e-12
+        )
+    assert not np.allclose(p[0], p[1], atol=1e-3)  # the factors matter
+
+
+@pytest.mark.fit_scale
+def test_heterogeneous_bundle_master_equation_matches_stochastic_pull():
+    """Rate factors per polymer: the master equation's mean force with each polymer's
+    own rates = the mean of 400 stochastic polymers carrying the same factors."""
+    base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
+    s0, se = jnp.array([0.3, 1.0, 3.0, 10.0]), jnp.array([2.0, 0.5, 1.0, 0.2])
+    rep = 100
+    pop = sb.Population(
+        jnp.repeat(base.contour_length, rep),
+        jnp.repeat(base.hidden_lengths, rep, axis=0),
+        alpha0_scale=jnp.repeat(s0, rep),
+        alpha_end_scale=jnp.repeat(se, rep),
+    )
+    het = sb.Population(
+        base.contour_length, base.hidden_lengths, alpha0_scale=s0, alpha_end_scale=se
+    )
+    res = sb.pull(pop, TRUE, 1000.0, 300.0, thresholds="stochastic", key=jax.random.PRNGKey(7))
+    x = np.linspace(1.0, float(res.extension[-1]), 200)
+    f_pull = np.interp(x, np.asarray(res.extension), np.asarray(res.force))
+    mean, var = sb.afm.bundle_mean_force(het, TRUE, 1000.0, x)
+    mean, sd = rep * np.asarray(mean), np.sqrt(rep * np.asarray(var))
+    z = (f_pull - mean) / (sd + 1e-9 * mean.max())
+    assert np.max(np.abs(z)) < 5.0
+    assert mean.max() > 1e4
+
+
 @pytest.mark.fit_scale
 def test_synthetic_recovery_reduced():
     """10 curves at 3 speeds, start 2x off: each error within 3σ of

@@ -155,3 +155,30 @@ def test_exact_crack_jumps_from_detachment_times():
     assert exact_crack_jumps(np.array([np.nan, 0.1]), 20.0)[0].size == 0
 
 
+
+
+@pytest.mark.slow
+def test_chain_tables_keep_each_polymers_rate_factors():
+    """With spreads of α0 and α_e, the column layout moves each polymer's factors with
+    it: the tables hold the population's (Lc, factor on α0, factor on α_e) triples."""
+    from sbhl_jax.chain.config import sample_chain_population
+    from sbhl_jax.chain.layout import chain_tables
+
+    cfg = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=4, length=80.0),
+        population=sb.PopulationParams(
+            density=2.0, n_bonds=2, alpha0_spread=0.5, alpha_end_spread=0.3
+        ),
+    ).resolved()
+    key = jax.random.PRNGKey(2)
+    pop = sample_chain_population(jax.random.split(key)[0], cfg)  # chain_tables' own draw
+    tables = chain_tables(key, cfg)
+
+    def triples(lc, s0, se, exists):
+        keep = np.asarray(exists).ravel()
+        cols = (np.asarray(a).ravel()[keep] for a in (lc, s0, se))
+        return sorted(zip(*cols, strict=True))
+
+    want = triples(pop.contour_length, pop.alpha0_scale, pop.alpha_end_scale, pop.exists)
+    got = triples(tables.contour_length, tables.alpha0_scale, tables.alpha_end_scale, tables.exists)
+    assert len(want) == 4 * 40 and got == want

@@ -103,3 +103,52 @@ def test_sample_population_bad_counts():
         sb.sample_population(key, 20, sb.PopulationParams())
     with pytest.raises(TypeError, match="params must be a PopulationParams, got 3"):
         sb.sample_population(key, 20, 4, 3)
+
+
+def test_rate_spreads_draw_log_normal_factors_and_change_no_polymer():
+    """PopulationParams' spreads give each polymer factors exp(σ z) on α0 and α_e, from
+    a key stream of their own: the same contour lengths and loops as without them, the
+    same first polymers whatever the padding; no spread, no factors."""
+    key = jax.random.PRNGKey(3)
+    n = 2000
+    plain = sb.sample_population(key, n, 3)
+    assert plain.alpha0_scale is None and plain.alpha_end_scale is None
+    spreads = sb.PopulationParams(alpha0_spread=0.5, alpha_end_spread=0.2)
+    pop = sb.sample_population(key, n, 3, spreads)
+    np.testing.assert_array_equal(pop.contour_length, plain.contour_length)
+    np.testing.assert_array_equal(pop.hidden_lengths, plain.hidden_lengths)
+    z0 = np.log(np.asarray(pop.alpha0_scale)) / 0.5
+    ze = np.log(np.asarray(pop.alpha_end_scale)) / 0.2
+    for z in (z0, ze):  # N(0, 1)
+        assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert abs(np.corrcoef(z0, ze)[0, 1]) < 4 / np.sqrt(n)  # independent draws
+    padded = sb.sample_population(key, n, 3, spreads, max_polymers=n + 48)
+    np.testing.assert_array_equal(padded.alpha0_scale[:n], pop.alpha0_scale)
+
+
+@pytest.mark.parametrize("field", ["alpha0_spread", "alpha_end_spread"])
+@pytest.mark.parametrize("value", [-0.1, float("nan"), float("inf")])
+def test_a_rate_spread_must_be_finite_and_not_negative(field, value):
+    with pytest.raises(ValueError, match=f"PopulationParams.{field} must be finite and >= 0"):
+        sb.PopulationParams(**{field: value})
+
+
+def test_a_rate_spread_is_a_plain_number():
+    # static (it decides whether the polymers carry rate factors): an array is refused
+    # (equinox warns of the array as it sets the field, before the check refuses it)
+    with (
+        pytest.warns(UserWarning, match="set as static"),
+        pytest.raises(TypeError, match="PopulationParams.alpha0_spread must be a number"),
+    ):
+        sb.PopulationParams(alpha0_spread=np.array(0.5))
+
+
+def test_rate_factors_of_a_population_are_checked():
+    lc, h = [100.0, 120.0], [[10.0], [10.0]]
+    with pytest.raises(ValueError, match="Population.alpha0_scale must be finite and > 0"):
+        sb.Population(lc, h, alpha0_scale=[1.0, 0.0])
+    with pytest.raises(ValueError, match="alpha_end_scale must be a scalar or of the shape"):
+        sb.Population(lc, h, alpha_end_scale=[1.0, 1.0, 1.0])
+    pop = sb.Population(lc, h, alpha0_scale=2.0)  # a scalar: the same for every polymer
+    np.testing.assert_array_equal(pop.alpha0_scale, [2.0, 2.0])
+    assert pop.alpha_end_scale is None

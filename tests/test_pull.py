@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import tree_allclose
 from scipy import integrate, optimize
 
 import sbhl_jax as sb
@@ -126,6 +127,39 @@ def test_populations_padded_to_the_same_slots_share_one_program(params):
     assert _pull_jit._cache_size() == compiled
     assert few.events.time.shape == (5, 4) and many.events.force.shape == (30, 4)
     assert np.isfinite(few.events.time[:, -1]).all() and np.isfinite(many.events.time[:, -1]).all()
+
+
+def with_rates(pop, alpha0_scale, alpha_end_scale):
+    """`pop` with the given factors on each polymer's α0 and α_e."""
+    return sb.Population(
+        pop.contour_length, pop.hidden_lengths, pop.n_bonds, pop.exists,
+        alpha0_scale=alpha0_scale, alpha_end_scale=alpha_end_scale,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_rate_factors_are_each_polymers_own_alpha(params):
+    """A factor on every polymer's α0 and α_e pulls as α0 and α_e times it do; factors
+    per polymer follow their polymers through the pull's longest-first sort (a reversed
+    population gives the reversed log, bit for bit); a polymer whose sacrificial bonds
+    break faster releases its first loop at a lower force."""
+    pop = sb.sample_population(jax.random.PRNGKey(4), 30, 3)
+    same = sb.pull(with_rates(pop, 7.0, 0.2), params, 1e3, 350.0)
+    scaled = eqx.tree_at(
+        lambda p: (p.alpha0, p.alpha_end), params, (params.alpha0 * 7.0, params.alpha_end * 0.2)
+    )
+    tree_allclose(same, sb.pull(pop, scaled, 1e3, 350.0))
+
+    s0, se = jnp.exp(jnp.linspace(-2.0, 2.0, 30)), jnp.exp(jnp.linspace(1.0, -1.0, 30))
+    het = sb.pull(with_rates(pop, s0, se), params, 1e3, 350.0)
+    backwards = jax.tree.map(lambda a: a[::-1], pop)
+    rev = sb.pull(with_rates(backwards, s0[::-1], se[::-1]), params, 1e3, 350.0)
+    tree_allclose(het.events, jax.tree.map(lambda a: a[::-1], rev.events))
+    assert not np.allclose(het.events.force, same.events.force, equal_nan=True)
+
+    one = jax.tree.map(lambda a: jnp.repeat(a[:1], 3, axis=0), pop)  # three copies
+    first = sb.pull(with_rates(one, [0.1, 1.0, 10.0], 1.0), params, 1e3, 350.0).events.force
+    assert first[0, 0] > first[1, 0] > first[2, 0]
 
 
 @pytest.mark.slow

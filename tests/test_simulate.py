@@ -369,3 +369,18 @@ def test_a_stopped_run_ends_its_progress_line(capsys):
         run_phases([phase], 0, progress=True)
     err = capsys.readouterr().err
     assert err.startswith("compiling (first chunk) ...") and err.endswith("\n")
+
+
+@pytest.mark.slow
+def test_rate_heterogeneity_reaches_a_chain_run():
+    """Spreads of α0 and α_e across the polymers (`PopulationParams`) change the run and
+    leave it deterministic: the same key, the same numbers."""
+    base = small_config()
+    spread = dataclasses.replace(base.population, alpha0_spread=1.0, alpha_end_spread=1.0)
+    het = dataclasses.replace(base, population=spread)
+    key = jax.random.PRNGKey(0)
+    a = sb.simulate(het, key)
+    assert sb.RESULTS(int(a.result)) == sb.RESULTS.successful
+    assert_identical(a, sb.simulate(het, key, chunk_size=97))
+    plain = sb.simulate(base, key)
+    assert not np.array_equal(a.block_detach_time, plain.block_detach_time, equal_nan=True)

@@ -19,6 +19,7 @@ implicit solver with a singular Jacobian.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -76,12 +77,24 @@ def _one_polymer(la_table, n_bonds, exists, params, speed, times, rtol, atol):
 def bundle_state_probabilities(
     population: Population, params: PolymerParams, speed, extension, *, rtol=1e-8, atol=1e-10
 ):
-    """p[P, T, N+1]: probability that polymer m is attached with k loops released at each extension."""
+    """p[P, T, N+1]: probability that polymer m is attached with k loops released at each
+    extension; each polymer with its own α0 and α_e where the population has rate factors."""
     extension = jnp.asarray(extension, dtype=float)
     times = extension / speed
     table = population.available_length_table()
-    solve = jax.vmap(_one_polymer, in_axes=(0, 0, 0, None, None, None, None, None))
-    return solve(table, population.n_bonds, population.exists, params, speed, times, rtol, atol)
+    s0, se = population.alpha0_scale, population.alpha_end_scale
+    if s0 is None and se is None:
+        solve = jax.vmap(_one_polymer, in_axes=(0, 0, 0, None, None, None, None, None))
+        return solve(table, population.n_bonds, population.exists, params, speed, times, rtol, atol)
+
+    def one(table, n_bonds, exists, alpha0, alpha_end):
+        own = eqx.tree_at(lambda p: (p.alpha0, p.alpha_end), params, (alpha0, alpha_end))
+        return _one_polymer(table, n_bonds, exists, own, speed, times, rtol, atol)
+
+    shape = population.contour_length.shape
+    alpha0 = params.alpha0 * (jnp.ones(shape) if s0 is None else s0)
+    alpha_end = params.alpha_end * (jnp.ones(shape) if se is None else se)
+    return jax.vmap(one)(table, population.n_bonds, population.exists, alpha0, alpha_end)
 
 
 def bundle_mean_force(

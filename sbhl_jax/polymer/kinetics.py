@@ -168,6 +168,9 @@ class BondTables(eqx.Module):
         theta_s: [M, N] thresholds θ_s of the successive sacrificial events
             (1, or Exp(1) draws).
         theta_e: [M] end-bond threshold θ_e.
+        alpha0_scale: [M] each slot's factor on α0 (1 for padding), or None: every
+            slot α0 (`Population.alpha0_scale`).
+        alpha_end_scale: [M] each slot's factor on α_e, or None.
         shape: Static: the population shape [..., P] before flattening.
         block_size: Static: slots per event block (at most 32).
         max_event_blocks: Static: most event blocks (and events) applied per step,
@@ -183,6 +186,8 @@ class BondTables(eqx.Module):
     shape: tuple = eqx.field(static=True)  # population shape [..., P] before flattening
     block_size: int = eqx.field(static=True)
     max_event_blocks: int = eqx.field(static=True)
+    alpha0_scale: jax.Array | None = None  # [M] factor on α0 per slot; None: 1
+    alpha_end_scale: jax.Array | None = None  # [M] factor on α_e per slot; None: 1
 
     @property
     def n_slots(self) -> int:
@@ -330,6 +335,10 @@ def make_tables(
         th_s = flat(jax.random.exponential(k_s, shape + (n_bonds_max,)), 1.0)
         th_e = flat(jax.random.exponential(k_e, shape), 1.0)
     n_blocks = m_pad // block_size
+
+    def scale(a):
+        return None if a is None else flat(jnp.broadcast_to(a, shape), 1.0)
+
     return BondTables(
         contour_length=lc,
         hidden_lengths=h,
@@ -340,7 +349,21 @@ def make_tables(
         shape=shape,
         block_size=block_size,
         max_event_blocks=min(max_event_blocks, n_blocks),
+        alpha0_scale=scale(population.alpha0_scale),
+        alpha_end_scale=scale(population.alpha_end_scale),
     )
+
+
+def slot_params(params: PolymerParams, tables: BondTables, index) -> PolymerParams:
+    """`params` with the α0 and α_e of the slots at `index` (a slice or an index array):
+    arrays of the slots' own rates where the tables carry rate factors, `params` itself
+    (the same traced program) where they carry none."""
+    s0, se = tables.alpha0_scale, tables.alpha_end_scale
+    if s0 is None and se is None:
+        return params
+    alpha0 = params.alpha0 if s0 is None else params.alpha0 * s0[index]
+    alpha_end = params.alpha_end if se is None else params.alpha_end * se[index]
+    return eqx.tree_at(lambda p: (p.alpha0, p.alpha_end), params, (alpha0, alpha_end))
 
 
 def _gather_last(table, index):
@@ -383,6 +406,7 @@ def init_bonds(
         ValueError: `precision` is neither "float64" nor "mixed".
     """
     kernel = rate_dtype(precision)
+    params = slot_params(params, tables, slice(None))
     lc = tables.contour_length
     la = lc - jnp.sum(tables.hidden_lengths, axis=-1)
     n_intact = tables.n_bonds
@@ -624,6 +648,7 @@ def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams):
     m = x.shape[0]
     la, nb, att = state.available_length[:m], state.n_intact[:m], state.attached[:m]
     lc = tables.contour_length[:m]
+    params = slot_params(params, tables, slice(0, m))
 
     def rates(x):
         f = jnp.where(att, wlc_force(x, la.astype(x.dtype), params), 0.0)
@@ -691,6 +716,8 @@ def _apply_events(
 
     def take(a):
         return jnp.take(a, jnp.minimum(slot, m - 1), axis=0)
+
+    params = slot_params(params, tables, jnp.minimum(slot, m - 1))  # the event slots' rates
 
     e_la, e_nb, e_att = take(state.available_length), take(state.n_intact), take(state.attached)
     e_lc, e_x, e_x0, e_f1 = take(lc), take(x), take(x0), take(dense.force)
@@ -856,7 +883,9 @@ def trial_step(
         else jnp.broadcast_to(jnp.asarray(extension_start, dtype), shape)
     )
     active = state.attached & jnp.broadcast_to(loading, shape)
-    dense = _advance(state, tables, x, active, dt, force, lc, params, kernel)
+    dense = _advance(
+        state, tables, x, active, dt, force, lc, slot_params(params, tables, slice(0, m)), kernel
+    )
     found = event_slots(dense.event, c, budget)
     jump = None if extension_jump is None else jnp.broadcast_to(extension_jump, shape)
     ev = _apply_events(

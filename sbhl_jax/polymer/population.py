@@ -29,18 +29,24 @@ class Population(eqx.Module):
             as N_max = 1).
         n_bonds: Intact sacrificial bonds at the start, scalar or [P]; None: N_max.
         exists: Bool, scalar or [P], False for padding slots; None: all True.
+        alpha0_scale: [P] (or scalar), each polymer's factor on α0: its sacrificial
+            bonds break at α0 · alpha0_scale (rate heterogeneity); None: 1 for all.
+        alpha_end_scale: [P] (or scalar), likewise on the end bond's α_e.
 
     Attributes:
         contour_length: [P] nm, Lc.
         hidden_lengths: [P, N_max] nm, loop lengths in release order.
         n_bonds: [P] int, intact sacrificial bonds at the start (<= N_max).
         exists: [P] bool, False for padding slots.
+        alpha0_scale: [P] factor on α0 per polymer, or None (every polymer α0).
+        alpha_end_scale: [P] factor on α_e per polymer, or None.
 
     Raises:
         ValueError: `hidden_lengths` does not match `contour_length`'s shape, or
             (for concrete values) a contour length of an existing slot is not
             positive, a loop is negative or not finite, `n_bonds` exceeds N_max,
-            or an existing polymer's L0 = Lc - sum(loops) is not positive.
+            an existing polymer's L0 = Lc - sum(loops) is not positive, or a rate
+            scale is not finite and positive.
         TypeError: `n_bonds` is not a number.
     """
 
@@ -48,8 +54,20 @@ class Population(eqx.Module):
     hidden_lengths: jax.Array  # [P, N_max] nm, loop lengths in release order
     n_bonds: jax.Array  # [P] int, intact sacrificial bonds at the start (<= N_max)
     exists: jax.Array  # [P] bool, False for padding slots
+    # [P] factors on α0 and α_e of each polymer (rate heterogeneity); None: 1 for all,
+    # and the compiled programs are those of a population without them
+    alpha0_scale: jax.Array | None
+    alpha_end_scale: jax.Array | None
 
-    def __init__(self, contour_length, hidden_lengths, n_bonds=None, exists=None):
+    def __init__(
+        self,
+        contour_length,
+        hidden_lengths,
+        n_bonds=None,
+        exists=None,
+        alpha0_scale=None,
+        alpha_end_scale=None,
+    ):
         lc = jnp.asarray(contour_length, dtype=float)
         h = jnp.asarray(hidden_lengths, dtype=float)
         if h.ndim == lc.ndim:  # [P] given for N = 1: promote
@@ -76,6 +94,8 @@ class Population(eqx.Module):
         self.hidden_lengths = h
         self.n_bonds = nb
         self.exists = ex
+        self.alpha0_scale = _rate_scale("alpha0_scale", alpha0_scale, lc.shape)
+        self.alpha_end_scale = _rate_scale("alpha_end_scale", alpha_end_scale, lc.shape)
 
     @property
     def n_polymers(self) -> int:
@@ -96,6 +116,23 @@ class Population(eqx.Module):
         cum = jnp.cumsum(self.hidden_lengths, axis=-1)
         zero = jnp.zeros_like(self.contour_length)[..., None]
         return self.initial_length[..., None] + jnp.concatenate([zero, cum], axis=-1)
+
+
+def _rate_scale(name, value, shape):
+    """A per-polymer rate factor as a float array of `shape` (None stays None)."""
+    if value is None:
+        return None
+    a = jnp.asarray(value, dtype=float)
+    try:
+        a = jnp.broadcast_to(a, shape)
+    except ValueError:
+        raise ValueError(
+            f"Population.{name} must be a scalar or of the shape of contour_length "
+            f"{shape}, got {a.shape}"
+        ) from None
+    if is_concrete(a):
+        check_positive("Population", name, np.asarray(a))
+    return a
 
 
 def _check_population_values(lc, h, nb, ex):
@@ -226,4 +263,28 @@ def _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redra
         hidden_lengths=h,
         n_bonds=jnp.full((max_polymers,), n_bonds, dtype=jnp.int32),
         exists=exists,
+        **_rate_scales(slot_keys, params),
     )
+
+
+#: `fold_in` data of a slot's rate-factor draws (its polymer's draws take 0..max_redraws),
+#: so that a spread changes no contour length or loop.
+RATE_STREAMS = {"alpha0_scale": 2**30, "alpha_end_scale": 2**30 + 1}
+
+
+def _rate_scales(slot_keys, params: PopulationParams) -> dict:
+    """Each slot's factors exp(σ z), z ~ N(0, 1), on α0 and α_e (`PopulationParams.
+    alpha0_spread`, `alpha_end_spread`, static); None for a spread of 0, so that a
+    population without heterogeneity runs the programs it always did."""
+    out = {}
+    for name, spread in (
+        ("alpha0_scale", params.alpha0_spread),
+        ("alpha_end_scale", params.alpha_end_spread),
+    ):
+        if float(spread) == 0.0:
+            out[name] = None
+            continue
+        stream = RATE_STREAMS[name]
+        z = jax.vmap(lambda k, s=stream: jax.random.normal(jax.random.fold_in(k, s)))(slot_keys)
+        out[name] = jnp.exp(spread * z)
+    return out

@@ -169,7 +169,8 @@ def _longest_first(tables: BondTables):
     order = jnp.argsort(key, stable=True)
 
     def fields(t):
-        return t.contour_length, t.hidden_lengths, t.n_bonds, t.exists, t.theta_s, t.theta_e
+        rates = tuple(a for a in (t.alpha0_scale, t.alpha_end_scale) if a is not None)
+        return t.contour_length, t.hidden_lengths, t.n_bonds, t.exists, t.theta_s, t.theta_e, *rates
 
     return eqx.tree_at(fields, tables, tuple(a[order] for a in fields(tables))), jnp.argsort(order)
 
