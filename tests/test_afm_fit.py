@@ -183,13 +183,22 @@ def test_rupture_nll_is_the_first_passage_density():
 
 
 @pytest.mark.fit_scale
-def test_bundle_master_equation_matches_stochastic_pull():
-    """Diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers."""
+@pytest.mark.parametrize(
+    "alpha0_scale, alpha_end_scale",
+    [(None, None), ((0.3, 1.0, 3.0, 10.0), (2.0, 0.5, 1.0, 0.2))],
+    ids=["shared rates", "rates per polymer"],
+)
+def test_bundle_master_equation_matches_stochastic_pull(alpha0_scale, alpha_end_scale):
+    """Diffrax mean force of Eqs. (A1.5-A1.6) = mean of 400 stochastic polymers; with
+    rate factors per polymer, the master equation's, each polymer with its own rates,
+    = the mean of stochastic polymers carrying the same factors."""
     base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
+    base = sb.Population(
+        base.contour_length, base.hidden_lengths, alpha0_scale=alpha0_scale,
+        alpha_end_scale=alpha_end_scale,
+    )  # fmt: skip
     rep = 100
-    pop = sb.Population(
-        jnp.repeat(base.contour_length, rep), jnp.repeat(base.hidden_lengths, rep, axis=0)
-    )
+    pop = jax.tree.map(lambda a: jnp.repeat(a, rep, axis=0), base)
     res = sb.pull(pop, TRUE, 1000.0, 300.0, thresholds="stochastic", key=jax.random.PRNGKey(7))
     x = np.linspace(1.0, float(res.extension[-1]), 200)
     f_pull = np.interp(x, np.asarray(res.extension), np.asarray(res.force))
@@ -225,32 +234,6 @@ def test_bundle_master_equation_takes_each_polymers_own_rates():
             p[i], bundle_state_probabilities(one, own, 1000.0, x)[0], rtol=1e-9, atol=1e-12
         )
     assert not np.allclose(p[0], p[1], atol=1e-3)  # the factors matter
-
-
-@pytest.mark.fit_scale
-def test_heterogeneous_bundle_master_equation_matches_stochastic_pull():
-    """Rate factors per polymer: the master equation's mean force with each polymer's
-    own rates = the mean of 400 stochastic polymers carrying the same factors."""
-    base = sb.sample_population(jax.random.PRNGKey(1), 4, 2)
-    s0, se = jnp.array([0.3, 1.0, 3.0, 10.0]), jnp.array([2.0, 0.5, 1.0, 0.2])
-    rep = 100
-    pop = sb.Population(
-        jnp.repeat(base.contour_length, rep),
-        jnp.repeat(base.hidden_lengths, rep, axis=0),
-        alpha0_scale=jnp.repeat(s0, rep),
-        alpha_end_scale=jnp.repeat(se, rep),
-    )
-    het = sb.Population(
-        base.contour_length, base.hidden_lengths, alpha0_scale=s0, alpha_end_scale=se
-    )
-    res = sb.pull(pop, TRUE, 1000.0, 300.0, thresholds="stochastic", key=jax.random.PRNGKey(7))
-    x = np.linspace(1.0, float(res.extension[-1]), 200)
-    f_pull = np.interp(x, np.asarray(res.extension), np.asarray(res.force))
-    mean, var = sb.afm.bundle_mean_force(het, TRUE, 1000.0, x)
-    mean, sd = rep * np.asarray(mean), np.sqrt(rep * np.asarray(var))
-    z = (f_pull - mean) / (sd + 1e-9 * mean.max())
-    assert np.max(np.abs(z)) < 5.0
-    assert mean.max() > 1e4
 
 
 @pytest.mark.fit_scale

@@ -336,8 +336,8 @@ def make_tables(
         th_e = flat(jax.random.exponential(k_e, shape), 1.0)
     n_blocks = m_pad // block_size
 
-    def scale(a):
-        return None if a is None else flat(jnp.broadcast_to(a, shape), 1.0)
+    def scale(a):  # a Population's factors have its shape already
+        return None if a is None else flat(a, 1.0)
 
     return BondTables(
         contour_length=lc,
