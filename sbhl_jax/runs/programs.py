@@ -40,13 +40,23 @@ def strong_types(state):
     return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), state)
 
 
-def _setup(key, config):
+#: XLA's options for the programs a run calls once (its setup, the dynamic phase's start):
+#: LLVM at -O1 instead of XLA's default -O2. The setup's population sampling (vmapped
+#: redraw loops of threefry hashes) compiles in a third of the CPU time at -O1 (2.2 s
+#: instead of 4.5 s of wall time at paper scale), and the program runs in milliseconds;
+#: the numbers are the same bit for bit (no fast-math either way: the level changes how
+#: LLVM optimises the code, not what it computes). The step programs keep -O2: they are
+#: the run's time.
+ONCE = {"xla_backend_optimization_level": 1}
+
+
+def first_state(key, config):
     """(tables, first quasistatic state) of the run of `config` drawn with `key`."""
     tables = chain_tables(key, config)
     return tables, strong_types(quasistatic.init_state(tables, config))
 
 
-setup = jax.jit(_setup)
+setup = jax.jit(first_state, compiler_options=ONCE)
 
 
 #: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`.
@@ -57,7 +67,7 @@ quasistatic_chunk = jax.jit(quasistatic.run_chunk, static_argnames=("level",))
 dynamic_chunk = jax.jit(dynamic.run_chunk)
 
 
-def _start_dynamic(state, tables, config):
+def dynamic_first_state(state, tables, config):
     """The dynamic phase's start, for every run that switched (or all, in mode "dynamic");
     the others get t_end = t_switch, a phase of no steps."""
     dyn = dynamic.init_from_quasistatic(state, tables, config)
@@ -73,15 +83,15 @@ def _start_dynamic(state, tables, config):
     return strong_types(dyn)
 
 
-start_dynamic = jax.jit(_start_dynamic)
+start_dynamic = jax.jit(dynamic_first_state, compiler_options=ONCE)
 
 #: dynamic_running(dyn): which runs of a dynamic state (or batch) are still stepping
 dynamic_running = jax.jit(lambda dyn: dynamic.running(dyn, None))
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",))
+@functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
 def batch_setup(keys, config, config_axis):
-    return jax.vmap(setup, in_axes=(0, config_axis))(keys, config)
+    return jax.vmap(first_state, in_axes=(0, config_axis))(keys, config)
 
 
 @functools.partial(jax.jit, static_argnames=("config_axis",))
@@ -101,9 +111,9 @@ def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
     return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",))
+@functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
 def batch_start_dynamic(state, tables, config, config_axis):
-    return jax.vmap(_start_dynamic, in_axes=(0, 0, config_axis))(state, tables, config)
+    return jax.vmap(dynamic_first_state, in_axes=(0, 0, config_axis))(state, tables, config)
 
 
 def shared_config_programs(config, n_trials):
@@ -121,10 +131,10 @@ def shared_config_programs(config, n_trials):
         jax.vmap(lambda s, t, n: dynamic.run_chunk(s, t, config, n), in_axes=(0, 0, None))
     )
     return (
-        jax.jit(jax.vmap(lambda k: _setup(k, config))),
+        jax.jit(jax.vmap(lambda k: first_state(k, config)), compiler_options=ONCE),
         lambda s, t: qs_chunk(s, t, n_trials),
         lambda s, t: dyn_chunk(s, t, n_trials),
-        jax.jit(jax.vmap(lambda s, t: _start_dynamic(s, t, config))),
+        jax.jit(jax.vmap(lambda s, t: dynamic_first_state(s, t, config)), compiler_options=ONCE),
     )
 
 

@@ -250,16 +250,16 @@ def _program(kind: str, state, tables, config, n_trials, level):
         return quasistatic.run_chunk(state, tables, config, n_trials, level, boundaries=True)
     if kind == "dynamic":
         return dynamic.run_chunk(state, tables, config, n_trials, boundaries=True)
-    return programs.start_dynamic(state, tables, config)
+    return programs.dynamic_first_state(state, tables, config)
 
 
-@functools.partial(jax.jit, static_argnames=("paths",))
+@functools.partial(jax.jit, static_argnames=("paths",), compiler_options=programs.ONCE)
 def _setup_tangents(key, config, values, basis, paths):
     """((tables, state), their float leaves' tangents [k, ...]): the run's first state."""
     out_spec = []
 
     def f(v):
-        floats, others, spec = _split(programs.setup(key, with_values(config, paths, v)))
+        floats, others, spec = _split(programs.first_state(key, with_values(config, paths, v)))
         out_spec.append(spec)
         return floats, others
 
