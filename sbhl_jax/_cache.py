@@ -29,7 +29,7 @@ def cache_off() -> bool:
 
 def enable_compilation_cache(path=None) -> pathlib.Path | None:
     """Turn on JAX's persistent compilation cache in `path` (None: `default_cache_dir()`),
-    for programs that take over 0.5 s to compile. `SBHL_CACHE_DIR=off` disables it.
+    for programs that take over 0.1 s to compile. `SBHL_CACHE_DIR=off` disables it.
     Returns the folder used (None: off, or a folder that cannot be made)."""
     import jax
 
@@ -41,8 +41,9 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
     except OSError:
         return None  # a read-only home: run without the cache rather than fail
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    # the chain programs take seconds to compile; tiny helpers are not worth a file
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # the chain programs take seconds to compile, the run's first state and its result
+    # 0.2-0.3 s each (loaded from the cache, about 0.01 s); below 0.1 s a file does not pay
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     return folder
 
 

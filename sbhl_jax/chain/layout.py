@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ..params import SolverParams
 from ..polymer.kinetics import BondState, BondTables, make_tables
 from ..polymer.population import Population
 from .config import ChainConfig, sample_chain_population
@@ -52,6 +53,21 @@ def chain_tables(key, config: ChainConfig) -> BondTables:
         k_theta if config.thresholds == "stochastic" else None,
         block_size=event_block_size(config.fibril.n_blocks),
         max_event_blocks=config.solver.max_event_blocks,
+    )
+
+
+def tables_config(config: ChainConfig) -> ChainConfig:
+    """What `chain_tables` reads of `config` (a resolved one): its fibril, population,
+    threshold mode, block width and event-row budget, every other field at its default.
+    A program drawing the tables from it is shared by the configs that differ elsewhere
+    (the solver's, the loading's, the dynamic phase's static choices)."""
+    return ChainConfig(
+        fibril=config.fibril,
+        population=config.population,
+        thresholds=config.thresholds,
+        max_polymers_per_block=config.slots_per_block,
+        solver=SolverParams(max_event_blocks=config.solver.max_event_blocks),
+        output_rows=2,
     )
 
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from ..chain import dynamic, quasistatic
-from ..chain.layout import chain_tables
+from ..chain.layout import chain_tables, tables_config
 from ..outcome import RESULTS
 from . import host
 
@@ -56,7 +56,22 @@ def first_state(key, config):
     return tables, strong_types(quasistatic.init_state(tables, config))
 
 
-setup = jax.jit(first_state, compiler_options=ONCE)
+#: draw_tables(key, tables_config(config)): the bond tables, compiled once for every config
+#: of the same fibril, population and slots (most of the setup's compile time is the draw).
+draw_tables = jax.jit(chain_tables, compiler_options=ONCE)
+
+#: initial_state(tables, config): the first quasistatic state.
+initial_state = jax.jit(
+    lambda tables, config: strong_types(quasistatic.init_state(tables, config)),
+    compiler_options=ONCE,
+)
+
+
+def setup(key, config):
+    """`first_state(key, config)` as two programs, the tables' draw shared by the configs
+    that differ only in what the draw does not read (`tables_config`)."""
+    tables = draw_tables(key, tables_config(config))
+    return tables, initial_state(tables, config)
 
 
 #: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`.
