@@ -124,6 +124,32 @@ def test_a_switching_run_goes_through_both_phases_in_order(tmp_path, capsys):
     assert_identical(res, sb.simulate(cfg, key, chunk_size=5000))
 
 
+def test_configs_differing_beyond_the_draw_share_the_tables_program():
+    """The setup draws the tables in a program of their own (`programs.draw_tables`):
+    configs that differ in the solver, the loading or the dynamic phase, static fields
+    included, draw with one compiled program, and the same key gives the same tables."""
+    base = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=4, length=80.0),
+        population=sb.PopulationParams(density=0.5, n_bonds=2),
+        loading=sb.LoadingParams(duration=0.05),
+    )
+    other = dataclasses.replace(
+        base,
+        solver=sb.SolverParams(max_trials=1234, column_levels=1),
+        loading=sb.LoadingParams(duration=0.07),  # more output rows
+        dynamic=sb.DynamicParams(mode="quasistatic"),
+    ).resolved()
+    base = base.resolved()
+    key = jax.random.PRNGKey(3)
+    tables, state = programs.setup(key, base)
+    compiled = programs.draw_tables._cache_size()
+    tables_other, state_other = programs.setup(key, other)
+    assert programs.draw_tables._cache_size() == compiled
+    tree_allclose(tables, tables_other)
+    assert state.out.time.shape != state_other.out.time.shape  # the state is the config's own
+    tree_allclose(jax.jit(programs.first_state)(key, other), (tables_other, state_other))
+
+
 @pytest.mark.slow
 def test_results_identical_for_any_chunk_size():
     cfg = small_config()
