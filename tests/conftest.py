@@ -14,10 +14,10 @@ from sbhl_jax.runs.host import add_xla_flags  # imports jax; XLA starts at its f
 #: small programs, each run for milliseconds), so it takes the CPU code generator that
 #: compiles fastest: without the fusion emitters XLA compiles these programs in about 25 %
 #: less time, and the compiled programs run up to 30 % slower at paper scale, which is why
-#: the library keeps XLA's defaults. LLVM at -O1 (the library's programs run once per run
-#: use it too, `programs.ONCE`): it compiles in less time again and computes the same
-#: numbers (no fast-math at either level). Eigen's kernels on one thread: the suite runs
-#: one worker per core (`-n 2`).
+#: the library keeps XLA's defaults. LLVM at -O1, as the library's programs run once per
+#: run (`programs.ONCE`): a chain's setup compiles in a third of the CPU time, its step
+#: program in about the same, to the same numbers (no fast-math at either level). Eigen's
+#: kernels on one thread: the suite runs one worker per core (`-n 2`).
 TEST_XLA_FLAGS = {
     "--xla_cpu_use_fusion_emitters": "false",
     "--xla_backend_optimization_level": "1",
