@@ -85,7 +85,7 @@ def main(argv=None):
     dyn = programs.start_dynamic(state, tables, cfg)
     t0 = time.perf_counter()
     # compiled ahead to time it apart; the chunks below find it compiled (`programs.py`)
-    programs.dynamic_chunk.lower(dyn, tables, cfg, n_trials=2000).compile()
+    programs.dynamic_chunk.compile(dyn, tables, cfg, n_trials=2000)
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     dynamic = Phase(

@@ -10,7 +10,8 @@ Each case starts fresh Python processes and times them end to end, median of
   default at its first entry-point call);
 - warm CLI: `sbhl simulate --preset paper --quiet` with that cache.
 The run's own time, compiled, is measured in the same processes (a second `simulate`
-call in the warm process), so each figure is also given as run + overhead.
+call), and each Python figure is given as that process's run + its overhead (median over
+the processes); the CLI's against the median run.
 """
 
 import argparse
@@ -90,13 +91,18 @@ def main(argv=None):
         print(f"warm CLI {i}: {wall:.1f} s", flush=True)
     run = statistics.median(runs)
     print(f"\nthe run, compiled: {run:.2f} s (median of {len(runs)})")
-    for name, walls, goal in (
-        ("cold first simulate", cold, "compile at most 12 s"),
-        ("warm first simulate", warm, "at most the run + 2 s"),
-        ("warm sbhl simulate --preset paper", cli, "at most the run + 3 s"),
+    # a process's own run is the baseline of its first result: on a shared machine the same
+    # compiled run takes 1.8-4.6 s from one process to the next
+    for name, walls, own, goal in (
+        ("cold first simulate", cold, runs[: len(cold)], "compile at most 12 s"),
+        ("warm first simulate", warm, runs[len(cold) :], "at most the run + 2 s"),
     ):
-        m = statistics.median(walls)
-        print(f"{name}: {m:.1f} s = run + {m - run:.1f} s ({goal})")
+        over = statistics.median(w - r for w, r in zip(walls, own, strict=True))
+        print(f"{name}: {statistics.median(walls):.1f} s = its run + {over:.1f} s ({goal})")
+    m = statistics.median(cli)
+    print(
+        f"warm sbhl simulate --preset paper: {m:.1f} s = run + {m - run:.1f} s (at most the run + 3 s)"
+    )
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import os
 import pathlib
 
 _default_checked = False
+_active: pathlib.Path | None = None  # the folder enable_compilation_cache turned on
 
 
 def default_cache_dir() -> pathlib.Path:
@@ -40,11 +41,23 @@ def enable_compilation_cache(path=None) -> pathlib.Path | None:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:
         return None  # a read-only home: run without the cache rather than fail
+    global _active
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    _active = folder
     # the chain programs take seconds to compile, the run's first state and its result
     # 0.2-0.3 s each (loaded from the cache, about 0.01 s); below 0.1 s a file does not pay
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
     return folder
+
+
+def active_folder() -> pathlib.Path | None:
+    """The folder `enable_compilation_cache` turned on, while it is JAX's cache (None: the
+    cache is off, or one the user configured is in use)."""
+    import jax
+
+    if _active is None or jax.config.jax_compilation_cache_dir != str(_active):
+        return None
+    return _active
 
 
 def use_default_cache() -> pathlib.Path | None:

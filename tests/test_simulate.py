@@ -142,9 +142,9 @@ def test_configs_differing_beyond_the_draw_share_the_tables_program():
     base = base.resolved()
     key = jax.random.PRNGKey(3)
     tables, state = programs.setup(key, base)
-    compiled = programs.draw_tables._cache_size()
+    compiled = programs.draw_tables.n_compiled()
     tables_other, state_other = programs.setup(key, other)
-    assert programs.draw_tables._cache_size() == compiled
+    assert programs.draw_tables.n_compiled() == compiled
     tree_allclose(tables, tables_other)
     assert state.out.time.shape != state_other.out.time.shape  # the state is the config's own
     tree_allclose(jax.jit(programs.first_state)(key, other), (tables_other, state_other))

@@ -28,6 +28,7 @@ from ..chain import dynamic, quasistatic
 from ..chain.layout import chain_tables, tables_config
 from ..outcome import RESULTS
 from . import host
+from .executables import Program
 
 
 def strong_types(state):
@@ -58,12 +59,15 @@ def first_state(key, config):
 
 #: draw_tables(key, tables_config(config)): the bond tables, compiled once for every config
 #: of the same fibril, population and slots (most of the setup's compile time is the draw).
-draw_tables = jax.jit(chain_tables, compiler_options=ONCE)
+draw_tables = Program("draw_tables", jax.jit(chain_tables, compiler_options=ONCE))
 
 #: initial_state(tables, config): the first quasistatic state.
-initial_state = jax.jit(
-    lambda tables, config: strong_types(quasistatic.init_state(tables, config)),
-    compiler_options=ONCE,
+initial_state = Program(
+    "initial_state",
+    jax.jit(
+        lambda tables, config: strong_types(quasistatic.init_state(tables, config)),
+        compiler_options=ONCE,
+    ),
 )
 
 
@@ -76,10 +80,14 @@ def setup(key, config):
 
 #: quasistatic_chunk(state, tables, config, n_trials=..., level=...): `quasistatic.run_chunk`.
 #: `n_trials` is traced (one program for every chunk size), `level` static.
-quasistatic_chunk = jax.jit(quasistatic.run_chunk, static_argnames=("level",))
+quasistatic_chunk = Program(
+    "quasistatic_chunk",
+    jax.jit(quasistatic.run_chunk, static_argnames=("level",)),
+    static_argnames=("level",),
+)
 
 #: dynamic_chunk(state, tables, config, n_trials=...): `dynamic.run_chunk`
-dynamic_chunk = jax.jit(dynamic.run_chunk)
+dynamic_chunk = Program("dynamic_chunk", jax.jit(dynamic.run_chunk))
 
 
 def dynamic_first_state(state, tables, config):
@@ -98,10 +106,10 @@ def dynamic_first_state(state, tables, config):
     return strong_types(dyn)
 
 
-start_dynamic = jax.jit(dynamic_first_state, compiler_options=ONCE)
+start_dynamic = Program("start_dynamic", jax.jit(dynamic_first_state, compiler_options=ONCE))
 
 #: dynamic_running(dyn): which runs of a dynamic state (or batch) are still stepping
-dynamic_running = jax.jit(lambda dyn: dynamic.running(dyn, None))
+dynamic_running = Program("dynamic_running", jax.jit(lambda dyn: dynamic.running(dyn, None)))
 
 
 @functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
@@ -178,9 +186,7 @@ def compile_levels(state, tables, config, chunk_size, executor):
     n_levels = len(quasistatic.column_levels(tables, config))
 
     def build(k):
-        return quasistatic_chunk.lower(
-            state, tables, config, n_trials=chunk_size, level=k
-        ).compile()
+        return quasistatic_chunk.compile(state, tables, config, n_trials=chunk_size, level=k)
 
     own = executor.submit(build, first)
 

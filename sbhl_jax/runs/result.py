@@ -13,6 +13,7 @@ from ..chain.dynamic import DynState
 from ..chain.equilibrium import Energy
 from ..chain.quasistatic import ENERGY_FIELDS, QSState
 from ..outcome import ENDINGS, FAILURES, RESULTS, budget_hint
+from .executables import Program
 
 
 class SimulationResult(eqx.Module):
@@ -227,7 +228,7 @@ def _result_arrays(state: QSState, config: ChainConfig, dyn: DynState | None) ->
     )
 
 
-_result_program = jax.jit(_result_arrays)
+_result_program = Program("result_arrays", jax.jit(_result_arrays))
 
 
 def _block_major(log, config: ChainConfig):
