@@ -116,3 +116,23 @@ def test_inside_a_transformation_a_program_is_its_jitted_function():
     prog = executables.Program("test_square", jax.jit(lambda x: x * x))
     assert jax.grad(lambda x: prog(x))(3.0) == 6.0
     assert prog.n_compiled() == 0
+
+
+def test_files_of_another_package_source_are_removed_once_stale(tmp_path):
+    now = executables._source_hash()[:8]
+    old = 8 * 86400  # past STALE_DAYS
+    files = {
+        "mine_old": f"quasistatic_chunk-{now}-{'a' * 40}.bin",
+        "other_old": f"quasistatic_chunk-{'0' * 8}-{'b' * 40}.bin",
+        "other_new": f"draw_tables-{'0' * 8}-{'c' * 40}.bin",
+        "tmp_old": f"draw_tables-{now}-{'d' * 40}.bin.123.456.tmp",
+    }
+    for kind, name in files.items():
+        f = tmp_path / name
+        f.write_bytes(b"x")
+        if kind.endswith("_old"):
+            t = f.stat().st_mtime - old
+            os.utime(f, (t, t))
+    executables._prune.__wrapped__(tmp_path)
+    kept = {kind for kind, name in files.items() if (tmp_path / name).exists()}
+    assert kept == {"mine_old", "other_new"}

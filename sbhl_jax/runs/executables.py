@@ -33,6 +33,7 @@ import pathlib
 import pickle
 import platform
 import threading
+import time
 
 import jax
 
@@ -159,7 +160,7 @@ class Program:
         digest = hashlib.sha256(
             repr((self.name, _source_hash(), _machine(), env, repr(tree), avals, static)).encode()
         ).hexdigest()[:40]
-        path = folder / f"{self.name}-{digest}.bin"
+        path = folder / f"{self.name}-{_source_hash()[:8]}-{digest}.bin"
         compiled = _load(path, tree)
         if compiled is None:
             _listen()
@@ -234,3 +235,25 @@ def _save(path: pathlib.Path, compiled) -> None:
         os.replace(tmp, path)
     except Exception:  # a full disk or an executable that cannot be serialised
         return
+    _prune(path.parent)
+
+
+#: files of another source (an edited or other version of the package) untouched this long
+#: are removed: no process of this install can load them
+STALE_DAYS = 7
+
+
+@functools.cache
+def _prune(folder: pathlib.Path) -> None:
+    """Remove, once per process, the store's files of other package sources not written
+    for `STALE_DAYS` (each edit of the package makes a new set of a few MB)."""
+    current = _source_hash()[:8]
+    cutoff = time.time() - STALE_DAYS * 86400
+    for f in folder.iterdir():
+        try:
+            parts = f.name.split("-")
+            stale = f.name.endswith(".tmp") or (len(parts) >= 3 and parts[-2] != current)
+            if stale and f.stat().st_mtime < cutoff:
+                f.unlink()
+        except OSError:
+            continue
