@@ -19,8 +19,9 @@ A key not in the store is compiled as before, through the persistent cache, and 
 The store is a folder `executables/` inside the library's cache folder, used when the
 cache is the library's own (`_cache.enable_compilation_cache`, the default of every entry
 point); with the cache off, or a cache the user configured for JAX, a `Program` compiles
-in memory only, as `jax.jit` does. With several local devices the store is not used (an
-executable is bound to the devices it was compiled for).
+in memory only, as `jax.jit` does. The store is used on the CPU backend with one local
+device (an executable is bound to the devices it was compiled for; on an accelerator,
+JAX's cache serves as before).
 """
 
 from __future__ import annotations
@@ -92,7 +93,10 @@ def _environment() -> str:
 def store_folder() -> pathlib.Path | None:
     """The store's folder: `executables/` in the library's active cache, or None."""
     folder = _cache.active_folder()
-    if folder is None or jax.local_device_count() != 1:
+    # CPU only: there a loaded executable is checked against the compiled one (tests);
+    # on an accelerator its runtime's kernels may need an initialisation that only
+    # lowering does (as LAPACK's on CPU, `_lapack_ready`), unverified
+    if folder is None or jax.default_backend() != "cpu" or jax.local_device_count() != 1:
         return None
     return folder / STORE
 
