@@ -107,9 +107,8 @@ class Program:
 
     `program(*args, **kwargs)` runs the executable of the arguments' signature (loaded
     from the store, or compiled and saved); `program.compile(*args, **kwargs)` returns it
-    (a `jax.stages.Compiled`, called without the static arguments); `program.lower` is
-    the jitted function's. The numbers are those of the jitted function: an executable
-    from the store is the one its compile gave.
+    (a `jax.stages.Compiled`, called without the static arguments). The numbers are those
+    of the jitted function: an executable from the store is the one its compile gave.
     """
 
     def __init__(self, name: str, jitted, static_argnames=()):
@@ -124,9 +123,6 @@ class Program:
         self._lock = threading.Lock()
         self.__doc__ = fn.__doc__
 
-    def lower(self, *args, **kwargs):
-        return self.jitted.lower(*args, **kwargs)
-
     def n_compiled(self) -> int:
         """How many signatures this process has an executable for."""
         return len(self._compiled)
@@ -139,10 +135,19 @@ class Program:
         return static, dynamic
 
     def compile(self, *args, **kwargs):
+        return self._executable(args, kwargs)[0]
+
+    def __call__(self, *args, **kwargs):
+        compiled, dynamic = self._executable(args, kwargs)
+        return compiled(*args, **dynamic)
+
+    def _executable(self, args, kwargs):
+        """(the executable of the arguments' signature, the non-static keyword arguments)."""
         static, dynamic = self._split(args, kwargs)
         leaves, tree = jax.tree.flatten((args, dynamic))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return functools.partial(self.jitted, **dict(static))  # inside a transformation
+            # inside a transformation
+            return functools.partial(self.jitted, **dict(static)), dynamic
         avals = tuple(jax.typeof(x) for x in leaves)
         env = _environment()
         key = (tree, avals, static, env)
@@ -151,16 +156,12 @@ class Program:
             compiled = self._load_or_compile(args, kwargs, tree, avals, static, env)
             with self._lock:
                 compiled = self._compiled.setdefault(key, compiled)
-        return compiled
-
-    def __call__(self, *args, **kwargs):
-        _, dynamic = self._split(args, kwargs)
-        return self.compile(*args, **kwargs)(*args, **dynamic)
+        return compiled, dynamic
 
     def _load_or_compile(self, args, kwargs, tree, avals, static, env):
         folder = store_folder()
         if folder is None:
-            return self.jitted.lower(*args, **kwargs).compile()
+            return self.jitted.lower(*args, **kwargs).compile()  # in memory only
         digest = hashlib.sha256(
             repr((self.name, _source_hash(), _machine(), env, repr(tree), avals, static)).encode()
         ).hexdigest()[:40]

@@ -1,10 +1,11 @@
-"""The compiled programs of a chain run, each built one way: a module-level jitted function.
+"""The compiled programs of a chain run, each built one way: a module-level jitted function,
+wrapped in a `Program` (`executables.py`) where a single run calls it.
 
-A program is compiled when first called, or ahead of time as the same function's
-`.lower(...).compile()` (`compile_levels`, on a thread per core beside the run). Both are
-one lowering of one function with the config as an argument (no values baked in), so JAX
-keeps one executable for both, in memory and under one key of the persistent compilation
-cache (`host.enable_compilation_cache`): a program compiled by either path is found by the
+A program is compiled when first called, or ahead of time by `Program.compile`
+(`compile_levels`, on a thread per core beside the run): one lowering of one function with
+the config as an argument (no values baked in), so both paths give one executable, kept in
+memory, in the store of executables and under one key of the persistent compilation cache
+(`host.enable_compilation_cache`): a program compiled by either path is found by the
 other, and by any later run of a config of the same static choices. For that the state a
 phase starts from has the types of every later one (`strong_types`): a program compiled
 from the first state is the program of every chunk.
