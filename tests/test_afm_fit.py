@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import quad
 
 import sbhl_jax as sb
-from sbhl_jax.afm import losses
+from sbhl_jax.afm import losses, problem
 
 TRUE = sb.PolymerParams(formation=False)
 NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
@@ -180,6 +180,95 @@ def test_rupture_nll_is_the_first_passage_density():
     dens = np.exp(-np.asarray(nll))
     total = np.trapezoid(dens, xs)
     assert total == pytest.approx(1.0, abs=2e-3)
+
+
+@pytest.mark.parametrize(
+    "layout, kinetics",
+    [
+        (problem.SHARED, "bell"),
+        (
+            problem.Layout(offset=True, hierarchical=True, heterogeneity=("alpha0", "alpha_end")),
+            "bell",
+        ),
+        (problem.Layout(offset=True, end_after_loops=False), "dhs"),
+    ],
+    ids=["shared", "hierarchical+offset, heterogeneous rates", "offset, DHS, whole curve"],
+)
+def test_structured_curve_derivatives_equal_autodiff_of_the_loss(layout, kinetics):
+    """`problem.curve_derivatives` assembles each curve's Hessian from its terms' own few
+    variables; it equals jax.value_and_grad and jax.hessian of `curve_loss` to rounding,
+    with the rupture terms on and off (stage 1), off the optimum, padding peaks included
+    (curves of 3 and 5 peaks in one batch)."""
+    start = sb.PolymerParams(
+        formation=False, kinetics=kinetics, nu=0.5 if kinetics == "dhs" else 1.0
+    )
+    curves, peaks, _ = sb.afm.synthetic_sawtooth(
+        jax.random.PRNGKey(3), 4, sb.PolymerParams(formation=False), n_bonds=4, noise=10.0
+    )
+    peaks[1] = peaks[1][2:]  # a curve with fewer peaks: padding in the batch
+    batch = problem.pack_curves(
+        curves, peaks, speed=1e3, noise=10.0, fit_from=0.0, tail=20.0, spring_in_series=False
+    )
+    bounds = {n: problem.DEFAULT_BOUNDS[n] for n in problem.global_names(kinetics)}
+    pr, log_g = problem.make_problem(batch, layout, start, bounds, max_iter=1, gtol=1e-3)
+    log_g = log_g + 0.05 * jnp.arange(1, log_g.shape[0] + 1)
+    theta_l = pr.theta_l0 + 0.02
+    spread = problem.spread_array(layout, 0.4)
+    n_g = log_g.shape[0]
+    for nll_weight in (0.0, 1.0):
+
+        def reference(tl, bc):
+            def f(th):
+                return problem.curve_loss(
+                    th[:n_g], th[n_g:], bc, pr.model, nll_weight, spread, layout
+                )
+
+            th = jnp.concatenate([log_g, tl])
+            return f(th), jax.grad(f)(th), jax.hessian(f)(th)
+
+        def structured(tl, bc):
+            return problem.curve_derivatives(log_g, tl, bc, pr.model, nll_weight, spread, layout)
+
+        ref = jax.jit(jax.vmap(reference))(theta_l, batch)
+        got = jax.jit(jax.vmap(structured))(theta_l, batch)
+        for r, g in zip(ref, got, strict=True):
+            assert np.all(np.isfinite(np.asarray(g)))
+            np.testing.assert_allclose(g, r, rtol=1e-10, atol=1e-11 * float(jnp.max(jnp.abs(r))))
+
+
+def test_detachment_likelihood_is_conditioned_on_the_loops_first():
+    """One loop (L 60 -> 80 nm), then the end bond, whose rate (α_e = 3/s) makes it break
+    first in half the pulls. end_after_loops (the fit's default): exp(-NLL) integrates to 1
+    over the region x_loop < x_end, the density of both ruptures given the loop first.
+    Without it (the end bond's survival over the whole curve): to P(loop first), which
+    4000 stochastic pulls of the same polymer (`sb.pull`) measure independently."""
+    p = sb.PolymerParams(formation=False, alpha_end=3.0)
+    la, mask = jnp.array([60.0, 80.0]), jnp.ones(2, bool)
+    x_loop = np.linspace(0.3, 59.7, 300)
+
+    def mass(end_after_loops):
+        def given_loop(a):
+            x_end = jnp.linspace(a + 1e-3, 79.8, 2500)
+            nll = jax.vmap(
+                lambda b: losses.rupture_nll(
+                    p, la, jnp.stack([a, b]), mask, 1000.0, end_after_loops=end_after_loops
+                )
+            )(x_end)
+            return jnp.trapezoid(jnp.exp(-nll), x_end)
+
+        return np.trapezoid(np.asarray(jax.jit(jax.vmap(given_loop))(jnp.asarray(x_loop))), x_loop)
+
+    assert mass(True) == pytest.approx(1.0, abs=2e-3)
+    n = 4000
+    pop = sb.Population(jnp.full((n,), 80.0), jnp.full((n, 1), 20.0))
+    ev = np.asarray(
+        sb.pull(
+            pop, p, 1000.0, 100.0, thresholds="stochastic", key=jax.random.PRNGKey(3)
+        ).events.extension
+    )
+    first = np.mean(np.isfinite(ev[:, 0]) & (ev[:, 0] < ev[:, 1]))
+    assert 0.3 < first < 0.6  # the order is far from certain: the test has teeth
+    assert mass(False) == pytest.approx(first, abs=4.0 * np.sqrt(first * (1 - first) / n))
 
 
 @pytest.mark.fit_scale

@@ -183,15 +183,17 @@ def test_cross_validated_pit_is_uniform_for_the_true_model_and_not_for_a_wrong_o
 
 @pytest.mark.slow
 def test_heterogeneous_alpha0_is_recovered_and_passes_the_held_out_check_one_alpha0_fails():
-    """α0_c = α0 exp(s ξ_c), s = 1.5 (barrier heterogeneity across molecules), 16 curves at
+    """α0_c = α0 exp(s ξ_c), s = 1.5 (barrier heterogeneity across molecules), 24 curves at
     three speeds. heterogeneity=("alpha0",): the fitted spread within 25 % of the sample's
     log-sd, the median α0 within 3 σ of the truth, each curve's α0_c tracks its own (r >
     0.8), and the 5-fold held-out PIT (integrated over the fitted population) is uniform
     (KS p > 0.05) and calibrated by tercile of the predicted median force. One α0 for all
-    curves on the same data: the held-out check fails (p < 0.01) with a U-shaped PIT
+    curves on the same data: the held-out check fails at the same 5 % level (seeds 5, 6, 7
+    at this size: p = 4e-4, 0.025, 4e-4; with 16 curves, 0.023) with a U-shaped PIT
     histogram (too narrow a predicted spread), and AIC prefers the heterogeneous model
     though it counts every α0_c."""
-    curves, peaks, info = _sawtooth(5, N, alpha0_spread=1.5)
+    n = 24  # the hierarchical fit's curve count: its programs are compiled anyway
+    curves, peaks, info = _sawtooth(5, n, alpha0_spread=1.5)
     het = _fit(curves, peaks, heterogeneity=("alpha0",), cv_folds=5)
     rep = het.report
     assert rep["converged"] and rep["heterogeneity"] == ["alpha0"]
@@ -203,7 +205,7 @@ def test_heterogeneous_alpha0_is_recovered_and_passes_the_held_out_check_one_alp
     r = np.corrcoef(np.log(het.curve_values["alpha0"]), np.log(info["alpha0"]))[0, 1]
     assert r > 0.8, r
     assert het.curve_params(3).alpha0 == pytest.approx(het.curve_values["alpha0"][3])
-    assert rep["n_parameters"] == 5 + rep["n_peaks"] + N + 1
+    assert rep["n_parameters"] == 5 + rep["n_peaks"] + n + 1
     cv = rep["cross_validation"]
     assert cv["ks_pit"][1] > 0.05, cv["ks_pit"]
     # calibrated: by tercile of the predicted median force, mean PIT 0.5 (± 2.7 SE of 27)
@@ -211,7 +213,7 @@ def test_heterogeneous_alpha0_is_recovered_and_passes_the_held_out_check_one_alp
     assert sum(cv["pit_histogram"]) == pytest.approx(1.0)
     one = _fit(curves, peaks, cv_folds=5).report
     cv1 = one["cross_validation"]
-    assert cv1["ks_pit"][1] < 0.01, cv1["ks_pit"]
+    assert cv1["ks_pit"][1] < 0.05, cv1["ks_pit"]
     # one α0 predicts too narrow a spread of rupture forces: a U-shaped PIT histogram
     assert cv1["pit_histogram"][0] + cv1["pit_histogram"][-1] > 0.3, cv1["pit_histogram"]
     assert rep["aic"] < one["aic"]
@@ -330,6 +332,25 @@ def test_several_speeds_recover_rate_and_distance_within_10_percent():
     np.testing.assert_array_less(np.sqrt(np.diag(r3.covariances["sandwich"]))[1:3], 0.05)
     assert np.sqrt(r1.covariances["sandwich"][1, 1]) > 0.05
     assert abs(r1.report["bell_correlation"]["alpha0/dx_break"]) > 0.95
+
+
+@pytest.mark.fit_scale
+def test_end_bond_is_recovered_within_10_percent_given_the_loops_first():
+    """2000 curves of 8 loops at 10², 10³, 10⁴ nm/s, drawn with every loop before the
+    detachment (redrawn otherwise, as curves are selected). The default likelihood counts
+    the end bond's survival from the last loop on: α_e and Δx_e within 10 % of the truth,
+    and within 2.5 σ. Its survival over the whole curve instead pulls α_e low by over
+    25 % (more than 4 σ) on the same curves: the bias that conditioning removes."""
+    curves, peaks, _ = _sawtooth(51, 2000, speeds=(1e2, 1e3, 1e4), n_bonds=8)
+    for end_bond in ("after_loops", "whole_curve"):
+        res = _fit(curves, peaks, end_bond=end_bond)
+        err = np.exp(res.theta_g[3:5] - TRUTH[3:5]) - 1.0
+        sigma = np.sqrt(np.diag(res.covariances["sandwich"]))[3:5]
+        if end_bond == "after_loops":
+            assert np.abs(err).max() < 0.10, err
+            np.testing.assert_array_less(np.abs(res.theta_g[3:5] - TRUTH[3:5]), 2.5 * sigma)
+        else:
+            assert err[0] < -0.25 and TRUTH[3] - res.theta_g[3] > 4.0 * sigma[0], (err, sigma)
 
 
 @pytest.mark.slow

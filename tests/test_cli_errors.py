@@ -384,6 +384,10 @@ def test_fit_bad_file_is_one_line_exit_2(tmp_path, capsys, name):
         (["--points", "peaks"], "--points must be one of curve, branches, got 'peaks'"),
         (["--seed", "-1"], "--seed must be >= 0, got -1"),
         (["--kinetics", "kramers"], "--kinetics must be one of bell, dhs, got 'kramers'"),
+        (
+            ["--end-bond", "first"],
+            "--end-bond must be one of after_loops, whole_curve, got 'first'",
+        ),
         (["--nu", "0.5"], "--nu is the DHS barrier's shape: give it with --kinetics dhs"),
         (["--kinetics", "dhs", "--nu", "1"], "--nu must lie in (0, 1) (1 is Bell's law"),
         (["--kinetics", "dhs", "--nu", "nan"], "--nu must lie in (0, 1)"),

@@ -102,6 +102,9 @@ class AFMFitResult:
         theta_l: [C, ...] the optimum's per-curve parameters (log L_k, then f_c
             and/or log b_c by variant).
         problem: What a refit of the same curves needs (bootstrap, cross-validation).
+        optimum_derivatives: (loss [C], gradient, Hessian) of each curve's loss at the
+            optimum, in (log θ_g, θ_l), where the optimiser computed them all (Newton;
+            None for L-BFGS): the refits start from them instead of evaluating them again.
     """
 
     params: PolymerParams
@@ -124,6 +127,7 @@ class AFMFitResult:
     theta_g: np.ndarray | None = dataclasses.field(default=None, repr=False)
     theta_l: np.ndarray | None = dataclasses.field(default=None, repr=False)
     problem: Problem | None = dataclasses.field(default=None, repr=False)
+    optimum_derivatives: tuple | None = dataclasses.field(default=None, repr=False)
 
     def curve_params(self, i: int) -> PolymerParams:
         """The PolymerParams of fitted curve i (its own b_c, α0_c, ... where the fit has one
@@ -194,6 +198,7 @@ def fit_afm(
     points: str = "curve",
     variant: str = DEFAULT_VARIANT,
     heterogeneity=(),
+    end_bond: str = "after_loops",
     uncertainty: str = "sandwich",
     n_bootstrap: int = 200,
     cv_folds: int = 0,
@@ -224,6 +229,11 @@ def fit_afm(
     prefactors that vary from curve to curve (`problem.HETEROGENEOUS`: "alpha0",
     "alpha_end"), each log-normal about its fitted median with a fitted spread, like b_c
     (barrier heterogeneity); the cross-validation integrates held-out curves over it.
+    end_bond: what the detachment's likelihood is conditioned on: "after_loops" (the
+    default; the curves show every loop before detachment, so the end bond's survival
+    is counted from the last loop on: the detachment given its history) or "whole_curve"
+    (its survival over the whole curve: the joint density of the ruptures and of their
+    order, biased on such curves; kept for comparison). See `losses.rupture_nll`.
     uncertainty: the method behind `.uncertainty` and the report's ±: "sandwich" (robust,
     clustered by curve; the default; with 5 curves or fewer it cannot be formed and the
     Hessian's is reported with a warning: it counts every sample as independent),
@@ -262,6 +272,7 @@ def fit_afm(
         variant: "shared", "offset", "hierarchical" or "hierarchical+offset" (default).
         heterogeneity: Names of rate prefactors fitted per curve, () (none; default),
             ("alpha0",), ("alpha_end",) or both.
+        end_bond: "after_loops" (default) or "whole_curve".
         uncertainty: "sandwich", "hessian" or "bootstrap".
         n_bootstrap: Bootstrap resamples (>= 2 with "bootstrap").
         cv_folds: 0 (off) or K >= 2 folds of the cross-validation.
@@ -275,15 +286,18 @@ def fit_afm(
         RuntimeError: float64 is not enabled.
         ValueError: an option is out of its choices (`method`, `variant`, "lbfgs" with
             a variant other than "shared", `uncertainty`, `n_bootstrap`, `cv_folds`,
-            `points`, "branches" with `peaks`), no curves, peak lists not one per
+            `end_bond`, `points`, "branches" with `peaks`), no curves, peak lists not one per
             curve, invalid peaks, `speed` or `noise` not > 0, bounds for unknown
             parameters, or a start of kinetics="dhs" with ν = 1.
         TypeError: a curve is not an `AFMCurve` or `PreparedCurve`.
     """
     require_x64()
     say = _progress_writer(progress)
-    _check_options(method, variant, uncertainty, n_bootstrap, cv_folds)
-    layout = VARIANTS[variant]._replace(heterogeneity=_check_heterogeneity(heterogeneity, method))
+    _check_options(method, variant, uncertainty, n_bootstrap, cv_folds, end_bond)
+    layout = VARIANTS[variant]._replace(
+        heterogeneity=_check_heterogeneity(heterogeneity, method),
+        end_after_loops=end_bond == "after_loops",
+    )
     t_start = time.perf_counter()
     inputs = _prepare_inputs(curves, peaks, points, say)
     bounds, start = _check_values(speed, noise, bounds, start)
@@ -352,9 +366,14 @@ class _Optimum(typing.NamedTuple):
     converged: bool
     spread: np.ndarray | None  # s of each of `Layout.per_curve` (None: none)
     optimiser: dict  # the optimiser's own numbers, for the report
+    value: jax.Array | None = None  # [C] per-curve losses (Newton; None: L-BFGS)
 
 
-def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds):
+#: The choices of `fit_afm(end_bond=...)`.
+END_BOND_CHOICES = ("after_loops", "whole_curve")
+
+
+def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds, end_bond="after_loops"):
     """ValueError for an option of `fit_afm` out of its choices."""
     if method not in ("newton", "lbfgs"):
         raise ValueError(f"fit_afm: method must be 'newton' or 'lbfgs', got {method!r}")
@@ -373,6 +392,8 @@ def _check_options(method, variant, uncertainty, n_bootstrap, cv_folds):
         raise ValueError(f"fit_afm: n_bootstrap must be >= 2, got {n_bootstrap!r}")
     if cv_folds == 1 or cv_folds < 0:
         raise ValueError(f"fit_afm: cv_folds must be 0 (off) or >= 2, got {cv_folds!r}")
+    if end_bond not in END_BOND_CHOICES:
+        raise ValueError(f"fit_afm: end_bond must be one of {END_BOND_CHOICES}, got {end_bond!r}")
 
 
 def _check_heterogeneity(heterogeneity, method) -> tuple:
@@ -539,6 +560,7 @@ def _optimise_newton(problem: Problem, log_g0, variant, t_start, say) -> _Optimu
         converged=converged,
         spread=spread if layout.per_curve else None,
         optimiser=optimiser,
+        value=st.value,
     )
 
 
@@ -633,6 +655,7 @@ def _result(problem: Problem, opt: _Optimum, curves, variant, covariances) -> AF
         theta_g=np.asarray(opt.log_g),
         theta_l=theta_np,
         problem=problem,
+        optimum_derivatives=None if opt.value is None else (opt.value, opt.grad, opt.hess),
     )
 
 

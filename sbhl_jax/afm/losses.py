@@ -182,6 +182,7 @@ def rupture_nll(
     peak_mask,
     speed,
     spring_constant=jnp.inf,
+    end_after_loops=True,
 ):
     """Negative log-likelihood of one curve's rupture extensions under Bell kinetics (A1),
     or the DHS law where params.kinetics is "dhs".
@@ -191,28 +192,74 @@ def rupture_nll(
     valid peaks first. Each rupture is a first passage of the non-homogeneous
     Poisson process with the curve's own loading history (stochastic thresholds
     θ ~ Exp(1)): -log p = Σ_k H_k - log h(F_k*) - log(dt/dx) at each rupture, plus the end
-    bond's survival over the whole curve.
+    bond's survival. end_after_loops (static): the curve is known to show every loop
+    before its detachment (the fit's assumption, and how curves are selected), so the
+    end bond's survival through the loop segments is given, not evidence: its hazard
+    counts over the last segment only, the conditional density of the detachment given
+    the history up to the last loop (Eq. A1.8 from there). False: over the whole curve,
+    the joint density of the ruptures and of that order, which such curves make biased
+    (α_e low: docs/model/afm.md, "AFM fitting").
     """
-    speed = jnp.asarray(speed, dtype=float)
-    k_c = jnp.asarray(spring_constant, dtype=float)
+    x_start, n_intact, is_loop, is_end = segment_roles(rupture_extension, peak_mask)
+    survival, log_density = segment_terms(
+        params,
+        available_length,
+        x_start,
+        rupture_extension,
+        n_intact,
+        is_loop,
+        is_end,
+        peak_mask,
+        speed,
+        spring_constant,
+        end_after_loops,
+    )
+    return jnp.sum(survival) - jnp.sum(log_density)
+
+
+def segment_roles(rupture_extension, peak_mask):
+    """What `rupture_nll` needs of each segment k besides the parameters (data only):
+    its start x_{k-1} (0 for the first), N_b (bonds intact during it: K_valid - 1 - k),
+    whether it ends in a loop's release and whether in the detachment."""
     n = jnp.sum(peak_mask)
     k = jnp.arange(rupture_extension.shape[0])
-    n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)  # N_b during segment k
-    f_a, f_b = segment_forces(rupture_extension, available_length, params)
+    x_start = jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
+    n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)
+    return x_start, n_intact, peak_mask & (k < n - 1), peak_mask & (k == n - 1)
+
+
+def segment_terms(
+    params,
+    available_length,
+    x_start,
+    x_end,
+    n_intact,
+    is_loop,
+    is_end,
+    valid,
+    speed,
+    spring_constant=jnp.inf,
+    end_after_loops=True,
+):
+    """(survival hazard, log density of the rupture at its end) of segments, elementwise:
+    the terms of `rupture_nll`, each a function of the parameters and its own L_k only
+    (which the fit's Hessians use: `problem.curve_derivatives`)."""
+    speed = jnp.asarray(speed, dtype=float)
+    k_c = jnp.asarray(spring_constant, dtype=float)
     la = available_length
+    f_a = wlc_force(x_start, la, params)
+    f_b = wlc_force(x_end, la, params)
     h_s, h_e = bond_hazards(f_a, f_b, la, params, speed, k_c)
-    survival = jnp.sum(jnp.where(peak_mask, n_intact * h_s + h_e, 0.0))
-    k_p = wlc_tangent(rupture_extension, available_length, params)
+    end_hazard = jnp.where(is_end, h_e, 0.0) if end_after_loops else h_e
+    survival = jnp.where(valid, n_intact * h_s + end_hazard, 0.0)
+    k_p = wlc_tangent(x_end, la, params)
     log_dtdx = jnp.log1p(k_p / k_c) - jnp.log(speed)
-    is_end = peak_mask & (k == n - 1)
-    is_loop = peak_mask & (k < n - 1)
     log_rate_s = jnp.log(jnp.maximum(n_intact, 1.0)) + _log_rate(
         params.alpha0, f_b, params.dx_break, params.barrier_break, params
     )
     log_rate_e = _log_rate(params.alpha_end, f_b, params.dx_end, params.barrier_end, params)
     log_density = jnp.where(is_loop, log_rate_s, 0.0) + jnp.where(is_end, log_rate_e, 0.0)
-    log_density = log_density + jnp.where(peak_mask, log_dtdx, 0.0)
-    return survival - jnp.sum(log_density)
+    return survival, log_density + jnp.where(valid, log_dtdx, 0.0)
 
 
 def segment_index(extension, rupture_extension, peak_mask):
@@ -244,9 +291,17 @@ def force_curve_loss(
 
     Differentiable in b and the L_k; the Bell parameters enter through `rupture_nll`.
     """
-    f = model_force(extension, available_length, rupture_extension, peak_mask, params)
-    r = jnp.where(point_mask, (f - force) / noise, 0.0)
+    j = segment_index(extension, rupture_extension, peak_mask)
+    la = jnp.take(available_length, jnp.minimum(j, available_length.shape[0] - 1))
+    r = point_residuals(params, la, j < jnp.sum(peak_mask), extension, force, point_mask, noise)
     return 0.5 * jnp.sum(r**2)
+
+
+def point_residuals(params, available_length, attached, extension, force, point_mask, noise):
+    """(F_model - F)/σ of samples, elementwise (0 outside the loss): each a function of b and
+    its own segment's L_k only (`attached`: before the detachment; after it F_model = 0)."""
+    f = jnp.where(attached, wlc_force(extension, available_length, params), 0.0)
+    return jnp.where(point_mask, (f - force) / noise, 0.0)
 
 
 # --- ruptures predicted by the threshold condition ------------------------------

@@ -122,18 +122,26 @@ def _held_at_bound(theta, grad, lo, hi):
     return ((theta <= lo) & (grad > 0.0)) | ((theta >= hi) & (grad < 0.0))
 
 
-def _initial_state(theta_g, theta_l, lam0) -> NewtonState:
-    """The state at the start: derivatives still to evaluate (fresh), damping λ = lam0."""
+def _initial_state(theta_g, theta_l, lam0, derivatives0=None, fresh=True) -> NewtonState:
+    """The state at the start, damping λ = lam0: with derivatives0 = (value, grad, hess) at
+    (theta_g, theta_l) and fresh False, those; else the derivatives still to evaluate."""
     n = theta_g.shape[0] + theta_l.shape[1]
     c = theta_l.shape[0]
     dtype = theta_g.dtype
+    if derivatives0 is None:
+        derivatives0 = (
+            jnp.zeros((c,), dtype),
+            jnp.zeros((c, n), dtype),
+            jnp.zeros((c, n, n), dtype),
+        )
+    value, grad, hess = derivatives0
     return NewtonState(
         theta_g=theta_g,
         theta_l=theta_l,
-        value=jnp.zeros((c,), dtype),
-        grad=jnp.zeros((c, n), dtype),
-        hess=jnp.zeros((c, n, n), dtype),
-        fresh=jnp.asarray(True),
+        value=value,
+        grad=grad,
+        hess=hess,
+        fresh=jnp.asarray(fresh),
         lam=jnp.asarray(lam0, dtype),
         nu=jnp.asarray(2.0, dtype),
         n_iter=jnp.asarray(0),
@@ -159,6 +167,8 @@ def arrow_newton(
     max_iter,
     gtol,
     lam0=1e-3,
+    derivatives0=None,
+    fresh=True,
 ) -> NewtonState:
     """Minimise Σ_c f_c(θ_g, θ_l,c) within the box [lo, hi] by damped Newton steps.
 
@@ -168,9 +178,14 @@ def arrow_newton(
     Stops when |D^{-1/2} g| < gtol over the free variables (D = max(|diag H|, 1):
     each component in units of its standard error, as the fit's L-BFGS did), after
     max_iter trial steps, or when no step lowers the loss. Traceable: call it under jit.
+    derivatives0 = (value, grad, hess) of `derivatives` at the start, with fresh a (traced)
+    False, spare their first evaluation (a warm start: a refit from an optimum whose
+    derivatives are known); they are evaluated anyway where the box moves the start.
     """
     n_g = theta_g.shape[0]
-    init = _initial_state(jnp.clip(theta_g, lo_g, hi_g), jnp.clip(theta_l, lo_l, hi_l), lam0)
+    g0, l0 = jnp.clip(theta_g, lo_g, hi_g), jnp.clip(theta_l, lo_l, hi_l)
+    moved = jnp.any(g0 != theta_g) | jnp.any(l0 != theta_l)
+    init = _initial_state(g0, l0, lam0, derivatives0, jnp.asarray(fresh) | moved)
 
     def body(s: NewtonState) -> NewtonState:
         value, grad, hess = jax.lax.cond(

@@ -22,7 +22,14 @@ import numpy as np
 from ..params import PolymerParams
 from ..polymer.wlc import wlc_extension
 from .curves import AFMCurve
-from .losses import force_curve_loss, rupture_nll
+from .losses import (
+    force_curve_loss,
+    point_residuals,
+    rupture_nll,
+    segment_index,
+    segment_roles,
+    segment_terms,
+)
 
 #: The fitted global parameters, in the order of the log-space vector (Bell's law).
 GLOBAL_NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
@@ -79,13 +86,16 @@ HETEROGENEOUS = ("alpha0", "alpha_end")
 
 class Layout(typing.NamedTuple):
     """Which per-curve parameters follow the L_k in θ_l:
-    [log L_1..K, f_c?, log g_c for each global g of `per_curve`]."""
+    [log L_1..K, f_c?, log g_c for each global g of `per_curve`]; and what the end bond's
+    likelihood is conditioned on."""
 
     offset: bool = False  # a force baseline offset f_c (pN) per curve
     hierarchical: bool = False  # log b_c per curve, prior N(log b, s²)
     # further globals drawn per curve (`HETEROGENEOUS`), log g_c ~ N(log g, s_g²): barrier
     # heterogeneity across molecules (Raible & Reimann, EPL 2006)
     heterogeneity: tuple = ()
+    # the end bond's survival counted from the last loop on (`losses.rupture_nll`)
+    end_after_loops: bool = True
 
     @property
     def per_curve(self) -> tuple:
@@ -172,6 +182,24 @@ def params_from_log(log_g, model: PolymerParams):
     )
 
 
+def curve_globals(log_g, theta_l, n_peaks, kinetics, spread=1.0, layout=SHARED):
+    """(the curve's own log θ_g, the prior of its per-curve globals) of one curve.
+
+    Each log g_c of `layout.per_curve` (column `Layout.column` of theta_l) replaces
+    log g in the curve's globals and has the prior N(log g, s²):
+    0.5 ((log g_c - log g) / s)² + log s.
+    """
+    names = global_names(kinetics)
+    spread = spread_array(layout, spread)
+    log_c, prior = log_g, jnp.zeros(())
+    for j, name in enumerate(layout.per_curve):
+        i, s = names.index(name), spread[j]
+        u = theta_l[layout.column(name, n_peaks)]
+        log_c = log_c.at[i].set(u)
+        prior = prior + 0.5 * ((u - log_g[i]) / s) ** 2 + jnp.log(s)
+    return log_c, prior
+
+
 def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, layout=SHARED):
     """(force-curve loss, rupture NLL, prior of the per-curve globals) of one curve (no
     leading C axis).
@@ -185,14 +213,7 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, lay
     k = batch_c.peak_mask.shape[0]
     log_la = theta_l[:k]
     offset = theta_l[k] if layout.offset else 0.0
-    names = global_names(model.kinetics)
-    spread = spread_array(layout, spread)
-    log_c, prior = log_g, jnp.zeros(())
-    for j, name in enumerate(layout.per_curve):
-        i, s = names.index(name), spread[j]
-        u = theta_l[layout.column(name, k)]
-        log_c = log_c.at[i].set(u)
-        prior = prior + 0.5 * ((u - log_g[i]) / s) ** 2 + jnp.log(s)
+    log_c, prior = curve_globals(log_g, theta_l, k, model.kinetics, spread, layout)
     params = params_from_log(log_c, model)
     la = jnp.where(batch_c.peak_mask, jnp.exp(log_la), 1.0 + 2.0 * batch_c.rupture_extension)
     fl = force_curve_loss(
@@ -212,6 +233,7 @@ def curve_loss_terms(log_g, theta_l, batch_c: CurveBatch, model, spread=1.0, lay
         batch_c.peak_mask,
         batch_c.speed,
         batch_c.spring_constant,
+        end_after_loops=layout.end_after_loops,
     )
     return fl, nll, prior
 
@@ -226,6 +248,99 @@ def curve_loss(
     """
     fl, nll, prior = curve_loss_terms(log_g, theta_l, batch_c, model, spread, layout)
     return fl + nll_weight * nll + prior
+
+
+def _local_derivatives(f, v):
+    """(gradient, Hessian) of the scalar f at v: one forward-over-reverse pass."""
+
+    def grad_with_aux(v):
+        g = jax.grad(f)(v)
+        return g, g
+
+    h, g = jax.jacfwd(grad_with_aux, has_aux=True)(v)
+    return g, h
+
+
+def curve_derivatives(
+    log_g, theta_l, batch_c: CurveBatch, model, nll_weight=1.0, spread=1.0, layout=SHARED
+):
+    """(loss, gradient, Hessian) of `curve_loss` of one curve in (log θ_g, θ_l), the
+    derivatives assembled from the loss's structure.
+
+    Each sample of the force-curve loss depends on three variables (log b of the curve,
+    its segment's log L_k, the offset), each segment's rupture terms on the curve's own
+    globals and its log L_k (`losses.segment_terms`), the prior on a few: every term's
+    Hessian is taken in its own variables (3, n_g + 1) and added into the curve's at their
+    columns. The same derivatives as `jax.hessian(curve_loss)` to rounding (test), at a
+    fraction of the tangents (16 per sample for a curve of 9 peaks with an offset and b_c).
+    """
+    n_g, k = log_g.shape[0], batch_c.peak_mask.shape[0]
+    n = n_g + theta_l.shape[0]
+    names = global_names(model.kinetics)
+    col_c = jnp.array(
+        [n_g + layout.column(m, k) if m in layout.per_curve else i for i, m in enumerate(names)]
+    )
+    col_la = n_g + jnp.arange(k)
+    col_offset = n_g + k if layout.offset else n  # n: a spare column, dropped at the end
+    log_c, _ = curve_globals(log_g, theta_l, k, model.kinetics, spread, layout)
+    log_la = theta_l[:k]
+    offset = theta_l[k] if layout.offset else jnp.zeros(())
+    mask = batch_c.peak_mask
+    xr = batch_c.rupture_extension
+    # padding peaks: any positive length, as in `curve_loss_terms` (their terms are 0)
+    log_la_safe = jnp.where(mask, log_la, jnp.log1p(2.0 * xr))
+
+    # the force-curve samples, in (log b, log L of the sample's segment, offset)
+    seg = segment_index(batch_c.extension, xr, mask)
+    idx = jnp.minimum(seg, k - 1)
+    attached = seg < jnp.sum(mask)
+
+    def sample(v, x, f, in_loss, att):
+        params = params_from_log(log_c.at[0].set(v[0]), model)
+        r = point_residuals(params, jnp.exp(v[1]), att, x, f - v[2], in_loss, batch_c.noise)
+        return 0.5 * r**2
+
+    v_pts = jnp.stack(
+        [jnp.full(idx.shape, log_c[0]), log_la_safe[idx], jnp.full(idx.shape, offset)], -1
+    )
+    g_pts, h_pts = jax.vmap(
+        lambda v, x, f, m, a: _local_derivatives(lambda u: sample(u, x, f, m, a), v)
+    )(v_pts, batch_c.extension, batch_c.force, batch_c.point_mask, attached)
+    one_hot = (idx[:, None] == jnp.arange(k)).astype(g_pts.dtype)  # [T, K]: sums per segment
+    g_seg, h_seg = one_hot.T @ g_pts, jnp.einsum("tk,tab->kab", one_hot, h_pts)
+    cols_pts = jnp.stack([jnp.full(k, col_c[0]), col_la, jnp.full(k, col_offset)], -1)  # [K, 3]
+
+    # the rupture terms of each segment, in (the curve's log globals, its log L_k)
+    roles = segment_roles(xr, mask)
+
+    def segment(w, x_start, x_end, n_b, is_loop, is_end, valid):
+        params = params_from_log(w[:n_g], model)
+        survival, log_density = segment_terms(
+            params, jnp.exp(w[n_g]), x_start, x_end, n_b, is_loop, is_end, valid,
+            batch_c.speed, batch_c.spring_constant, layout.end_after_loops,
+        )  # fmt: skip
+        return nll_weight * (survival - log_density)
+
+    w_seg = jnp.concatenate([jnp.broadcast_to(log_c, (k, n_g)), log_la_safe[:, None]], axis=1)
+    g_nll, h_nll = jax.vmap(lambda w, *r: _local_derivatives(lambda u: segment(u, *r), w))(
+        w_seg, roles[0], xr, *roles[1:], mask
+    )
+    cols_nll = jnp.concatenate([jnp.broadcast_to(col_c, (k, n_g)), col_la[:, None]], axis=1)
+
+    grad = jnp.zeros(n + 1).at[cols_pts].add(g_seg).at[cols_nll].add(g_nll)
+    hess = jnp.zeros((n + 1, n + 1))
+    hess = hess.at[cols_pts[:, :, None], cols_pts[:, None, :]].add(h_seg)
+    hess = hess.at[cols_nll[:, :, None], cols_nll[:, None, :]].add(h_nll)
+    grad, hess = grad[:n], hess[:n, :n]
+    if layout.per_curve:  # the prior: a few entries, differentiated whole
+
+        def prior(theta):
+            return curve_globals(theta[:n_g], theta[n_g:], k, model.kinetics, spread, layout)[1]
+
+        g_p, h_p = _local_derivatives(prior, jnp.concatenate([log_g, theta_l]))
+        grad, hess = grad + g_p, hess + h_p
+    value = curve_loss(log_g, theta_l, batch_c, model, nll_weight, spread, layout)
+    return value, grad, hess
 
 
 def total_loss(

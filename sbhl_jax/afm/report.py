@@ -106,6 +106,12 @@ def information_criteria(result):
     }
 
 
+def _end_bond(result) -> str:
+    """`fit_afm`'s end_bond of `result`: "after_loops" or "whole_curve"."""
+    layout = None if result.problem is None else result.problem.layout
+    return "after_loops" if layout is None or layout.end_after_loops else "whole_curve"
+
+
 def _heterogeneity(result) -> tuple:
     """The rate prefactors `result` fitted per curve (`Layout.heterogeneity`)."""
     return () if result.problem is None else tuple(result.problem.layout.heterogeneity)
@@ -171,6 +177,8 @@ def fit_report(
         **({"kinetics": {"law": law, "nu": float(result.params.nu)}} if law != "bell" else {}),
         # the rate prefactors fitted per curve (reports without carry no entry)
         **({"heterogeneity": list(het)} if (het := _heterogeneity(result)) else {}),
+        # what the detachment's likelihood is conditioned on (`fit_afm(end_bond=...)`)
+        "end_bond": _end_bond(result),
         "n_curves": len(result.names) + len(skipped),
         "n_fitted": len(result.names),
         "n_skipped": len(skipped),
@@ -363,6 +371,11 @@ def report_markdown(report: dict) -> str:
     lines = [
         f"Variant: {report.get('variant', 'shared')}"
         + "".join(f", heterogeneous {n}" for n in report.get("heterogeneity", ()))
+        + (
+            "; end bond over the whole curve"
+            if report.get("end_bond") == "whole_curve"
+            else "; end bond from the last loop on"
+        )
         + f"; ± by the {default} covariance.",
         "",
         "| parameter | value | ± (1σ) | σ(log10) | "

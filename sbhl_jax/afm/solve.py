@@ -21,7 +21,16 @@ import optax
 import optax.tree_utils as otu
 
 from .newton import RESULTS, arrow_newton
-from .problem import SHARED, Layout, Problem, curve_loss, spread_array, total_loss
+from .problem import (
+    SHARED,
+    Layout,
+    Problem,
+    curve_derivatives,
+    curve_globals,
+    curve_loss,
+    spread_array,
+    total_loss,
+)
 
 #: Floor of the hierarchical spread s (log units): at s -> 0 the prior's curvature 1/s² diverges.
 SPREAD_MIN = 1e-3
@@ -36,41 +45,19 @@ EM_TOL = 1e-3
 
 def _curve_hessians(log_g, theta_l, batch, model, nll_weight=1.0, spread=1.0, layout=SHARED):
     """Per curve, the Hessian of its loss in (log θ_g, θ_l): [C, 5 + K', 5 + K']."""
-    n_g = log_g.shape[0]
-
-    def per_curve(theta_l_c, batch_c):
-        def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, model, nll_weight, spread, layout)
-
-        return jax.hessian(f)(jnp.concatenate([log_g, theta_l_c]))
-
-    return jax.vmap(per_curve)(theta_l, batch)
+    return _curve_derivatives(log_g, theta_l, batch, model, nll_weight, spread, layout)[2]
 
 
 def _curve_derivatives(
     log_g, theta_l, batch, model, nll_weight=1.0, spread=1.0, layout=SHARED, weights=None
 ):
     """Per curve: loss [C], gradient [C, 5 + K'] and Hessian [C, 5 + K', 5 + K'] in (log θ_g, θ_l),
-    each times the curve's weight.
-
-    One forward-over-reverse pass (jacfwd of value_and_grad) gives all three.
-    """
-    n_g = log_g.shape[0]
-
-    def per_curve(theta_l_c, batch_c):
-        def f(theta):
-            return curve_loss(theta[:n_g], theta[n_g:], batch_c, model, nll_weight, spread, layout)
-
-        def grad_with_value(theta):
-            v, g = jax.value_and_grad(f)(theta)
-            return g, (v, g)
-
-        hess, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(
-            jnp.concatenate([log_g, theta_l_c])
+    each times the curve's weight (`problem.curve_derivatives`, vmapped)."""
+    v, g, h = jax.vmap(
+        lambda theta_l_c, batch_c: curve_derivatives(
+            log_g, theta_l_c, batch_c, model, nll_weight, spread, layout
         )
-        return v, g, hess
-
-    v, g, h = jax.vmap(per_curve)(theta_l, batch)
+    )(theta_l, batch)
     if weights is None:
         return v, g, h
     return weights * v, weights[:, None] * g, weights[:, None, None] * h
@@ -93,13 +80,16 @@ def _newton_stage(
     gtol,
     weights=None,
     spread=1.0,
+    derivatives0=None,
+    fresh=True,
     *,
     layout=SHARED,
 ):
     """One stage of the fit by `arrow_newton`; every stage shares this one compilation.
 
     weights [C] (default 1): the curves' weights (a bootstrap resample, a fold);
-    a curve of weight 0 has its θ_l held.
+    a curve of weight 0 has its θ_l held. derivatives0, fresh: `arrow_newton`'s warm
+    start (weighted derivatives at the start; fresh False to use them).
     """
     if weights is not None:
         free_l = free_l & (weights > 0.0)[:, None]
@@ -116,17 +106,57 @@ def _newton_stage(
         free_l=free_l,
         max_iter=max_iter,
         gtol=gtol,
+        derivatives0=derivatives0,
+        fresh=fresh,
     )
+
+
+@functools.partial(jax.jit, static_argnames=("kinetics", "layout"))
+def _prior_shift(log_g, theta_l, weights, spread_old, spread_new, *, kinetics, layout):
+    """The change of each curve's weighted (loss, gradient, Hessian) in (log θ_g, θ_l) when
+    the spreads of its per-curve globals go from spread_old to spread_new: only their
+    prior (`problem.curve_globals`) depends on them, so a stage after an EM update starts
+    from the last stage's derivatives plus this, not from a new evaluation."""
+    n_g, k = log_g.shape[0], theta_l.shape[1] - layout.n_extra
+
+    def per_curve(theta_l_c):
+        def prior(theta, spread):
+            return curve_globals(theta[:n_g], theta[n_g:], k, kinetics, spread, layout)[1]
+
+        def shift(theta):
+            return prior(theta, spread_new) - prior(theta, spread_old)
+
+        theta = jnp.concatenate([log_g, theta_l_c])
+        return shift(theta), jax.grad(shift)(theta), jax.hessian(shift)(theta)
+
+    v, g, h = jax.vmap(per_curve)(theta_l)
+    return weights * v, weights[:, None] * g, weights[:, None, None] * h
 
 
 _hessians_jit = jax.jit(_curve_hessians, static_argnames=("layout",))
 
 
-def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spread, free_l=None):
+def run_stage(
+    problem: Problem,
+    log_g,
+    theta_l,
+    weights,
+    nll_weight,
+    free_g,
+    spread,
+    free_l=None,
+    derivatives0=None,
+):
     """One Newton stage of `problem` from (log_g, theta_l): the final `newton.NewtonState`.
 
-    free_g [n_g] bool: the globals that move; free_l (default: `problem.free_l`) the θ_l.
+    free_g [n_g] bool: the globals that move; free_l (default: `problem.free_l`) the θ_l;
+    derivatives0: None, or the weighted per-curve (loss, gradient, Hessian) at the start
+    for these weights, nll_weight and spreads (they spare the stage's first evaluation).
     """
+    fresh = derivatives0 is None
+    if fresh:  # placeholders of the same shapes: one compilation with and without
+        c, n = theta_l.shape[0], log_g.shape[0] + theta_l.shape[1]
+        derivatives0 = (jnp.zeros(c), jnp.zeros((c, n)), jnp.zeros((c, n, n)))
     st = _newton_stage(
         log_g,
         theta_l,
@@ -143,6 +173,8 @@ def run_stage(problem: Problem, log_g, theta_l, weights, nll_weight, free_g, spr
         jnp.asarray(problem.gtol),
         jnp.asarray(weights, dtype=float),
         spread_array(problem.layout, spread),
+        tuple(jnp.asarray(d, dtype=float) for d in derivatives0),
+        jnp.asarray(fresh),
         layout=problem.layout,
     )
     jax.block_until_ready(st)  # dispatch is asynchronous: time the work, not the call
@@ -224,7 +256,17 @@ def _say_stage(say, what, st, gtol, seconds):
     )
 
 
-def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=True, say=None):
+def solve(
+    problem: Problem,
+    log_g,
+    theta_l,
+    weights=None,
+    spread=0.3,
+    *,
+    stage1=True,
+    say=None,
+    derivatives0=None,
+):
     """The fit of `problem` from (log_g, theta_l) with curve weights (default 1).
 
     stage 1 (stage1=True): b and the θ_l from the force curves alone; stage 2:
@@ -234,6 +276,11 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
     update). Returns (state, spreads [max(1, n)] (numpy), iterations of stage 1, of the
     rest, seconds of stage 1, EM updates, whether the EM met its tolerance: False where
     it stopped at EM_MAX_ITER updates or at a point that is no optimum).
+    derivatives0 (stage1=False only): None, or the unweighted per-curve (loss, gradient,
+    Hessian) of the full loss at (log_g, theta_l) with these spreads, e.g. those of the
+    optimum a bootstrap or cross-validation refit starts from; each stage after an EM
+    update likewise starts from the last one's derivatives, its prior shifted
+    (`_prior_shift`).
     """
     c, n_g = problem.batch.peak_mask.shape[0], len(problem.names)
     weights = np.ones(c) if weights is None else np.asarray(weights, dtype=float)
@@ -254,7 +301,14 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                 time.perf_counter() - t0,
             )
     t1 = time.perf_counter() - t0
-    st = run_stage(problem, log_g, theta_l, weights, 1.0, [True] * n_g, spread)
+    if derivatives0 is not None:
+        if stage1:
+            raise ValueError("solve: derivatives0 is the start of stage 2: give stage1=False")
+        v, g, h = (np.asarray(d, dtype=float) for d in derivatives0)
+        derivatives0 = (weights * v, weights[:, None] * g, weights[:, None, None] * h)
+    st = run_stage(
+        problem, log_g, theta_l, weights, 1.0, [True] * n_g, spread, derivatives0=derivatives0
+    )
     _check_finite(2, st.theta_g, st.theta_l)
     n2, n_em, em_converged = int(st.n_iter), 0, True
     if say is not None:
@@ -281,8 +335,21 @@ def solve(problem: Problem, log_g, theta_l, weights=None, spread=0.3, *, stage1=
                 n_em -= 1
                 break
             done = np.max(np.abs(np.log(new / spread))) < EM_TOL
+            shift = _prior_shift(
+                st.theta_g,
+                st.theta_l,
+                jnp.asarray(weights),
+                spread_array(problem.layout, spread),
+                spread_array(problem.layout, new),
+                kinetics=problem.model.kinetics,
+                layout=problem.layout,
+            )
+            start = tuple(a + b for a, b in zip((st.value, st.grad, st.hess), shift, strict=True))
             spread = new
-            st = run_stage(problem, st.theta_g, st.theta_l, weights, 1.0, [True] * n_g, spread)
+            st = run_stage(
+                problem, st.theta_g, st.theta_l, weights, 1.0, [True] * n_g, spread,
+                derivatives0=start,
+            )  # fmt: skip
             _check_finite(2, st.theta_g, st.theta_l)
             n2 += int(st.n_iter)
             if say is not None:

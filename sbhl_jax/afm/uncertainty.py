@@ -6,8 +6,8 @@ resampling unit is the curve:
 
 - `bootstrap`: whole curves drawn with replacement, i.e. multinomial weights on
   the curves' losses; each resample is refitted from the full fit's optimum
-  (warm start, no stage 1) in the fit's own compilation (same shapes, weights
-  are a traced argument). Covariance of log θ_g over the resamples (Efron &
+  (warm start, no stage 1, from the optimum's own derivatives) in the fit's own
+  compilation (same shapes, weights are a traced argument). Covariance of log θ_g over the resamples (Efron &
   Tibshirani 1993, ch. 6; resampling clusters: Davison & Hinkley 1997, §3.8).
 - the sandwich covariance clustered by curve is computed by `fit_afm` itself
   (`covariance.sandwich_covariance`).
@@ -78,7 +78,13 @@ def bootstrap(result, n_resamples=200, *, seed=0, progress=False):
     for r in range(n_resamples):
         w = rng.multinomial(c, np.full(c, 1.0 / c)).astype(float)
         st, spread, *_ = solve(
-            pr, jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), w, spread0, stage1=False
+            pr,
+            jnp.asarray(result.theta_g),
+            jnp.asarray(result.theta_l),
+            w,
+            spread0,
+            stage1=False,
+            derivatives0=result.optimum_derivatives,
         )
         bad += int(st.result) != int(RESULTS.successful)
         samples.append(np.asarray(st.theta_g))
@@ -189,9 +195,14 @@ def cross_validate(result, folds=5, *, seed=0):
         held = fold_of == f
         w_train = (~held).astype(float)
         st, spread, *_ = solve(
-            pr, jnp.asarray(result.theta_g), jnp.asarray(result.theta_l), w_train, spread0,
+            pr,
+            jnp.asarray(result.theta_g),
+            jnp.asarray(result.theta_l),
+            w_train,
+            spread0,
             stage1=False,
-        )  # fmt: skip
+            derivatives0=result.optimum_derivatives,
+        )
         bad += int(st.result) != int(RESULTS.successful)
         # the held-out curves' own θ_l from their force curves alone, from the data-only start
         theta_l = np.where(held[:, None], np.asarray(pr.theta_l0), np.asarray(st.theta_l))

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..afm import VARIANTS, compare_variants, fit_afm, load_afm, prepare_curves
 from ..afm import report as afm_report  # through the module: tests replace plot_overlay there
-from ..afm.fit import DEFAULT_VARIANT, UNCERTAINTY_METHODS
+from ..afm.fit import DEFAULT_VARIANT, END_BOND_CHOICES, UNCERTAINTY_METHODS
 from ..afm.io import (
     TEXT_SUFFIXES,
     VENDOR_SUFFIXES,
@@ -129,6 +129,14 @@ def _add_model_args(p):
         f"comma-separated: {', '.join(HETEROGENEOUS)} (default none: one value for all curves)",
     )
     p.add_argument(
+        "--end-bond",
+        metavar="{" + ",".join(END_BOND_CHOICES) + "}",
+        default="after_loops",
+        help="what the detachment's likelihood is conditioned on: after_loops (default; the "
+        "curves show every loop first, so the end bond's survival counts from the last loop "
+        "on) or whole_curve (its survival over the whole curve; biased on such curves)",
+    )
+    p.add_argument(
         "--nu",
         type=float,
         default=None,
@@ -150,9 +158,11 @@ def check_args(args) -> None:
         ("uncertainty", FIT_UNCERTAINTY),
         ("points", FIT_POINTS),
         ("kinetics", FIT_KINETICS),
+        ("end_bond", END_BOND_CHOICES),
     ):
         if a[name] not in choices:
-            raise CLIError(f"--{name} must be one of {', '.join(choices)}, got {a[name]!r}")
+            flag = name.replace("_", "-")
+            raise CLIError(f"--{flag} must be one of {', '.join(choices)}, got {a[name]!r}")
     if args.n_bootstrap < 2:
         raise CLIError(f"--n-bootstrap must be >= 2, got {args.n_bootstrap}")
     if args.cv_folds == 1 or args.cv_folds < 0:
@@ -248,6 +258,7 @@ def _fit(args, curves):
         max_iter=args.max_iter,
         points=args.points,
         heterogeneity=args.heterogeneity,
+        end_bond=args.end_bond,
         start=PolymerParams(
             formation=False,
             persistence_length=0.4,
