@@ -1,6 +1,7 @@
 """The global fit of the polymer model to the 104 CNGA1 curves and the 5 JPK curves.
 
-For each data set: the fitted b, α0, Δx_f, α_e, Δx_e with ± from the Hessian;
+For each data set: the fitted b, α0, Δx_f, α_e, Δx_e with the fit's default ± (the
+curve-clustered sandwich; the Hessian's with 5 curves or fewer);
 the residual RMS of the global fit and of the standard per-peak Marko-Siggia fit
 (`sb.afm.fit_per_peak`, scipy curve_fit, 2 parameters per peak) on exactly the
 same samples (the rising branches with x > 0, branches of >= 5 samples) and
@@ -235,7 +236,7 @@ def run(name, curves, speed):
         res, indices=range(min(4, len(res.names))), path=d / "overlay.png", stats=stats
     )
     print(
-        "| parameter | fitted on the branch samples, ± 1σ (Hessian) | "
+        "| parameter | fitted on the branch samples, ± 1σ (the fit's default) | "
         "fitted on the whole curve | unit |\n|---|---|---|---|"
     )
     whole = fits["curve"][0].report
