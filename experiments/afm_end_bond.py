@@ -18,9 +18,9 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
+from sbhl_jax.afm.problem import GLOBAL_NAMES as NAMES  # noqa: E402
 
 TRUE = sb.PolymerParams(formation=False)
-NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
 N = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
 
 if __name__ == "__main__":

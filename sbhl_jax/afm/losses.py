@@ -167,10 +167,14 @@ def hazard_integral(
     return jnp.sum(jnp.exp(jnp.minimum(log_h, MAX_LOSS_EXPONENT)) * inner, axis=-1)
 
 
+def segment_starts(rupture_extension):
+    """Where each segment starts (nm): segment 1 at x = 0, segment k at rupture k - 1."""
+    return jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
+
+
 def segment_forces(rupture_extension, available_length, params):
     """Force (pN) at the start and the end of each segment; segment 1 starts at x = 0."""
-    x_start = jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
-    f_a = wlc_force(x_start, available_length, params)
+    f_a = wlc_force(segment_starts(rupture_extension), available_length, params)
     f_b = wlc_force(rupture_extension, available_length, params)
     return f_a, f_b
 
@@ -223,9 +227,13 @@ def segment_roles(rupture_extension, peak_mask):
     whether it ends in a loop's release and whether in the detachment."""
     n = jnp.sum(peak_mask)
     k = jnp.arange(rupture_extension.shape[0])
-    x_start = jnp.concatenate([jnp.zeros_like(rupture_extension[:1]), rupture_extension[:-1]])
     n_intact = jnp.where(peak_mask, n - 1 - k, 0).astype(float)
-    return x_start, n_intact, peak_mask & (k < n - 1), peak_mask & (k == n - 1)
+    return (
+        segment_starts(rupture_extension),
+        n_intact,
+        peak_mask & (k < n - 1),
+        peak_mask & (k == n - 1),
+    )
 
 
 def segment_terms(

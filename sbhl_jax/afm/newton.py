@@ -122,19 +122,23 @@ def _held_at_bound(theta, grad, lo, hi):
     return ((theta <= lo) & (grad > 0.0)) | ((theta >= hi) & (grad < 0.0))
 
 
+def no_derivatives(n_blocks: int, n_vars: int, dtype=float):
+    """(value [C], grad [C, n], hess [C, n, n]) of zeros: the place of derivatives still to
+    evaluate (`arrow_newton`'s derivatives0 with fresh True, one compiled program with
+    and without a warm start)."""
+    c, n = n_blocks, n_vars
+    return jnp.zeros((c,), dtype), jnp.zeros((c, n), dtype), jnp.zeros((c, n, n), dtype)
+
+
 def _initial_state(theta_g, theta_l, lam0, derivatives0=None, fresh=True) -> NewtonState:
     """The state at the start, damping λ = lam0: with derivatives0 = (value, grad, hess) at
     (theta_g, theta_l) and fresh False, those; else the derivatives still to evaluate."""
-    n = theta_g.shape[0] + theta_l.shape[1]
-    c = theta_l.shape[0]
-    dtype = theta_g.dtype
     if derivatives0 is None:
-        derivatives0 = (
-            jnp.zeros((c,), dtype),
-            jnp.zeros((c, n), dtype),
-            jnp.zeros((c, n, n), dtype),
+        derivatives0 = no_derivatives(
+            theta_l.shape[0], theta_g.shape[0] + theta_l.shape[1], theta_g.dtype
         )
     value, grad, hess = derivatives0
+    dtype = theta_g.dtype
     return NewtonState(
         theta_g=theta_g,
         theta_l=theta_l,

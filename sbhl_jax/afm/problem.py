@@ -103,6 +103,11 @@ class Layout(typing.NamedTuple):
         return (("persistence_length",) if self.hierarchical else ()) + tuple(self.heterogeneity)
 
     @property
+    def end_bond(self) -> str:
+        """`fit_afm`'s end_bond of this layout: "after_loops" or "whole_curve"."""
+        return "after_loops" if self.end_after_loops else "whole_curve"
+
+    @property
     def n_extra(self) -> int:
         return int(self.offset) + len(self.per_curve)
 
@@ -261,6 +266,18 @@ def _local_derivatives(f, v):
     return g, h
 
 
+def prior_derivatives(log_g, theta_l_c, n_peaks, kinetics, spread, layout=SHARED):
+    """(value, gradient, Hessian) of one curve's prior of its per-curve globals
+    (`curve_globals`) in (log θ_g, θ_l): a few entries, differentiated whole."""
+    n_g = log_g.shape[0]
+
+    def prior(theta):
+        return curve_globals(theta[:n_g], theta[n_g:], n_peaks, kinetics, spread, layout)[1]
+
+    theta = jnp.concatenate([log_g, theta_l_c])
+    return (prior(theta), *_local_derivatives(prior, theta))
+
+
 def curve_derivatives(
     log_g, theta_l, batch_c: CurveBatch, model, nll_weight=1.0, spread=1.0, layout=SHARED
 ):
@@ -332,13 +349,11 @@ def curve_derivatives(
     hess = hess.at[cols_pts[:, :, None], cols_pts[:, None, :]].add(h_seg)
     hess = hess.at[cols_nll[:, :, None], cols_nll[:, None, :]].add(h_nll)
     grad, hess = grad[:n], hess[:n, :n]
-    if layout.per_curve:  # the prior: a few entries, differentiated whole
-
-        def prior(theta):
-            return curve_globals(theta[:n_g], theta[n_g:], k, model.kinetics, spread, layout)[1]
-
-        g_p, h_p = _local_derivatives(prior, jnp.concatenate([log_g, theta_l]))
+    if layout.per_curve:
+        _, g_p, h_p = prior_derivatives(log_g, theta_l, k, model.kinetics, spread, layout)
         grad, hess = grad + g_p, hess + h_p
+    # the value by the function the Newton trial steps are judged with (`total_loss`), so
+    # that a step's acceptance compares like with like, not sums taken in another order
     value = curve_loss(log_g, theta_l, batch_c, model, nll_weight, spread, layout)
     return value, grad, hess
 

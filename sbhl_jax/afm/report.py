@@ -106,12 +106,6 @@ def information_criteria(result):
     }
 
 
-def _end_bond(result) -> str:
-    """`fit_afm`'s end_bond of `result`: "after_loops" or "whole_curve"."""
-    layout = None if result.problem is None else result.problem.layout
-    return "after_loops" if layout is None or layout.end_after_loops else "whole_curve"
-
-
 def _heterogeneity(result) -> tuple:
     """The rate prefactors `result` fitted per curve (`Layout.heterogeneity`)."""
     return () if result.problem is None else tuple(result.problem.layout.heterogeneity)
@@ -178,7 +172,7 @@ def fit_report(
         # the rate prefactors fitted per curve (reports without carry no entry)
         **({"heterogeneity": list(het)} if (het := _heterogeneity(result)) else {}),
         # what the detachment's likelihood is conditioned on (`fit_afm(end_bond=...)`)
-        "end_bond": _end_bond(result),
+        "end_bond": "after_loops" if result.problem is None else result.problem.layout.end_bond,
         "n_curves": len(result.names) + len(skipped),
         "n_fitted": len(result.names),
         "n_skipped": len(skipped),

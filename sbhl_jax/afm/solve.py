@@ -20,14 +20,14 @@ import numpy as np
 import optax
 import optax.tree_utils as otu
 
-from .newton import RESULTS, arrow_newton
+from .newton import RESULTS, arrow_newton, no_derivatives
 from .problem import (
     SHARED,
     Layout,
     Problem,
     curve_derivatives,
-    curve_globals,
     curve_loss,
+    prior_derivatives,
     spread_array,
     total_loss,
 )
@@ -117,17 +117,12 @@ def _prior_shift(log_g, theta_l, weights, spread_old, spread_new, *, kinetics, l
     the spreads of its per-curve globals go from spread_old to spread_new: only their
     prior (`problem.curve_globals`) depends on them, so a stage after an EM update starts
     from the last stage's derivatives plus this, not from a new evaluation."""
-    n_g, k = log_g.shape[0], theta_l.shape[1] - layout.n_extra
+    k = theta_l.shape[1] - layout.n_extra
 
     def per_curve(theta_l_c):
-        def prior(theta, spread):
-            return curve_globals(theta[:n_g], theta[n_g:], k, kinetics, spread, layout)[1]
-
-        def shift(theta):
-            return prior(theta, spread_new) - prior(theta, spread_old)
-
-        theta = jnp.concatenate([log_g, theta_l_c])
-        return shift(theta), jax.grad(shift)(theta), jax.hessian(shift)(theta)
+        new = prior_derivatives(log_g, theta_l_c, k, kinetics, spread_new, layout)
+        old = prior_derivatives(log_g, theta_l_c, k, kinetics, spread_old, layout)
+        return tuple(a - b for a, b in zip(new, old, strict=True))
 
     v, g, h = jax.vmap(per_curve)(theta_l)
     return weights * v, weights[:, None] * g, weights[:, None, None] * h
@@ -155,8 +150,7 @@ def run_stage(
     """
     fresh = derivatives0 is None
     if fresh:  # placeholders of the same shapes: one compilation with and without
-        c, n = theta_l.shape[0], log_g.shape[0] + theta_l.shape[1]
-        derivatives0 = (jnp.zeros(c), jnp.zeros((c, n)), jnp.zeros((c, n, n)))
+        derivatives0 = no_derivatives(theta_l.shape[0], log_g.shape[0] + theta_l.shape[1])
     st = _newton_stage(
         log_g,
         theta_l,
