@@ -355,6 +355,9 @@ class DynamicParams(eqx.Module):
             duration.
         follow_runaway: Static: switch at a crack runaway and follow it dynamically.
         stop_at_detachment: Static: end at the first block lost.
+        relax_transits: Transit times L_f/sqrt(E/ρ) of dynamic motion after a jump of
+            a yielded spring's law before the chain is followed by equilibrium steps;
+            None: never.
         runaway_kappa: κ of the runaway switch (SPEC 8).
         runaway_window: Static: jumps in the running speed (>= 1).
         runaway_min_jumps: Static: jumps before a speed is fitted.
@@ -398,6 +401,9 @@ class DynamicParams(eqx.Module):
     max_duration: float | None = None
     follow_runaway: bool = eqx.field(default=False, static=True)
     stop_at_detachment: bool = eqx.field(default=False, static=True)  # end at the first block lost
+    # transit times of dynamic motion after a yielded spring's slip before equilibrium
+    # steps take over (None: never); a run file written without it reads the default
+    relax_transits: float | None = eqx.field(default=2.0, metadata={"omit_at_default": True})
     runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)
     runaway_window: int = eqx.field(default=3, static=True)  # jumps in the running speed
     runaway_min_jumps: int = eqx.field(default=3, static=True)  # before a speed is fitted
@@ -427,6 +433,8 @@ class DynamicParams(eqx.Module):
             check_positive("DynamicParams", name, getattr(self, name))
         if self.max_duration is not None:
             check_positive("DynamicParams", "max_duration", self.max_duration)
+        if self.relax_transits is not None:
+            check_positive("DynamicParams", "relax_transits", self.relax_transits)
         if is_concrete(self.local_error_tol) and not float(self.local_error_tol) > 0.0:
             raise ValueError(
                 f"DynamicParams.local_error_tol must be > 0 (inf: off), got {show(self.local_error_tol)}"

@@ -320,3 +320,37 @@ def test_a_full_dynamic_output_buffer_keeps_its_first_and_newest_rows():
     np.testing.assert_array_equal(odd["out"]["time"][: int(odd["n_out"])], [0, 4, 6, 8])
     same = _thin_when_full(out, jnp.asarray(rows - 1), jnp.asarray(1e-11), rows)
     assert int(same["n_out"]) == rows - 1 and float(same["dt_out"]) == 1e-11
+
+
+@pytest.mark.slow
+def test_a_yielding_mineralized_fibril_is_followed_to_the_end_of_its_run():
+    # a thin mineralized fibril on a dense layer: the interface holds more than the yield
+    # force, so the first spring yields and flows plastically, slip after slip, while the
+    # interface creeps. Each slip is followed dynamically for `relax_transits` transit
+    # times, the chain between slips by equilibrium steps: the run reaches its ending
+    # (here every polymer lets go) in some 10⁴ steps, where Newmark steps alone covered
+    # 0.8 ms of the 124 ms in 10⁵ steps at ~1e-12 s
+    cfg = _small_chain(
+        fibril=dict(n_blocks=10, length=200.0, side=20.0, mineralization=1.0),
+        population=dict(density=15.0, n_bonds=2),
+    )
+    res = sb.simulate(cfg, jax.random.PRNGKey(0))
+    k = int(res.n_outputs)
+    assert int(res.result) == int(sb.RESULTS.switched) and int(res.dynamic_result) == 0
+    assert int(res.ending) in (sb.ENDINGS.detached, sb.ENDINGS.fibril_failed)
+    fib = cfg.resolved().fibril
+    u = np.asarray(res.block_displacement[:k])
+    strain0 = (u[:, 0] - u[:, 1]) / float(fib.block_length)
+    # yielded, and slipped through several teeth of 0.02
+    assert np.max(strain0) > float(fib.yield_strain) + 3 * float(fib.tooth)
+    steps = int(res.stats["dynamic_trial_steps"])
+    equilibria = int(res.stats["dynamic_equilibrium_steps"])
+    assert equilibria > 0 and steps < 50_000, (steps, equilibria)
+    e = res.energy
+    w = float(e["external_work"][k - 1])
+    # the ringing each hand-over leaves behind is booked as relaxation (K + ½ r·(-J)⁻¹ r):
+    # measured 4.0e-4 of W; without that booking the balance errs by 2.1e-3
+    assert abs(float(e["balance_error"][k - 1])) <= 1e-3 * w
+    switch = int(np.argmax(np.asarray(res.mode[:k]) == 1))
+    assert float(e["dissipated_relaxation"][k - 1]) > float(e["dissipated_relaxation"][switch])
+    assert float(e["dissipated_fibril"][k - 1]) > 0.0

@@ -52,7 +52,7 @@ from ..polymer.kinetics import BondState, BondTables
 from ..polymer.step_control import predictive_dt
 from .equilibrium import energy_account, evaluate, spring_forces, strains
 from .fibril import SpringHistory, law_jumps, spring_tangent
-from .quasistatic import QSState
+from .quasistatic import QSState, dt_cap, relaxation
 from .stepping import (
     MODE_DYNAMIC,
     ChainState,
@@ -72,13 +72,17 @@ from .stepping import (
 # the Newmark step on free degrees of freedom (generic: tests drive it directly)
 
 
-def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None):
+def newmark_step(
+    evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None, tangent=False
+):
     """One Newmark step of  m ü = F(u)  for the free dofs.
 
     evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du). `trust(u, du)`
     optionally shrinks a Newton update (a factor in (0, 1]); `guess` is Newton's
-    starting u_{t+Δt} (default: the constant-acceleration predictor). Returns
-    (u1, v1, a1, converged, iterations, worst_dof).
+    starting u_{t+Δt} (default: the constant-acceleration predictor). With `mass` 0
+    Newton solves the equilibrium F(u) = 0 (the returned v1 and a1 then mean nothing).
+    Returns (u1, v1, a1, converged, iterations, worst_dof), and with `tangent` (static,
+    Newton only) the tangent (lower, diag, upper) of m u/(β Δt²) - F(u) at u1.
     """
     beta, gamma = p.beta, p.gamma
     u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
@@ -151,7 +155,7 @@ def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, g
 
         w0 = jnp.zeros_like(u)
         g0, s0, t0 = resid(w0)
-        w, g, scale, _, dw, it = jax.lax.while_loop(
+        w, g, scale, tang, dw, it = jax.lax.while_loop(
             cond, body, (w0, g0, s0, t0, jnp.asarray(jnp.inf, u.dtype), jnp.asarray(0))
         )
         converged = done(g, scale, dw) & jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(g))
@@ -159,6 +163,8 @@ def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, g
         a1 = ((u_start - u_pred) + w) / c
         worst = jnp.argmax(jnp.where(jnp.isfinite(g), jnp.abs(g), jnp.inf))
     v1 = v_pred + gamma * dt * a1
+    if tangent:
+        return u1, v1, a1, converged, it, worst, tang
     return u1, v1, a1, converged, it, worst
 
 
@@ -191,6 +197,10 @@ class DynState(ChainState):
     t_switch: jax.Array  # s, start of the dynamic phase
     t_break: jax.Array  # s, first spring failure (NaN: none)
     t_end: jax.Array  # s, the phase ends here (moves to t_break + settle_time)
+    relaxed: jax.Array  # bool: the next trial step is an equilibrium step (`relax_transits`)
+    in_equilibrium: jax.Array  # bool: the last accepted step was one (the state is at rest)
+    t_jump: jax.Array  # s, the last accepted step that passed a jump of a spring's law
+    n_equilibrium: jax.Array  # accepted equilibrium steps
     n_trials: jax.Array
     n_accepted: jax.Array
     n_iter: jax.Array
@@ -280,6 +290,10 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
             if p.max_duration is None
             else jnp.minimum(qs.t + p.max_duration, config.loading.duration),
         ),
+        relaxed=jnp.asarray(False),
+        in_equilibrium=jnp.asarray(False),
+        t_jump=qs.t,
+        n_equilibrium=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
         **fresh_tally(6, dtype),
         n_out=jnp.asarray(0, jnp.int32),
@@ -306,10 +320,23 @@ class NewmarkTrial(eqx.Module):
     converged: jax.Array
     iterations: jax.Array
     worst: jax.Array  # the free dof of the largest residual (block worst + 1)
+    # of an equilibrium step, -dR/du at u (the Newton scheme's; None for the other)
+    tangent: tuple | None
+
+
+def relaxing(config) -> bool:
+    """Whether the dynamic phase may follow the chain by equilibrium steps
+    (`DynamicParams.relax_transits`; the Newton scheme only: the predictor-corrector
+    iteration divides by the mass)."""
+    p = config.dynamic
+    return p.relax_transits is not None and p.scheme == "newton"
 
 
 def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTrial:
-    """The Newmark step (A2.2-A2.3) of the free blocks to t1, the edge at u_0 = v_0 t1."""
+    """The Newmark step (A2.2-A2.3) of the free blocks to t1, the edge at u_0 = v_0 t1;
+    where `state.relaxed`, the equilibrium there instead (Newton with no inertia): the
+    velocities are then the step's mean ones (zero for a step from a moving state, whose
+    motion the step's account books as relaxation), the accelerations zero."""
     p, load, fib = config.dynamic, config.loading, config.fibril
     u0_next = load.speed * t1
     evaluate_free, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
@@ -324,17 +351,29 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
     translated = state.u[1:] + (u0_next - state.u[0])
     predicted = state.u[1:] + dt * state.velocity[1:] + 0.5 * dt**2 * state.acceleration[1:]
     resolved = dt * 2.0 * jnp.sqrt(fib.stiffness / fib.block_mass) < 0.2
-    uf, vf, af, converged, iters, worst = newmark_step(
+    guess = jnp.where(resolved, predicted, translated)
+    relax = relaxing(config)
+    if relax:
+        # an equilibrium step from an equilibrium goes on with the last one's motion
+        at_rest = state.relaxed & state.in_equilibrium
+        guess = jnp.where(state.relaxed, jnp.where(at_rest, predicted, translated), guess)
+    mass = jnp.where(state.relaxed, 0.0, fib.block_mass) if relax else fib.block_mass
+    uf, vf, af, converged, iters, worst, *tangent = newmark_step(
         evaluate_free,
         state.u[1:],
         state.velocity[1:],
         state.acceleration[1:],
         t1 - state.t,
-        fib.block_mass,
+        mass,
         p,
         trust=trust,
-        guess=jnp.where(resolved, predicted, translated),
+        guess=guess,
+        tangent=relax,
     )
+    if relax:
+        mean = jnp.where(state.in_equilibrium, (uf - state.u[1:]) / dt, 0.0)
+        vf = jnp.where(state.relaxed, mean, vf)
+        af = jnp.where(state.relaxed, 0.0, af)
     return NewmarkTrial(
         u=jnp.concatenate([u0_next[None], uf]),
         velocity=jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf]),
@@ -342,12 +381,15 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         converged=converged,
         iterations=iters,
         worst=worst,
+        tangent=tangent[0] if relax else None,
     )
 
 
 def _motion_used(state: DynState, nm: NewmarkTrial, trial, dt, config):
     """(the largest fraction of a motion allowance the step used, scaled to ~ Δt, and
-    with the rate integrals' trapezoid correction; whether the motion was too coarse)."""
+    with the rate integrals' trapezoid correction; whether the motion was too coarse).
+    An equilibrium step from a moving state is not held to the motion allowances: the
+    distance from the ringing chain to its equilibrium does not shrink with the step."""
     p, fib = config.dynamic, config.fibril
     # a step that touches the non-smooth part of a spring's law, |ε| >= (1 - δ) ε_y
     # (yield, the saw-tooth with teeth of 0.02 above it, the reloading point ε_max
@@ -364,7 +406,11 @@ def _motion_used(state: DynState, nm: NewmarkTrial, trial, dt, config):
     # motion scales with Δt, so the next step is sized from it rather than by halving
     used = jnp.maximum(d_eps / p.strain_step, d_u / p.displacement_step)
     a0, a1 = state.acceleration[1:], nm.acceleration[1:]
-    used = jnp.maximum(used, jnp.max(local_error(a0, a1, dt, p)) / p.local_error_tol)
+    error = jnp.max(local_error(a0, a1, dt, p)) / p.local_error_tol
+    if relaxing(config):
+        used = jnp.where(state.relaxed & ~state.in_equilibrium, 0.0, used)
+        error = jnp.where(state.relaxed, 0.0, error)
+    used = jnp.maximum(used, error)
     used = jnp.where(jnp.isfinite(used), used, jnp.inf)
     coarse_motion = used > 1.0
     # the rate integrals' trapezoid correction grows as Δt²: the next step is sized from
@@ -389,25 +435,26 @@ def _buckling_release(u1, before: SpringHistory, after: SpringHistory, config):
 
 
 def _landing(state: DynState, u1, dt, config):
-    """The step (s) that ends `jump_tol`/2 past the earliest jump of a spring's law that
-    the trial step from `state` to `u1` passed by more than `jump_tol` (inf: none did).
-    Strain moves about linearly within a step, so the retried step lands near there;
-    one that stops short of the jump is accepted, and its successor crosses it by less."""
+    """(the step (s) that ends `jump_tol`/2 past the earliest jump of a spring's law that
+    the trial step from `state` to `u1` passed by more than `jump_tol`, inf where none
+    did; whether it passed one at all). Strain moves about linearly within a step, so
+    the retried step lands near there; one that stops short of the jump is accepted, and
+    its successor crosses it by less."""
     tol, fib = config.dynamic.jump_tol, config.fibril
     past, travelled = law_jumps(strains(state.u, fib), strains(u1, fib), state.history, fib)
     fraction = (travelled - past + 0.5 * tol) / jnp.maximum(travelled, 1e-300)
-    return dt * jnp.min(jnp.where(past > tol, fraction, jnp.inf))
+    return dt * jnp.min(jnp.where(past > tol, fraction, jnp.inf)), jnp.any(past > 0.0)
 
 
-def _next_dt(dt, used, converged, accepted, land, p: DynamicParams):
+def _next_dt(dt, used, converged, accepted, land, p: DynamicParams, dt_max):
     """The next trial step (s): sized from the allowance the step used
-    (`step_control.predictive_dt`), and no longer than `land` after a step rejected for
-    passing a jump of a spring's law."""
+    (`step_control.predictive_dt`), at most `dt_max`, and no longer than `land` after a
+    step rejected for passing a jump of a spring's law."""
     sized = predictive_dt(
         dt,
         jnp.where(converged, used, 0.0),  # an unconverged step says nothing: halve
         accepted,
-        p.dt_max,
+        dt_max,
         growth=p.growth,
         safety=SAFETY,
         dt_min=p.dt_min,
@@ -444,27 +491,29 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     # a block loads its polymers unless it has retreated by more than
     # `unload_hysteresis` from its largest displacement: the ringing that every
     # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
-    kt = kinetics_trial(
-        state.bonds,
-        tables,
-        config,
-        u1,
-        dt,
-        u1 > state.u_peak - p.unload_hysteresis,
-        boundaries=boundaries,
-    )
+    # (between equilibria, as in the quasistatic solver, when it moves forward)
+    loading = u1 > state.u_peak - p.unload_hysteresis
+    if relaxing(config):
+        loading = jnp.where(state.relaxed & state.in_equilibrium, u1 > state.u, loading)
+    kt = kinetics_trial(state.bonds, tables, config, u1, dt, loading, boundaries=boundaries)
     trial = kt.trial
     used, coarse_motion = _motion_used(state, nm, trial, dt, config)
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
     # a step that passed a jump of a spring's law by more than `jump_tol` is retried
-    land = jnp.where(converged & finite, _landing(state, u1, dt, config), jnp.inf)
+    land, crossed = _landing(state, u1, dt, config)
+    land = jnp.where(converged & finite, land, jnp.inf)
     coarse_motion = coarse_motion | (land < dt)
     ok = converged & finite & (~(kt.verdicts.too_coarse | coarse_motion) | at_floor)
+    # an equilibrium step that fails, or would pass a jump of a spring's law, hands the
+    # chain back to Newmark steps from the last state, which cross the jump
+    leave = state.relaxed & (~converged | ~finite | (land < dt))
+    ok = ok & ~leave
 
     acc = account_step(state, kt, tables, config, u1, t1, ok, boundaries=boundaries)
     n_att = jnp.sum(acc.attached_per_block, dtype=jnp.int32)
     t_break, t_end = _phase_end(state, ok, acc.history, acc.attached_per_block, t1, p)
+    relax = _relaxation(state, nm, trial, tables, config, ok)
 
     # one row per output_interval at most, and one per step where steps are longer
     t_next = state.t_out + state.dt_out
@@ -481,7 +530,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
             acc.external_work,
             acc.dissipated_polymers,
             kinetic_energy(nm.velocity, config),
-            dissipated_relaxation=state.dissipated_relaxation,
+            dissipated_relaxation=relax["dissipated_relaxation"],
         )
 
     recorded = record_if_due(
@@ -494,7 +543,8 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         u=u1,
         velocity=nm.velocity,
         acceleration=nm.acceleration + _buckling_release(u1, state.history, acc.history, config),
-        u_peak=jnp.maximum(state.u_peak, u1),
+        # at rest, the loading flag compares with the last equilibrium (above)
+        u_peak=jnp.where(relax["in_equilibrium"], u1, jnp.maximum(state.u_peak, u1)),
         history=acc.history,
         external_work=acc.external_work,
         reaction=acc.reaction,
@@ -513,7 +563,9 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
     return dataclasses.replace(
         new,
-        dt=_next_dt(dt, used, converged, ok, land, p),
+        dt=_next_dt(dt, used, converged, ok, land, p, relax.pop("dt_max")),
+        **relax,
+        **_hand_over(state, ok, leave, crossed, acc.history, t_break, t1, config),
         bonds=acc.bonds,
         block_detach_time=detach_times(state, ok, acc.attached_per_block, t1),
         t_break=t_break,
@@ -524,6 +576,60 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
         t_out=jnp.where(write, t1, state.t_out),
     )
+
+
+def _relaxation(state: DynState, nm: NewmarkTrial, trial, tables, config, accepted) -> dict:
+    """What an accepted equilibrium step books and leaves: `dissipated_relaxation` gains,
+    from a moving state, its kinetic energy and, to second order, its elastic energy
+    above the equilibrium, K + ½ r·(-J)⁻¹ r with r = m a the unbalanced forces (what the
+    undamped chain would have kept ringing with), and at every such step the energy its
+    ruptures give up as the chain settles (`quasistatic.relaxation`); `in_equilibrium`
+    and the next step's `dt_max` (the quasistatic solver's cap between equilibria)."""
+    p, fib = config.dynamic, config.fibril
+    if not relaxing(config):
+        return {
+            "dissipated_relaxation": state.dissipated_relaxation,
+            "in_equilibrium": jnp.asarray(False),
+            "dt_max": jnp.asarray(p.dt_max, state.t.dtype),
+        }
+    lower, diag, upper = nm.tangent  # -J at the step's equilibrium
+    r = fib.block_mass * state.acceleration[1:]
+    ringing = 0.5 * jnp.dot(
+        r, jax.lax.linalg.tridiagonal_solve(lower, diag, upper, r[:, None])[:, 0]
+    )
+    entry = kinetic_energy(state.velocity, config) + jnp.maximum(ringing, 0.0)
+    settling, _ = relaxation(trial, tables, (-lower, -diag, -upper), fib.n_blocks)
+    booked = jnp.where(state.in_equilibrium, 0.0, entry) + settling
+    step_relaxed = accepted & state.relaxed
+    return {
+        "dissipated_relaxation": state.dissipated_relaxation + jnp.where(step_relaxed, booked, 0.0),
+        "in_equilibrium": jnp.where(accepted, state.relaxed, state.in_equilibrium),
+        "dt_max": jnp.where(state.relaxed, dt_cap(config), p.dt_max),
+    }
+
+
+def _hand_over(state: DynState, accepted, leave, crossed, history, t_break, t1, config) -> dict:
+    """Whether the next trial is an equilibrium step (`relax_transits`), and the time of
+    the last jump of a spring's law. Newmark steps hand over once a spring has yielded
+    (the approach to yield and the recoil after a failure stay dynamic, as the paper's
+    switch has it) and `relax_transits` transit times have passed since the last jump; an
+    equilibrium step hands back when it fails or would pass a jump (`step`), or when it
+    crossed one."""
+    if not relaxing(config):
+        return {}
+    p, fib = config.dynamic, config.fibril
+    # handed back, the chain is followed dynamically across the jump ahead and beyond
+    t_jump = jnp.where(leave, state.t, jnp.where(accepted & crossed, t1, state.t_jump))
+    yielded = jnp.any((history.max_strain > fib.yield_strain) & ~history.broken)
+    settled = t1 - t_jump >= p.relax_transits * fib.transit_time
+    start = accepted & ~crossed & yielded & jnp.isnan(t_break) & settled
+    # an equilibrium step rejected by the kinetics' rules alone tries again, shorter
+    stay = ~leave & ~(accepted & crossed)
+    return {
+        "relaxed": jnp.where(state.relaxed, stay, start),
+        "t_jump": t_jump,
+        "n_equilibrium": state.n_equilibrium + (accepted & state.relaxed),
+    }
 
 
 def _thin_when_full(out, n_out, dt_out, rows: int) -> dict:

@@ -279,6 +279,17 @@ class FibrilParams(eqx.Module):
         return self.modulus * self.area / self.block_length
 
     @property
+    def wave_speed(self):
+        """c = sqrt(E/ρ) (nm/s): elastic waves along the fibril."""
+        return jnp.sqrt(self.modulus / self.density)
+
+    @property
+    def transit_time(self):
+        """L_f / c (s): an elastic wave's time along the fibril (a quarter of the
+        fixed-free chain's fundamental period)."""
+        return self.length / self.wave_speed
+
+    @property
     def yield_force(self):
         """E ε_y A (pN)."""
         return self.modulus * self.yield_strain * self.area

@@ -173,7 +173,7 @@ def init_state(tables: BondTables, config: ChainConfig) -> QSState:
         u=u,
         velocity=jnp.zeros_like(u).at[0].set(load.speed),
         settle=jnp.zeros_like(u),
-        dt=jnp.minimum(sol.dt_initial, _dt_cap(config)),
+        dt=jnp.minimum(sol.dt_initial, dt_cap(config)),
         bonds=bonds,
         history=history,
         external_work=zero,
@@ -209,7 +209,7 @@ def _level(bonds: BondState, tables: BondTables, config: ChainConfig, width=None
     return narrowest(bonds.attached[: active_slots(tables, width)], bounds)
 
 
-def _dt_cap(config: ChainConfig):
+def dt_cap(config: ChainConfig):
     sol = config.solver
     return jnp.minimum(
         jnp.minimum(sol.dt_max, sol.output_interval),
@@ -441,7 +441,7 @@ def step(
     causes = [~eq.converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
     return dataclasses.replace(
         new,
-        dt=next_dt(dt, used, v.accept, _dt_cap(config), sol),
+        dt=next_dt(dt, used, v.accept, dt_cap(config), sol),
         bonds=acc.bonds,
         block_detach_time=detach_time,
         n_forced=state.n_forced + (v.accept & v.too_coarse),

@@ -152,6 +152,9 @@ def _stats(state: QSState, dyn: DynState | None) -> dict:
                 + dyn.rejections[..., 3]
                 + dyn.rejections[..., 4],
                 "dynamic_rejected_motion": dyn.rejections[..., 5],
+                # accepted steps that followed the chain as an equilibrium
+                # (DynamicParams.relax_transits)
+                "dynamic_equilibrium_steps": dyn.n_equilibrium,
                 # s between dynamic outputs at the end (output_interval, doubled each time
                 # the buffer filled: DynamicParams.output_rows)
                 "dynamic_output_interval": dyn.dt_out,
