@@ -76,3 +76,31 @@ def test_checkpoint_of_another_run_is_refused(tmp_path):
         Checkpoint(tmp_path).open(cfg, jax.random.PRNGKey(2))
     Checkpoint(tmp_path, fresh=True).open(other, key)  # fresh: the old one is discarded
     Checkpoint(tmp_path).open(other, key)
+
+
+def test_a_dynamic_checkpoint_of_the_earlier_layout_loads(tmp_path):
+    # the leaves appended to the dynamic state (DynState.appended_leaves) are missing from
+    # a checkpoint written before them: it loads, those leaves from the template; a file
+    # short of more leaves than that is refused, naming what it holds
+    import equinox as eqx
+
+    from sbhl_jax.chain.dynamic import DynState
+    from sbhl_jax.runs import programs
+
+    cfg = dynamic_chain().resolved()
+    tables, qs = programs.setup(jax.random.PRNGKey(1), cfg)
+    template = programs.start_dynamic(qs, tables, cfg)
+    # every leaf differs from the template's, in its own dtype
+    saved = jax.tree.map(lambda a: ~a if a.dtype == bool else (a + 1).astype(a.dtype), template)
+    leaves = jax.tree.leaves(saved)
+    ckpt = Checkpoint(tmp_path)
+    n_new = DynState.appended_leaves
+    eqx.tree_serialise_leaves(tmp_path / "dynamic.eqx", leaves[:-n_new])
+    loaded = jax.tree.leaves(ckpt.restore("dynamic", template))
+    for a, b in zip(loaded[:-n_new], leaves[:-n_new], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    for a, b in zip(loaded[-n_new:], jax.tree.leaves(template)[-n_new:], strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    eqx.tree_serialise_leaves(tmp_path / "dynamic.eqx", leaves[: -n_new - 1])
+    with pytest.raises(CheckpointMismatch, match="another layout"):
+        ckpt.restore("dynamic", template)

@@ -41,6 +41,7 @@ than 1e-4 of its value. A step that fails to converge is halved down to
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -197,10 +198,6 @@ class DynState(ChainState):
     t_switch: jax.Array  # s, start of the dynamic phase
     t_break: jax.Array  # s, first spring failure (NaN: none)
     t_end: jax.Array  # s, the phase ends here (moves to t_break + settle_time)
-    relaxed: jax.Array  # bool: the next trial step is an equilibrium step (`relax_transits`)
-    in_equilibrium: jax.Array  # bool: the last accepted step was one (the state is at rest)
-    t_jump: jax.Array  # s, the last accepted step that passed a jump of a spring's law
-    n_equilibrium: jax.Array  # accepted equilibrium steps
     n_trials: jax.Array
     n_accepted: jax.Array
     n_iter: jax.Array
@@ -212,6 +209,15 @@ class DynState(ChainState):
     t_out: jax.Array  # s, time of the last output row
     dt_out: jax.Array  # s, the output interval now (doubled each time the buffer fills)
     out: Outputs
+    # appended last: a checkpoint saved without them loads, with these from its template
+    # (`Checkpoint.restore`, `appended_leaves`)
+    relaxed: jax.Array  # bool: the next trial step is an equilibrium step (`relax_transits`)
+    in_equilibrium: jax.Array  # bool: the last accepted step was one (the state is at rest)
+    t_jump: jax.Array  # s, the last accepted step that passed a jump of a spring's law
+    n_equilibrium: jax.Array  # accepted equilibrium steps
+
+    #: leaves at the end of the state that a checkpoint of an earlier layout lacks
+    appended_leaves: ClassVar[int] = 4
 
 
 def _chain_dofs(u0_next, history, bonds, tables, config):

@@ -130,8 +130,27 @@ class Checkpoint:
         path = self._path(phase)
         if not path.exists():
             return template
+        kept = []
+
+        def load_or_keep(f, x):
+            # a state saved before fields were appended to its class (`appended_leaves`)
+            # ends early: those leaves keep the template's values
+            here = f.tell()
+            if not f.read(1):
+                kept.append(x)
+                return x
+            f.seek(here)
+            return eqx.default_deserialise_filter_spec(f, x)
+
+        state = eqx.tree_deserialise_leaves(path, like=template, filter_spec=load_or_keep)
+        if len(kept) > getattr(type(template), "appended_leaves", 0):
+            raise CheckpointMismatch(
+                f"{path} holds {len(jax.tree.leaves(template)) - len(kept)} of the "
+                f"{len(jax.tree.leaves(template))} arrays of a {phase} state: it was written "
+                "by another layout of the solver state; start afresh (fresh=True, or remove it)"
+            )
         self.resumed[phase] = True
-        return eqx.tree_deserialise_leaves(path, like=template)
+        return state
 
     def saver(self, phase: str):
         """A function `save(state)` that writes `state` as the latest of `phase`.
