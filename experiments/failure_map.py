@@ -1,12 +1,15 @@
 """Beyond the paper: a failure-mode map over polymer density D × mineralization φ.
 
-Every (D, φ) pair is one run of a reduced chain, and the whole grid is one vmapped batch
-(`sb.simulate_batch`: populations padded to the widest block, SPEC 2). Each run is
-quasistatic until a spring nears yield, then dynamic (SPEC 7), and ends either when
-every polymer has detached (interface sliding: the crack ran along the interface) or
-shortly after a spring failed (fibril rupture).
+Every (D, φ) pair is one run of a reduced chain under the default solver settings, and
+the whole grid is one vmapped batch (`sb.simulate_batch`: populations padded to the
+widest block, SPEC 2). Each run is quasistatic until a spring nears yield, then dynamic
+(SPEC 7), and runs to its ending: every polymer detached (the crack ran along the
+interface), a spring failed (fibril rupture, followed `settle_time` beyond), or the end
+of loading. A yielded spring's slips are followed dynamically and the chain between
+them by equilibrium steps (`DynamicParams.relax_transits`), so a fibril that yields
+and flows plastically while the interface holds is followed to whichever comes.
 
-    python experiments/failure_map.py                    # 5 × 5, reduced chain, minutes
+    python experiments/failure_map.py                    # 5 × 5, reduced chain
     python experiments/failure_map.py --densities 6,12,18 --mineralizations 0,1
 
 The chain: 10 blocks of 20 nm (L_f = 200 nm), side 20 nm (yield force 0.12 µN at φ = 0,
@@ -14,13 +17,10 @@ The chain: 10 blocks of 20 nm (L_f = 200 nm), side 20 nm (yield force 0.12 µN a
 crossover at D ≈ 10-13/nm, where a run has 2000-4000 polymers; at the paper's
 geometry (side ≈ 100 nm, 2 µm) the same crossover sits at D ≈ 21-29/nm (SPEC 9: peak
 interface force 3.5 µN at D = 25 against yield forces of 3.0 and 4.0 µN).
-A run that switched to the dynamic solver near yield stops when a spring fails or
-when the first block loses its last polymer (`stop_at_detachment`): either decides
-the mode. A run in which neither happens within WINDOW (20 nm of edge travel after
-the switch) is a third mode: the fibril yields and flows plastically while the
-interface holds. The dynamic phase uses Newmark γ = 0.6 (numerical damping; see
-config()), and the dt_max of 1e-5 s moves the paper-scale failure time by 0.2 %
-(MODEL.md). Writes failure_map.png, failure_map.csv and failure_map.json to --out.
+Modes: fibril rupture (a spring failed), interface sliding (every polymer let go and
+the fibril did no plastic work), yielding then sliding (the same after plastic work),
+and neither by the end of loading. Writes failure_map.png, failure_map.csv and
+failure_map.json to --out, and prints the wall time.
 """
 
 import argparse
@@ -38,45 +38,40 @@ import numpy as np  # noqa: E402
 import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.study import plotting  # noqa: E402
 
-MODES = ("interface sliding", "fibril rupture", "fibril yielding (neither within the window)")
-WINDOW = 2e-2  # s of dynamic phase after the switch (20 nm of edge travel at 1000 nm/s)
-GAMMA = 0.6
+MODES = (
+    "interface sliding",
+    "fibril rupture",
+    "fibril yielding, then interface sliding",
+    "neither by the end of loading",
+)
 
 
 def config(density, mineralization):
+    """The reduced chain at (D, φ), default solver settings; dynamic outputs every 10 µs."""
     return sb.ChainConfig(
         fibril=sb.FibrilParams(
             n_blocks=10, length=200.0, side=20.0, mineralization=float(mineralization)
         ),
         population=sb.PopulationParams(density=float(density), n_bonds=2),
-        dynamic=sb.DynamicParams(
-            settle_time=1e-9,
-            max_duration=WINDOW,
-            dt_max=1e-5,
-            # numerical damping (Newmark γ = 0.6, β = (γ + 1/2)²/4): every tooth drop of a
-            # yielding spring sets the undamped chain ringing at ω ≈ 1e11/s for good,
-            # which held the average-acceleration steps near 1e-12 s through a plastic
-            # phase of milliseconds; the damped scheme removes the ringing and leaves the
-            # slow motion (ω Δt << 1) nearly untouched. Its dissipation is the balance error.
-            gamma=GAMMA,
-            beta=(GAMMA + 0.5) ** 2 / 4,
-            output_interval=1e-5,
-            output_rows=4000,
-            stop_at_detachment=True,
-        ),
+        dynamic=sb.DynamicParams(output_interval=1e-5, output_rows=4000),
     )
 
 
 def classify(res, i):
     """Failure mode of run i of a batched result, and the numbers behind it: fibril
-    rupture when a spring failed, interface sliding when a block lost its last polymer
-    first (a dynamic phase stops there: the interface force has peaked, SPEC 9, so no
-    spring reaches yield later)."""
+    rupture when a spring failed, interface sliding when every polymer let go first
+    (after plastic work of the fibril: yielding, then sliding)."""
     k = int(res.n_outputs[i])
-    broke = bool(np.isfinite(float(res.break_time[i])))
-    detached = bool(np.any(np.isfinite(np.asarray(res.block_detach_time[i]))))
-    mode = MODES[1] if broke else (MODES[0] if detached else MODES[2])
+    ending = int(res.ending[i])
+    plastic = float(res.energy["dissipated_fibril"][i, k - 1]) > 0.0
+    if ending == sb.ENDINGS.fibril_failed:
+        mode = MODES[1]
+    elif ending == sb.ENDINGS.detached:
+        mode = MODES[2] if plastic else MODES[0]
+    else:
+        mode = MODES[3]
     return mode, {
+        "ending": sb.ENDINGS(ending).name,
         "dissipated_pNnm": float(res.energy["dissipated"][i, k - 1]),
         "dissipated_fibril_pNnm": float(res.energy["dissipated_fibril"][i, k - 1]),
         "dissipated_polymers_pNnm": float(res.energy["dissipated_polymers"][i, k - 1]),
@@ -90,6 +85,9 @@ def classify(res, i):
         "dynamic_trial_steps": int(res.stats["dynamic_trial_steps"][i])
         if "dynamic_trial_steps" in res.stats
         else 0,
+        "dynamic_equilibrium_steps": int(res.stats["dynamic_equilibrium_steps"][i])
+        if "dynamic_equilibrium_steps" in res.stats
+        else 0,
         "balance_error_rel": float(
             abs(res.energy["balance_error"][i, k - 1]) / res.energy["external_work"][i, k - 1]
         ),
@@ -100,7 +98,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--densities", default="6,9,12,15,18", help="D values, polymers/nm")
+    ap.add_argument("--densities", default="5,10,15,20,25", help="D values, polymers/nm")
     ap.add_argument("--mineralizations", default="0,0.25,0.5,0.75,1", help="φ values")
     ap.add_argument("--seed", type=int, default=0, help="one population per run, same seed")
     ap.add_argument("--out", default="results/failure_map")
@@ -139,8 +137,8 @@ def main(argv=None):
     )
 
     fig, (ax_a, ax_b) = plotting.figure(1, 2, figsize=(11, 4.3))
-    colour = {MODES[0]: "tab:blue", MODES[1]: "tab:red", MODES[2]: "tab:gray"}
-    marker = {MODES[0]: "o", MODES[1]: "X", MODES[2]: "s"}
+    colour = dict(zip(MODES, ("tab:blue", "tab:red", "tab:purple", "tab:gray"), strict=True))
+    marker = dict(zip(MODES, ("o", "X", "D", "s"), strict=True))
     for mode in MODES:
         pts = [(r["density_per_nm"], r["mineralization"]) for r in rows if r["mode"] == mode]
         if pts:
@@ -159,7 +157,7 @@ def main(argv=None):
     ax_a.set_xlabel("polymer density D (1/nm)")
     ax_a.set_ylabel("mineralization φ")
     ax_a.set_title("failure mode")
-    ax_a.legend(frameon=False, fontsize=7, loc="upper left")
+    ax_a.legend(frameon=False, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
     e = np.array([r["dissipated_pNnm"] for r in rows]).reshape(len(mins), len(dens))
     im = ax_b.imshow(
         e * 1e-6,
@@ -180,11 +178,11 @@ def main(argv=None):
     fig.savefig(out / "failure_map.png", dpi=130)
     for r in rows:
         print(
-            f"D = {r['density_per_nm']:5.1f}  φ = {r['mineralization']:4.2f}  {r['mode']:<20s}  "
+            f"D = {r['density_per_nm']:5.1f}  φ = {r['mineralization']:4.2f}  {r['mode']:<39s}  "
             f"peak spring {r['peak_spring_force_pN'] * 1e-3:7.1f} kN / yield {r['yield_force_pN'] * 1e-3:6.1f} kN  "
             f"dissipated {r['dissipated_pNnm']:.4g} pN·nm (fibril {r['dissipated_fibril_pNnm']:.3g})  "
             f"balance {r['balance_error_rel']:.1e}  steps {r['quasistatic_trial_steps']} + "
-            f"{r['dynamic_trial_steps']}"
+            f"{r['dynamic_trial_steps']} ({r['dynamic_equilibrium_steps']} equilibrium)"
         )
     print(f"{len(grid)} runs in one batch: {wall:.1f} s wall; stats (max over runs): {stats}")
 

@@ -46,18 +46,16 @@ STUDIES = {
     8: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     9: dict(param="density", values=[5.0, 10.0, 15.0, 20.0, 25.0], n_bonds=8, mineralization=1.0),
     10: dict(param="mineralization", values=[0.0, 0.25, 0.5, 0.75, 1.0], density=10.0, n_bonds=8),
-    # the chain-length study: block length fixed at 20 nm, the Fig. 6 case otherwise
-    # quasistatic throughout: at 200 blocks F_int reaches the fibril's yield force (0.107 s)
-    # before the crack starts, and the default dynamic phase would follow a yielding,
-    # undamped mineralized fibril at ~1e-12 s steps (MODEL.md, failure map); below 200
-    # blocks no spring nears yield, so the mode changes nothing there
+    # the chain-length study: block length fixed at 20 nm, the Fig. 6 case otherwise; at
+    # 200 blocks F_int reaches the fibril's yield force (0.107 s) before the crack starts,
+    # and the run goes on dynamically, its yielded springs' slips followed by Newmark steps
+    # and the chain between them by equilibrium steps (docs/model/dynamic.md)
     "L": dict(
         param="n_blocks",
         values=[25, 50, 100, 200],
         density=25.0,
         n_bonds=8,
         mineralization=1.0,
-        mode="quasistatic",
     ),
 }
 # the scalars of crack_metrics, less the times a study does not tabulate

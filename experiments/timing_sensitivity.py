@@ -104,9 +104,10 @@ def main(argv=None):
     for r in checks:
         group, field = r["parameter"].split(".")
         # quasistatic: a reading that makes the interface stronger than the fibril's yield
-        # force would otherwise hand over to a dynamic phase following a yielding, undamped
-        # mineralized fibril at ~1e-12 s steps (MODEL.md); the initiation time is the
-        # question, so a run that then runs out of trial steps still answers it (throw=False)
+        # force would otherwise hand over to a dynamic phase that follows the yielding
+        # fibril slip by slip (about a minute a run at paper scale); the initiation time is
+        # the question, and it is the same either way (the 4 µm chain: 0.1715 s, 8 seeds),
+        # so a run that then runs out of trial steps still answers it (throw=False)
         cfg = scaled(base, group, field, r["factor_for_0.106_s"])
         cfg = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
         got = [sb.simulate(cfg, jax.random.PRNGKey(s), throw=False) for s in range(args.seeds)]

@@ -36,6 +36,12 @@ hold Δt near 1/ω for good, although the unresolved ringing (bounded, since
 average acceleration neither damps nor amplifies) changes no force by more
 than 1e-4 of its value. A step that fails to converge is halved down to
 `dt_min`; there the run stops with an error naming time and block.
+
+Equilibrium steps (`relax_transits`): once a spring has yielded, the chain between its
+slips is followed as a sequence of equilibria (the same Newton without the inertia),
+`relax_transits` elastic transit times after each jump of a spring's law; the first
+such step books the ringing it drops (K + ½ r·(-J)⁻¹ r) as relaxation, and one that
+would pass the next jump hands the chain back to Newmark steps, which cross it.
 """
 
 from __future__ import annotations
