@@ -122,6 +122,31 @@ def test_tangents_pass_the_switch_to_the_dynamic_solver():
     assert "whole number of blocks" in s.reasons["critical_length"]
 
 
+@pytest.mark.slow
+def test_metrics_that_a_yielding_fibril_decides_have_no_derivative_but_a_reason():
+    """A thin mineralized fibril yields and flows until the interface lets go (as in
+    tests/test_dynamic.py): the crack starts in the dynamic phase, whose detachments are
+    recorded at the ends of its steps, and the fibril's plastic work follows its slips;
+    both come back NaN with the reason, not as the zero or jump-blind numbers the tangents
+    would give."""
+    config = sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=10, length=200.0, side=20.0, mineralization=1.0),
+        population=sb.PopulationParams(density=15.0, n_bonds=2),
+    )
+    s = sb.sensitivity(
+        config,
+        jax.random.PRNGKey(0),
+        wrt=("polymer.persistence_length",),
+        metrics=("initiation_time", "dissipated_energy"),
+    )
+    assert float(s.values["initiation_time"]) > float(s.result.switch_time)
+    for m, why in (("initiation_time", "dynamic phase"), ("dissipated_energy", "slips")):
+        assert np.isfinite(s.values[m])
+        assert np.isnan(s[m]["polymer.persistence_length"])
+        assert np.isnan(s.elasticities[m]["polymer.persistence_length"])
+        assert why in s.reasons[m]
+
+
 @pytest.mark.parametrize(
     "wrt, message",
     [

@@ -336,6 +336,39 @@ def _reason(metric: str, name: str, res) -> str:
     return why.get(name, f"{metric} is not defined for this run (NaN)")
 
 
+def _dynamic_reason(name: str, res, base: dict) -> str | None:
+    """Why a metric defined by the run has no derivative in it, where its dynamic phase
+    decides it (None: it has one). The dynamic phase records each block's detachment at
+    the end of its step, and a yielded fibril's slips follow one another as the ringing
+    has it, a sequence that moves by jumps."""
+    t_switch = float(np.asarray(res.switch_time))
+    detach = np.asarray(res.block_detach_time, float)
+    arrived = detach[np.isfinite(detach)]
+    if name == "initiation_time":
+        read = [float(base["initiation_time"])]
+    elif name in ("stable_speed", "critical_time"):
+        end = float(base["critical_time"])
+        read = arrived[arrived <= end] if np.isfinite(end) else arrived
+    elif name == "runaway_speed":
+        read = arrived
+    elif name == "energy_dissipated":
+        k = int(np.asarray(res.n_outputs))
+        if float(np.asarray(res.energy["dissipated_fibril"])[k - 1]) > 0.0:
+            return (
+                "the fibril yielded or broke: its plastic work follows the sequence of its "
+                "slips, which moves by jumps (no derivative)"
+            )
+        return None
+    else:
+        return None
+    if np.isfinite(t_switch) and np.any(np.asarray(read) > t_switch):
+        return (
+            "it reads detachments of the dynamic phase, which records each at the end of "
+            "its step (no derivative)"
+        )
+    return None
+
+
 def sensitivity(
     config: ChainConfig | None = None,
     key=None,
@@ -461,6 +494,10 @@ def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivit
         derivatives[m], elasticities[m] = row, el
         if m in NOT_DEFINED or not np.isfinite(value):
             reasons[m] = _reason(m, name, res)
+        elif (why := _dynamic_reason(name, res, base)) is not None:
+            derivatives[m] = dict.fromkeys(row, np.nan)
+            elasticities[m] = dict.fromkeys(el, np.nan)
+            reasons[m] = why
         elif not all(np.isfinite(d) for d in row.values()):
             reasons[m] = "a tangent of the run is not finite where its value is: please report it"
     return Sensitivity(
