@@ -381,6 +381,11 @@ def test_stack_configs_names_what_differs():
         sb.simulate_batch([a, a], jax.random.split(jax.random.PRNGKey(0), 3))
     with pytest.raises(TypeError, match="item 1"):
         sb.stack_configs([a, "fibril"])
+    # a field that is None in one config (no leaf) and a number in the other
+    with pytest.raises(ValueError, match=r"dynamic\.relax_transits \(None vs 2\.0\)"):
+        sb.stack_configs(
+            [a, eqx.tree_at(lambda c: c.dynamic, a, sb.DynamicParams(relax_transits=None))][::-1]
+        )
 
 
 def test_a_stopped_run_ends_its_progress_line(capsys):

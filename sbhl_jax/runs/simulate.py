@@ -195,7 +195,9 @@ def _static_diff(a, b) -> str:
             if jax.tree.structure(va) != jax.tree.structure(vb):
                 inner = _static_diff(va, vb)
                 return f"{f.name}.{inner}" if inner else f.name
-        elif f.metadata.get("static", False) and va != vb:
+        elif (f.metadata.get("static", False) and va != vb) or ((va is None) != (vb is None)):
+            # a field that is None (no leaf) in one config and a number in the other
+            # changes the tree's structure as a static choice does
             return f"{f.name} ({va!r} vs {vb!r})"
     return ""
 
