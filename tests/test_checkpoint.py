@@ -96,7 +96,8 @@ def test_a_dynamic_checkpoint_of_the_earlier_layout_loads(tmp_path):
     ckpt = Checkpoint(tmp_path)
     n_new = DynState.appended_leaves
     eqx.tree_serialise_leaves(tmp_path / "dynamic.eqx", leaves[:-n_new])
-    loaded = jax.tree.leaves(ckpt.restore("dynamic", template))
+    with pytest.warns(UserWarning, match="earlier layout"):
+        loaded = jax.tree.leaves(ckpt.restore("dynamic", template))
     for a, b in zip(loaded[:-n_new], leaves[:-n_new], strict=True):
         assert np.array_equal(a, b, equal_nan=True)
     for a, b in zip(loaded[-n_new:], jax.tree.leaves(template)[-n_new:], strict=True):

@@ -461,7 +461,8 @@ def _landing(state: DynState, u1, dt, config):
 def _next_dt(dt, used, converged, accepted, land, p: DynamicParams, dt_max):
     """The next trial step (s): sized from the allowance the step used
     (`step_control.predictive_dt`), at most `dt_max`, and no longer than `land` after a
-    step rejected for passing a jump of a spring's law."""
+    step rejected for passing a jump of a spring's law (nor than `dt_max`: an equilibrium
+    step handed back lands with a Newmark step)."""
     sized = predictive_dt(
         dt,
         jnp.where(converged, used, 0.0),  # an unconverged step says nothing: halve
@@ -474,7 +475,7 @@ def _next_dt(dt, used, converged, accepted, land, p: DynamicParams, dt_max):
     )
     # a rejection for the jump alone (`used` <= 1) would only halve: go to the jump
     landed = jnp.maximum(jnp.minimum(land, jnp.where(used > 1.0, sized, jnp.inf)), p.dt_min)
-    return jnp.where(~accepted & (land < dt), landed, sized)
+    return jnp.minimum(jnp.where(~accepted & (land < dt), landed, sized), dt_max)
 
 
 def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicParams):
@@ -564,20 +565,24 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         n_attached=n_att,
     )
     # a diverging corrector ends in inf: that is a failure to converge, not a NaN
+    # (a failing equilibrium step hands the chain back to Newmark steps instead)
     outcomes = [
-        (converged & ~finite & at_floor, RESULTS.nonfinite),
-        (~converged & at_floor, RESULTS.not_converged),
+        (converged & ~finite & at_floor & ~state.relaxed, RESULTS.nonfinite),
+        (~converged & at_floor & ~state.relaxed, RESULTS.not_converged),
         (state.n_trials + 1 >= p.max_steps, RESULTS.max_trials_reached),
     ]
     bad_block = jnp.where(
         jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
     ).astype(jnp.int32)
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
+    hand = _hand_over(state, ok, leave, land < dt, crossed, acc.history, t_break, t1, config)
+    # the next step's cap is its own mode's: the quasistatic solver's between equilibria
+    dt_max = jnp.where(hand["relaxed"], dt_cap(config), p.dt_max) if hand else p.dt_max
     return dataclasses.replace(
         new,
-        dt=_next_dt(dt, used, converged, ok, land, p, relax.pop("dt_max")),
+        dt=_next_dt(dt, used, converged, ok, land, p, dt_max),
         **relax,
-        **_hand_over(state, ok, leave, crossed, acc.history, t_break, t1, config),
+        **hand,
         bonds=acc.bonds,
         block_detach_time=detach_times(state, ok, acc.attached_per_block, t1),
         t_break=t_break,
@@ -596,13 +601,12 @@ def _relaxation(state: DynState, nm: NewmarkTrial, trial, tables, config, accept
     above the equilibrium, K + ½ r·(-J)⁻¹ r with r = m a the unbalanced forces (what the
     undamped chain would have kept ringing with), and at every such step the energy its
     ruptures give up as the chain settles (`quasistatic.relaxation`); `in_equilibrium`
-    and the next step's `dt_max` (the quasistatic solver's cap between equilibria)."""
-    p, fib = config.dynamic, config.fibril
+    (the state is an equilibrium)."""
+    fib = config.fibril
     if not relaxing(config):
         return {
             "dissipated_relaxation": state.dissipated_relaxation,
             "in_equilibrium": jnp.asarray(False),
-            "dt_max": jnp.asarray(p.dt_max, state.t.dtype),
         }
     lower, diag, upper = nm.tangent  # -J at the step's equilibrium
     r = fib.block_mass * state.acceleration[1:]
@@ -616,22 +620,26 @@ def _relaxation(state: DynState, nm: NewmarkTrial, trial, tables, config, accept
     return {
         "dissipated_relaxation": state.dissipated_relaxation + jnp.where(step_relaxed, booked, 0.0),
         "in_equilibrium": jnp.where(accepted, state.relaxed, state.in_equilibrium),
-        "dt_max": jnp.where(state.relaxed, dt_cap(config), p.dt_max),
     }
 
 
-def _hand_over(state: DynState, accepted, leave, crossed, history, t_break, t1, config) -> dict:
+def _hand_over(
+    state: DynState, accepted, leave, passed, crossed, history, t_break, t1, config
+) -> dict:
     """Whether the next trial is an equilibrium step (`relax_transits`), and the time of
     the last jump of a spring's law. Newmark steps hand over once a spring has yielded
     (the approach to yield and the recoil after a failure stay dynamic, as the paper's
     switch has it) and `relax_transits` transit times have passed since the last jump; an
     equilibrium step hands back when it fails or would pass a jump (`step`), or when it
-    crossed one."""
+    crossed one. Handed back at a jump it would pass (`passed`), the window counts from
+    the end of that trial step, by which the jump was due, or from the crossing if that
+    comes first: Newmark steps that stop short of the jump do not hand over again."""
     if not relaxing(config):
         return {}
     p, fib = config.dynamic, config.fibril
     # handed back, the chain is followed dynamically across the jump ahead and beyond
-    t_jump = jnp.where(leave, state.t, jnp.where(accepted & crossed, t1, state.t_jump))
+    due = jnp.where(passed, t1, state.t)
+    t_jump = jnp.where(leave, due, jnp.where(accepted & crossed, t1, state.t_jump))
     yielded = jnp.any((history.max_strain > fib.yield_strain) & ~history.broken)
     settled = t1 - t_jump >= p.relax_transits * fib.transit_time
     start = accepted & ~crossed & yielded & jnp.isnan(t_break) & settled

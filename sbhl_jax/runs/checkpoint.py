@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import warnings
 
 import equinox as eqx
 import jax
@@ -148,6 +149,14 @@ class Checkpoint:
                 f"{path} holds {len(jax.tree.leaves(template)) - len(kept)} of the "
                 f"{len(jax.tree.leaves(template))} arrays of a {phase} state: it was written "
                 "by another layout of the solver state; start afresh (fresh=True, or remove it)"
+            )
+        if kept:
+            warnings.warn(
+                f"{path} was written by an earlier layout of the {phase} state, without its "
+                f"last {len(kept)} fields: the run resumes with them as at the phase's start "
+                "(for the dynamic phase: no equilibrium steps taken yet, DynamicParams."
+                "relax_transits), so its numbers from here may differ from the run's own",
+                stacklevel=2,
             )
         self.resumed[phase] = True
         return state
