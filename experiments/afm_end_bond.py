@@ -17,13 +17,12 @@ import jax
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-import sbhl_jax as sb  # noqa: E402
-from sbhl_jax.afm.problem import GLOBAL_NAMES as NAMES  # noqa: E402
+from afm_speeds import NAMES, TRUE, print_recovery  # noqa: E402  (experiments/, beside it)
 
-TRUE = sb.PolymerParams(formation=False)
-N = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
+import sbhl_jax as sb  # noqa: E402
 
 if __name__ == "__main__":
+    N = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
     truth = np.log([float(getattr(TRUE, n)) for n in NAMES])
     curves, peaks, info = sb.afm.synthetic_sawtooth(
         jax.random.PRNGKey(51), N, TRUE, speeds=(1e2, 1e3, 1e4), n_bonds=8, noise=10.0,
@@ -40,11 +39,5 @@ if __name__ == "__main__":
             )
         rows[end_bond] = (res, time.perf_counter() - t0)
     print("\nerror (fitted/true - 1) and σ(log), sandwich\n")
-    print("| parameter | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows))
-    for i, n in enumerate(NAMES):
-        cells = []
-        for res, _ in rows.values():
-            s = np.sqrt(res.covariances["sandwich"][i, i])
-            cells.append(f"{np.exp(res.theta_g[i] - truth[i]) - 1:+.3f} (σ {s:.3f})")
-        print(f"| {n} | " + " | ".join(cells) + " |")
+    print_recovery(rows, truth)
     print("| seconds | " + " | ".join(f"{t:.0f}" for _, t in rows.values()) + " |")

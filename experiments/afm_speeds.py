@@ -16,12 +16,26 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import sbhl_jax as sb  # noqa: E402
+from sbhl_jax.afm.problem import GLOBAL_NAMES as NAMES  # noqa: E402
 
 TRUE = sb.PolymerParams(formation=False)
-NAMES = ("persistence_length", "alpha0", "dx_break", "alpha_end", "dx_end")
-N = int(sys.argv[1]) if len(sys.argv) > 1 else 400
+
+
+def print_recovery(rows, truth):
+    """Markdown rows of each global's error (fitted/true - 1) and σ(log) by the sandwich,
+    one column per fit of `rows` ({label: (AFMFitResult, seconds)}); `truth`: the true
+    log values, in the order of NAMES."""
+    print("| parameter | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows))
+    for i, n in enumerate(NAMES):
+        cells = []
+        for res, _ in rows.values():
+            s = np.sqrt(res.covariances["sandwich"][i, i])
+            cells.append(f"{np.exp(res.theta_g[i] - truth[i]) - 1:+.3f} (σ {s:.3f})")
+        print(f"| {n} | " + " | ".join(cells) + " |")
+
 
 if __name__ == "__main__":
+    N = int(sys.argv[1]) if len(sys.argv) > 1 else 400
     truth = np.log([float(getattr(TRUE, n)) for n in NAMES])
     rows = {}
     for label, speeds in (("one speed (10³ nm/s)", (1e3,)), ("three speeds", (1e2, 1e3, 1e4))):
@@ -34,13 +48,7 @@ if __name__ == "__main__":
             res = sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, variant="shared")
         rows[label] = (res, time.perf_counter() - t0)
     print(f"\n{N} curves, {sum(len(p) for p in peaks)} ruptures; error (fitted/true - 1) and σ(log), sandwich\n")
-    print("| parameter | " + " | ".join(rows) + " |\n|---|" + "---|" * len(rows))
-    for i, n in enumerate(NAMES):
-        cells = []
-        for res, _ in rows.values():
-            s = np.sqrt(res.covariances["sandwich"][i, i])
-            cells.append(f"{np.exp(res.theta_g[i] - truth[i]) - 1:+.3f} (σ {s:.3f})")
-        print(f"| {n} | " + " | ".join(cells) + " |")
+    print_recovery(rows, truth)
     for pair in ("alpha0/dx_break", "alpha_end/dx_end"):
         print(f"| corr {pair} | " + " | ".join(f"{r.report['bell_correlation'][pair]:+.3f}" for r, _ in rows.values()) + " |")
     print("| seconds | " + " | ".join(f"{t:.0f}" for _, t in rows.values()) + " |")
