@@ -80,17 +80,32 @@ from .stepping import (
 
 
 def newmark_step(
-    evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None, tangent=False
+    evaluate,
+    u,
+    v,
+    a,
+    dt,
+    mass,
+    p: DynamicParams,
+    *,
+    trust=None,
+    guess=None,
+    tangent=False,
+    aux=False,
 ):
     """One Newmark step of  m ü = F(u)  for the free dofs.
 
-    evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du). `trust(u, du)`
-    optionally shrinks a Newton update (a factor in (0, 1]); `guess` is Newton's
-    starting u_{t+Δt} (default: the constant-acceleration predictor). With `mass` 0
-    Newton solves the equilibrium F(u) = 0 (the returned v1 and a1 then mean nothing).
-    Returns (u1, v1, a1, converged, iterations, worst_dof), and with `tangent` (static,
-    Newton only) the tangent (lower, diag, upper) of m u/(β Δt²) - F(u) at u1.
+    evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du), and with `aux` a fourth
+    item, anything evaluated with F (the polymers' forces). `trust(u, du)` optionally
+    shrinks a Newton update (a factor in (0, 1]); `guess` is Newton's starting u_{t+Δt}
+    (default: the constant-acceleration predictor). With `mass` 0 Newton solves the
+    equilibrium F(u) = 0 (the returned v1 and a1 then mean nothing).
+    Returns (u1, v1, a1, converged, iterations, worst_dof), then with `tangent` (static,
+    Newton only) the tangent (lower, diag, upper) of m u/(β Δt²) - F(u) at u1, then with
+    `aux` (static, Newton only) the fourth item at u1.
     """
+    if aux and p.scheme != "newton":
+        raise ValueError("newmark_step: aux needs the Newton scheme")
     beta, gamma = p.beta, p.gamma
     u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
     v_pred = v + dt * (1.0 - gamma) * a
@@ -135,10 +150,11 @@ def newmark_step(
         g_start = m_eff * (u_start - u_pred)
 
         def resid(w):
-            f, scale, (lo, di, up) = evaluate(u_start + w)
+            f, scale, (lo, di, up), *extra = evaluate(u_start + w)
             inertia = g_start + m_eff * w
             g = inertia - f
-            return g, jnp.maximum(scale, jnp.max(jnp.abs(inertia))), (-lo, m_eff - di, -up)
+            tang = (-lo, m_eff - di, -up)
+            return g, jnp.maximum(scale, jnp.max(jnp.abs(inertia))), tang, extra
 
         def err(g, scale):
             return jnp.max(jnp.abs(g)) / jnp.maximum(scale, 1e-300)
@@ -148,31 +164,34 @@ def newmark_step(
             return (err(g, scale) <= p.newton_rtol) | (dw <= p.newton_utol)
 
         def cond(s):
-            _, g, scale, _, dw, it = s
+            _, g, scale, _, _, dw, it = s
             return ~done(g, scale, dw) & (it < p.newton_max_iter) & jnp.isfinite(err(g, scale))
 
         def body(s):
-            w, g, _, (lo, di, up), _, it = s
+            w, g, _, (lo, di, up), _, _, it = s
             dw = jax.lax.linalg.tridiagonal_solve(lo, di, up, -g[:, None])[:, 0]
             if trust is not None:
                 dw = dw * trust(u_start + w, dw)
             w = w + dw
-            g, scale, tang = resid(w)
-            return w, g, scale, tang, jnp.max(jnp.abs(dw)), it + 1
+            g, scale, tang, extra = resid(w)
+            return w, g, scale, tang, extra, jnp.max(jnp.abs(dw)), it + 1
 
         w0 = jnp.zeros_like(u)
-        g0, s0, t0 = resid(w0)
-        w, g, scale, tang, dw, it = jax.lax.while_loop(
-            cond, body, (w0, g0, s0, t0, jnp.asarray(jnp.inf, u.dtype), jnp.asarray(0))
+        g0, s0, t0, x0 = resid(w0)
+        w, g, scale, tang, extra, dw, it = jax.lax.while_loop(
+            cond, body, (w0, g0, s0, t0, x0, jnp.asarray(jnp.inf, u.dtype), jnp.asarray(0))
         )
         converged = done(g, scale, dw) & jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(g))
         u1 = u_start + w
         a1 = ((u_start - u_pred) + w) / c
         worst = jnp.argmax(jnp.where(jnp.isfinite(g), jnp.abs(g), jnp.inf))
     v1 = v_pred + gamma * dt * a1
+    solved = (u1, v1, a1, converged, it, worst)
     if tangent:
-        return u1, v1, a1, converged, it, worst, tang
-    return u1, v1, a1, converged, it, worst
+        solved = solved + (tang,)
+    if aux:
+        solved = solved + (extra[0],)
+    return solved
 
 
 def local_error(a0, a1, dt, p: DynamicParams):
@@ -226,12 +245,13 @@ class DynState(ChainState):
     appended_leaves: ClassVar[int] = 4
 
 
-def _chain_dofs(u0_next, history, bonds, tables, config):
-    """evaluate(u_free) for newmark_step, with the edge block at u0_next."""
+def _chain_dofs(u0_next, history, bonds, tables, config, forces=False):
+    """evaluate(u_free) for newmark_step, with the edge block at u0_next; `forces`
+    (static): and every polymer's force [w, n] (pN) as its fourth item."""
 
     def evaluate_free(u_free):
         u = jnp.concatenate([u0_next[None], u_free])
-        return evaluate(u, history, bonds, tables, config)[:3]
+        return evaluate(u, history, bonds, tables, config)[: 4 if forces else 3]
 
     fib = config.fibril
 
@@ -334,6 +354,9 @@ class NewmarkTrial(eqx.Module):
     worst: jax.Array  # the free dof of the largest residual (block worst + 1)
     # of an equilibrium step, -dR/du at u (the Newton scheme's; None for the other)
     tangent: tuple | None
+    # [w, n] pN, every polymer's force at u from Newton's last evaluation, for the
+    # step's kinetics (the Newton scheme's; None for the other)
+    polymer_force: jax.Array | None
 
 
 def relaxing(config) -> bool:
@@ -351,7 +374,10 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
     motion the step's account books as relaxation), the accelerations zero."""
     p, load, fib = config.dynamic, config.loading, config.fibril
     u0_next = load.speed * t1
-    evaluate_free, trust = _chain_dofs(u0_next, state.history, state.bonds, tables, config)
+    newton = p.scheme == "newton"
+    evaluate_free, trust = _chain_dofs(
+        u0_next, state.history, state.bonds, tables, config, forces=newton
+    )
     # Newton starts from the chain translated with the edge: near the answer for slow
     # motion, and not thrown off by the aliased accelerations of ringing at steps above
     # 1/ω (the constant-acceleration predictor can land Newton on a spurious, buckled
@@ -370,7 +396,7 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         at_rest = state.relaxed & state.in_equilibrium
         guess = jnp.where(state.relaxed, jnp.where(at_rest, predicted, translated), guess)
     mass = jnp.where(state.relaxed, 0.0, fib.block_mass) if relax else fib.block_mass
-    uf, vf, af, converged, iters, worst, *tangent = newmark_step(
+    uf, vf, af, converged, iters, worst, *more = newmark_step(
         evaluate_free,
         state.u[1:],
         state.velocity[1:],
@@ -381,7 +407,10 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         trust=trust,
         guess=guess,
         tangent=relax,
+        aux=newton,
     )
+    tangent = more.pop(0) if relax else None
+    polymer_force = more.pop(0) if newton else None
     if relax:
         mean = jnp.where(state.in_equilibrium, (uf - state.u[1:]) / dt, 0.0)
         vf = jnp.where(state.relaxed, mean, vf)
@@ -393,7 +422,8 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         converged=converged,
         iterations=iters,
         worst=worst,
-        tangent=tangent[0] if relax else None,
+        tangent=tangent,
+        polymer_force=polymer_force,
     )
 
 
@@ -508,7 +538,17 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     loading = u1 > state.u_peak - p.unload_hysteresis
     if relaxing(config):
         loading = jnp.where(state.relaxed & state.in_equilibrium, u1 > state.u, loading)
-    kt = kinetics_trial(state.bonds, tables, config, u1, dt, loading, boundaries=boundaries)
+    # Newton's last evaluation was at u1: its polymer forces spare the kinetics a WLC pass
+    kt = kinetics_trial(
+        state.bonds,
+        tables,
+        config,
+        u1,
+        dt,
+        loading,
+        polymer_force=nm.polymer_force,
+        boundaries=boundaries,
+    )
     trial = kt.trial
     used, coarse_motion = _motion_used(state, nm, trial, dt, config)
     at_floor = dt <= p.dt_min * (1 + 1e-9)
