@@ -349,7 +349,7 @@ def test_a_yielding_mineralized_fibril_is_followed_to_the_end_of_its_run():
     e = res.energy
     w = float(e["external_work"][k - 1])
     # the ringing each hand-over leaves behind is booked as relaxation (K + ½ r·(-J)⁻¹ r):
-    # measured 3.9e-4 of W; without that booking the balance errs by 2.1e-3
+    # measured 3.7e-4 of W; without that booking the balance errs by 2.1e-3
     assert abs(float(e["balance_error"][k - 1])) <= 1e-3 * w
     switch = int(np.argmax(np.asarray(res.mode[:k]) == 1))
     assert float(e["dissipated_relaxation"][k - 1]) > float(e["dissipated_relaxation"][switch])
