@@ -110,81 +110,13 @@ def newmark_step(
     u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
     v_pred = v + dt * (1.0 - gamma) * a
     c = beta * dt**2
-
     if p.scheme == "predictor_corrector":
-        # the paper's iteration: assume a, correct u and v, recompute a
-        def cond(s):
-            _, _, done, it = s
-            return ~done & (it < p.max_corrector_iter)
-
-        def body(s):
-            a_k, _, _, it = s
-            u_k = u_pred + c * a_k
-            f, _, _ = evaluate(u_k)
-            a_new = f / mass
-            du = c * jnp.abs(a_new - a_k)
-            dv = gamma * dt * jnp.abs(a_new - a_k)
-            u_new = u_pred + c * a_new
-            v_new = v_pred + gamma * dt * a_new
-            tiny = 1e-300
-            done = (
-                jnp.max(du) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(u_new)), tiny)
-            ) & (jnp.max(dv) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(v_new)), tiny))
-            done = done | (jnp.max(du) == 0.0)
-            return a_new, du, done, it + 1
-
-        a1, du, converged, it = jax.lax.while_loop(
-            cond, body, (a, jnp.zeros_like(a), jnp.asarray(False), jnp.asarray(0))
-        )
-        converged = converged & jnp.all(jnp.isfinite(a1))
-        u1 = u_pred + c * a1
-        worst = jnp.argmax(jnp.where(jnp.isfinite(du), du, jnp.inf))
+        u1, a1, converged, it, worst = _corrector(evaluate, u_pred, v_pred, a, dt, mass, p)
     else:
-        # Newton on the correction w = u_{t+Δt} - u_start from a starting point:
-        #   g(w) = m (u_start - u_pred)/(β Δt²) + m w/(β Δt²) - F(u_start + w) = 0.
-        # The unknown is a small displacement, so neither a tiny Δt (m/(β Δt²) huge)
-        # nor the aliased accelerations of ringing at Δt above 1/ω (|β Δt² a| huge)
-        # costs digits of u, as Newton on u or on a would
         u_start = u_pred + c * a if guess is None else guess
-        m_eff = mass / c
-        g_start = m_eff * (u_start - u_pred)
-
-        def resid(w):
-            f, scale, (lo, di, up), *extra = evaluate(u_start + w)
-            inertia = g_start + m_eff * w
-            g = inertia - f
-            tang = (-lo, m_eff - di, -up)
-            return g, jnp.maximum(scale, jnp.max(jnp.abs(inertia))), tang, extra
-
-        def err(g, scale):
-            return jnp.max(jnp.abs(g)) / jnp.maximum(scale, 1e-300)
-
-        def done(g, scale, dw):
-            # force residual small, or the last update below `newton_utol`
-            return (err(g, scale) <= p.newton_rtol) | (dw <= p.newton_utol)
-
-        def cond(s):
-            _, g, scale, _, _, dw, it = s
-            return ~done(g, scale, dw) & (it < p.newton_max_iter) & jnp.isfinite(err(g, scale))
-
-        def body(s):
-            w, g, _, (lo, di, up), _, _, it = s
-            dw = jax.lax.linalg.tridiagonal_solve(lo, di, up, -g[:, None])[:, 0]
-            if trust is not None:
-                dw = dw * trust(u_start + w, dw)
-            w = w + dw
-            g, scale, tang, extra = resid(w)
-            return w, g, scale, tang, extra, jnp.max(jnp.abs(dw)), it + 1
-
-        w0 = jnp.zeros_like(u)
-        g0, s0, t0, x0 = resid(w0)
-        w, g, scale, tang, extra, dw, it = jax.lax.while_loop(
-            cond, body, (w0, g0, s0, t0, x0, jnp.asarray(jnp.inf, u.dtype), jnp.asarray(0))
+        u1, a1, converged, it, worst, tang, extra = _newton(
+            evaluate, u_pred, u_start, c, mass, p, trust
         )
-        converged = done(g, scale, dw) & jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(g))
-        u1 = u_start + w
-        a1 = ((u_start - u_pred) + w) / c
-        worst = jnp.argmax(jnp.where(jnp.isfinite(g), jnp.abs(g), jnp.inf))
     v1 = v_pred + gamma * dt * a1
     solved = (u1, v1, a1, converged, it, worst)
     if tangent:
@@ -192,6 +124,88 @@ def newmark_step(
     if aux:
         solved = solved + (extra[0],)
     return solved
+
+
+def _corrector(evaluate, u_pred, v_pred, a, dt, mass, p: DynamicParams):
+    """The paper's iteration for a_{t+Δt}: assume a, correct u and v, recompute a, until
+    u and v change by less than `corrector_rtol`. (u1, a1, converged, iterations, worst)."""
+    gamma, c = p.gamma, p.beta * dt**2
+
+    def cond(s):
+        _, _, done, it = s
+        return ~done & (it < p.max_corrector_iter)
+
+    def body(s):
+        a_k, _, _, it = s
+        u_k = u_pred + c * a_k
+        f, _, _ = evaluate(u_k)
+        a_new = f / mass
+        du = c * jnp.abs(a_new - a_k)
+        dv = gamma * dt * jnp.abs(a_new - a_k)
+        u_new = u_pred + c * a_new
+        v_new = v_pred + gamma * dt * a_new
+        tiny = 1e-300
+        done = (jnp.max(du) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(u_new)), tiny)) & (
+            jnp.max(dv) <= p.corrector_rtol * jnp.maximum(jnp.max(jnp.abs(v_new)), tiny)
+        )
+        done = done | (jnp.max(du) == 0.0)
+        return a_new, du, done, it + 1
+
+    a1, du, converged, it = jax.lax.while_loop(
+        cond, body, (a, jnp.zeros_like(a), jnp.asarray(False), jnp.asarray(0))
+    )
+    converged = converged & jnp.all(jnp.isfinite(a1))
+    worst = jnp.argmax(jnp.where(jnp.isfinite(du), du, jnp.inf))
+    return u_pred + c * a1, a1, converged, it, worst
+
+
+def _newton(evaluate, u_pred, u_start, c, mass, p: DynamicParams, trust):
+    """Newton on the correction w = u_{t+Δt} - u_start from a starting point:
+
+        g(w) = m (u_start - u_pred)/(β Δt²) + m w/(β Δt²) - F(u_start + w) = 0.
+
+    The unknown is a small displacement, so neither a tiny Δt (m/(β Δt²) huge) nor the
+    aliased accelerations of ringing at Δt above 1/ω (|β Δt² a| huge) costs digits of u,
+    as Newton on u or on a would. (u1, a1, converged, iterations, worst, the tangent of g
+    at u1, the extra items `evaluate` gave there)."""
+    m_eff = mass / c
+    g_start = m_eff * (u_start - u_pred)
+
+    def resid(w):
+        f, scale, (lo, di, up), *extra = evaluate(u_start + w)
+        inertia = g_start + m_eff * w
+        g = inertia - f
+        tang = (-lo, m_eff - di, -up)
+        return g, jnp.maximum(scale, jnp.max(jnp.abs(inertia))), tang, extra
+
+    def err(g, scale):
+        return jnp.max(jnp.abs(g)) / jnp.maximum(scale, 1e-300)
+
+    def done(g, scale, dw):
+        # force residual small, or the last update below `newton_utol`
+        return (err(g, scale) <= p.newton_rtol) | (dw <= p.newton_utol)
+
+    def cond(s):
+        _, g, scale, _, _, dw, it = s
+        return ~done(g, scale, dw) & (it < p.newton_max_iter) & jnp.isfinite(err(g, scale))
+
+    def body(s):
+        w, g, _, (lo, di, up), _, _, it = s
+        dw = jax.lax.linalg.tridiagonal_solve(lo, di, up, -g[:, None])[:, 0]
+        if trust is not None:
+            dw = dw * trust(u_start + w, dw)
+        w = w + dw
+        g, scale, tang, extra = resid(w)
+        return w, g, scale, tang, extra, jnp.max(jnp.abs(dw)), it + 1
+
+    w0 = jnp.zeros_like(u_start)
+    g0, s0, t0, x0 = resid(w0)
+    w, g, scale, tang, extra, dw, it = jax.lax.while_loop(
+        cond, body, (w0, g0, s0, t0, x0, jnp.asarray(jnp.inf, u_start.dtype), jnp.asarray(0))
+    )
+    converged = done(g, scale, dw) & jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(g))
+    worst = jnp.argmax(jnp.where(jnp.isfinite(g), jnp.abs(g), jnp.inf))
+    return u_start + w, ((u_start - u_pred) + w) / c, converged, it, worst, tang, extra
 
 
 def local_error(a0, a1, dt, p: DynamicParams):
@@ -522,15 +536,9 @@ def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicPara
     return t_break, t_end
 
 
-def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynState:
-    """One Newmark trial step with the quasistatic solver's event rules. `boundaries`
-    (static): the events carry the derivatives' moving-boundary terms."""
-    p = config.dynamic
-    # the steps are the controller's: they carry no derivative (MODEL.md, "Derivatives")
-    t1 = jax.lax.stop_gradient(jnp.minimum(state.t + state.dt, state.t_end))
-    dt = t1 - state.t
-    nm = _newmark_trial(state, tables, config, t1)
-    u1, converged = nm.u, nm.converged
+def _kinetics(state: DynState, nm: NewmarkTrial, tables, config, dt, boundaries):
+    """The bond kinetics of the trial step to `nm.u` (`stepping.kinetics_trial`)."""
+    p, u1 = config.dynamic, nm.u
     # a block loads its polymers unless it has retreated by more than
     # `unload_hysteresis` from its largest displacement: the ringing that every
     # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
@@ -539,7 +547,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     if relaxing(config):
         loading = jnp.where(state.relaxed & state.in_equilibrium, u1 > state.u, loading)
     # Newton's last evaluation was at u1: its polymer forces spare the kinetics a WLC pass
-    kt = kinetics_trial(
+    return kinetics_trial(
         state.bonds,
         tables,
         config,
@@ -549,6 +557,18 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         polymer_force=nm.polymer_force,
         boundaries=boundaries,
     )
+
+
+def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynState:
+    """One Newmark trial step with the quasistatic solver's event rules. `boundaries`
+    (static): the events carry the derivatives' moving-boundary terms."""
+    p = config.dynamic
+    # the steps are the controller's: they carry no derivative (MODEL.md, "Derivatives")
+    t1 = jax.lax.stop_gradient(jnp.minimum(state.t + state.dt, state.t_end))
+    dt = t1 - state.t
+    nm = _newmark_trial(state, tables, config, t1)
+    u1, converged = nm.u, nm.converged
+    kt = _kinetics(state, nm, tables, config, dt, boundaries)
     trial = kt.trial
     used, coarse_motion = _motion_used(state, nm, trial, dt, config)
     at_floor = dt <= p.dt_min * (1 + 1e-9)
