@@ -448,3 +448,54 @@ def test_dhs_pull_at_nu_one_ruptures_where_bell_does(single_bond_params, precisi
     assert list(dhs["kind"]) == list(bell["kind"]) == ["sacrificial"]
     for field in ("force", "time", "extension"):
         np.testing.assert_allclose(dhs[field], bell[field], rtol=rtol)
+
+
+@pytest.mark.parametrize("formation", [True, False])
+@pytest.mark.parametrize("precision", ["float64", "mixed"])
+def test_rate_slopes_from_the_states_rates_equal_forward_mode(formation, precision):
+    # Bell's d ln k/dF = Δx/kT: the slopes read off the state's integrands (one
+    # exponential a slot) equal forward mode through the force law and the rates, from
+    # slack polymers to clipped exponents, with bonds intact, all broken, and detached
+    import equinox as eqx
+
+    from sbhl_jax.polymer.kinetics import rate_slopes, sacrificial_rate
+
+    pop = sb.sample_population(jax.random.PRNGKey(3), 256, 4)
+    tables = sb.make_tables(pop)
+    params = sb.PolymerParams(formation=formation)
+    la = tables.contour_length - jnp.sum(tables.hidden_lengths, axis=-1)
+    x = jnp.linspace(0.05, 0.995, tables.n_slots) * la
+    bonds = sb.init_bonds(tables, params, x, precision)
+    n_intact = bonds.n_intact.at[::7].set(0)
+    attached = bonds.attached.at[::11].set(False)
+    # the integrands at x of the edited bonds, in the kernel's precision, as a step
+    # leaves them
+    kernel = bonds.rate_s.dtype
+    f = jnp.where(attached, sb.wlc_force(x, la, params), 0.0).astype(kernel)
+    lc = tables.contour_length.astype(kernel)
+    g_s = jnp.where(attached, sacrificial_rate(f, n_intact, lc, params), 0.0)
+    g_e = jnp.where(attached, sb.k_end(f, params), 0.0)
+    bonds = eqx.tree_at(
+        lambda b: (b.n_intact, b.attached, b.rate_s, b.rate_e),
+        bonds,
+        (n_intact, attached, g_s.astype(kernel), g_e.astype(kernel)),
+    )
+    fast = rate_slopes(bonds, tables, x, params)
+    exact = rate_slopes(bonds, tables, x, params, exact=True)
+    # float32 integrands and force law (mixed): 1e-7 relative in the rates, up to
+    # 1e-5 in dF/dx near full extension, where 1 - x/La loses digits; its exponents are
+    # clipped at MAX_BELL_EXPONENT_F32 (80: rates of 1e34/s and more), past which its
+    # rates are constant (their slopes 0: only forming's, far below, remains), where
+    # float64 clips at 700
+    from sbhl_jax.polymer.kinetics import MAX_BELL_EXPONENT_F32
+
+    y = f.astype(jnp.float64) / params.kT
+    rtol = 1e-12 if precision == "float64" else 1e-4
+    for a, b, dx in zip(fast, exact, (params.dx_break, params.dx_end), strict=True):
+        compared = jnp.ones(tables.n_slots, bool)
+        if precision == "mixed":
+            compared = y * dx < MAX_BELL_EXPONENT_F32
+        assert a.dtype == b.dtype == jnp.float64
+        error = jnp.where(compared, jnp.abs(a - b) / jnp.maximum(jnp.abs(b), 1e-300), 0.0)
+        assert float(jnp.max(error)) <= rtol, float(jnp.max(error))
+        assert bool(jnp.any(compared & (b > 0))) and bool(jnp.all(b[~attached] == 0))

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from .._validation import check_int
 from ..params import PRECISIONS, PolymerParams, check_thresholds
 from .population import Population
-from .wlc import wlc_energy, wlc_force
+from .wlc import wlc_energy, wlc_force, wlc_force_tangent
 
 #: Exponents of the Bell factors are clipped here (exp(700) ~ 1e304 in float64,
 #: exp(80) ~ 5.5e34 in float32, SPEC 0): a force this far past any rupture force
@@ -640,22 +640,51 @@ def moving_boundary(v):
     return v - jax.lax.stop_gradient(v)
 
 
-def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams):
+def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams, exact=False):
     """(dg_s/dx, dg_e/dx), each [m] (1/(s·nm)), of the first m = len(x) slots at
     extensions x (nm) with their La: how each integrand of Eqs. (A1.7-A1.8) moves when
-    its polymer is stretched (float64; zero where detached). A chain's derivatives use it
-    for the load that a rupture passes on to the other polymers (`study.derivatives`)."""
+    its polymer is stretched (zero where detached). A chain's derivatives use it for the
+    load that a rupture passes on to the other polymers (`study.derivatives`).
+
+    Bell's rates (`params.kinetics` "bell") are read from the state, which holds them at
+    x (`state.rate_s`, `rate_e`: the integrands where the last step ended): d ln k/dF is
+    Δx/kT, so dg_e/dx = g_e (Δx_e/kT) k and dg_s/dx = (k_b N_b Δx_b/kT + k_f N_f Δx_f/kT) k
+    with k = dF/dx, in the state's precision and one exponential (k_f) a slot, where the
+    derivative through the rate law took three, and float64. `exact` (static), and the DHS
+    law: forward mode through the force law and the rates, float64 (the reference)."""
     m = x.shape[0]
     la, nb, att = state.available_length[:m], state.n_intact[:m], state.attached[:m]
     lc = tables.contour_length[:m]
     params = slot_params(params, tables, slice(0, m))
+    if exact or params.kinetics != "bell":
 
-    def rates(x):
-        f = jnp.where(att, wlc_force(x, la.astype(x.dtype), params), 0.0)
-        return _rates(f, nb, att, lc, params, x.dtype)
+        def rates(x):
+            f = jnp.where(att, wlc_force(x, la.astype(x.dtype), params), 0.0)
+            return _rates(f, nb, att, lc, params, x.dtype)
 
-    # the rates are elementwise in x: a tangent of ones gives the Jacobian's diagonal
-    return jax.jvp(rates, (x,), (jnp.ones_like(x),))[1]
+        # the rates are elementwise in x: a tangent of ones gives the Jacobian's diagonal
+        return jax.jvp(rates, (x,), (jnp.ones_like(x),))[1]
+    kernel = state.rate_s.dtype
+    f, k = wlc_force_tangent(x.astype(kernel), la.astype(kernel), params)
+    f, k = jnp.where(att, f, 0.0), jnp.where(att, k, 0.0)
+    cap = MAX_BELL_EXPONENT_F32 if kernel == jnp.float32 else MAX_BELL_EXPONENT
+
+    def per_force(distance, sign):
+        # d ln k / dF where the exponent sign·F·Δx/kT is not clipped, else 0
+        beta = jnp.asarray(distance / params.kT, kernel)
+        return jnp.where(sign * f * beta < cap, beta, 0.0)
+
+    g_s, g_e = state.rate_s[:m], state.rate_e[:m]
+    slope_e = jnp.where(att, g_e * per_force(params.dx_end, 1.0) * k, 0.0)
+    broken = g_s  # k_b N_b, and below with formation k_b N_b - k_f N_f + k_f N_f
+    formed = jnp.zeros_like(g_s)
+    if params.formation:
+        n_free = jnp.asarray(lc / params.persistence_length, kernel) - 2.0 * nb.astype(kernel)
+        formed = k_form(f, params) * n_free
+        broken = g_s + formed
+    d_s = broken * per_force(params.dx_break, 1.0) + formed * per_force(params.dx_form, -1.0)
+    slope_s = jnp.where(att & (nb > 0), d_s * k, 0.0)
+    return slope_s.astype(x.dtype), slope_e.astype(x.dtype)
 
 
 def _event_boundaries(hits, fracs, xs, released, rates, integrals, dt, jump):

@@ -383,9 +383,9 @@ def sensitivity(
 
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
-    the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying k
-    tangents costs about 1 + 1.8 k plain runs (the paper's chain; central differences
-    take 2 k).
+    the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying one
+    tangent costs about 3 plain runs, five about 8 (the paper's chain on two cores;
+    central differences take 2 per parameter).
 
     Args:
         config: The run's configuration; None: `ChainConfig()`.
