@@ -37,8 +37,8 @@ def _integrate(evaluate, u0, v0, mass, dt, n_steps, params):
 
     def body(c, _):
         u, v, a = c
-        u, v, a, conv, _, _ = newmark_step(evaluate, u, v, a, dt, mass, params)
-        return (u, v, a), (u, v, conv)
+        s = newmark_step(evaluate, u, v, a, dt, mass, params)
+        return (s.u, s.velocity, s.acceleration), (s.u, s.velocity, s.converged)
 
     _, (us, vs, conv) = jax.lax.scan(body, (u0, v0, a0), None, length=n_steps)
     return us, vs, conv

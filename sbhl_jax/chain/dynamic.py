@@ -47,7 +47,7 @@ would pass the next jump hands the chain back to Newmark steps, which cross it.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -59,7 +59,7 @@ from ..polymer.kinetics import BondState, BondTables
 from ..polymer.step_control import predictive_dt
 from .equilibrium import energy_account, evaluate, spring_forces, strains
 from .fibril import SpringHistory, law_jumps, spring_tangent
-from .quasistatic import QSState, dt_cap, relaxation
+from .quasistatic import QSState, dt_cap, relaxation, released_energy
 from .stepping import (
     MODE_DYNAMIC,
     ChainState,
@@ -79,51 +79,44 @@ from .stepping import (
 # the Newmark step on free degrees of freedom (generic: tests drive it directly)
 
 
-def newmark_step(
-    evaluate,
-    u,
-    v,
-    a,
-    dt,
-    mass,
-    p: DynamicParams,
-    *,
-    trust=None,
-    guess=None,
-    tangent=False,
-    aux=False,
-):
-    """One Newmark step of  m ü = F(u)  for the free dofs.
+class NewmarkSolution(NamedTuple):
+    """What `newmark_step` found for the free dofs at t + Δt."""
 
-    evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du), and with `aux` a fourth
-    item, anything evaluated with F (the polymers' forces). `trust(u, du)` optionally
-    shrinks a Newton update (a factor in (0, 1]); `guess` is Newton's starting u_{t+Δt}
-    (default: the constant-acceleration predictor). With `mass` 0 Newton solves the
-    equilibrium F(u) = 0 (the returned v1 and a1 then mean nothing).
-    Returns (u1, v1, a1, converged, iterations, worst_dof), then with `tangent` (static,
-    Newton only) the tangent (lower, diag, upper) of m u/(β Δt²) - F(u) at u1, then with
-    `aux` (static, Newton only) the fourth item at u1.
+    u: jax.Array
+    velocity: jax.Array
+    acceleration: jax.Array
+    converged: jax.Array
+    iterations: jax.Array
+    worst: jax.Array  # the dof of the largest residual
+    # Newton's: (lower, diag, upper) of m u/(β Δt²) - F(u) at u; None for the corrector
+    tangent: tuple | None
+    # Newton's: the items `evaluate` gave beyond its first three, at u; () for the corrector
+    extra: tuple
+
+
+def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None):
+    """One Newmark step of  m ü = F(u)  for the free dofs (a `NewmarkSolution`).
+
+    evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du, *extra), the extra items
+    anything evaluated with F (the polymers' forces). `trust(u, du)` optionally shrinks a
+    Newton update (a factor in (0, 1]); `guess` is Newton's starting u_{t+Δt} (default:
+    the constant-acceleration predictor). With `mass` 0 Newton solves the equilibrium
+    F(u) = 0 (the velocity and acceleration then mean nothing).
     """
-    if aux and p.scheme != "newton":
-        raise ValueError("newmark_step: aux needs the Newton scheme")
     beta, gamma = p.beta, p.gamma
     u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
     v_pred = v + dt * (1.0 - gamma) * a
     c = beta * dt**2
     if p.scheme == "predictor_corrector":
         u1, a1, converged, it, worst = _corrector(evaluate, u_pred, v_pred, a, dt, mass, p)
+        tang, extra = None, ()
     else:
         u_start = u_pred + c * a if guess is None else guess
         u1, a1, converged, it, worst, tang, extra = _newton(
             evaluate, u_pred, u_start, c, mass, p, trust
         )
     v1 = v_pred + gamma * dt * a1
-    solved = (u1, v1, a1, converged, it, worst)
-    if tangent:
-        solved = solved + (tang,)
-    if aux:
-        solved = solved + (extra[0],)
-    return solved
+    return NewmarkSolution(u1, v1, a1, converged, it, worst, tang, tuple(extra))
 
 
 def _corrector(evaluate, u_pred, v_pred, a, dt, mass, p: DynamicParams):
@@ -138,7 +131,7 @@ def _corrector(evaluate, u_pred, v_pred, a, dt, mass, p: DynamicParams):
     def body(s):
         a_k, _, _, it = s
         u_k = u_pred + c * a_k
-        f, _, _ = evaluate(u_k)
+        f, *_ = evaluate(u_k)
         a_new = f / mass
         du = c * jnp.abs(a_new - a_k)
         dv = gamma * dt * jnp.abs(a_new - a_k)
@@ -410,7 +403,7 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         at_rest = state.relaxed & state.in_equilibrium
         guess = jnp.where(state.relaxed, jnp.where(at_rest, predicted, translated), guess)
     mass = jnp.where(state.relaxed, 0.0, fib.block_mass) if relax else fib.block_mass
-    uf, vf, af, converged, iters, worst, *more = newmark_step(
+    sol = newmark_step(
         evaluate_free,
         state.u[1:],
         state.velocity[1:],
@@ -420,11 +413,8 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         p,
         trust=trust,
         guess=guess,
-        tangent=relax,
-        aux=newton,
     )
-    tangent = more.pop(0) if relax else None
-    polymer_force = more.pop(0) if newton else None
+    uf, vf, af = sol.u, sol.velocity, sol.acceleration
     if relax:
         mean = jnp.where(state.in_equilibrium, (uf - state.u[1:]) / dt, 0.0)
         vf = jnp.where(state.relaxed, mean, vf)
@@ -433,11 +423,11 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTr
         u=jnp.concatenate([u0_next[None], uf]),
         velocity=jnp.concatenate([jnp.full((1,), load.speed, uf.dtype), vf]),
         acceleration=jnp.concatenate([jnp.zeros((1,), uf.dtype), af]),
-        converged=converged,
-        iterations=iters,
-        worst=worst,
-        tangent=tangent,
-        polymer_force=polymer_force,
+        converged=sol.converged,
+        iterations=sol.iterations,
+        worst=sol.worst,
+        tangent=sol.tangent if relax else None,
+        polymer_force=sol.extra[0] if newton else None,
     )
 
 
@@ -668,13 +658,10 @@ def _relaxation(state: DynState, nm: NewmarkTrial, trial, tables, config, accept
             "dissipated_relaxation": state.dissipated_relaxation,
             "in_equilibrium": jnp.asarray(False),
         }
-    lower, diag, upper = nm.tangent  # -J at the step's equilibrium
-    r = fib.block_mass * state.acceleration[1:]
-    ringing = 0.5 * jnp.dot(
-        r, jax.lax.linalg.tridiagonal_solve(lower, diag, upper, r[:, None])[:, 0]
-    )
-    entry = kinetic_energy(state.velocity, config) + jnp.maximum(ringing, 0.0)
-    settling, _ = relaxation(trial, tables, (-lower, -diag, -upper), fib.n_blocks)
+    jacobian = tuple(-t for t in nm.tangent)  # J, the tangent of the step's equilibrium
+    ringing, _ = released_energy(fib.block_mass * state.acceleration[1:], jacobian)
+    entry = kinetic_energy(state.velocity, config) + ringing
+    settling, _ = relaxation(trial, tables, jacobian, fib.n_blocks)
     booked = jnp.where(state.in_equilibrium, 0.0, entry) + settling
     step_relaxed = accepted & state.relaxed
     return {

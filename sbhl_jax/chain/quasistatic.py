@@ -252,12 +252,18 @@ def relaxation(trial, tables: BondTables, tangent, n_blocks: int):
     the events a step gathers give up (Σ δf)², so this is the discretisation loss of
     grouping events, and it keeps the energy account balanced."""
     df = _per_fibril_block(trial, tables, n_blocks, trial.released_events, "sum")
-    lower, diag, upper = tangent
     dr = df[1:]  # R_i = s_{i-1} - s_i - F_p,i grows by what the polymers let go
-    du = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, dr[:, None])[:, 0]
+    energy, du = released_energy(dr, tangent)
     # the settlement -J⁻¹ δr also predicts the next step's equilibrium (fewer Newton steps)
-    settle = jnp.concatenate([jnp.zeros((1,), du.dtype), -du])
-    return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), settle
+    return energy, jnp.concatenate([jnp.zeros((1,), du.dtype), -du])
+
+
+def released_energy(dr, tangent):
+    """(½ δr·(-J)⁻¹ δr (pN·nm, at least 0), J⁻¹ δr (nm)): the elastic energy a chain gives
+    up, to second order, settling by -J⁻¹ δr from unbalanced forces δr [n-1] (pN) on its
+    free blocks, J = (lower, diag, upper) the tangent dR/du of its equilibrium."""
+    du = jax.lax.linalg.tridiagonal_solve(*tangent, dr[:, None])[:, 0]
+    return jnp.maximum(-0.5 * jnp.dot(dr, du), 0.0), du
 
 
 def redistribution_boundaries(bonds, trial, tables, tangent, u1, dt, accept, config, width=None):

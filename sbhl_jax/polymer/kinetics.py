@@ -666,7 +666,6 @@ def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams, 
         return jax.jvp(rates, (x,), (jnp.ones_like(x),))[1]
     kernel = state.rate_s.dtype
     f, k = wlc_force_tangent(x.astype(kernel), la.astype(kernel), params)
-    f, k = jnp.where(att, f, 0.0), jnp.where(att, k, 0.0)
     cap = MAX_BELL_EXPONENT_F32 if kernel == jnp.float32 else MAX_BELL_EXPONENT
 
     def per_force(distance, sign):
@@ -674,16 +673,16 @@ def rate_slopes(state: BondState, tables: BondTables, x, params: PolymerParams, 
         beta = jnp.asarray(distance / params.kT, kernel)
         return jnp.where(sign * f * beta < cap, beta, 0.0)
 
-    g_s, g_e = state.rate_s[:m], state.rate_e[:m]
-    slope_e = jnp.where(att, g_e * per_force(params.dx_end, 1.0) * k, 0.0)
-    broken = g_s  # k_b N_b, and below with formation k_b N_b - k_f N_f + k_f N_f
-    formed = jnp.zeros_like(g_s)
+    g_s, g_e = state.rate_s[:m], state.rate_e[:m]  # g_s = k_b N_b - k_f N_f
+    formed = 0.0  # k_f N_f
     if params.formation:
         n_free = jnp.asarray(lc / params.persistence_length, kernel) - 2.0 * nb.astype(kernel)
         formed = k_form(f, params) * n_free
-        broken = g_s + formed
-    d_s = broken * per_force(params.dx_break, 1.0) + formed * per_force(params.dx_form, -1.0)
+    d_s = (g_s + formed) * per_force(params.dx_break, 1.0) + formed * per_force(
+        params.dx_form, -1.0
+    )
     slope_s = jnp.where(att & (nb > 0), d_s * k, 0.0)
+    slope_e = jnp.where(att, g_e * per_force(params.dx_end, 1.0) * k, 0.0)
     return slope_s.astype(x.dtype), slope_e.astype(x.dtype)
 
 
