@@ -898,6 +898,9 @@ def trial_step(
         boundaries: Static: give the derivatives the moving-boundary terms of events
             applied at the step's end rather than at their crossings (MODEL.md,
             "Derivatives"); the values are the same either way.
+        extension_jump: Optional [P] nm, how far each slot was moved at the step's
+            start by the last step's ruptures (a chain's settlement); with
+            `boundaries`, a crossing's extension gets the tangent of its share of it.
 
     Returns:
         A `Trial`: the candidate state (integrals and rates advanced, events not yet
