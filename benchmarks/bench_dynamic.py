@@ -101,7 +101,7 @@ def main(argv=None):
     res = to_result(state, cfg, dyn)
     steps = int(dyn.n_trials)
     print(
-        f"dynamic phase: {t_dyn:.1f} s (target <= 30 s), compile {t_compile:.1f} s, "
+        f"dynamic phase: {t_dyn:.1f} s (goal <= 4 s), compile {t_compile:.1f} s, "
         f"{steps} trial / {int(dyn.n_accepted)} accepted steps, {steps / t_dyn:.0f} steps/s, "
         f"{n_poly * steps / t_dyn:.3e} polymer-steps/s; result {int(dyn.result)}"
     )
