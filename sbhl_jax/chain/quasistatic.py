@@ -295,7 +295,10 @@ def redistribution_boundaries(trial: Trial, tables, tangent, u1, dt, config, wid
     # each tangent's pass reads the slopes: they are made once, not once a tangent
     slope_s, slope_e = (materialized(sg(s)) for s in rate_slopes(cand, tables, x, config.polymer))
     at = jnp.minimum(trial.slots, m - 1)  # the slots without an event: commit drops them
-    on_events = jax.tree.map(sg, rate_slopes(ev, tables, x[at], config.polymer, slots=at))
+    ev_slope_s, ev_slope_e = (
+        sg(s) for s in rate_slopes(ev, tables, x[at], config.polymer, slots=at)
+    )
+    w_ev = w[at]
 
     def shifted(integral, slope, w):
         return integral + moving_boundary(slope * w).astype(integral.dtype)
@@ -307,8 +310,8 @@ def redistribution_boundaries(trial: Trial, tables, tangent, u1, dt, config, wid
     )
     ev = dataclasses.replace(
         ev,
-        integral_s=shifted(ev.integral_s, on_events[0], w[at]),
-        integral_e=shifted(ev.integral_e, on_events[1], w[at]),
+        integral_s=shifted(ev.integral_s, ev_slope_s, w_ev),
+        integral_e=shifted(ev.integral_e, ev_slope_e, w_ev),
     )
     return dataclasses.replace(trial, state=cand, event_values=ev)
 

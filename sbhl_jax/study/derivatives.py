@@ -384,8 +384,8 @@ def sensitivity(
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
     the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying one
-    tangent costs about 3 plain runs, five about 9-10 (the paper's chain; central
-    differences take 2 per parameter).
+    tangent costs about 3 plain runs, five about 9 (the paper's chain: 8.7 on two cores,
+    9.8-10 on one; central differences take 2 per parameter).
 
     Args:
         config: The run's configuration; None: `ChainConfig()`.
