@@ -2,9 +2,12 @@
 one plain run (`sb.simulate`) against `sb.sensitivity` with respect to 1 and to 5
 parameters (lc_max, v_0, Δx_e, b, α_e), the metrics of the elasticity table.
 
-Prints each call's first time (compiling) and the median of `--repeat` runs, each
-sensitivity as a multiple of the plain run timed in the same process. A sensitivity run
-is one program per chunk that computes the run and carries the tangents beside it.
+Prints each call's first time (compiling), then `--repeat` rounds of one plain run and
+one sensitivity run per parameter count, alternately, so that the host's drift (the same
+plain run takes 1.8-4.1 s on a shared machine) hits both alike: the medians, and each
+sensitivity as the median of its rounds' multiples of the plain run of the same round.
+A sensitivity run is one program per chunk that computes the run and carries the
+tangents beside it.
 
     python benchmarks/bench_chain_sensitivity.py [--tangents 1,5] [--repeat 3] [--blocks 100]
 """
@@ -21,16 +24,10 @@ import sbhl_jax as sb  # noqa: E402
 from sbhl_jax.study.derivatives import TIMING_PATHS  # noqa: E402
 
 
-def timed(fn, repeat):
+def once(fn):
     t0 = time.perf_counter()
     fn()
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return first, float(np.median(runs))
+    return time.perf_counter() - t0
 
 
 def main(argv=None):
@@ -44,18 +41,34 @@ def main(argv=None):
     config = sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=args.blocks, length=20.0 * args.blocks))
     key = jax.random.PRNGKey(0)
     print(f"devices: {jax.devices()}; chain of {args.blocks} blocks, the paper's Fig. 6 case")
-    first, plain = timed(lambda: sb.simulate(config, key), args.repeat)
-    print(f"plain run: first call {first:.1f} s, run {plain:.2f} s (median of {args.repeat})")
-    for k in (int(s) for s in args.tangents.split(",")):
-        first, t = timed(
-            lambda k=k: sb.sensitivity(
-                config, key, wrt=TIMING_PATHS[:k], metrics=("initiation_time",)
-            ),
-            args.repeat,
+    runs = {"plain": lambda: sb.simulate(config, key)}
+    try:
+        counts = [int(c) for c in args.tangents.split(",")]
+    except ValueError:
+        ap.error(f"--tangents: comma-separated integers, got {args.tangents!r}")
+    if not all(1 <= k <= len(TIMING_PATHS) for k in counts) or args.repeat < 1:
+        ap.error(f"--tangents: counts from 1 to {len(TIMING_PATHS)}; --repeat: at least 1")
+    for k in counts:
+        runs[k] = lambda k=k: sb.sensitivity(
+            config, key, wrt=TIMING_PATHS[:k], metrics=("initiation_time",)
         )
+    first = {name: once(fn) for name, fn in runs.items()}  # compiling
+    walls = {name: [] for name in runs}
+    for _ in range(args.repeat):  # alternately: a round's runs see the same host
+        for name, fn in runs.items():
+            walls[name].append(once(fn))
+    plain = float(np.median(walls["plain"]))
+    print(
+        f"plain run: first call {first['plain']:.1f} s, run {plain:.2f} s (median of "
+        f"{args.repeat}: {', '.join(f'{w:.2f}' for w in walls['plain'])})"
+    )
+    for k in counts:
+        ratios = np.array(walls[k]) / np.array(walls["plain"])
         print(
-            f"sensitivity, {k} parameter{'s' if k > 1 else ''}: first call {first:.1f} s, "
-            f"run {t:.2f} s (median of {args.repeat}), {t / plain:.1f}x the plain run"
+            f"sensitivity, {k} parameter{'s' if k > 1 else ''}: first call {first[k]:.1f} s, "
+            f"run {float(np.median(walls[k])):.2f} s (median of {args.repeat}: "
+            f"{', '.join(f'{w:.2f}' for w in walls[k])}), {float(np.median(ratios)):.1f}x the "
+            f"plain run of the same round (rounds: {', '.join(f'{r:.1f}' for r in ratios)})"
         )
 
 

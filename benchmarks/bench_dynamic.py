@@ -1,10 +1,10 @@
 """The dynamic phase of the fibril-breakage run: paper scale,
 unmineralized (φ = 0), D = 25/nm, N = 8. The quasistatic phase runs to the switch
 at (1 - δ) ε_y; then the Newmark solver runs through yield and failure to
-`settle_time` after it. Prints each phase's wall time (compile apart) and the
-dynamic steps/s.
+`settle_time` after it. Prints each phase's wall time (compile apart; the dynamic phase
+run `--repeats` times from the same switch, with the median) and the dynamic steps/s.
 
-    python benchmarks/bench_dynamic.py [--n-blocks 100] [--density 25] [--settle 5e-9] [--max-steps N]
+    python benchmarks/bench_dynamic.py [--repeats 3] [--n-blocks 100] [--density 25] [--settle 5e-9] [--max-steps N]
 """
 
 import argparse
@@ -26,6 +26,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    ap.add_argument("--repeats", type=int, default=3, help="runs of the dynamic phase")
     ap.add_argument("--n-blocks", type=int, default=100)
     ap.add_argument("--density", type=float, default=25.0)
     ap.add_argument("--settle", type=float, default=5e-9, help="s simulated after the failure")
@@ -42,6 +43,8 @@ def main(argv=None):
         "--displacement-step", type=float, default=None, help="DynamicParams.displacement_step (nm)"
     )
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats: at least 1, got {args.repeats}")
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(
             n_blocks=args.n_blocks, length=20.0 * args.n_blocks, mineralization=0.0
@@ -82,26 +85,34 @@ def main(argv=None):
     if int(state.result) not in (int(sb.RESULTS.switched), int(sb.RESULTS.qs_instability)):
         print("no switch: the interface failed first")
         return
-    dyn = programs.start_dynamic(state, tables, cfg)
+    start = programs.start_dynamic(state, tables, cfg)
     t0 = time.perf_counter()
     # compiled ahead to time it apart; the chunks below find it compiled (`programs.py`)
-    programs.dynamic_chunk.compile(dyn, tables, cfg, n_trials=2000)
+    programs.dynamic_chunk.compile(start, tables, cfg, n_trials=2000)
     t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    dynamic = Phase(
-        chunk=lambda s: programs.dynamic_chunk(s, tables, cfg, n_trials=2000),
-        done=dynamic_done,
-        show=lambda s, started, stream, final=False: stream.write(
-            f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, {int(s.n_trials)} steps"
-        ),
-    )
-    dyn = drive(dynamic, dyn, progress=True)
-    jax.block_until_ready(dyn)
-    t_dyn = time.perf_counter() - t0
+    walls, counts = [], set()
+    for r in range(args.repeats):  # the same program from the same state: the same steps
+        t0 = time.perf_counter()
+        dynamic = Phase(
+            chunk=lambda s: programs.dynamic_chunk(s, tables, cfg, n_trials=2000),
+            done=dynamic_done,
+            show=lambda s, started, stream, final=False: stream.write(
+                f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, "
+                f"{int(s.n_trials)} steps"
+            ),
+        )
+        dyn = drive(dynamic, start, progress=r == 0)
+        jax.block_until_ready(dyn)
+        walls.append(time.perf_counter() - t0)
+        counts.add(int(dyn.n_trials))
+    if len(counts) != 1:
+        raise RuntimeError(f"the repeats took different step counts: {sorted(counts)}")
+    t_dyn = float(np.median(walls))
     res = to_result(state, cfg, dyn)
     steps = int(dyn.n_trials)
     print(
-        f"dynamic phase: {t_dyn:.1f} s (goal <= 4 s), compile {t_compile:.1f} s, "
+        f"\ndynamic phase: {t_dyn:.1f} s (goal <= 4 s; median of {args.repeats}: "
+        f"{', '.join(f'{w:.1f}' for w in walls)}), compile {t_compile:.1f} s, "
         f"{steps} trial / {int(dyn.n_accepted)} accepted steps, {steps / t_dyn:.0f} steps/s, "
         f"{n_poly * steps / t_dyn:.3e} polymer-steps/s; result {int(dyn.result)}"
     )

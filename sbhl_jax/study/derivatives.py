@@ -384,7 +384,7 @@ def sensitivity(
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
     the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying one
-    tangent costs about 3 plain runs, five about 9 (the paper's chain: 8.7 on two cores,
+    tangent costs about 3 plain runs, five about 8 (the paper's chain: 7.5 on two cores,
     9.8-10 on one; central differences take 2 per parameter).
 
     Args:
