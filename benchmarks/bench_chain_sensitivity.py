@@ -1,6 +1,9 @@
 """Cost of a chain run's derivatives: the paper's Fig. 6 chain (`ChainConfig()`, seed 0),
-one plain run (`sb.simulate`) against `sb.sensitivity` with respect to 1 and to 5
-parameters (lc_max, v_0, Δx_e, b, α_e), the metrics of the elasticity table.
+one plain run (`sb.simulate`) against `sb.sensitivity` of the initiation time (the
+elasticity table's metric: the tangents go as far as the initiation) with respect to 1
+and to 5 parameters (lc_max, v_0, Δx_e, b, α_e), and to the most of those with the
+tangents carried through the whole run (`full_tangents=True`, as the stable speed or the
+dissipated energy need them).
 
 Prints each call's first time (compiling), then `--repeat` rounds of one plain run and
 one sensitivity run per parameter count, alternately, so that the host's drift (the same
@@ -37,6 +40,11 @@ def main(argv=None):
     ap.add_argument("--tangents", default="1,5", help="parameter counts, comma-separated (1-5)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--blocks", type=int, default=100, help="chain blocks (100: the paper's)")
+    ap.add_argument(
+        "--no-whole-run",
+        action="store_true",
+        help="skip the sensitivity that carries the tangents through the whole run",
+    )
     args = ap.parse_args(argv)
     config = sb.ChainConfig(fibril=sb.FibrilParams(n_blocks=args.blocks, length=20.0 * args.blocks))
     key = jax.random.PRNGKey(0)
@@ -52,6 +60,11 @@ def main(argv=None):
         runs[k] = lambda k=k: sb.sensitivity(
             config, key, wrt=TIMING_PATHS[:k], metrics=("initiation_time",)
         )
+    if not args.no_whole_run:  # the tangents through the whole run, as a later metric needs
+        k = max(counts)
+        runs["whole"] = lambda: sb.sensitivity(
+            config, key, wrt=TIMING_PATHS[:k], metrics=("initiation_time",), full_tangents=True
+        )
     first = {name: once(fn) for name, fn in runs.items()}  # compiling
     walls = {name: [] for name in runs}
     for _ in range(args.repeat):  # alternately: a round's runs see the same host
@@ -62,10 +75,15 @@ def main(argv=None):
         f"plain run: first call {first['plain']:.1f} s, run {plain:.2f} s (median of "
         f"{args.repeat}: {', '.join(f'{w:.2f}' for w in walls['plain'])})"
     )
-    for k in counts:
+    for k in [*counts, *(["whole"] if "whole" in runs else [])]:
         ratios = np.array(walls[k]) / np.array(walls["plain"])
+        what = (
+            f"{k} parameter{'s' if k > 1 else ''}"
+            if k != "whole"
+            else f"{max(counts)} parameters, tangents through the whole run"
+        )
         print(
-            f"sensitivity, {k} parameter{'s' if k > 1 else ''}: first call {first[k]:.1f} s, "
+            f"sensitivity, {what}: first call {first[k]:.1f} s, "
             f"run {float(np.median(walls[k])):.2f} s (median of {args.repeat}: "
             f"{', '.join(f'{w:.2f}' for w in walls[k])}), {float(np.median(ratios)):.1f}x the "
             f"plain run of the same round (rounds: {', '.join(f'{r:.1f}' for r in ratios)})"

@@ -208,3 +208,36 @@ def test_calibrate_refuses_what_it_cannot_solve_before_any_work():
         sb.calibrate(config, KEY, {"initiation_time": -1.0}, ["loading.speed"])
     with pytest.raises(ValueError, match="max_runs"):
         sb.calibrate(config, KEY, {"initiation_time": 0.1}, ["loading.speed"], max_runs=0)
+
+
+def test_the_initiation_time_alone_carries_the_tangents_to_the_initiation_only(sens):
+    """Where the initiation time is the only metric with a derivative, the tangents stop at
+    the step that detaches block 0 and the run goes on by `simulate`'s programs: the
+    derivatives of the run that carries them to its end, and its numbers."""
+    early = sb.sensitivity(
+        reduced_config(), KEY, wrt=WRT, metrics=("initiation_time", "critical_length")
+    )
+    assert early.tangents is None and sens.tangents_until == np.inf
+    n = int(sens.result.n_outputs)
+    assert sens.values["initiation_time"] <= early.tangents_until < float(sens.result.time[n - 1])
+    assert early.values["initiation_time"] == sens.values["initiation_time"]
+    for path in WRT:
+        np.testing.assert_allclose(
+            early["initiation_time"][path], sens["initiation_time"][path], rtol=1e-9
+        )
+    assert set(early.reasons) == {"critical_length"}
+    plain, carried = result_arrays(sb.simulate(reduced_config(), KEY)), result_arrays(early.result)
+    for name, a in plain.items():
+        a, b = np.asarray(a), np.asarray(carried[name])
+        if a.dtype.kind != "f":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        else:
+            scale = np.nanmax(np.abs(a)) if np.isfinite(a).any() else 0.0
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * scale, err_msg=name)
+    full = sb.sensitivity(
+        reduced_config(), KEY, wrt=WRT[:1], full_tangents=True, metrics=("initiation_time",)
+    )
+    assert full.tangents is not None and full.tangents_until == np.inf
+    np.testing.assert_allclose(
+        full["initiation_time"][WRT[0]], sens["initiation_time"][WRT[0]], rtol=1e-9
+    )

@@ -34,8 +34,11 @@ from ..chain.config import ChainConfig
 from ..runs import programs
 from ..runs.driver import (
     Phase,
+    chain_phases,
+    drive,
     dynamic_done,
     quasistatic_done,
+    run_chain,
     run_phases,
     show_dynamic,
     show_quasistatic,
@@ -124,7 +127,12 @@ class Sensitivity:
             tangents: equal to `simulate`'s to rounding, see MODEL.md).
         tangents: {path: the derivative of every float array of `result` with respect
             to the parameter, as a `SimulationResult`} (a curve's derivative at fixed
-            times; integer fields hold zeros).
+            times; integer fields hold zeros); None where the run carried the tangents
+            only as far as its metrics needed them (`tangents_until`).
+        tangents_until: Time (s) up to which the run carried the tangents: inf (the whole
+            run), or, where every metric asked for is the initiation time (or has no
+            derivative) and `full_tangents` is False, the step that detached block 0;
+            the rest of the run took `simulate`'s programs.
     """
 
     derivatives: dict
@@ -133,7 +141,8 @@ class Sensitivity:
     parameters: dict
     reasons: dict
     result: SimulationResult
-    tangents: dict
+    tangents: dict | None
+    tangents_until: float = np.inf
 
     def __getitem__(self, metric):
         return self.derivatives[metric]
@@ -245,9 +254,9 @@ def _join(floats, others, spec):
     return jax.tree.unflatten(treedef, [next(fl) if f else next(ot) for f in is_float])
 
 
-def _program(kind: str, state, tables, config, n_trials, level):
+def _program(kind: str, state, tables, config, n_trials, level, until_initiation):
     if kind == "quasistatic":
-        return quasistatic.run_chunk(state, tables, config, n_trials, level, boundaries=True)
+        return quasistatic.run_chunk(state, tables, config, n_trials, level, True, until_initiation)
     if kind == "dynamic":
         return dynamic.run_chunk(state, tables, config, n_trials, boundaries=True)
     return programs.dynamic_first_state(state, tables, config)
@@ -269,20 +278,33 @@ def _setup_tangents(key, config, values, basis, paths):
     return _join(primal, others, out_spec[0]), tangent
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "level", "paths"))
+@functools.partial(jax.jit, static_argnames=("kind", "level", "paths", "until_initiation"))
 def _tangent_program(
-    state, tables, d_state, d_tables, config, values, basis, n_trials, *, kind, level, paths
+    state,
+    tables,
+    d_state,
+    d_tables,
+    config,
+    values,
+    basis,
+    n_trials,
+    *,
+    kind,
+    level,
+    paths,
+    until_initiation=False,
 ):
     """(new state, its float leaves' tangents [k, ...]): a chunk ("quasistatic" at
-    `level`, "dynamic") or the dynamic phase's start ("start") carrying the tangents
-    `d_state`, `d_tables` and the unit tangents `basis` [k, k] of the parameters."""
+    `level`, ending at the initiation where `until_initiation`, "dynamic") or the dynamic
+    phase's start ("start") carrying the tangents `d_state`, `d_tables` and the unit
+    tangents `basis` [k, k] of the parameters."""
     s_f, s_o, s_spec = _split(state)
     t_f, t_o, t_spec = _split(tables)
     out_spec = []
 
     def f(s_f, t_f, v):
         s, t = _join(s_f, s_o, s_spec), _join(t_f, t_o, t_spec)
-        out = _program(kind, s, t, with_values(config, paths, v), n_trials, level)
+        out = _program(kind, s, t, with_values(config, paths, v), n_trials, level, until_initiation)
         floats, others, spec = _split(out)
         out_spec.append(spec)
         return floats, others
@@ -378,14 +400,17 @@ def sensitivity(
     chunk_size: int = 2000,
     method: str = "breakpoint",
     progress: bool = False,
+    full_tangents: bool = False,
 ) -> Sensitivity:
     """Derivatives of a chain run's crack metrics with respect to parameters, from one run.
 
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
-    the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying one
-    tangent costs about 3 plain runs, five about 8 (the paper's chain: 7.5 on two cores,
-    9.8-10 on one; central differences take 2 per parameter).
+    the dynamic solver (module docstring; MODEL.md, "Derivatives"), or only as far as the
+    initiation where that is the only metric with a derivative (`tangents_until`). A run
+    carrying one tangent costs about 3 plain runs, five about 8 (the paper's chain, the
+    tangents through the run: 8.2 on two cores, 9.8-10 on one; to the initiation: 6.6;
+    central differences take 2 per parameter).
 
     Args:
         config: The run's configuration; None: `ChainConfig()`.
@@ -400,6 +425,10 @@ def sensitivity(
         chunk_size: Trial steps per compiled chunk.
         method: `crack_metrics`' method for the stable regime.
         progress: Draw progress lines on stderr.
+        full_tangents: Carry the tangents through the whole run (`tangents`) even where
+            the metrics need them only up to the initiation (the initiation time alone:
+            the run goes on from block 0's detachment without them, `tangents_until`;
+            for the paper's chain 0.8 of the cost).
 
     Returns:
         A `Sensitivity`: `sens[metric][path]` is d metric / d parameter.
@@ -424,16 +453,30 @@ def sensitivity(
     basis = jnp.eye(len(paths), dtype=values.dtype)
     (tables, state), (d_tables, d_state) = _split_setup(key, config, values, basis, paths)
 
-    def run(kind):
+    # the initiation time is decided by the step that detaches block 0: where it is the
+    # only metric with a derivative, the tangents stop there (`tangents_until`)
+    early = (
+        not full_tangents
+        and config.dynamic.mode != "dynamic"
+        and all(m == "initiation_time" or m in NOT_DEFINED for m in metrics)
+    )
+
+    def run(kind, until_initiation=False):
         def chunk(pair):
             s, ds = pair
             lv = int(s.level) if kind == "quasistatic" else None
             return _tangent_program(
                 s, tables, ds, d_tables, config, values, basis, chunk_size,
-                kind=kind, level=lv, paths=paths,
+                kind=kind, level=lv, paths=paths, until_initiation=until_initiation,
             )  # fmt: skip
 
         return chunk
+
+    if early:
+        return _to_initiation(
+            (state, d_state), tables, config, run("quasistatic", True), paths, theta,
+            metrics, method, chunk_size, progress,
+        )  # fmt: skip
 
     def on_primal(fn, **kw):
         return lambda pair, *a, **k: fn(pair[0], *a, **kw, **k)
@@ -462,6 +505,36 @@ def sensitivity(
     return _metric_derivatives(res, d_res, paths, theta, metrics, method)
 
 
+def _initiated(state) -> bool:
+    return bool(np.isfinite(np.asarray(state.block_detach_time)[0]))
+
+
+def _to_initiation(
+    start, tables, config, chunk, paths, theta, metrics, method, chunk_size, progress
+):
+    """`sensitivity` of metrics that only the initiation decides: the quasistatic chunks
+    carry the tangents up to the step that detaches block 0 (or the phase's end), and
+    the run goes on from there by `simulate`'s programs."""
+    tangent_phase = Phase(
+        chunk=chunk,
+        done=lambda pair: quasistatic_done(pair[0], config) or _initiated(pair[0]),
+        show=lambda pair, *a, **k: show_quasistatic(pair[0], *a, config=config, **k),
+    )
+    stop, d_stop = drive(tangent_phase, start, progress)
+    phases = chain_phases(
+        config,
+        programs.narrowing_chunk(tables, config, chunk_size),
+        lambda s: programs.dynamic_chunk(s, tables, config, n_trials=chunk_size),
+        lambda s: programs.start_dynamic(s, tables, config),
+    )
+    qs, dyn = run_chain(phases, stop, progress)
+    at_stop, d_at_stop = _result_tangents(stop, d_stop, None, [], config)
+    sens = _metric_derivatives(
+        to_result(qs, config, dyn), d_at_stop, paths, theta, metrics, method, at_stop
+    )
+    return dataclasses.replace(sens, tangents=None, tangents_until=float(stop.t))
+
+
 def _split_setup(key, config, values, basis, paths):
     """The first (tables, state) and the tangents of their float leaves, apart."""
     (tables, state), d = _setup_tangents(key, config, values, basis, paths)
@@ -469,15 +542,17 @@ def _split_setup(key, config, values, basis, paths):
     return (tables, state), (d[:n_tables], d[n_tables:])
 
 
-def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivity:
-    """The `Sensitivity` of the metrics of `res` along the tangents `d_res`."""
+def _metric_derivatives(res, d_res, paths, theta, metrics, method, carried=None) -> Sensitivity:
+    """The `Sensitivity` of the metrics of `res` along the tangents `d_res` of `carried`
+    (None: `res`; else the run up to where the tangents stopped)."""
     base = crack_metrics(res, method=method)
+    carried = res if carried is None else carried
     derivatives, elasticities, values, reasons = {}, {}, {}, {}
     moved = []
     for j in range(len(paths)):
         h = HOST_STEP * (abs(theta[j]) if theta[j] != 0 else 1.0)
-        up = crack_metrics(_moved(res, d_res, j, h), method=method)
-        down = crack_metrics(_moved(res, d_res, j, -h), method=method)
+        up = crack_metrics(_moved(carried, d_res, j, h), method=method)
+        down = crack_metrics(_moved(carried, d_res, j, -h), method=method)
         moved.append((h, up, down))
     for m in metrics:
         name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
