@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import equinox as eqx
 import jax
@@ -108,6 +109,8 @@ REFUSED = {
 
 #: Relative size of the host functions' central differences (module docstring).
 HOST_STEP = 1e-6
+
+_RANK_WARNING = getattr(getattr(np, "exceptions", np), "RankWarning", Warning)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -546,13 +549,16 @@ def _metric_derivatives(res, d_res, paths, theta, metrics, method, carried=None)
     """The `Sensitivity` of the metrics of `res` along the tangents `d_res` of `carried`
     (None: `res`; else the run up to where the tangents stopped)."""
     base = crack_metrics(res, method=method)
-    carried = res if carried is None else carried
+    partial, carried = carried is not None, res if carried is None else carried
     derivatives, elasticities, values, reasons = {}, {}, {}, {}
     moved = []
     for j in range(len(paths)):
         h = HOST_STEP * (abs(theta[j]) if theta[j] != 0 else 1.0)
-        up = crack_metrics(_moved(carried, d_res, j, h), method=method)
-        down = crack_metrics(_moved(carried, d_res, j, -h), method=method)
+        with warnings.catch_warnings():
+            if partial:  # the run to the initiation: its fits to a jump or two are not read
+                warnings.simplefilter("ignore", _RANK_WARNING)
+            up = crack_metrics(_moved(carried, d_res, j, h), method=method)
+            down = crack_metrics(_moved(carried, d_res, j, -h), method=method)
         moved.append((h, up, down))
     for m in metrics:
         name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
