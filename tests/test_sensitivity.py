@@ -234,10 +234,9 @@ def test_the_initiation_time_alone_carries_the_tangents_to_the_initiation_only(s
         else:
             scale = np.nanmax(np.abs(a)) if np.isfinite(a).any() else 0.0
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * scale, err_msg=name)
+    # the programs of the fixture's run: no compile
     full = sb.sensitivity(
-        reduced_config(), KEY, wrt=WRT[:1], full_tangents=True, metrics=("initiation_time",)
+        reduced_config(), KEY, wrt=WRT, metrics=("initiation_time",), full_tangents=True
     )
     assert full.tangents is not None and full.tangents_until == np.inf
-    np.testing.assert_allclose(
-        full["initiation_time"][WRT[0]], sens["initiation_time"][WRT[0]], rtol=1e-9
-    )
+    assert full["initiation_time"] == sens["initiation_time"]
