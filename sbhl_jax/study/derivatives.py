@@ -134,8 +134,9 @@ class Sensitivity:
             only as far as its metrics needed them (`tangents_until`).
         tangents_until: Time (s) up to which the run carried the tangents: inf (the whole
             run), or, where every metric asked for is the initiation time (or has no
-            derivative) and `full_tangents` is False, the step that detached block 0;
-            the rest of the run took `simulate`'s programs.
+            derivative) and `full_tangents` is False, the end of the step that detached
+            block 0 (or of the quasistatic phase, if none did); the rest of the run took
+            `simulate`'s programs.
     """
 
     derivatives: dict
@@ -259,7 +260,10 @@ def _join(floats, others, spec):
 
 def _program(kind: str, state, tables, config, n_trials, level, until_initiation):
     if kind == "quasistatic":
-        return quasistatic.run_chunk(state, tables, config, n_trials, level, True, until_initiation)
+        return quasistatic.run_chunk(
+            state, tables, config, n_trials, level,
+            boundaries=True, until_initiation=until_initiation,
+        )  # fmt: skip
     if kind == "dynamic":
         return dynamic.run_chunk(state, tables, config, n_trials, boundaries=True)
     return programs.dynamic_first_state(state, tables, config)
@@ -429,9 +433,10 @@ def sensitivity(
         method: `crack_metrics`' method for the stable regime.
         progress: Draw progress lines on stderr.
         full_tangents: Carry the tangents through the whole run (`tangents`) even where
-            the metrics need them only up to the initiation (the initiation time alone:
-            the run goes on from block 0's detachment without them, `tangents_until`;
-            for the paper's chain 0.8 of the cost).
+            the metrics need them only up to the initiation. False: with the initiation
+            time the only metric with a derivative, the run goes on from block 0's
+            detachment without them (`tangents_until`), which costs the paper's chain
+            0.8 of a run that carries them to the end.
 
     Returns:
         A `Sensitivity`: `sens[metric][path]` is d metric / d parameter.
