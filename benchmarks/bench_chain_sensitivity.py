@@ -1,9 +1,9 @@
 """Cost of a chain run's derivatives: the paper's Fig. 6 chain (`ChainConfig()`, seed 0),
 one plain run (`sb.simulate`) against `sb.sensitivity` of the initiation time (the
-elasticity table's metric: the tangents go as far as the initiation) with respect to 1
-and to 5 parameters (lc_max, v_0, Δx_e, b, α_e), and to the most of those with the
-tangents carried through the whole run (`full_tangents=True`, as the stable speed or the
-dissipated energy need them).
+elasticity table's metric: the edge block's polymers carry the tangents) with respect to 1
+and to 5 parameters (lc_max, v_0, Δx_e, b, α_e), and to the most of those with every
+polymer's tangents carried through the whole run (`full_tangents=True`, as the stable
+speed or the dissipated energy need them).
 
 Prints each call's first time (compiling), then `--repeat` rounds of one plain run and
 one sensitivity run per parameter count, alternately, so that the host's drift (the same

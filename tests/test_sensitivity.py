@@ -210,23 +210,22 @@ def test_calibrate_refuses_what_it_cannot_solve_before_any_work():
         sb.calibrate(config, KEY, {"initiation_time": 0.1}, ["loading.speed"], max_runs=0)
 
 
-def test_the_initiation_time_alone_carries_the_tangents_to_the_initiation_only(sens):
-    """Where the initiation time is the only metric with a derivative, the tangents stop at
-    the step that detaches block 0 and the run goes on by `simulate`'s programs: the
-    derivatives of the run that carries them to its end, and its numbers."""
-    early = sb.sensitivity(
+def test_the_initiation_time_alone_comes_from_the_edge_blocks_polymers(sens):
+    """Where the initiation time is the only metric with a derivative, the plain run logs
+    its accepted steps and block 0's polymers, whose extension the edge imposes, are stepped
+    again through them with the tangents: the derivatives of the run that carries the
+    tangents of every polymer, and `simulate`'s numbers."""
+    edge = sb.sensitivity(
         reduced_config(), KEY, wrt=WRT, metrics=("initiation_time", "critical_length")
     )
-    assert early.tangents is None and sens.tangents_until == np.inf
-    n = int(sens.result.n_outputs)
-    assert sens.values["initiation_time"] <= early.tangents_until < float(sens.result.time[n - 1])
-    assert early.values["initiation_time"] == sens.values["initiation_time"]
-    for path in WRT:
+    assert edge.tangents is None and sens.tangents is not None
+    assert edge.values["initiation_time"] == sens.values["initiation_time"]
+    for path in WRT:  # measured: within 2e-10
         np.testing.assert_allclose(
-            early["initiation_time"][path], sens["initiation_time"][path], rtol=1e-9
+            edge["initiation_time"][path], sens["initiation_time"][path], rtol=1e-8
         )
-    assert set(early.reasons) == {"critical_length"}
-    plain, carried = result_arrays(sb.simulate(reduced_config(), KEY)), result_arrays(early.result)
+    assert set(edge.reasons) == {"critical_length"}
+    plain, carried = result_arrays(sb.simulate(reduced_config(), KEY)), result_arrays(edge.result)
     for name, a in plain.items():
         a, b = np.asarray(a), np.asarray(carried[name])
         if a.dtype.kind != "f":
@@ -238,5 +237,5 @@ def test_the_initiation_time_alone_carries_the_tangents_to_the_initiation_only(s
     full = sb.sensitivity(
         reduced_config(), KEY, wrt=WRT, metrics=("initiation_time",), full_tangents=True
     )
-    assert full.tangents is not None and full.tangents_until == np.inf
+    assert full.tangents is not None
     assert full["initiation_time"] == sens["initiation_time"]

@@ -498,7 +498,6 @@ def run_chunk(
     n_trials,
     level=None,
     boundaries: bool = False,
-    until_initiation: bool = False,
 ) -> QSState:
     """Advance at most `n_trials` trial steps (an int or a traced integer), or to the end
     of the run.
@@ -509,15 +508,12 @@ def run_chunk(
     whatever the chunk size, so the numbers do not depend on it). None: every column,
     never ending early (batches under vmap, whose runs narrow at different steps).
     `boundaries` (static): the steps carry the derivatives' terms (`study.derivatives`).
-    `until_initiation` (static): the chunk also ends at the step that detaches block 0.
     """
     stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
     width = None if level is None else column_levels(tables, config)[level]
 
     def cond(s):
         go = running(s, config) & (s.n_trials < stop_at)
-        if until_initiation:
-            go = go & jnp.isnan(s.block_detach_time[0])
         return go if level is None else go & (s.level == level)
 
     def loop(s):

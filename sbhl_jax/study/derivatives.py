@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 
 import equinox as eqx
 import jax
@@ -32,6 +31,9 @@ import numpy as np
 from .._validation import require_x64
 from ..chain import dynamic, quasistatic
 from ..chain.config import ChainConfig
+from ..chain.layout import active_slots
+from ..polymer.kinetics import BondTables, bond_prefix, commit, trial_step, with_prefix
+from ..polymer.wlc import wlc_force_tangent
 from ..runs import programs
 from ..runs.driver import (
     Phase,
@@ -110,8 +112,6 @@ REFUSED = {
 #: Relative size of the host functions' central differences (module docstring).
 HOST_STEP = 1e-6
 
-_RANK_WARNING = getattr(getattr(np, "exceptions", np), "RankWarning", Warning)
-
 
 @dataclasses.dataclass(frozen=True)
 class Sensitivity:
@@ -130,13 +130,9 @@ class Sensitivity:
             tangents: equal to `simulate`'s to rounding, see MODEL.md).
         tangents: {path: the derivative of every float array of `result` with respect
             to the parameter, as a `SimulationResult`} (a curve's derivative at fixed
-            times; integer fields hold zeros); None where the run carried the tangents
-            only as far as its metrics needed them (`tangents_until`).
-        tangents_until: Time (s) up to which the run carried the tangents: inf (the whole
-            run), or, where every metric asked for is the initiation time (or has no
-            derivative) and `full_tangents` is False, the end of the step that detached
-            block 0 (or of the quasistatic phase, if none did); the rest of the run took
-            `simulate`'s programs.
+            times; integer fields hold zeros); None where the run carried none: the
+            initiation time the only metric with a derivative, and `full_tangents`
+            False (`sensitivity`).
     """
 
     derivatives: dict
@@ -146,7 +142,6 @@ class Sensitivity:
     reasons: dict
     result: SimulationResult
     tangents: dict | None
-    tangents_until: float = np.inf
 
     def __getitem__(self, metric):
         return self.derivatives[metric]
@@ -258,12 +253,9 @@ def _join(floats, others, spec):
     return jax.tree.unflatten(treedef, [next(fl) if f else next(ot) for f in is_float])
 
 
-def _program(kind: str, state, tables, config, n_trials, level, until_initiation):
+def _program(kind: str, state, tables, config, n_trials, level):
     if kind == "quasistatic":
-        return quasistatic.run_chunk(
-            state, tables, config, n_trials, level,
-            boundaries=True, until_initiation=until_initiation,
-        )  # fmt: skip
+        return quasistatic.run_chunk(state, tables, config, n_trials, level, boundaries=True)
     if kind == "dynamic":
         return dynamic.run_chunk(state, tables, config, n_trials, boundaries=True)
     return programs.dynamic_first_state(state, tables, config)
@@ -285,33 +277,20 @@ def _setup_tangents(key, config, values, basis, paths):
     return _join(primal, others, out_spec[0]), tangent
 
 
-@functools.partial(jax.jit, static_argnames=("kind", "level", "paths", "until_initiation"))
+@functools.partial(jax.jit, static_argnames=("kind", "level", "paths"))
 def _tangent_program(
-    state,
-    tables,
-    d_state,
-    d_tables,
-    config,
-    values,
-    basis,
-    n_trials,
-    *,
-    kind,
-    level,
-    paths,
-    until_initiation=False,
+    state, tables, d_state, d_tables, config, values, basis, n_trials, *, kind, level, paths
 ):
     """(new state, its float leaves' tangents [k, ...]): a chunk ("quasistatic" at
-    `level`, ending at the initiation where `until_initiation`, "dynamic") or the dynamic
-    phase's start ("start") carrying the tangents `d_state`, `d_tables` and the unit
-    tangents `basis` [k, k] of the parameters."""
+    `level`, "dynamic") or the dynamic phase's start ("start") carrying the tangents
+    `d_state`, `d_tables` and the unit tangents `basis` [k, k] of the parameters."""
     s_f, s_o, s_spec = _split(state)
     t_f, t_o, t_spec = _split(tables)
     out_spec = []
 
     def f(s_f, t_f, v):
         s, t = _join(s_f, s_o, s_spec), _join(t_f, t_o, t_spec)
-        out = _program(kind, s, t, with_values(config, paths, v), n_trials, level, until_initiation)
+        out = _program(kind, s, t, with_values(config, paths, v), n_trials, level)
         floats, others, spec = _split(out)
         out_spec.append(spec)
         return floats, others
@@ -413,11 +392,11 @@ def sensitivity(
 
     The pathwise derivative of the run drawn with `key` (its polymers and thresholds held:
     common random numbers), carried through every chunk, column level and the switch to
-    the dynamic solver (module docstring; MODEL.md, "Derivatives"), or only as far as the
-    initiation where that is the only metric with a derivative (`tangents_until`). A run
-    carrying one tangent costs about 3 plain runs, five about 8 (the paper's chain, the
-    tangents through the run: 8.2 on two cores, 9.8-10 on one; to the initiation: 6.6;
-    central differences take 2 per parameter).
+    the dynamic solver (module docstring; MODEL.md, "Derivatives"). A run carrying one
+    tangent costs about 3 plain runs, five about 8 (the paper's chain: 8.2 on two cores,
+    9.8-10 on one; central differences take 2 per parameter). Where the initiation time
+    is the only metric with a derivative, the edge block's polymers alone carry tangents
+    (`full_tangents`): about 1.1 plain runs for the paper's chain, five parameters.
 
     Args:
         config: The run's configuration; None: `ChainConfig()`.
@@ -432,11 +411,12 @@ def sensitivity(
         chunk_size: Trial steps per compiled chunk.
         method: `crack_metrics`' method for the stable regime.
         progress: Draw progress lines on stderr.
-        full_tangents: Carry the tangents through the whole run (`tangents`) even where
-            the metrics need them only up to the initiation. False: with the initiation
-            time the only metric with a derivative, the run goes on from block 0's
-            detachment without them (`tangents_until`), which costs the paper's chain
-            0.8 of a run that carries them to the end.
+        full_tangents: Carry the tangents of every polymer through the whole run
+            (`tangents`) even where the initiation time is the only metric with a
+            derivative. False: that derivative then comes from block 0's polymers, whose
+            extension the edge imposes (u_0 = v_0 t), stepped again with their tangents
+            through the plain run's accepted steps up to their last detachment; the
+            same derivative (within 1e-9 on the tests' chain), `tangents` None.
 
     Returns:
         A `Sensitivity`: `sens[metric][path]` is d metric / d parameter.
@@ -461,30 +441,29 @@ def sensitivity(
     basis = jnp.eye(len(paths), dtype=values.dtype)
     (tables, state), (d_tables, d_state) = _split_setup(key, config, values, basis, paths)
 
-    # the initiation time is decided by the step that detaches block 0: where it is the
-    # only metric with a derivative, the tangents stop there (`tangents_until`)
-    early = (
+    # the initiation time is block 0's detachment, and the edge imposes its polymers'
+    # extension: where it is the only metric with a derivative, their tangents alone do
+    edge_only = (
         not full_tangents
         and config.dynamic.mode != "dynamic"
         and all(m == "initiation_time" or m in NOT_DEFINED for m in metrics)
     )
+    if edge_only:
+        return _from_the_edge(
+            (tables, state), (d_tables, d_state), config, values, basis, paths, theta,
+            metrics, method, chunk_size, progress,
+        )  # fmt: skip
 
-    def run(kind, until_initiation=False):
+    def run(kind):
         def chunk(pair):
             s, ds = pair
             lv = int(s.level) if kind == "quasistatic" else None
             return _tangent_program(
                 s, tables, ds, d_tables, config, values, basis, chunk_size,
-                kind=kind, level=lv, paths=paths, until_initiation=until_initiation,
+                kind=kind, level=lv, paths=paths,
             )  # fmt: skip
 
         return chunk
-
-    if early:
-        return _to_initiation(
-            (state, d_state), tables, config, run("quasistatic", True), paths, theta,
-            metrics, method, chunk_size, progress,
-        )  # fmt: skip
 
     def on_primal(fn, **kw):
         return lambda pair, *a, **k: fn(pair[0], *a, **kw, **k)
@@ -517,18 +496,78 @@ def _initiated(state) -> bool:
     return bool(np.isfinite(np.asarray(state.block_detach_time)[0]))
 
 
-def _to_initiation(
-    start, tables, config, chunk, paths, theta, metrics, method, chunk_size, progress
-):
-    """`sensitivity` of metrics that only the initiation decides: the quasistatic chunks
-    carry the tangents up to the step that detaches block 0 (or the phase's end), and
-    the run goes on from there by `simulate`'s programs."""
-    tangent_phase = Phase(
-        chunk=chunk,
-        done=lambda pair: quasistatic_done(pair[0], config) or _initiated(pair[0]),
-        show=lambda pair, *a, **k: show_quasistatic(pair[0], *a, config=config, **k),
+@functools.partial(jax.jit, static_argnames=("level", "n_trials"))
+def _logged_chunk(state, tables, config, *, level, n_trials):
+    """(state, times [n_trials], count): at most `n_trials` plain trial steps at column
+    `level` (`quasistatic.run_chunk`'s), ending at the step that detaches block 0, and the
+    end times (s) of the `count` steps it accepted."""
+    width = quasistatic.column_levels(tables, config)[level]
+
+    def cond(c):
+        s, _, _, i = c
+        go = quasistatic.running(s, config) & (i < n_trials) & (s.level == level)
+        return go & jnp.isnan(s.block_detach_time[0])
+
+    def body(c):
+        s, times, k, i = c
+        new = quasistatic.step(s, tables, config, width)
+        # a rejected trial leaves t; the next accepted one overwrites the entry
+        return new, times.at[k].set(new.t), k + (new.t != s.t), i + 1
+
+    p = active_slots(tables, width)
+    s0 = eqx.tree_at(lambda s: s.bonds, state, bond_prefix(state.bonds, p))
+    times = jnp.full((n_trials,), jnp.nan, state.t.dtype)
+    out, times, k, _ = jax.lax.while_loop(cond, body, (s0, times, jnp.asarray(0), jnp.asarray(0)))
+    return eqx.tree_at(lambda s: s.bonds, out, with_prefix(state.bonds, out.bonds)), times, k
+
+
+def _edge_block(tables: BondTables, state_bonds, d_tables, d_bonds):
+    """Block 0's slots as tables and a bond state of their own (with the tangents of their
+    float leaves), one slot an event block: its polymers' steps apply every event of the
+    chain's accepted steps."""
+    w, n = tables.shape
+    idx = jnp.arange(w) * n  # slot j·n + b is column j of block b
+    pick = lambda a: None if a is None else a[idx]  # noqa: E731
+    sub = dataclasses.replace(
+        tables,
+        contour_length=pick(tables.contour_length),
+        hidden_lengths=pick(tables.hidden_lengths),
+        n_bonds=pick(tables.n_bonds),
+        exists=pick(tables.exists),
+        theta_s=pick(tables.theta_s),
+        theta_e=pick(tables.theta_e),
+        alpha0_scale=pick(tables.alpha0_scale),
+        alpha_end_scale=pick(tables.alpha_end_scale),
+        shape=(w,),
+        block_size=1,
+        max_event_blocks=min(tables.max_event_blocks, w),
     )
-    stop, d_stop = drive(tangent_phase, start, progress)
+    bonds = jax.tree.map(pick, state_bonds)
+    return sub, bonds, [d[:, idx] for d in d_tables], [d[:, idx] for d in d_bonds]
+
+
+def _from_the_edge(
+    start, d_start, config, values, basis, paths, theta, metrics, method, chunk_size, progress
+):
+    """`sensitivity` where the initiation time is the only metric with a derivative: the
+    plain run (`simulate`'s steps) logs the times of its accepted steps up to the step
+    that detaches block 0 and goes on by `simulate`'s programs; block 0's polymers, stepped
+    again through those steps with the tangents (`_edge_replay`), give the derivative."""
+    tables, state = start
+    d_tables, d_state = d_start
+    times = []
+
+    def logged(s):
+        s, t, k = _logged_chunk(s, tables, config, level=int(s.level), n_trials=chunk_size)
+        times.append(np.asarray(t)[: int(k)])
+        return s
+
+    to_edge = Phase(
+        chunk=logged,
+        done=lambda s: quasistatic_done(s, config) or _initiated(s),
+        show=functools.partial(show_quasistatic, config=config),
+    )
+    stop = drive(to_edge, state, progress)
     phases = chain_phases(
         config,
         programs.narrowing_chunk(tables, config, chunk_size),
@@ -536,11 +575,113 @@ def _to_initiation(
         lambda s: programs.start_dynamic(s, tables, config),
     )
     qs, dyn = run_chain(phases, stop, progress)
-    at_stop, d_at_stop = _result_tangents(stop, d_stop, None, [], config)
-    sens = _metric_derivatives(
-        to_result(qs, config, dyn), d_at_stop, paths, theta, metrics, method, at_stop
+    res = to_result(qs, config, dyn)
+    d_t = None
+    if _initiated(stop):
+        log = np.concatenate(times)
+        size = 1 << max(int(len(log) - 1).bit_length(), 0)  # few shapes, few compiles
+        padded = np.full(size, np.nan)
+        padded[: len(log)] = log
+        bond_paths = [
+            any(getattr(k, "name", None) == "bonds" for k in path)
+            for path, x in jax.tree_util.tree_flatten_with_path(state)[0]
+            if jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+        ]
+        d_bonds = [d for d, b in zip(d_state, bond_paths, strict=True) if b]
+        sub, bonds, d_sub, d_b = _edge_block(tables, state.bonds, d_tables, d_bonds)
+        sub_f, sub_o, sub_spec = _split(sub)
+        b_f, b_o, b_spec = _split(bonds)
+        t_detach, d_t = _edge_replay(
+            sub_f, b_f, (sub_o, b_o), d_sub, d_b, config, values, basis, state.t,
+            jnp.asarray(padded), len(log), paths=paths, specs=(sub_spec, b_spec),
+        )  # fmt: skip
+        if float(t_detach) != float(np.asarray(stop.block_detach_time)[0]):
+            raise RuntimeError(
+                "sensitivity: block 0's polymers stepped again did not detach when the run's "
+                f"did ({float(t_detach)!r} s against {float(stop.block_detach_time[0])!r} s): "
+                "please report it (full_tangents=True carries the tangents through the run)"
+            )
+        d_t = np.asarray(d_t)
+    return _edge_sensitivity(res, d_t, paths, theta, metrics, method)
+
+
+def _edge_sensitivity(res, d_t, paths, theta, metrics, method) -> Sensitivity:
+    """The `Sensitivity` of `res` whose initiation time has the derivatives `d_t` [k]
+    (None: block 0 did not detach in the quasistatic phase); every other metric asked
+    for has none."""
+    base = crack_metrics(res, method=method)
+    derivatives, elasticities, values, reasons = {}, {}, {}, {}
+    for m in metrics:
+        name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
+        value = values[m] = float(base[name])
+        has = m == "initiation_time" and d_t is not None and np.isfinite(value)
+        derivatives[m] = {p: float(d_t[j]) if has else np.nan for j, p in enumerate(paths)}
+        elasticities[m] = {
+            p: d * theta[j] / value if value != 0 else np.nan
+            for j, (p, d) in enumerate(derivatives[m].items())
+        }
+        if m in NOT_DEFINED or not np.isfinite(value):
+            reasons[m] = _reason(m, name, res)
+        elif (why := _dynamic_reason(name, res, base)) is not None:
+            derivatives[m] = dict.fromkeys(paths, np.nan)
+            elasticities[m] = dict.fromkeys(paths, np.nan)
+            reasons[m] = why
+    return Sensitivity(
+        derivatives=derivatives,
+        elasticities=elasticities,
+        values=values,
+        parameters={p: float(theta[j]) for j, p in enumerate(paths)},
+        reasons=reasons,
+        result=res,
+        tangents=None,
     )
-    return dataclasses.replace(sens, tangents=None, tangents_until=float(stop.t))
+
+
+@functools.partial(jax.jit, static_argnames=("paths", "specs"))
+def _edge_replay(
+    sub_f, b_f, others, d_sub, d_b, config, values, basis, t_start, times, count, *, paths, specs
+):
+    """(block 0's detachment time (s), its tangents [k]): block 0's polymers stepped
+    through the chain's accepted steps (`times`, the first `count` valid, from `t_start`).
+    The edge block's displacement is imposed (u_0 = v_0 t), so the chain's equilibrium,
+    the load its ruptures pass on and its settlement give these polymers nothing: their
+    steps are the chain's, value for value, and so are their tangents."""
+    sub_o, b_o = others
+    sub_spec, b_spec = specs
+    t0s = jnp.concatenate([t_start[None], times[:-1]])
+    valid = jnp.arange(times.shape[0]) < count
+
+    def detach(sub_f, b_f, v):
+        c = with_values(config, paths, v)
+        sub, bonds = _join(sub_f, sub_o, sub_spec), _join(b_f, b_o, b_spec)
+        params, speed = c.polymer, c.loading.speed
+
+        def one(carry, step):
+            bonds, t_detach = carry
+            t0, t1, ok = step
+            dt = t1 - t0
+            x1 = jnp.full(bonds.available_length.shape, speed * t1)
+            f, _ = wlc_force_tangent(x1, bonds.available_length, params)
+            f = jnp.where(bonds.attached, f, 0.0)
+            trial = trial_step(
+                bonds, sub, x1, dt, True, params, force=f,
+                extension_start=jnp.full(x1.shape, speed * t0),
+                precision=c.solver.precision, boundaries=True,
+            )  # fmt: skip
+            new = commit(bonds, trial, sub, t1, ok, dt, boundaries=True)
+            crossed = t1 - (1.0 - trial.event_values.event_time[:, 1]) * dt
+            crossed = jnp.max(jnp.where(trial.hit_e, crossed, -jnp.inf))
+            gone = ok & jnp.isnan(t_detach) & ~jnp.any(new.attached)
+            return (new, jnp.where(gone, jnp.clip(crossed, t0, t1), t_detach)), None
+
+        nan = jnp.asarray(jnp.nan, times.dtype)
+        (_, t_detach), _ = jax.lax.scan(one, (bonds, nan), (t0s, times, valid))
+        return t_detach
+
+    def jvp(d_sub, d_b, dv):
+        return jax.jvp(detach, (sub_f, b_f, values), (d_sub, d_b, dv))
+
+    return jax.vmap(jvp, out_axes=(None, 0))(d_sub, d_b, basis)
 
 
 def _split_setup(key, config, values, basis, paths):
@@ -550,20 +691,15 @@ def _split_setup(key, config, values, basis, paths):
     return (tables, state), (d[:n_tables], d[n_tables:])
 
 
-def _metric_derivatives(res, d_res, paths, theta, metrics, method, carried=None) -> Sensitivity:
-    """The `Sensitivity` of the metrics of `res` along the tangents `d_res` of `carried`
-    (None: `res`; else the run up to where the tangents stopped)."""
+def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivity:
+    """The `Sensitivity` of the metrics of `res` along the tangents `d_res`."""
     base = crack_metrics(res, method=method)
-    partial, carried = carried is not None, res if carried is None else carried
     derivatives, elasticities, values, reasons = {}, {}, {}, {}
     moved = []
     for j in range(len(paths)):
         h = HOST_STEP * (abs(theta[j]) if theta[j] != 0 else 1.0)
-        with warnings.catch_warnings():
-            if partial:  # the run to the initiation: its fits to a jump or two are not read
-                warnings.simplefilter("ignore", _RANK_WARNING)
-            up = crack_metrics(_moved(carried, d_res, j, h), method=method)
-            down = crack_metrics(_moved(carried, d_res, j, -h), method=method)
+        up = crack_metrics(_moved(res, d_res, j, h), method=method)
+        down = crack_metrics(_moved(res, d_res, j, -h), method=method)
         moved.append((h, up, down))
     for m in metrics:
         name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
