@@ -4,9 +4,9 @@
 
     python experiments/gradient_timing.py [--seeds 2] [--step 0.01] [--out results/gradients]
 
-For each seed, one run carrying the tangents of five parameters gives the elasticities
-d ln t_init / d ln p; paper-scale runs at p (1 ± step) with the same key give the central
-differences. Then `calibrate` (Newton in the logarithms, one sensitivity run a step)
+For each seed, one run whose edge block carries the tangents of five parameters gives the
+elasticities d ln t_init / d ln p; paper-scale runs at p (1 ± step) with the same key give
+the central differences. Then `calibrate` (Newton in the logarithms, one sensitivity run a step)
 finds the contour-length bound and, separately, the loading speed for 0.106 s (seed 0,
 quasistatic as in the model pages), each checked by a plain run. Writes OUT/gradients.json.
 """

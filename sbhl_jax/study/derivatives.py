@@ -751,7 +751,7 @@ class Calibration:
         parameters: {path: the calibrated value}.
         metrics: {metric: its value in the last run}.
         converged: Every metric within `rtol` of its target in the last run.
-        runs: Sensitivity runs made (each one chain run carrying the tangents).
+        runs: Sensitivity runs made (each one chain run and its tangents).
         history: One dict per run: {"parameters": {...}, "metrics": {...}}.
         config: The config with the calibrated values.
     """
