@@ -510,18 +510,25 @@ def run_chunk(
     `boundaries` (static): the steps carry the derivatives' terms (`study.derivatives`).
     """
     stop_at = state.n_trials + jnp.asarray(n_trials, state.n_trials.dtype)
-    width = None if level is None else column_levels(tables, config)[level]
 
     def cond(s):
         go = running(s, config) & (s.n_trials < stop_at)
         return go if level is None else go & (s.level == level)
 
-    def loop(s):
-        return jax.lax.while_loop(cond, lambda s: step(s, tables, config, width, boundaries), s)
+    def loop(s, width):
+        body = lambda s: step(s, tables, config, width, boundaries)  # noqa: E731
+        return (jax.lax.while_loop(cond, body, s),)
 
+    return on_level(state, tables, config, level, loop)[0]
+
+
+def on_level(state: QSState, tables: BondTables, config: ChainConfig, level, loop) -> tuple:
+    """`loop(state, width) -> (state, *more)` at column `level` (static; None: every
+    column), its width that level's: the loop carries the bond state of the level's slots
+    alone (`bond_prefix`), and the returned state has them written back into the whole."""
     if level is None:
-        return loop(state)
-    # the loop carries the bond state of the level's slots alone (`bond_prefix`)
+        return loop(state, None)
+    width = column_levels(tables, config)[level]
     p = active_slots(tables, width)
-    out = loop(eqx.tree_at(lambda s: s.bonds, state, bond_prefix(state.bonds, p)))
-    return eqx.tree_at(lambda s: s.bonds, out, with_prefix(state.bonds, out.bonds))
+    out, *more = loop(eqx.tree_at(lambda s: s.bonds, state, bond_prefix(state.bonds, p)), width)
+    return (eqx.tree_at(lambda s: s.bonds, out, with_prefix(state.bonds, out.bonds)), *more)

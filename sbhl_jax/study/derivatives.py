@@ -31,8 +31,7 @@ import numpy as np
 from .._validation import require_x64
 from ..chain import dynamic, quasistatic
 from ..chain.config import ChainConfig
-from ..chain.layout import active_slots
-from ..polymer.kinetics import BondTables, bond_prefix, commit, trial_step, with_prefix
+from ..polymer.kinetics import BondTables, commit, trial_step
 from ..polymer.wlc import wlc_force_tangent
 from ..runs import programs
 from ..runs.driver import (
@@ -501,24 +500,26 @@ def _logged_chunk(state, tables, config, *, level, n_trials):
     """(state, times [n_trials], count): at most `n_trials` plain trial steps at column
     `level` (`quasistatic.run_chunk`'s), ending at the step that detaches block 0, and the
     end times (s) of the `count` steps it accepted."""
-    width = quasistatic.column_levels(tables, config)[level]
 
     def cond(c):
         s, _, _, i = c
         go = quasistatic.running(s, config) & (i < n_trials) & (s.level == level)
         return go & jnp.isnan(s.block_detach_time[0])
 
-    def body(c):
-        s, times, k, i = c
-        new = quasistatic.step(s, tables, config, width)
-        # a rejected trial leaves t; the next accepted one overwrites the entry
-        return new, times.at[k].set(new.t), k + (new.t != s.t), i + 1
+    def loop(s, width):
+        def body(c):
+            s, times, k, i = c
+            new = quasistatic.step(s, tables, config, width)
+            # a rejected trial leaves t; the next accepted one overwrites the entry
+            return new, times.at[k].set(new.t), k + (new.t != s.t), i + 1
 
-    p = active_slots(tables, width)
-    s0 = eqx.tree_at(lambda s: s.bonds, state, bond_prefix(state.bonds, p))
-    times = jnp.full((n_trials,), jnp.nan, state.t.dtype)
-    out, times, k, _ = jax.lax.while_loop(cond, body, (s0, times, jnp.asarray(0), jnp.asarray(0)))
-    return eqx.tree_at(lambda s: s.bonds, out, with_prefix(state.bonds, out.bonds)), times, k
+        times = jnp.full((n_trials,), jnp.nan, s.t.dtype)
+        out, times, k, _ = jax.lax.while_loop(
+            cond, body, (s, times, jnp.asarray(0), jnp.asarray(0))
+        )
+        return out, times, k
+
+    return quasistatic.on_level(state, tables, config, level, loop)
 
 
 def _edge_block(tables: BondTables, state_bonds, d_tables, d_bonds):
@@ -527,22 +528,13 @@ def _edge_block(tables: BondTables, state_bonds, d_tables, d_bonds):
     chain's accepted steps."""
     w, n = tables.shape
     idx = jnp.arange(w) * n  # slot j·n + b is column j of block b
-    pick = lambda a: None if a is None else a[idx]  # noqa: E731
     sub = dataclasses.replace(
-        tables,
-        contour_length=pick(tables.contour_length),
-        hidden_lengths=pick(tables.hidden_lengths),
-        n_bonds=pick(tables.n_bonds),
-        exists=pick(tables.exists),
-        theta_s=pick(tables.theta_s),
-        theta_e=pick(tables.theta_e),
-        alpha0_scale=pick(tables.alpha0_scale),
-        alpha_end_scale=pick(tables.alpha_end_scale),
+        jax.tree.map(lambda a: a[idx], tables),  # every [M, ...] array, the statics kept
         shape=(w,),
         block_size=1,
         max_event_blocks=min(tables.max_event_blocks, w),
     )
-    bonds = jax.tree.map(pick, state_bonds)
+    bonds = jax.tree.map(lambda a: a[idx], state_bonds)
     return sub, bonds, [d[:, idx] for d in d_tables], [d[:, idx] for d in d_bonds]
 
 
@@ -609,32 +601,12 @@ def _edge_sensitivity(res, d_t, paths, theta, metrics, method) -> Sensitivity:
     """The `Sensitivity` of `res` whose initiation time has the derivatives `d_t` [k]
     (None: block 0 did not detach in the quasistatic phase); every other metric asked
     for has none."""
+
+    def derivative(m, name, j):
+        return float(d_t[j]) if m == "initiation_time" and d_t is not None else np.nan
+
     base = crack_metrics(res, method=method)
-    derivatives, elasticities, values, reasons = {}, {}, {}, {}
-    for m in metrics:
-        name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
-        value = values[m] = float(base[name])
-        has = m == "initiation_time" and d_t is not None and np.isfinite(value)
-        derivatives[m] = {p: float(d_t[j]) if has else np.nan for j, p in enumerate(paths)}
-        elasticities[m] = {
-            p: d * theta[j] / value if value != 0 else np.nan
-            for j, (p, d) in enumerate(derivatives[m].items())
-        }
-        if m in NOT_DEFINED or not np.isfinite(value):
-            reasons[m] = _reason(m, name, res)
-        elif (why := _dynamic_reason(name, res, base)) is not None:
-            derivatives[m] = dict.fromkeys(paths, np.nan)
-            elasticities[m] = dict.fromkeys(paths, np.nan)
-            reasons[m] = why
-    return Sensitivity(
-        derivatives=derivatives,
-        elasticities=elasticities,
-        values=values,
-        parameters={p: float(theta[j]) for j, p in enumerate(paths)},
-        reasons=reasons,
-        result=res,
-        tangents=None,
-    )
+    return _sensitivity(res, base, derivative, paths, theta, metrics, tangents=None)
 
 
 @functools.partial(jax.jit, static_argnames=("paths", "specs"))
@@ -693,32 +665,41 @@ def _split_setup(key, config, values, basis, paths):
 
 def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivity:
     """The `Sensitivity` of the metrics of `res` along the tangents `d_res`."""
-    base = crack_metrics(res, method=method)
-    derivatives, elasticities, values, reasons = {}, {}, {}, {}
     moved = []
     for j in range(len(paths)):
         h = HOST_STEP * (abs(theta[j]) if theta[j] != 0 else 1.0)
         up = crack_metrics(_moved(res, d_res, j, h), method=method)
         down = crack_metrics(_moved(res, d_res, j, -h), method=method)
         moved.append((h, up, down))
+
+    def derivative(m, name, j):
+        h, up, down = moved[j]
+        return (float(up[name]) - float(down[name])) / (2.0 * h)
+
+    tangents = {p: _tangent_of(d_res, j) for j, p in enumerate(paths)}
+    base = crack_metrics(res, method=method)
+    return _sensitivity(res, base, derivative, paths, theta, metrics, tangents)
+
+
+def _sensitivity(res, base, derivative, paths, theta, metrics, tangents) -> Sensitivity:
+    """The `Sensitivity` of `res` (its metrics `base`), `derivative(metric, name, j)`
+    giving d metric / d parameter j where the metric has one and `res` defines it."""
+    derivatives, elasticities, values, reasons = {}, {}, {}, {}
     for m in metrics:
         name = METRICS.get(m, "peak_f_avg" if m == "peak_interface_force" else m)
-        value = float(base[name])
-        values[m] = value
-        row, el = {}, {}
-        for j, p in enumerate(paths):
-            h, up, down = moved[j]
-            d = np.nan
-            if m in METRICS and np.isfinite(value):
-                d = (float(up[name]) - float(down[name])) / (2.0 * h)
-            row[p] = d
-            el[p] = d * theta[j] / value if value != 0 else np.nan
-        derivatives[m], elasticities[m] = row, el
+        value = values[m] = float(base[name])
+        has = m in METRICS and np.isfinite(value)
+        row = {p: derivative(m, name, j) if has else np.nan for j, p in enumerate(paths)}
+        derivatives[m] = row
+        elasticities[m] = {
+            p: d * theta[j] / value if value != 0 else np.nan
+            for j, (p, d) in enumerate(row.items())
+        }
         if m in NOT_DEFINED or not np.isfinite(value):
             reasons[m] = _reason(m, name, res)
         elif (why := _dynamic_reason(name, res, base)) is not None:
-            derivatives[m] = dict.fromkeys(row, np.nan)
-            elasticities[m] = dict.fromkeys(el, np.nan)
+            derivatives[m] = dict.fromkeys(paths, np.nan)
+            elasticities[m] = dict.fromkeys(paths, np.nan)
             reasons[m] = why
         elif not all(np.isfinite(d) for d in row.values()):
             reasons[m] = "a tangent of the run is not finite where its value is: please report it"
@@ -729,7 +710,7 @@ def _metric_derivatives(res, d_res, paths, theta, metrics, method) -> Sensitivit
         parameters={p: float(theta[j]) for j, p in enumerate(paths)},
         reasons=reasons,
         result=res,
-        tangents={p: _tangent_of(d_res, j) for j, p in enumerate(paths)},
+        tangents=tangents,
     )
 
 
