@@ -243,6 +243,8 @@ def test_kinetic_energy_counts_free_blocks():
         (dict(switch_margin=1.5), "switch_margin"),
         (dict(dt_min=1e-3, dt_max=1e-6), "dt_min"),
         (dict(growth=0.5), "growth"),
+        (dict(held_rtol=0.0), "held_rtol"),
+        (dict(held_dt=-1e-9), "held_dt"),
     ],
 )
 def test_bad_dynamic_params(kw, field):
@@ -346,6 +348,10 @@ def test_a_yielding_mineralized_fibril_is_followed_to_the_end_of_its_run():
     steps = int(res.stats["dynamic_trial_steps"])
     equilibria = int(res.stats["dynamic_equilibrium_steps"])
     assert equilibria > 0 and steps < 50_000, (steps, equilibria)
+    # the ringing after the slips runs held (tests/test_held.py), and no catch-up of a
+    # held segment met a rupture (the hold's bound)
+    assert int(res.stats["dynamic_held_steps"]) > 0
+    assert int(res.stats["dynamic_held_events"]) == 0
     e = res.energy
     w = float(e["external_work"][k - 1])
     # the ringing each hand-over leaves behind is booked as relaxation (K + ½ r·(-J)⁻¹ r):

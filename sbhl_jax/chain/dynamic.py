@@ -55,10 +55,12 @@ import jax.numpy as jnp
 
 from ..outcome import RESULTS
 from ..params import DynamicParams
-from ..polymer.kinetics import BondState, BondTables
+from ..polymer.kinetics import BondState, BondTables, after_reads, commit
 from ..polymer.step_control import predictive_dt
-from .equilibrium import energy_account, evaluate, spring_forces, strains
-from .fibril import SpringHistory, law_jumps, spring_tangent
+from .equilibrium import assemble, energy_account, evaluate, reaction_force, spring_forces, strains
+from .fibril import SpringHistory, law_jumps, spring_tangent, update_history
+from .held import DEGREE, BlockFit, block_hold, fit_blocks, fit_force, off_bracket
+from .layout import attached_per_block
 from .quasistatic import QSState, dt_cap, relaxation, released_energy
 from .stepping import (
     MODE_DYNAMIC,
@@ -247,17 +249,28 @@ class DynState(ChainState):
     in_equilibrium: jax.Array  # bool: the last accepted step was one (the state is at rest)
     t_jump: jax.Array  # s, the last accepted step that passed a jump of a spring's law
     n_equilibrium: jax.Array  # accepted equilibrium steps
+    # the held segments (`DynamicParams.held_rtol`): each block's bracket half-width (nm)
+    # for the next fit; full steps to take before the next try; accepted held steps;
+    # segments; events their catch-ups found (none, by the hold's bound)
+    held_halfwidth: jax.Array
+    held_skip: jax.Array
+    n_held: jax.Array
+    n_segments: jax.Array
+    held_events: jax.Array
 
     #: leaves at the end of the state that a checkpoint of an earlier layout lacks
-    appended_leaves: ClassVar[int] = 4
+    appended_leaves: ClassVar[int] = 9
 
 
-def _chain_dofs(u0_next, history, bonds, tables, config, forces=False):
+def _chain_dofs(u0_next, history, bonds, tables, config, forces=False, fit=None):
     """evaluate(u_free) for newmark_step, with the edge block at u0_next; `forces`
-    (static): and every polymer's force [w, n] (pN) as its fourth item."""
+    (static): and every polymer's force [w, n] (pN) as its fourth item. With a `fit`
+    (`held.BlockFit`) the blocks' polymer forces are the fit's (bonds held)."""
 
     def evaluate_free(u_free):
         u = jnp.concatenate([u0_next[None], u_free])
+        if fit is not None:
+            return assemble(u, history, *fit_force(fit, u), config.fibril)
         return evaluate(u, history, bonds, tables, config)[: 4 if forces else 3]
 
     fib = config.fibril
@@ -333,6 +346,11 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         in_equilibrium=jnp.asarray(False),
         t_jump=qs.t,
         n_equilibrium=jnp.asarray(0, jnp.int32),
+        held_halfwidth=jnp.full((n,), 10.0 * p.displacement_step, dtype),
+        held_skip=jnp.asarray(0, jnp.int32),
+        n_held=jnp.asarray(0, jnp.int32),
+        n_segments=jnp.asarray(0, jnp.int32),
+        held_events=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
         **fresh_tally(6, dtype),
         n_out=jnp.asarray(0, jnp.int32),
@@ -374,16 +392,17 @@ def relaxing(config) -> bool:
     return p.relax_transits is not None and p.scheme == "newton"
 
 
-def _newmark_trial(state: DynState, tables: BondTables, config, t1) -> NewmarkTrial:
+def _newmark_trial(state: DynState, tables: BondTables, config, t1, fit=None) -> NewmarkTrial:
     """The Newmark step (A2.2-A2.3) of the free blocks to t1, the edge at u_0 = v_0 t1;
     where `state.relaxed`, the equilibrium there instead (Newton with no inertia): the
     velocities are then the step's mean ones (zero for a step from a moving state, whose
-    motion the step's account books as relaxation), the accelerations zero."""
+    motion the step's account books as relaxation), the accelerations zero. With a `fit`
+    (a held segment's), the polymer forces are the fit's and none comes back."""
     p, load, fib = config.dynamic, config.loading, config.fibril
     u0_next = load.speed * t1
-    newton = p.scheme == "newton"
+    newton = p.scheme == "newton" and fit is None
     evaluate_free, trust = _chain_dofs(
-        u0_next, state.history, state.bonds, tables, config, forces=newton
+        u0_next, state.history, state.bonds, tables, config, forces=newton, fit=fit
     )
     # Newton starts from the chain translated with the edge: near the answer for slow
     # motion, and not thrown off by the aliased accelerations of ringing at steps above
@@ -462,9 +481,11 @@ def _motion_used(state: DynState, nm: NewmarkTrial, trial, dt, config):
     # the rate integrals' trapezoid correction grows as Δt²: the next step is sized from
     # it too, so that it lands near `integration_tol` instead of cycling through halvings
     # (a step over it is rejected by the kinetics rules, as `coarse_integral`)
-    used = jnp.maximum(
-        used, jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol)
-    )
+    if trial is not None:  # a held step has none: its segment's catch-up is bounded
+        used = jnp.maximum(
+            used,
+            jnp.sqrt(jnp.maximum(trial.integration_error, 0.0) / config.solver.integration_tol),
+        )
     return jnp.where(jnp.isfinite(used), used, jnp.inf), coarse_motion
 
 
@@ -483,13 +504,18 @@ def _buckling_release(u1, before: SpringHistory, after: SpringHistory, config):
 def _landing(state: DynState, u1, dt, config):
     """(the step (s) that ends `jump_tol`/2 past the earliest jump of a spring's law that
     the trial step from `state` to `u1` passed by more than `jump_tol`, inf where none
-    did; whether it passed one at all). Strain moves about linearly within a step, so
-    the retried step lands near there; one that stops short of the jump is accepted, and
-    its successor crosses it by less."""
+    did; whether it passed one at all; the step that ends `jump_tol`/2 short of the
+    earliest such jump that it began more than `jump_tol` from, 0 where none). Strain
+    moves about linearly within a step, so the retried step lands near there; one that
+    stops short of the jump is accepted, and its successor crosses it by less."""
     tol, fib = config.dynamic.jump_tol, config.fibril
     past, travelled = law_jumps(strains(state.u, fib), strains(u1, fib), state.history, fib)
-    fraction = (travelled - past + 0.5 * tol) / jnp.maximum(travelled, 1e-300)
-    return dt * jnp.min(jnp.where(past > tol, fraction, jnp.inf)), jnp.any(past > 0.0)
+    reach = travelled - past  # the strain to the jump
+    scale = jnp.maximum(travelled, 1e-300)
+    land = dt * jnp.min(jnp.where(past > tol, (reach + 0.5 * tol) / scale, jnp.inf))
+    far = (past > tol) & (reach > tol)
+    short = dt * jnp.min(jnp.where(far, (reach - 0.5 * tol) / scale, jnp.inf))
+    return land, jnp.any(past > 0.0), jnp.where(jnp.isfinite(short), short, 0.0)
 
 
 def _next_dt(dt, used, converged, accepted, land, p: DynamicParams, dt_max):
@@ -564,13 +590,19 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1)) & trial.finite
     # a step that passed a jump of a spring's law by more than `jump_tol` is retried
-    land, crossed = _landing(state, u1, dt, config)
+    land, crossed, short = _landing(state, u1, dt, config)
     land = jnp.where(converged & finite, land, jnp.inf)
-    coarse_motion = coarse_motion | (land < dt)
+    passed = land < dt
+    coarse_motion = coarse_motion | passed
     ok = converged & finite & (~(kt.verdicts.too_coarse | coarse_motion) | at_floor)
-    # an equilibrium step that fails, or would pass a jump of a spring's law, hands the
-    # chain back to Newmark steps from the last state, which cross the jump
-    leave = state.relaxed & (~converged | ~finite | (land < dt))
+    # an equilibrium step that would pass a jump of a spring's law it began more than
+    # `jump_tol` from is retried, still an equilibrium, to end `jump_tol`/2 short of it:
+    # the chain approaches a jump at rest, and an equilibrium can snap far past it (a
+    # spring reaching yield), so that Newmark steps handed the chain there would march
+    # in steps of `dt_max` for milliseconds. One that fails, or began within `jump_tol`
+    # of the jump, hands the chain back to Newmark steps, which cross it
+    landing = state.relaxed & passed & (short > p.dt_min)
+    leave = state.relaxed & (~converged | ~finite | (passed & ~landing))
     ok = ok & ~leave
 
     acc = account_step(state, kt, tables, config, u1, t1, ok, boundaries=boundaries)
@@ -625,12 +657,12 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
     ).astype(jnp.int32)
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
-    hand = _hand_over(state, ok, leave, land < dt, crossed, acc.history, t_break, t1, config)
+    hand = _hand_over(state, ok, leave, passed, crossed, acc.history, t_break, t1, config)
     # the next step's cap is its own mode's: the quasistatic solver's between equilibria
     dt_max = jnp.where(hand["relaxed"], dt_cap(config), p.dt_max) if hand else p.dt_max
     return dataclasses.replace(
         new,
-        dt=_next_dt(dt, used, converged, ok, land, p, dt_max),
+        dt=_next_dt(dt, used, converged, ok, jnp.where(landing, short, land), p, dt_max),
         **relax,
         **hand,
         bonds=acc.bonds,
@@ -677,7 +709,8 @@ def _hand_over(
     the last jump of a spring's law. Newmark steps hand over once a spring has yielded
     (the approach to yield and the recoil after a failure stay dynamic, as the paper's
     switch has it) and `relax_transits` transit times have passed since the last jump; an
-    equilibrium step hands back when it fails or would pass a jump (`step`), or when it
+    equilibrium step hands back when it fails or began within `jump_tol` of a jump it
+    would pass (`leave`; farther, it is retried short of the jump: `landing`), or when it
     crossed one. Handed back at a jump it would pass (`passed`), the window counts from
     the end of that trial step, by which the jump was due, or from the crossing if that
     comes first: Newmark steps that stop short of the jump do not hand over again."""
@@ -718,6 +751,213 @@ def _thin_when_full(out, n_out, dt_out, rows: int) -> dict:
     }
 
 
+# --------------------------------------------------------------------------
+# held segments: Newmark steps with the bonds held (`DynamicParams.held_rtol`, `held.py`)
+
+#: a held segment starts only where the bonds can be held for this many of its steps,
+#: and one that took fewer leaves the next `HELD_SKIP` trials to full steps
+HELD_MIN_STEPS = 8
+HELD_SKIP = 16
+#: fits of a segment at most (each block's half-width shrunk to meet its tolerance)
+FIT_TRIES = 4
+
+
+def held_on(config) -> bool:
+    """Whether Newmark steps may run in held segments (`DynamicParams.held_rtol`; the
+    Newton scheme's, whose equations the fit enters)."""
+    p = config.dynamic
+    return p.held_rtol is not None and p.scheme == "newton"
+
+
+def _resize(err, tol, least, most):
+    """The factor on a bracket's half-width h that brings a fit's error (∝ h^(DEGREE+1))
+    to about half its tolerance, within [least, most]."""
+    ratio = tol / jnp.maximum(err, jnp.finfo(err.dtype).tiny)
+    return jnp.clip(0.9 * ratio ** (1.0 / (DEGREE + 1)), least, most)
+
+
+def _fit_held(state: DynState, tables, config):
+    """(the segment's `BlockFit`, whether every block's error is within `held_rtol` of the
+    force scale (the springs' largest force), the half-widths for the next segment). A
+    block over it has its half-width shrunk and the fit is made again, `FIT_TRIES` times
+    at most."""
+    p = config.dynamic
+    scale = jnp.max(jnp.abs(spring_forces(state.u, state.history, config.fibril)))
+    tol = p.held_rtol * jnp.maximum(scale, 1.0)
+
+    def attempt(halfwidth):
+        return fit_blocks(state.u, state.velocity, halfwidth, state.bonds, tables, config.polymer)
+
+    def cond(c):
+        _, err, _, k = c
+        return jnp.any(err > tol) & (k < FIT_TRIES)
+
+    def body(c):
+        _, err, halfwidth, k = c
+        halfwidth = jnp.where(err > tol, halfwidth * _resize(err, tol, 0.1, 0.9), halfwidth)
+        return (*attempt(halfwidth), halfwidth, k + 1)
+
+    first = state.held_halfwidth
+    fit, err, halfwidth, _ = jax.lax.while_loop(cond, body, (*attempt(first), first, 1))
+    return fit, jnp.all(err <= tol), halfwidth * _resize(err, tol, 0.5, 2.0)
+
+
+def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config):
+    """One Newmark trial step with the bonds held: `step` with the blocks' polymer forces
+    from `fit` and no kinetics (the segment's catch-up does them), ending at `t_stop` at
+    the latest. (the state; whether the step stayed on the fit's brackets: one that left
+    them is dropped, uncounted, and ends the segment)."""
+    p, fib = config.dynamic, config.fibril
+    t1 = jax.lax.stop_gradient(jnp.minimum(jnp.minimum(state.t + state.dt, state.t_end), t_stop))
+    dt = t1 - state.t
+    nm = _newmark_trial(state, None, config, t1, fit)
+    u1, converged = nm.u, nm.converged
+    on = ~jnp.any(off_bracket(fit, u1))
+    used, coarse_motion = _motion_used(state, nm, None, dt, config)
+    at_floor = dt <= p.dt_min * (1 + 1e-9)
+    finite = jnp.all(jnp.isfinite(u1))
+    land, crossed, _ = _landing(state, u1, dt, config)
+    land = jnp.where(converged & finite, land, jnp.inf)
+    coarse_motion = coarse_motion | (land < dt)
+    ok = converged & finite & (~coarse_motion | at_floor) & on
+
+    history = update_history(strains(u1, fib), state.history, fib)
+    f0 = fit_force(fit, u1)[0][0]  # the edge block's polymers, held
+
+    def reaction(h):  # R = s_0 + F_p,0
+        return spring_forces(u1[:2], jax.tree.map(lambda a: a[:1], h), fib)[0] + f0
+
+    work = state.external_work + 0.5 * (state.reaction + reaction(state.history)) * (
+        u1[0] - state.u[0]
+    )
+    t_break, t_end = _phase_end(state, ok, history, att_block, t1, p)
+    # a row reads no rate integral: the held bonds give it exactly, as the run would
+    write = ok & ((t1 >= (state.t_out + state.dt_out) * (1 - 1e-15)) | (t1 >= t_end))
+
+    def energy():
+        return energy_account(
+            u1,
+            history,
+            state.bonds,
+            tables,
+            config,
+            work,
+            state.dissipated_polymers,
+            kinetic_energy(nm.velocity, config),
+            dissipated_relaxation=state.dissipated_relaxation,
+        )
+
+    recorded = record_if_due(
+        state, write, energy, t1, u1, state.bonds, history, tables, config, MODE_DYNAMIC
+    )
+    new = accept(
+        state,
+        ok,
+        t=t1,
+        u=u1,
+        velocity=nm.velocity,
+        acceleration=nm.acceleration + _buckling_release(u1, state.history, history, config),
+        u_peak=jnp.maximum(state.u_peak, u1),
+        history=history,
+        external_work=work,
+        reaction=reaction(history),
+        in_equilibrium=jnp.asarray(False),
+    )
+    outcomes = [
+        (converged & ~finite & at_floor, RESULTS.nonfinite),
+        (~converged & at_floor, RESULTS.not_converged),
+        (state.n_trials + 1 >= p.max_steps, RESULTS.max_trials_reached),
+    ]
+    bad_block = jnp.where(
+        jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
+    ).astype(jnp.int32)
+    no = jnp.asarray(False)
+    hand = _hand_over(state, ok, no, land < dt, crossed, history, t_break, t1, config)
+    dt_max = jnp.where(hand["relaxed"], dt_cap(config), p.dt_max) if hand else p.dt_max
+    counted = {
+        **tally(state, ok, [~converged, no, no, no, no, coarse_motion]),
+        **conclude(state, outcomes, t1, bad_block),
+        "n_iter": state.n_iter + nm.iterations,
+        "n_held": state.n_held + ok,
+    }
+    # a step off the brackets is the fit's limit, not a trial: the segment ends before it
+    counted = {k: jnp.where(on, v, getattr(state, k)) for k, v in counted.items()}
+    return dataclasses.replace(
+        new,
+        dt=jnp.where(on, _next_dt(dt, used, converged, ok, land, p, dt_max), state.dt),
+        **hand,
+        t_break=t_break,
+        t_end=t_end,
+        **counted,
+        **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
+        t_out=jnp.where(write, t1, state.t_out),
+    ), on
+
+
+def _catch_up(start: DynState, end: DynState, tables, config, boundaries) -> DynState:
+    """`end`, a held segment's last state, with the bonds advanced from `start`'s over the
+    whole segment by one trapezoid (`kinetics_trial`, the loading flags of one step from
+    `start`); its events (none, by the hold's bound, `held_events` counts any) committed,
+    and the reaction after them (the segment's steps wrote its output rows)."""
+    p = config.dynamic
+    dt = end.t - start.t
+    moved = dt > 0.0
+    loading = end.u > start.u_peak - p.unload_hysteresis
+    kt = kinetics_trial(
+        start.bonds, tables, config, end.u, dt, loading, u0=start.u, boundaries=boundaries
+    )
+    ok = after_reads(moved, kt.trial)
+    bonds = commit(start.bonds, kt.trial, tables, end.t, ok, dt, boundaries)
+    att = attached_per_block(bonds, tables)
+    n_att = jnp.sum(att, dtype=jnp.int32)
+    dissipated = end.dissipated_polymers + jnp.where(ok, kt.trial.dissipated, 0.0)
+    return dataclasses.replace(
+        end,
+        bonds=bonds,
+        reaction=jnp.where(
+            moved, reaction_force(end.u, end.history, bonds, tables, config), end.reaction
+        ),
+        dissipated_polymers=dissipated,
+        n_attached=n_att,
+        block_detach_time=detach_times(end, ok, att, end.t),
+        held_events=end.held_events + jnp.where(ok, kt.trial.n_events, 0),
+    )
+
+
+def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
+    """Newmark steps with the bonds held, from `state` for as long as the bonds can be
+    held (half the least `held.block_hold`), every block stays on its bracket, the steps
+    stay Newmark steps and the phase runs; then the catch-up. Not cut at a chunk's end:
+    where a segment ends must not depend on the chunking (the run is the same whatever
+    its chunks). A segment that cannot start (its fit misses the tolerance, or the bonds
+    cannot be held for `HELD_MIN_STEPS` steps) or ends within them leaves the next
+    `HELD_SKIP` trials to full steps."""
+    fit, good, halfwidth = _fit_held(state, tables, config)
+    tol = config.solver.integration_tol
+    hold = 0.5 * jnp.min(block_hold(fit.lo, fit.hi, state.bonds, tables, config.polymer, tol))
+    t_stop = state.t + hold
+    att = attached_per_block(state.bonds, tables)
+
+    def cond(c):
+        s, on = c
+        return on & running(s, config) & (s.t < t_stop) & ~s.relaxed
+
+    go = good & (hold >= HELD_MIN_STEPS * state.dt)
+    end, _ = jax.lax.while_loop(
+        cond, lambda c: _held_step(c[0], fit, t_stop, att, tables, config), (state, go)
+    )
+    steps = end.n_held - state.n_held
+    # a segment cut short by the phase's end says nothing of the next
+    short = (steps < HELD_MIN_STEPS) & running(end, config)
+    caught = _catch_up(state, end, tables, config, boundaries)
+    return dataclasses.replace(
+        caught,
+        held_halfwidth=halfwidth,
+        held_skip=jnp.where(short, HELD_SKIP, 0).astype(jnp.int32),
+        n_segments=state.n_segments + (steps > 0),
+    )
+
+
 def run_chunk(
     state: DynState, tables: BondTables, config, n_trials, boundaries: bool = False
 ) -> DynState:
@@ -728,4 +968,28 @@ def run_chunk(
     def cond(s):
         return running(s, config) & (s.n_trials < stop_at)
 
-    return jax.lax.while_loop(cond, lambda s: step(s, tables, config, boundaries), state)
+    if not held_on(config):
+        return jax.lax.while_loop(cond, lambda s: step(s, tables, config, boundaries), state)
+    p = config.dynamic
+
+    def held(s):  # short Newmark steps (fast motion) run held
+        return ~s.relaxed & (s.dt < p.held_dt) & (s.held_skip == 0)
+
+    def full(s):
+        s = step(s, tables, config, boundaries)
+        return dataclasses.replace(s, held_skip=jnp.maximum(s.held_skip - 1, 0))
+
+    def segment(c):
+        return _held_segment(c[0], tables, config, boundaries), jnp.asarray(False)
+
+    def body(s):
+        # full steps until a segment may start, then one segment: while loops, not a
+        # `lax.cond`, whose branches would copy the state's buffers (twice the step's
+        # time); a segment that takes no step leaves the next trials to full steps
+        s = jax.lax.while_loop(lambda s: cond(s) & ~held(s), full, s)
+        s, _ = jax.lax.while_loop(
+            lambda c: c[1] & cond(c[0]) & held(c[0]), segment, (s, jnp.asarray(True))
+        )
+        return s
+
+    return jax.lax.while_loop(cond, body, state)

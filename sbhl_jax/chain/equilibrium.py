@@ -72,11 +72,21 @@ def evaluate(u, history, bonds, tables, config: ChainConfig, width=None, stiffne
     force [w, n] of every polymer of the first `width` columns (for the kinetics of the
     step; all polymers past them must be detached), in one pass; `stiffness` (static):
     and each polymer's tangent [w, n] (pN/nm) too."""
-    fib = config.fibril
-    s = spring_forces(u, history, fib)
-    s_k = spring_stiffness(u, history, fib)
     f_poly, k_poly = polymer_force_tangent(u, bonds, tables, config.polymer, width)
-    f, f_k = jnp.sum(f_poly, axis=0), jnp.sum(k_poly, axis=0)
+    r, scale, tangent = assemble(
+        u, history, jnp.sum(f_poly, axis=0), jnp.sum(k_poly, axis=0), config.fibril
+    )
+    if stiffness:
+        return r, scale, tangent, f_poly, k_poly
+    return r, scale, tangent, f_poly
+
+
+def assemble(u, history, f, f_k, fibril: FibrilParams):
+    """Residual R_i (i = 1..n-1), its force scale and the tridiagonal tangent, from the
+    springs at u [n] and each block's polymer force f [n] (pN) and its derivative f_k [n]
+    (pN/nm), however they were found (every polymer evaluated, or a fit: `held`)."""
+    s = spring_forces(u, history, fibril)
+    s_k = spring_stiffness(u, history, fibril)
     zero = jnp.zeros((1,), s.dtype)
     s_ext = jnp.concatenate([s, zero])
     r = s_ext[:-1] - s_ext[1:] - f[1:]
@@ -84,12 +94,10 @@ def evaluate(u, history, bonds, tables, config: ChainConfig, width=None, stiffne
     k_ext = jnp.concatenate([s_k, zero])  # K_{n-1} = 0
     # a whisper of stiffness keeps the tangent regular when a broken spring
     # leaves blocks without any support; it never enters the residual
-    diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - 1e-12 * fib.stiffness
+    diag = -k_ext[:-1] - k_ext[1:] - f_k[1:] - 1e-12 * fibril.stiffness
     lower = jnp.concatenate([zero, s_k[1:]])  # dR_i/du_{i-1}
     upper = jnp.concatenate([s_k[1:], zero])  # dR_i/du_{i+1}
-    if stiffness:
-        return r, scale, (lower, diag, upper), f_poly, k_poly
-    return r, scale, (lower, diag, upper), f_poly
+    return r, scale, (lower, diag, upper)
 
 
 def residual(u, history, bonds, tables, config: ChainConfig, width=None):

@@ -155,6 +155,12 @@ def _stats(state: QSState, dyn: DynState | None) -> dict:
                 # accepted steps that followed the chain as an equilibrium
                 # (DynamicParams.relax_transits)
                 "dynamic_equilibrium_steps": dyn.n_equilibrium,
+                # accepted Newmark steps with the bonds held, and the segments they made
+                # (DynamicParams.held_rtol); rate-integral events that a segment's
+                # catch-up found (the hold's bound leaves none)
+                "dynamic_held_steps": dyn.n_held,
+                "dynamic_held_segments": dyn.n_segments,
+                "dynamic_held_events": dyn.held_events,
                 # s between dynamic outputs at the end (output_interval, doubled each time
                 # the buffer filled: DynamicParams.output_rows)
                 "dynamic_output_interval": dyn.dt_out,

@@ -1,0 +1,136 @@
+"""The chain's polymers with their bonds held: what the Newmark solver's held segments use
+(MODEL.md, "Dynamic solver"; `DynamicParams.held_rtol`).
+
+Over the nanoseconds that follow a slip of a yielded spring, the chain rings at
+ω ≈ 2 sqrt(k/m) and Newmark steps of ~1e-12 s resolve it, while the Bell rates (1e3-1e4/s)
+move no rate integral by more than ~1e-5 of its threshold: no bond can break. So for as
+long as `kinetics.hold_time` guarantees that, the bonds are held and each block's polymer
+force F_p,i(u_i) = Σ_k F(u_i; La_k), a function of the block's displacement alone, is
+replaced by a cubic fitted on a bracket around it: the steps then cost the chain's
+arithmetic, not a pass over every polymer, and the rate integrals are caught up by one
+trapezoid over the whole segment, a step that obeys every rule of the kinetics' step
+control (the bound covers it).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..polymer.kinetics import BondState, BondTables, hold_time
+from ..polymer.wlc import wlc_force
+from .layout import columns
+
+#: the bracket leans this fraction of its half-width the way the block moves
+LEAN = 0.75
+
+
+#: the degree of each block's polynomial; its error falls as the bracket's width to the
+#: power DEGREE + 1 (a cubic's bracket for the same error is ten times narrower)
+DEGREE = 7
+_NODES = np.cos(np.pi * (np.arange(DEGREE + 1) + 0.5) / (DEGREE + 1))  # Chebyshev, 1st kind
+# Chebyshev coefficients from the values at the nodes (a discrete cosine transform), and
+# the monomial coefficients in t from those
+_TO_CHEB = (2.0 / (DEGREE + 1)) * np.cos(
+    np.pi * np.outer(np.arange(DEGREE + 1), np.arange(DEGREE + 1) + 0.5) / (DEGREE + 1)
+)
+_TO_CHEB[0] *= 0.5
+
+
+def _chebyshev_powers(n):
+    """[n, n]: column k holds the monomial coefficients of T_k (T_k+1 = 2t T_k - T_k-1)."""
+    out = np.zeros((n, n))
+    out[0, 0] = 1.0
+    if n > 1:
+        out[1, 1] = 1.0
+    for k in range(1, n - 1):
+        out[1:, k + 1] = 2.0 * out[:-1, k]
+        out[:, k + 1] -= out[:, k - 1]
+    return out
+
+
+_TO_POWERS = _chebyshev_powers(DEGREE + 1) @ _TO_CHEB
+
+
+class BlockFit(eqx.Module):
+    """Each block's polymer force as a polynomial of degree `DEGREE` on its bracket
+    [lo, hi] (bonds held): F_p,i = Σ_k a_k t^k with t = (2 u_i - lo_i - hi_i)/(hi_i - lo_i),
+    the interpolant at the Chebyshev nodes."""
+
+    lo: jax.Array  # [n] nm
+    hi: jax.Array  # [n] nm
+    coef: jax.Array  # [DEGREE + 1, n] pN, a_0 first
+
+
+def fit_force(fit: BlockFit, u):
+    """(F_p,i [n] pN, dF_p,i/du_i [n] pN/nm) of the fit at displacements u [n]."""
+    half = 0.5 * (fit.hi - fit.lo)
+    t = (u - 0.5 * (fit.lo + fit.hi)) / half
+    f, df = fit.coef[DEGREE], jnp.zeros_like(t)
+    for a in fit.coef[DEGREE - 1 :: -1]:  # Horner, value and derivative
+        df = df * t + f
+        f = f * t + a
+    return f, df / half
+
+
+def off_bracket(fit: BlockFit, u):
+    """[n] bool: the blocks whose displacement u [n] lies off their bracket."""
+    return (u < fit.lo) | (u > fit.hi)
+
+
+def _kinks(u, la, att, params):
+    """(below, above) [n] nm: each block's nearest points below and above u where one of
+    its polymers' force law is not analytic: the odd continuation at x = 0 and the tangent
+    continuation at |x| = z_reg La (the force is C¹ there, not C²). A bracket between them
+    holds an analytic function, whose Chebyshev coefficients decay geometrically."""
+    reg = params.z_reg * la
+    points = jnp.concatenate([reg, -reg, jnp.zeros_like(reg[:1])])  # [2w + 1, n]
+    live = jnp.concatenate([att, att, jnp.any(att, axis=0, keepdims=True)])
+    below = jnp.max(jnp.where(live & (points <= u), points, -jnp.inf), axis=0)
+    above = jnp.min(jnp.where(live & (points > u), points, jnp.inf), axis=0)
+    return below, above
+
+
+def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, params):
+    """(the `BlockFit` of every block on a bracket of width 2·`halfwidth` [n] (nm) around
+    u [n], leaning `LEAN` of it the way the block moves (`velocity` [n]) and cut where a
+    polymer's force law stops being analytic (`_kinks`); each fit's error estimate [n]
+    (pN): its last two Chebyshev coefficients over one less the ratio of the last to the
+    one before (the tail of a geometric decay), or its error at the bracket's ends where
+    that is larger.
+
+    `DEGREE` + 3 evaluations of every polymer's force: at the Chebyshev nodes, and at the
+    ends."""
+    la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
+    lean = LEAN * jnp.sign(velocity)
+    below, above = _kinks(u, la, att, params)
+    lo = jnp.maximum(u - halfwidth * (1.0 - lean), below)
+    hi = jnp.minimum(u + halfwidth * (1.0 + lean), above)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    t = jnp.asarray(np.concatenate([_NODES, [-1.0, 1.0]]), u.dtype)  # the nodes, then the ends
+    x = mid[None, None, :] + half[None, None, :] * t[:, None, None]
+    values = jnp.sum(jnp.where(att, wlc_force(x, la[None], params), 0.0), axis=1)  # [N + 2, n]
+    nodes, ends = values[: DEGREE + 1], values[DEGREE + 1 :]
+    cheb = jnp.abs(jnp.asarray(_TO_CHEB, u.dtype) @ nodes)
+    fit = BlockFit(lo, hi, jnp.asarray(_TO_POWERS, u.dtype) @ nodes)
+    ratio = jnp.minimum(cheb[-1] / jnp.maximum(cheb[-2], jnp.finfo(u.dtype).tiny), 0.9)
+    estimate = (cheb[-1] + cheb[-2]) / (1.0 - ratio)
+    # and checked where an interpolant at these nodes errs most, at the bracket's ends
+    missed = jnp.max(jnp.abs(jnp.stack([fit_force(fit, lo)[0], fit_force(fit, hi)[0]]) - ends), 0)
+    return fit, jnp.maximum(estimate, missed)
+
+
+def block_hold(lo, hi, bonds: BondState, tables: BondTables, params, tol):
+    """How long (s) each block's bonds can be held while it stays within [lo, hi] [n]
+    (nm): `kinetics.hold_time` of its polymers' forces at both ends, the least over
+    them [n]."""
+    w, n = tables.shape
+    la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
+
+    def forces(x):
+        return jnp.where(att, wlc_force(x[None], la, params), 0.0).reshape(-1)
+
+    slots = hold_time(bonds, tables, forces(lo), forces(hi), params, tol)
+    return jnp.min(slots.reshape(w, n), axis=0)

@@ -1,0 +1,187 @@
+"""Held segments of the Newmark solver: each block's polymer force as a polynomial while
+the bonds are held, the bound on how long they can be held, and held steps against the
+full steps that evaluate every polymer (`chain/held.py`, `DynamicParams.held_rtol`)."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import tree_allclose
+
+import sbhl_jax as sb
+from sbhl_jax.chain.equilibrium import block_polymer_force
+from sbhl_jax.chain.held import DEGREE, block_hold, fit_blocks, fit_force
+from sbhl_jax.chain.layout import columns
+from sbhl_jax.polymer.kinetics import hold_time, k_break, k_end, slot_params
+from sbhl_jax.polymer.wlc import wlc_force
+from sbhl_jax.runs import programs
+from sbhl_jax.runs.driver import Phase, drive, quasistatic_done
+
+#: the thin mineralized fibril that yields and slips (tests/test_dynamic.py)
+YIELDING = dict(
+    fibril=sb.FibrilParams(n_blocks=10, length=200.0, side=20.0, mineralization=1.0),
+    population=sb.PopulationParams(density=15.0, n_bonds=2),
+)
+
+
+def _layer(n_blocks=4):
+    """(tables, bonds, config) of a small chain at its start, and each block's shortest
+    polymer's available length (nm)."""
+    fibril = dataclasses.replace(YIELDING["fibril"], n_blocks=n_blocks, length=20.0 * n_blocks)
+    cfg = sb.ChainConfig(fibril=fibril, population=YIELDING["population"]).resolved()
+    tables, state = programs.setup(jax.random.PRNGKey(3), cfg)
+    la = columns(state.bonds.available_length, tables)
+    att = columns(state.bonds.attached, tables)
+    return tables, state.bonds, cfg, jnp.min(jnp.where(att, la, jnp.inf), axis=0)
+
+
+def test_a_blocks_polynomial_is_its_polymers_force_within_the_error_estimate():
+    """Where the force is analytic on the bracket the estimate bounds the error (here
+    10-100 times over) and Markov's inequality, DEGREE² err / half-width, the stiffness's;
+    halving the bracket cuts the error by about 2⁸ (degree 7)."""
+    tables, bonds, cfg, shortest = _layer()
+    v = jnp.asarray([1.0, -1.0, 0.0, 1.0])  # the bracket leans the way a block moves
+    for stretch in (0.3, 0.6):  # of the shortest polymer's La
+        u = stretch * shortest
+        errors = []
+        for halfwidth in (0.02, 0.05, 0.1):
+            fit, err = fit_blocks(u, v, jnp.full(u.shape, halfwidth), bonds, tables, cfg.polymer)
+            assert np.all(np.asarray(fit.lo) < np.asarray(u)) and np.all(np.asarray(u) < fit.hi)
+            half = 0.5 * (fit.hi - fit.lo)
+            for s in np.linspace(0.0, 1.0, 41):
+                x = fit.lo + s * (fit.hi - fit.lo)
+                f, k = fit_force(fit, x)
+                f_ref, k_ref = block_polymer_force(x, bonds, tables, cfg.polymer)
+                assert np.all(np.abs(np.asarray(f - f_ref)) <= np.asarray(err) + 1e-11)
+                markov = DEGREE**2 * err / half
+                assert np.all(np.abs(np.asarray(k - k_ref)) <= np.asarray(markov) + 1e-9)
+            errors.append(np.asarray(err))
+        assert np.all(errors[1] < errors[2] / 2**5) and np.all(errors[0] < errors[1] / 2**5)
+
+
+def test_a_bracket_stops_where_a_polymers_force_law_is_not_analytic():
+    """The tangent continuation past z_reg (the force is C¹ there) cuts the bracket, so that
+    the Chebyshev coefficients decay geometrically; a bracket reaching the pole's
+    neighbourhood gives an estimate as large as its error, which the solver refuses."""
+    tables, bonds, cfg, shortest = _layer()
+    u = 0.6 * shortest
+    fit, err = fit_blocks(u, jnp.ones_like(u), jnp.full(u.shape, 2.0), bonds, tables, cfg.polymer)
+    np.testing.assert_allclose(fit.hi, cfg.polymer.z_reg * shortest, rtol=1e-12)
+    worst = 0.0
+    for s in np.linspace(0.0, 1.0, 41):
+        x = fit.lo + s * (fit.hi - fit.lo)
+        miss = np.abs(
+            np.asarray(fit_force(fit, x)[0] - block_polymer_force(x, bonds, tables, cfg.polymer)[0])
+        )
+        worst = np.maximum(worst, miss)
+    assert np.all(np.asarray(err) >= worst * (1 - 1e-9))
+    assert np.all(np.asarray(err) > 1.0)  # pN: far over any tolerance the solver uses
+
+
+def test_no_integral_can_reach_its_threshold_within_the_hold_time():
+    tables, bonds, cfg, shortest = _layer()
+    u = 0.6 * shortest
+    p = cfg.polymer
+    # integrals part of the way to their thresholds, so that the hold time is finite
+    key = jax.random.PRNGKey(5)
+    bonds = dataclasses.replace(
+        bonds,
+        integral_s=bonds.theta_now * jax.random.uniform(key, bonds.theta_now.shape, maxval=0.999),
+        integral_e=tables.theta_e * 0.5,
+    )
+    fit, _ = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 2.0), bonds, tables, p)
+    tol = cfg.solver.integration_tol
+    hold = float(jnp.min(block_hold(fit.lo, fit.hi, bonds, tables, p, tol)))
+    assert 0.0 < hold < np.inf
+    # any path of the blocks within their brackets: the integrals stay below threshold,
+    # and one trapezoid over the whole time errs by at most `tol`
+    la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
+    sp = slot_params(p, tables, slice(None))
+    g_s, g_e = [], []
+    for s in np.linspace(0.0, 1.0, 11):
+        x = fit.lo + s * (fit.hi - fit.lo)
+        f = jnp.where(att, wlc_force(x[None], la, p), 0.0).reshape(-1)
+        g_s.append(k_break(f, sp) * bonds.n_intact)
+        g_e.append(k_end(f, sp))
+    g_s, g_e = jnp.stack(g_s), jnp.stack(g_e)
+    live = bonds.attached & (bonds.n_intact > 0)
+    rise_s = jnp.where(live, jnp.max(g_s, axis=0) * hold, 0.0)
+    assert bool(jnp.all(bonds.integral_s + rise_s <= bonds.theta_now))
+    rise_e = jnp.where(bonds.attached, jnp.max(g_e, axis=0) * hold, 0.0)
+    assert bool(jnp.all(bonds.integral_e + rise_e <= tables.theta_e))
+    spread = jnp.where(live, jnp.max(g_s, axis=0) - jnp.min(g_s, axis=0), 0.0)
+    assert float(jnp.max(spread)) * hold / 2 <= tol
+    # and the bound is the time at which the fastest of them could get there
+    f_hi = jnp.where(att, wlc_force(fit.hi[None], la, p), 0.0).reshape(-1)
+    per_slot = hold_time(bonds, tables, f_hi, f_hi, p, jnp.inf)
+    room = jnp.where(
+        live, (bonds.theta_now - bonds.integral_s) / (k_break(f_hi, sp) * bonds.n_intact), jnp.inf
+    )
+    room_e = jnp.where(
+        bonds.attached, (tables.theta_e - bonds.integral_e) / k_end(f_hi, sp), jnp.inf
+    )
+    np.testing.assert_allclose(per_slot, jnp.minimum(room, room_e), rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def ringing():
+    """The yielding chain in the Newmark steps after a slip (steps of ~1e-12 s), and its
+    config with held segments and without."""
+    cfg = sb.ChainConfig(**YIELDING).resolved()
+    full = eqx.tree_at(lambda c: c.dynamic, cfg, dataclasses.replace(cfg.dynamic, held_rtol=None))
+    tables, state = programs.setup(jax.random.PRNGKey(0), cfg)
+    qs = Phase(
+        chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
+        done=lambda s: quasistatic_done(s, cfg),
+    )
+    dyn = programs.start_dynamic(drive(qs, state), tables, full)
+    yield_strain = float(cfg.fibril.yield_strain)
+    for _ in range(200):
+        dyn = programs.dynamic_chunk(dyn, tables, full, n_trials=20)
+        slipped = np.any(np.asarray(dyn.history.max_strain) > yield_strain)
+        if float(dyn.dt) < 1e-11 and not bool(dyn.relaxed) and slipped:
+            return tables, dyn, cfg, full
+    raise AssertionError("the yielding chain reached no slip")
+
+
+@pytest.mark.slow
+def test_held_steps_follow_the_steps_that_evaluate_every_polymer(ringing):
+    """Over a slip's ringing (nanometres of motion in steps of ~1e-12 s) the held steps
+    take the same steps to the same displacements as the full steps, to rounding: the
+    polynomial errs by less than Newton's tolerance. The rate integrals, caught up by one
+    trapezoid, differ by far less than `integration_tol`."""
+    tables, dyn, held, full = ringing
+    for span in (5e-11, 2e-10):
+        start = dataclasses.replace(dyn, t_end=dyn.t + span)
+        a = programs.dynamic_chunk(start, tables, full, n_trials=100_000)
+        b = programs.dynamic_chunk(start, tables, held, n_trials=100_000)
+        assert float(a.t) == float(b.t) == float(start.t_end)
+        assert int(a.n_trials) == int(b.n_trials)
+        assert int(b.n_held - dyn.n_held) > 0.8 * int(b.n_trials - dyn.n_trials)
+        moved = float(jnp.max(jnp.abs(a.u - dyn.u)))
+        assert moved > 0.5  # nm: the slip's release, not a chain at rest
+        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(
+            b.velocity, a.velocity, rtol=0, atol=1e-9 * float(jnp.max(jnp.abs(a.velocity)))
+        )
+        np.testing.assert_array_equal(b.bonds.attached, a.bonds.attached)
+        np.testing.assert_array_equal(b.bonds.n_intact, a.bonds.n_intact)
+        tol = float(held.solver.integration_tol)
+        assert float(jnp.max(jnp.abs(b.bonds.integral_s - a.bonds.integral_s))) < 1e-3 * tol
+        assert int(b.held_events) == 0
+        assert float(b.external_work) == pytest.approx(float(a.external_work), rel=1e-12)
+
+
+@pytest.mark.slow
+def test_a_run_with_held_segments_is_the_same_whatever_its_chunks():
+    """A segment is not cut at a chunk's end: where it ends, and so every number of the
+    run, does not depend on the chunking."""
+    cfg = sb.ChainConfig(**YIELDING)
+    key = jax.random.PRNGKey(0)
+    a = sb.simulate(cfg, key, chunk_size=37)
+    b = sb.simulate(cfg, key)
+    assert int(a.stats["dynamic_held_steps"]) > 0
+    tree_allclose(a, b)
