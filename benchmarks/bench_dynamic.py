@@ -5,9 +5,15 @@ at (1 - δ) ε_y; then the Newmark solver runs through yield and failure to
 run `--repeats` times from the same switch, with the median) and the dynamic steps/s.
 
     python benchmarks/bench_dynamic.py [--repeats 3] [--n-blocks 100] [--density 25] [--settle 5e-9] [--max-steps N]
+        [--against-full]
+
+`--against-full` also runs the phase with every step evaluating every polymer
+(`DynamicParams(held_rtol=None)`), alternating with the default's runs from the same
+switch, and prints both medians.
 """
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -38,6 +44,11 @@ def main(argv=None):
         help="DynamicParams.output_rows (one per long step)",
     )
     ap.add_argument("--dt-max", type=float, default=None, help="DynamicParams.dt_max (s)")
+    ap.add_argument(
+        "--against-full",
+        action="store_true",
+        help="also time the phase without held segments (held_rtol=None), alternately",
+    )
     ap.add_argument("--strain-step", type=float, default=None, help="DynamicParams.strain_step")
     ap.add_argument(
         "--displacement-step", type=float, default=None, help="DynamicParams.displacement_step (nm)"
@@ -90,23 +101,40 @@ def main(argv=None):
     # compiled ahead to time it apart; the chunks below find it compiled (`programs.py`)
     programs.dynamic_chunk.compile(start, tables, cfg, n_trials=2000)
     t_compile = time.perf_counter() - t0
-    walls, counts = [], set()
+    full = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, held_rtol=None))
+    variants = {"default": cfg, "full": full} if args.against_full else {"default": cfg}
+    if args.against_full:
+        programs.dynamic_chunk.compile(start, tables, full, n_trials=2000)
+    walls = {k: [] for k in variants}
+    counts = {k: set() for k in variants}
     for r in range(args.repeats):  # the same program from the same state: the same steps
-        t0 = time.perf_counter()
-        dynamic = Phase(
-            chunk=lambda s: programs.dynamic_chunk(s, tables, cfg, n_trials=2000),
-            done=dynamic_done,
-            show=lambda s, started, stream, final=False: stream.write(
-                f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, "
-                f"{int(s.n_trials)} steps"
-            ),
+        for name, c in variants.items():  # alternately, so that drift hits both alike
+            t0 = time.perf_counter()
+            dynamic = Phase(
+                chunk=lambda s, c=c: programs.dynamic_chunk(s, tables, c, n_trials=2000),
+                done=dynamic_done,
+                show=lambda s, started, stream, final=False: stream.write(
+                    f"\r[dynamic] {float(s.t - s.t_switch):.3e} s after the switch, "
+                    f"{int(s.n_trials)} steps"
+                ),
+            )
+            out = drive(dynamic, start, progress=r == 0 and name == "default")
+            jax.block_until_ready(out)
+            walls[name].append(time.perf_counter() - t0)
+            counts[name].add(int(out.n_trials))
+            if name == "default":
+                dyn = out
+    for name, seen in counts.items():
+        if len(seen) != 1:
+            raise RuntimeError(f"the {name} repeats took different step counts: {sorted(seen)}")
+    if args.against_full:
+        t_full = float(np.median(walls["full"]))
+        print(
+            f"\nwithout held segments (held_rtol=None): {t_full:.1f} s (median of "
+            f"{args.repeats}: {', '.join(f'{w:.1f}' for w in walls['full'])}), "
+            f"{counts['full'].pop()} trial steps"
         )
-        dyn = drive(dynamic, start, progress=r == 0)
-        jax.block_until_ready(dyn)
-        walls.append(time.perf_counter() - t0)
-        counts.add(int(dyn.n_trials))
-    if len(counts) != 1:
-        raise RuntimeError(f"the repeats took different step counts: {sorted(counts)}")
+    walls = walls["default"]
     t_dyn = float(np.median(walls))
     res = to_result(state, cfg, dyn)
     steps = int(dyn.n_trials)
@@ -114,7 +142,8 @@ def main(argv=None):
         f"\ndynamic phase: {t_dyn:.1f} s (goal <= 4 s; median of {args.repeats}: "
         f"{', '.join(f'{w:.1f}' for w in walls)}), compile {t_compile:.1f} s, "
         f"{steps} trial / {int(dyn.n_accepted)} accepted steps, {steps / t_dyn:.0f} steps/s, "
-        f"{n_poly * steps / t_dyn:.3e} polymer-steps/s; result {int(dyn.result)}"
+        f"{n_poly * steps / t_dyn:.3e} polymer-steps/s; result {int(dyn.result)}; "
+        f"{int(dyn.n_held)} held steps in {int(dyn.n_segments)} segments"
     )
     print(
         f"switch {float(res.switch_time):.6f} s, spring failure {float(res.break_time):.6f} s "

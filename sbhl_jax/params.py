@@ -358,11 +358,12 @@ class DynamicParams(eqx.Module):
         relax_transits: Transit times L_f/sqrt(E/ρ) of dynamic motion after a jump of
             a yielded spring's law before the chain is followed by equilibrium steps;
             None: never.
-        held_rtol: Newmark steps shorter than `held_dt` run in segments with the bonds
-            held (no bond can break within them: `kinetics.hold_time`), each block's
-            polymer force a cubic in its displacement that errs by at most this
-            fraction of the chain's force scale; the rate integrals are caught up at the
-            segment's end. None: every step evaluates every polymer.
+        held_rtol: Once a spring has yielded or failed, Newmark steps shorter than
+            `held_dt` run in segments with the bonds held (no bond can break within
+            them: `kinetics.hold_time`), each block's polymer force a polynomial in
+            its displacement (`chain/held.py`) that errs by at most this fraction of
+            the chain's force scale; the rate integrals are caught up at the segment's
+            end. None: every step evaluates every polymer.
         held_dt: Steps shorter than this (s) may run held (`held_rtol`).
         runaway_kappa: κ of the runaway switch (SPEC 8).
         runaway_window: Static: jumps in the running speed (>= 1).
@@ -410,9 +411,10 @@ class DynamicParams(eqx.Module):
     # transit times of dynamic motion after a yielded spring's slip before equilibrium
     # steps take over (None: never); a run file written without it reads the default
     relax_transits: float | None = eqx.field(default=2.0, metadata={"omit_at_default": True})
-    # Newmark steps shorter than `held_dt` run in segments with the bonds held, each
-    # block's polymer force a cubic within `held_rtol` of the force scale (None: every
-    # step evaluates every polymer); a run file written without them reads the defaults
+    # once a spring has yielded or failed, Newmark steps shorter than `held_dt` run in
+    # segments with the bonds held, each block's polymer force a polynomial within
+    # `held_rtol` of the force scale (None: every step evaluates every polymer); a run
+    # file written without them reads the defaults
     held_rtol: float | None = eqx.field(default=1e-9, metadata={"omit_at_default": True})
     held_dt: float = eqx.field(default=1e-9, metadata={"omit_at_default": True})
     runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)

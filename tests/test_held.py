@@ -48,7 +48,7 @@ def test_a_blocks_polynomial_is_its_polymers_force_within_the_error_estimate():
         u = stretch * shortest
         errors = []
         for halfwidth in (0.02, 0.05, 0.1):
-            fit, err = fit_blocks(u, v, jnp.full(u.shape, halfwidth), bonds, tables, cfg.polymer)
+            fit, err, _ = fit_blocks(u, v, jnp.full(u.shape, halfwidth), bonds, tables, cfg.polymer)
             assert np.all(np.asarray(fit.lo) < np.asarray(u)) and np.all(np.asarray(u) < fit.hi)
             half = 0.5 * (fit.hi - fit.lo)
             for s in np.linspace(0.0, 1.0, 41):
@@ -68,7 +68,9 @@ def test_a_bracket_stops_where_a_polymers_force_law_is_not_analytic():
     neighbourhood gives an estimate as large as its error, which the solver refuses."""
     tables, bonds, cfg, shortest = _layer()
     u = 0.6 * shortest
-    fit, err = fit_blocks(u, jnp.ones_like(u), jnp.full(u.shape, 2.0), bonds, tables, cfg.polymer)
+    fit, err, _ = fit_blocks(
+        u, jnp.ones_like(u), jnp.full(u.shape, 2.0), bonds, tables, cfg.polymer
+    )
     np.testing.assert_allclose(fit.hi, cfg.polymer.z_reg * shortest, rtol=1e-12)
     worst = 0.0
     for s in np.linspace(0.0, 1.0, 41):
@@ -92,9 +94,9 @@ def test_no_integral_can_reach_its_threshold_within_the_hold_time():
         integral_s=bonds.theta_now * jax.random.uniform(key, bonds.theta_now.shape, maxval=0.999),
         integral_e=tables.theta_e * 0.5,
     )
-    fit, _ = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 2.0), bonds, tables, p)
+    fit, _, ends = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 2.0), bonds, tables, p)
     tol = cfg.solver.integration_tol
-    hold = float(jnp.min(block_hold(fit.lo, fit.hi, bonds, tables, p, tol)))
+    hold = float(jnp.min(block_hold(ends, bonds, tables, p, tol)))
     assert 0.0 < hold < np.inf
     # any path of the blocks within their brackets: the integrals stay below threshold,
     # and one trapezoid over the whole time errs by at most `tol`

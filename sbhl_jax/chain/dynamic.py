@@ -778,7 +778,8 @@ def _resize(err, tol, least, most):
 
 def _fit_held(state: DynState, tables, config):
     """(the segment's `BlockFit`, whether every block's error is within `held_rtol` of the
-    force scale (the springs' largest force), the half-widths for the next segment). A
+    force scale (the springs' largest force), the half-widths for the next segment, the
+    polymers' forces at the brackets' ends (`held.fit_blocks`)). A
     block over it has its half-width shrunk and the fit is made again, `FIT_TRIES` times
     at most."""
     p = config.dynamic
@@ -789,17 +790,17 @@ def _fit_held(state: DynState, tables, config):
         return fit_blocks(state.u, state.velocity, halfwidth, state.bonds, tables, config.polymer)
 
     def cond(c):
-        _, err, _, k = c
+        _, err, _, _, k = c
         return jnp.any(err > tol) & (k < FIT_TRIES)
 
     def body(c):
-        _, err, halfwidth, k = c
+        _, err, _, halfwidth, k = c
         halfwidth = jnp.where(err > tol, halfwidth * _resize(err, tol, 0.1, 0.9), halfwidth)
         return (*attempt(halfwidth), halfwidth, k + 1)
 
     first = state.held_halfwidth
-    fit, err, halfwidth, _ = jax.lax.while_loop(cond, body, (*attempt(first), first, 1))
-    return fit, jnp.all(err <= tol), halfwidth * _resize(err, tol, 0.5, 2.0)
+    fit, err, ends, halfwidth, _ = jax.lax.while_loop(cond, body, (*attempt(first), first, 1))
+    return fit, jnp.all(err <= tol), halfwidth * _resize(err, tol, 0.5, 2.0), ends
 
 
 def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config):
@@ -932,9 +933,9 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     its chunks). A segment that cannot start (its fit misses the tolerance, or the bonds
     cannot be held for `HELD_MIN_STEPS` steps) or ends within them leaves the next
     `HELD_SKIP` trials to full steps."""
-    fit, good, halfwidth = _fit_held(state, tables, config)
+    fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
-    hold = 0.5 * jnp.min(block_hold(fit.lo, fit.hi, state.bonds, tables, config.polymer, tol))
+    hold = 0.5 * jnp.min(block_hold(ends, state.bonds, tables, config.polymer, tol))
     t_stop = state.t + hold
     att = attached_per_block(state.bonds, tables)
 
@@ -972,8 +973,16 @@ def run_chunk(
         return jax.lax.while_loop(cond, lambda s: step(s, tables, config, boundaries), state)
     p = config.dynamic
 
-    def held(s):  # short Newmark steps (fast motion) run held
-        return ~s.relaxed & (s.dt < p.held_dt) & (s.held_skip == 0)
+    yield_strain = config.fibril.yield_strain
+
+    def held(s):
+        # short Newmark steps run held once a spring has yielded or failed: the fast
+        # motion of its slips, its failure and the recoil. Before, the chain creeps
+        # towards yield in steps of `dt_max` and its few short steps (the first after
+        # the switch) gain nothing, while the approach to yield is ill-conditioned: it
+        # amplifies any change (the failure instant moves by 0.1-0.4 ms, MODEL.md)
+        yielded = jnp.any(s.history.max_strain > yield_strain) | jnp.any(s.history.broken)
+        return yielded & ~s.relaxed & (s.dt < p.held_dt) & (s.held_skip == 0)
 
     def full(s):
         s = step(s, tables, config, boundaries)

@@ -1,15 +1,15 @@
 """The chain's polymers with their bonds held: what the Newmark solver's held segments use
-(MODEL.md, "Dynamic solver"; `DynamicParams.held_rtol`).
+(docs/model/dynamic.md, "Held segments"; `DynamicParams.held_rtol`).
 
-Over the nanoseconds that follow a slip of a yielded spring, the chain rings at
-ω ≈ 2 sqrt(k/m) and Newmark steps of ~1e-12 s resolve it, while the Bell rates (1e3-1e4/s)
-move no rate integral by more than ~1e-5 of its threshold: no bond can break. So for as
-long as `kinetics.hold_time` guarantees that, the bonds are held and each block's polymer
-force F_p,i(u_i) = Σ_k F(u_i; La_k), a function of the block's displacement alone, is
-replaced by a cubic fitted on a bracket around it: the steps then cost the chain's
-arithmetic, not a pass over every polymer, and the rate integrals are caught up by one
-trapezoid over the whole segment, a step that obeys every rule of the kinetics' step
-control (the bound covers it).
+Over the nanoseconds that follow a slip of a yielded spring (or a fibril's failure), the
+chain rings at ω ≈ 2 sqrt(k/m) and Newmark steps of ~1e-12 s resolve it, while the Bell
+rates (1e3-1e4/s) move no rate integral by more than ~1e-5 of its threshold: no bond can
+break. So for as long as `kinetics.hold_time` guarantees that, the bonds are held and
+each block's polymer force F_p,i(u_i) = Σ_k F(u_i; La_k), a function of the block's
+displacement alone, is replaced by its interpolant at the Chebyshev nodes of a bracket
+around it (`fit_blocks`): the steps then cost the chain's arithmetic, not a pass over
+every polymer, and the rate integrals are caught up by one trapezoid over the whole
+segment, a step that obeys every rule of the kinetics' step control (the bound covers it).
 """
 
 from __future__ import annotations
@@ -102,7 +102,8 @@ def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, par
     that is larger.
 
     `DEGREE` + 3 evaluations of every polymer's force: at the Chebyshev nodes, and at the
-    ends."""
+    ends, whose forces [2, M] (pN; slot j·n + b the j-th polymer of block b) come back
+    third, for `block_hold`."""
     la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
     lean = LEAN * jnp.sign(velocity)
     below, above = _kinks(u, la, att, params)
@@ -111,7 +112,8 @@ def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, par
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     t = jnp.asarray(np.concatenate([_NODES, [-1.0, 1.0]]), u.dtype)  # the nodes, then the ends
     x = mid[None, None, :] + half[None, None, :] * t[:, None, None]
-    values = jnp.sum(jnp.where(att, wlc_force(x, la[None], params), 0.0), axis=1)  # [N + 2, n]
+    forces = jnp.where(att, wlc_force(x, la[None], params), 0.0)  # [N + 2, w, n]
+    values = jnp.sum(forces, axis=1)
     nodes, ends = values[: DEGREE + 1], values[DEGREE + 1 :]
     cheb = jnp.abs(jnp.asarray(_TO_CHEB, u.dtype) @ nodes)
     fit = BlockFit(lo, hi, jnp.asarray(_TO_POWERS, u.dtype) @ nodes)
@@ -119,18 +121,14 @@ def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, par
     estimate = (cheb[-1] + cheb[-2]) / (1.0 - ratio)
     # and checked where an interpolant at these nodes errs most, at the bracket's ends
     missed = jnp.max(jnp.abs(jnp.stack([fit_force(fit, lo)[0], fit_force(fit, hi)[0]]) - ends), 0)
-    return fit, jnp.maximum(estimate, missed)
+    return fit, jnp.maximum(estimate, missed), forces[DEGREE + 1 :].reshape(2, -1)
 
 
-def block_hold(lo, hi, bonds: BondState, tables: BondTables, params, tol):
-    """How long (s) each block's bonds can be held while it stays within [lo, hi] [n]
-    (nm): `kinetics.hold_time` of its polymers' forces at both ends, the least over
-    them [n]."""
+def block_hold(ends, bonds: BondState, tables: BondTables, params, tol):
+    """How long (s) each block's bonds can be held while it stays on its bracket [n]:
+    `kinetics.hold_time` of its polymers' forces at the bracket's ends (`ends` [2, M],
+    pN, from `fit_blocks`; a polymer's force grows with the extension), the least over
+    them."""
     w, n = tables.shape
-    la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
-
-    def forces(x):
-        return jnp.where(att, wlc_force(x[None], la, params), 0.0).reshape(-1)
-
-    slots = hold_time(bonds, tables, forces(lo), forces(hi), params, tol)
+    slots = hold_time(bonds, tables, ends[0], ends[1], params, tol)
     return jnp.min(slots.reshape(w, n), axis=0)

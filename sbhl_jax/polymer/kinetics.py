@@ -968,53 +968,41 @@ def trial_step(
     )
 
 
-def hold_time(
-    state: BondState,
-    tables: BondTables,
-    force_low,
-    force_high,
-    params: PolymerParams,
-    tol,
-    index=None,
-):
-    """How long (s, per slot) the bonds of `state` can be held, unchanged, while each
-    slot's force stays within [`force_low`, `force_high`] (pN): a bound on the time before
-    its rate integrals could reach their thresholds, and on the step whose trapezoid
-    correction |g1 - g0| Δt/2 (`integration_tol`-like `tol`, units of I) stays within
-    `tol`. `index`: the slots (an index array) the forces are of; None: every slot.
+def hold_time(state: BondState, tables: BondTables, force_low, force_high, params, tol):
+    """How long (s, per slot [M]) the bonds of `state` can be held, unchanged, while each
+    slot's force stays within [`force_low`, `force_high`] (pN, [M]): a bound on the time
+    before its rate integrals could reach their thresholds, and on the step whose
+    trapezoid correction |g1 - g0| Δt/2 (`integration_tol`-like `tol`, units of I) stays
+    within `tol`.
 
-    Every integrand is monotonic in the force (the breaking rates grow with it, the
-    forming rate falls), so on the range it is at most its larger value at the two ends:
-    a rate integral rises by at most that times the time held, and one trapezoid over the
-    whole time errs by at most half that. Detached slots, and sacrificial integrals of
-    polymers without bonds, never limit it (inf); a slot at its threshold gives 0."""
-
-    def take(a):
-        return a if index is None else a[index]
-
-    p = slot_params(params, tables, slice(None) if index is None else index)
+    The breaking rates grow with the force and the forming rate falls (Bell's law, and
+    DHS's, held at its peak past it), so on the range each integrand is at most its value
+    at one end: a rate integral rises by at most that times the time held, and one
+    trapezoid over the whole time errs by at most half that. Detached slots, and
+    sacrificial integrals of polymers without bonds, never limit it (inf); a slot at its
+    threshold gives 0."""
+    p = slot_params(params, tables, slice(None))
     dtype = state.integral_s.dtype
     lo, hi = (jnp.asarray(f, dtype) for f in (force_low, force_high))
-    attached, n_intact = take(state.attached), take(state.n_intact)
-    has_bonds = attached & (n_intact > 0)
-    n_b = n_intact.astype(dtype)
-    g_s = jnp.maximum(k_break(lo, p), k_break(hi, p)) * n_b  # I_s rises at most this fast
+    has_bonds = state.attached & (state.n_intact > 0)
+    n_b = state.n_intact.astype(dtype)
+    g_s = k_break(hi, p) * n_b  # I_s rises at most this fast
     g_abs = g_s
     if params.formation:
-        n_free = take(tables.contour_length) / params.persistence_length - 2.0 * n_b
-        g_abs = g_s + jnp.maximum(k_form(lo, p), k_form(hi, p)) * jnp.maximum(n_free, 0.0)
-    g_e = jnp.maximum(k_end(lo, p), k_end(hi, p))
+        n_free = tables.contour_length / params.persistence_length - 2.0 * n_b
+        g_abs = g_s + k_form(lo, p) * jnp.maximum(n_free, 0.0)
+    g_e = k_end(hi, p)
     tiny = jnp.finfo(dtype).tiny
 
     def limit(room, rate, where):
         return jnp.where(where, room / jnp.maximum(rate, tiny), jnp.inf)
 
-    room_s = jnp.maximum(take(state.theta_now) - take(state.integral_s), 0.0)
-    room_e = jnp.maximum(take(tables.theta_e) - take(state.integral_e), 0.0)
+    room_s = jnp.maximum(state.theta_now - state.integral_s, 0.0)
+    room_e = jnp.maximum(tables.theta_e - state.integral_e, 0.0)
     g_any = jnp.maximum(jnp.where(has_bonds, g_abs, 0.0), g_e)
     return jnp.minimum(
-        jnp.minimum(limit(room_s, g_s, has_bonds), limit(room_e, g_e, attached)),
-        limit(2.0 * tol, g_any, attached),
+        jnp.minimum(limit(room_s, g_s, has_bonds), limit(room_e, g_e, state.attached)),
+        limit(2.0 * tol, g_any, state.attached),
     )
 
 
