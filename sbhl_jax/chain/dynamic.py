@@ -984,21 +984,25 @@ def run_chunk(
         yielded = jnp.any(s.history.max_strain > yield_strain) | jnp.any(s.history.broken)
         return yielded & ~s.relaxed & (s.dt < p.held_dt) & (s.held_skip == 0)
 
-    def full(s):
-        s = step(s, tables, config, boundaries)
-        return dataclasses.replace(s, held_skip=jnp.maximum(s.held_skip - 1, 0))
+    def full(c):
+        s = step(c[0], tables, config, boundaries)
+        return dataclasses.replace(s, held_skip=jnp.maximum(s.held_skip - 1, 0)), False
 
     def segment(c):
-        return _held_segment(c[0], tables, config, boundaries), jnp.asarray(False)
+        return _held_segment(c[0], tables, config, boundaries), False
+
+    def once(s, run, when):
+        # at most one: a while loop, not a `lax.cond`, whose branches would copy the
+        # state's buffers (twice a step's time)
+        out, _ = jax.lax.while_loop(lambda c: c[1] & cond(c[0]) & when(c[0]), run, (s, True))
+        return out
 
     def body(s):
-        # full steps until a segment may start, then one segment: while loops, not a
-        # `lax.cond`, whose branches would copy the state's buffers (twice the step's
-        # time); a segment that takes no step leaves the next trials to full steps
-        s = jax.lax.while_loop(lambda s: cond(s) & ~held(s), full, s)
-        s, _ = jax.lax.while_loop(
-            lambda c: c[1] & cond(c[0]) & held(c[0]), segment, (s, jnp.asarray(True))
-        )
-        return s
+        # a full step unless a segment may start, then a segment if one may: one of each
+        # at most, so that the runs of a vmapped batch each advance every iteration (a
+        # loop of full steps would hold a run that waits to start a segment until every
+        # run of the batch did); a segment that takes no step leaves the next trials to
+        # full steps
+        return once(once(s, full, lambda s: ~held(s)), segment, held)
 
     return jax.lax.while_loop(cond, body, state)

@@ -10,9 +10,10 @@ other, and by any later run of a config of the same static choices. For that the
 phase starts from has the types of every later one (`strong_types`): a program compiled
 from the first state is the program of every chunk.
 
-Batches (`simulate_batch`, the vmapped ensemble) run the vmapped programs `batch_*`:
-`config_axis` 0 for one config per run (stacked, `stack_configs`), None for one config
-shared by every run.
+Batches (`simulate_batch`, the vmapped ensemble) run the programs `batch_*`, vmapped but
+for the dynamic chunk, which steps the runs one after another (`lax.map`): `config_axis`
+0 for one config per run (stacked, `stack_configs`), None for one config shared by every
+run.
 """
 
 from __future__ import annotations
@@ -129,10 +130,13 @@ def batch_quasistatic_chunk(state, tables, config, n_trials, config_axis):
 
 @functools.partial(jax.jit, static_argnames=("config_axis",))
 def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
-    def one(s, t, c):
-        return dynamic.run_chunk(s, t, c, n_trials)
-
-    return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
+    # one run after another (`lax.map`), not vmapped: a run's dynamic phase takes full
+    # steps, held segments and equilibrium steps at times of its own, and a vmapped loop
+    # takes every run through every branch that any run of the batch takes, a held step
+    # then costing a full one and a segment's fit every run's
+    if config_axis is None:
+        return jax.lax.map(lambda a: dynamic.run_chunk(*a, config, n_trials), (state, tables))
+    return jax.lax.map(lambda a: dynamic.run_chunk(*a, n_trials), (state, tables, config))
 
 
 @functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
