@@ -969,7 +969,10 @@ def run_chunk(
     def cond(s):
         return running(s, config) & (s.n_trials < stop_at)
 
-    if not held_on(config):
+    if not held_on(config) or boundaries:
+        # the tangent runs (`boundaries`) step every polymer: a segment's brackets and
+        # bound are discrete choices of the controller, its forces a fit, and through a
+        # yielded fibril's slips the metrics have no derivative anyway (MODEL.md)
         return jax.lax.while_loop(cond, lambda s: step(s, tables, config, boundaries), state)
     p = config.dynamic
 
