@@ -575,6 +575,43 @@ def _kinetics(state: DynState, nm: NewmarkTrial, tables, config, dt, boundaries)
     )
 
 
+def _row(state: DynState, write, t1, u1, velocity, bonds, history, tables, config, **account):
+    """The output fields after a trial step to t1 (s), u1 [n]: the row written where
+    `write`, its energy account (evaluated only then) from the step's work and
+    dissipation (`account`: `energy_account`'s keywords), the buffer thinned when full,
+    and the time of the last row. Shared by the full and the held steps."""
+    p = config.dynamic
+
+    def energy():
+        return energy_account(
+            u1, history, bonds, tables, config, kinetic=kinetic_energy(velocity, config), **account
+        )
+
+    recorded = record_if_due(
+        state, write, energy, t1, u1, bonds, history, tables, config, MODE_DYNAMIC
+    )
+    return {
+        **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
+        "t_out": jnp.where(write, t1, state.t_out),
+    }
+
+
+def _result(state: DynState, nm: NewmarkTrial, converged, finite, at_floor, t1, config):
+    """`result`, `fail_time`, `fail_block` after a trial step (`stepping.conclude`): a
+    diverging corrector ends in inf, a failure to converge, not a NaN; an equilibrium step
+    that fails hands the chain back to Newmark steps instead."""
+    u1 = nm.u
+    outcomes = [
+        (converged & ~finite & at_floor & ~state.relaxed, RESULTS.nonfinite),
+        (~converged & at_floor & ~state.relaxed, RESULTS.not_converged),
+        (state.n_trials + 1 >= config.dynamic.max_steps, RESULTS.max_trials_reached),
+    ]
+    bad_block = jnp.where(
+        jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
+    ).astype(jnp.int32)
+    return conclude(state, outcomes, t1, bad_block)
+
+
 def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynState:
     """One Newmark trial step with the quasistatic solver's event rules. `boundaries`
     (static): the events carry the derivatives' moving-boundary terms."""
@@ -614,22 +651,19 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     t_next = state.t_out + state.dt_out
     ended = (t1 >= t_end) | (n_att == 0)
     write = ok & ((t1 >= t_next * (1 - 1e-15)) | ended)
-
-    def energy():
-        return energy_account(
-            u1,
-            acc.history,
-            acc.bonds,
-            tables,
-            config,
-            acc.external_work,
-            acc.dissipated_polymers,
-            kinetic_energy(nm.velocity, config),
-            dissipated_relaxation=relax["dissipated_relaxation"],
-        )
-
-    recorded = record_if_due(
-        state, write, energy, t1, u1, acc.bonds, acc.history, tables, config, MODE_DYNAMIC
+    row = _row(
+        state,
+        write,
+        t1,
+        u1,
+        nm.velocity,
+        acc.bonds,
+        acc.history,
+        tables,
+        config,
+        external_work=acc.external_work,
+        dissipated_polymers=acc.dissipated_polymers,
+        dissipated_relaxation=relax["dissipated_relaxation"],
     )
     new = accept(
         state,
@@ -646,16 +680,6 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         dissipated_polymers=acc.dissipated_polymers,
         n_attached=n_att,
     )
-    # a diverging corrector ends in inf: that is a failure to converge, not a NaN
-    # (a failing equilibrium step hands the chain back to Newmark steps instead)
-    outcomes = [
-        (converged & ~finite & at_floor & ~state.relaxed, RESULTS.nonfinite),
-        (~converged & at_floor & ~state.relaxed, RESULTS.not_converged),
-        (state.n_trials + 1 >= p.max_steps, RESULTS.max_trials_reached),
-    ]
-    bad_block = jnp.where(
-        jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
-    ).astype(jnp.int32)
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
     hand = _hand_over(state, ok, leave, passed, crossed, acc.history, t_break, t1, config)
     # the next step's cap is its own mode's: the quasistatic solver's between equilibria
@@ -671,9 +695,8 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         t_end=t_end,
         n_iter=state.n_iter + nm.iterations,
         **tally(state, ok, causes + [kt.verdicts.coarse_integral, coarse_motion]),
-        **conclude(state, outcomes, t1, bad_block),
-        **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
-        t_out=jnp.where(write, t1, state.t_out),
+        **_result(state, nm, converged, finite, at_floor, t1, config),
+        **row,
     )
 
 
@@ -834,22 +857,19 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
     t_break, t_end = _phase_end(state, ok, history, att_block, t1, p)
     # a row reads no rate integral: the held bonds give it exactly, as the run would
     write = ok & ((t1 >= (state.t_out + state.dt_out) * (1 - 1e-15)) | (t1 >= t_end))
-
-    def energy():
-        return energy_account(
-            u1,
-            history,
-            state.bonds,
-            tables,
-            config,
-            work,
-            state.dissipated_polymers,
-            kinetic_energy(nm.velocity, config),
-            dissipated_relaxation=state.dissipated_relaxation,
-        )
-
-    recorded = record_if_due(
-        state, write, energy, t1, u1, state.bonds, history, tables, config, MODE_DYNAMIC
+    row = _row(
+        state,
+        write,
+        t1,
+        u1,
+        nm.velocity,
+        state.bonds,
+        history,
+        tables,
+        config,
+        external_work=work,
+        dissipated_polymers=state.dissipated_polymers,
+        dissipated_relaxation=state.dissipated_relaxation,
     )
     new = accept(
         state,
@@ -864,20 +884,12 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
         reaction=reaction(history),
         in_equilibrium=jnp.asarray(False),
     )
-    outcomes = [
-        (converged & ~finite & at_floor, RESULTS.nonfinite),
-        (~converged & at_floor, RESULTS.not_converged),
-        (state.n_trials + 1 >= p.max_steps, RESULTS.max_trials_reached),
-    ]
-    bad_block = jnp.where(
-        jnp.all(jnp.isfinite(u1)), (nm.worst + 1).astype(jnp.int32), jnp.argmax(~jnp.isfinite(u1))
-    ).astype(jnp.int32)
     no = jnp.asarray(False)
     hand = _hand_over(state, ok, no, land < dt, crossed, history, t_break, t1, config)
     dt_max = jnp.where(hand["relaxed"], dt_cap(config), p.dt_max) if hand else p.dt_max
     counted = {
         **tally(state, ok, [~converged, no, no, no, no, coarse_motion]),
-        **conclude(state, outcomes, t1, bad_block),
+        **_result(state, nm, converged, finite, at_floor, t1, config),  # never relaxed here
         "n_iter": state.n_iter + nm.iterations,
         "n_held": state.n_held + ok,
     }
@@ -890,8 +902,7 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
         t_break=t_break,
         t_end=t_end,
         **counted,
-        **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
-        t_out=jnp.where(write, t1, state.t_out),
+        **row,
     ), on
 
 
