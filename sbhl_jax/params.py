@@ -365,6 +365,12 @@ class DynamicParams(eqx.Module):
             the chain's force scale; the rate integrals are caught up at the segment's
             end. None: every step evaluates every polymer.
         held_dt: Steps shorter than this (s) may run held (`held_rtol`).
+        guide: Static: Newmark and equilibrium steps of at least `held_dt` start
+            Newton from the solution on each block's polymer force as a polynomial
+            (refitted where its bonds change), which Newton on every polymer then
+            accepts with one evaluation where the fits are within their tolerance:
+            the step is solved to the same test from another start. False: Newton
+            starts from the chain translated with the edge (or the predictor).
         runaway_kappa: κ of the runaway switch (SPEC 8).
         runaway_window: Static: jumps in the running speed (>= 1).
         runaway_min_jumps: Static: jumps before a speed is fitted.
@@ -378,7 +384,7 @@ class DynamicParams(eqx.Module):
             [0, 1), a count is negative, `output_rows` < 4, `runaway_window` < 1, or
             `dt_min` exceeds `dt_max`.
         TypeError: a numeric field is not a number, a count not an integer, or
-            `follow_runaway` not a bool.
+            `follow_runaway` or `guide` not a bool.
     """
 
     mode: str = eqx.field(default="auto", static=True)
@@ -417,6 +423,9 @@ class DynamicParams(eqx.Module):
     # file written without them reads the defaults
     held_rtol: float | None = eqx.field(default=1e-9, metadata={"omit_at_default": True})
     held_dt: float = eqx.field(default=1e-9, metadata={"omit_at_default": True})
+    # Newmark and equilibrium steps of at least `held_dt` start Newton from the blocks'
+    # polynomial fits (False: from the translated chain); a run file without it reads True
+    guide: bool = eqx.field(default=True, static=True, metadata={"omit_at_default": True})
     runaway_kappa: float = 3.0  # κ of the runaway switch (SPEC 8)
     runaway_window: int = eqx.field(default=3, static=True)  # jumps in the running speed
     runaway_min_jumps: int = eqx.field(default=3, static=True)  # before a speed is fitted
@@ -482,6 +491,8 @@ class DynamicParams(eqx.Module):
             raise ValueError(
                 f"DynamicParams.runaway_window must be >= 1, got {show(self.runaway_window)}"
             )
+        if not isinstance(self.guide, bool):
+            raise TypeError(f"DynamicParams.guide must be True or False, got {show(self.guide)}")
         if not isinstance(self.follow_runaway, bool):
             raise TypeError(
                 f"DynamicParams.follow_runaway must be True or False, got {show(self.follow_runaway)}"

@@ -50,8 +50,6 @@ def test_newton_matches_independent_root_finder():
     assert np.all(np.diff(np.asarray(u)) < 0)
 
 
-
-
 def test_config_errors_name_field_and_value():
     with pytest.raises(ValueError, match="speed"):
         sb.LoadingParams(speed=-1.0)
@@ -153,8 +151,6 @@ def test_exact_crack_jumps_from_detachment_times():
     np.testing.assert_allclose(t, [0.3, 0.35])
     np.testing.assert_allclose(c, [40.0, 80.0])
     assert exact_crack_jumps(np.array([np.nan, 0.1]), 20.0)[0].size == 0
-
-
 
 
 @pytest.mark.slow

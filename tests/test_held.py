@@ -1,6 +1,7 @@
 """Held segments of the Newmark solver: each block's polymer force as a polynomial while
 the bonds are held, the bound on how long they can be held, and held steps against the
-full steps that evaluate every polymer (`chain/held.py`, `DynamicParams.held_rtol`)."""
+full steps that evaluate every polymer (`chain/held.py`, `DynamicParams.held_rtol`); the
+guide fits that start Newton, kept up to date as bonds break (`DynamicParams.guide`)."""
 
 import dataclasses
 
@@ -13,7 +14,7 @@ from conftest import tree_allclose
 
 import sbhl_jax as sb
 from sbhl_jax.chain.equilibrium import block_polymer_force
-from sbhl_jax.chain.held import DEGREE, block_hold, fit_blocks, fit_force
+from sbhl_jax.chain.held import DEGREE, block_hold, fit_blocks, fit_force, refit, update
 from sbhl_jax.chain.layout import columns
 from sbhl_jax.polymer.kinetics import hold_time, k_break, k_end, slot_params
 from sbhl_jax.polymer.wlc import wlc_force
@@ -187,3 +188,113 @@ def test_a_run_with_held_segments_is_the_same_whatever_its_chunks():
     b = sb.simulate(cfg, key)
     assert int(a.stats["dynamic_held_steps"]) > 0
     tree_allclose(a, b)
+
+
+def test_a_fit_follows_its_blocks_bonds_as_they_break_and_form():
+    """`update` adds each changed polymer's term: the fit is then the new bonds' force
+    within the old fit's error (a loop released, an end bond broken, a loop formed far
+    from the bracket); a formed loop whose kink falls inside the bracket flags its block."""
+    tables, bonds, cfg, shortest = _layer()
+    p = cfg.polymer
+    u = 0.3 * shortest
+    fit, err, _ = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 0.05), bonds, tables, p)
+    w, n = tables.shape
+    la, att = bonds.available_length, bonds.attached
+    # slots j·n + b: block 0 loses a loop of its first polymer and the end bond of its
+    # second, block 2 a loop of its first; block 3's first polymer forms a loop far out
+    released, detached, far = 0 * n + 0, 1 * n + 0, 0 * n + 3
+    assert bool(att[released] & att[detached] & att[far] & att[0 * n + 2])
+    la1 = la.at[released].multiply(1.3).at[0 * n + 2].multiply(1.2).at[far].multiply(0.999)
+    after = dataclasses.replace(bonds, available_length=la1, attached=att.at[detached].set(False))
+    slots = jnp.asarray([released, detached, 0 * n + 2, far, tables.n_slots], jnp.int32)
+    new, stale = update(fit, jnp.zeros((n,), bool), bonds, after, slots, tables, p)
+    assert not bool(jnp.any(stale))
+    scale = float(jnp.max(jnp.abs(block_polymer_force(u, bonds, tables, p)[0])))
+    changed = 0.0
+    for s_ in np.linspace(0.0, 1.0, 21):
+        x = fit.lo + s_ * (fit.hi - fit.lo)
+        f_new = block_polymer_force(x, after, tables, p)[0]
+        f_old = block_polymer_force(x, bonds, tables, p)[0]
+        changed = max(changed, float(jnp.max(jnp.abs(f_new - f_old))))
+        assert np.all(
+            np.abs(np.asarray(fit_force(new, x)[0] - f_new)) <= np.asarray(err) + 1e-12 * scale
+        )
+    assert changed > 1e3 * float(jnp.max(err))  # pN: the change is not within the error
+    # a loop formed so that its kink z_reg La falls inside its block's bracket
+    inside = 0.5 * (fit.lo[1] + fit.hi[1]) / p.z_reg
+    formed = dataclasses.replace(bonds, available_length=la.at[0 * n + 1].set(inside))
+    _, stale = update(fit, jnp.zeros((n,), bool), bonds, formed, slots.at[0].set(1), tables, p)
+    np.testing.assert_array_equal(stale, [False, True, False, False])
+
+
+def test_refitting_some_blocks_evaluates_theirs_alone_to_the_same_fit():
+    """`refit` fits the stale blocks as `fit_blocks` fits every block (to rounding), their
+    bracket end forces too, and leaves the others as they were; a block over the
+    tolerance is fitted again on a narrower bracket until it meets it."""
+    tables, bonds, cfg, shortest = _layer()
+    p = cfg.polymer
+    u, v = 0.3 * shortest, jnp.asarray([1.0, -1.0, 0.0, 1.0])
+    h = jnp.full(u.shape, 0.05)
+    ref, err, ends = fit_blocks(u, v, h, bonds, tables, p)
+    old, err_old, ends_old = fit_blocks(u + 0.01, v, h, bonds, tables, p)
+    stale = jnp.asarray([True, False, True, False])
+    w, n = tables.shape
+    r = refit(
+        old,
+        stale,
+        u,
+        v,
+        h,
+        bonds,
+        tables,
+        p,
+        jnp.inf,
+        1,
+        8,
+        err=err_old,
+        ends=ends_old.reshape(2, w, n),
+    )
+    for mine, theirs, other in ((r.fit.coef, ref.coef, old.coef), (r.fit.lo, ref.lo, old.lo)):
+        np.testing.assert_allclose(mine[..., ::2], theirs[..., ::2], rtol=1e-13, atol=1e-13)
+        np.testing.assert_array_equal(mine[..., 1::2], other[..., 1::2])
+    ends_r = r.ends.reshape(2, w, n)
+    np.testing.assert_allclose(ends_r[..., ::2], ends.reshape(2, w, n)[..., ::2], rtol=1e-13)
+    assert int(r.count) == 2 and not bool(jnp.any(r.stale))
+    # a tolerance below the fits' error: the brackets shrink (about as h^-(DEGREE+1))
+    tol = 0.1 * float(jnp.min(err))
+    r = refit(ref, stale, u, v, h, bonds, tables, p, tol, 4, 8, err=err)
+    assert np.all(np.asarray(r.err)[::2] <= tol) and np.all(np.asarray(r.halfwidth)[::2] < 0.05)
+    np.testing.assert_array_equal(r.err[1::2], err[1::2])
+
+
+@pytest.mark.slow
+def test_newton_started_from_the_guide_fits_takes_the_same_steps_to_the_same_chain():
+    """From the switch to the first yield (the approach: Newmark steps of up to `dt_max`,
+    with bonds breaking in most of them), Newton started from the guide fits' solution
+    takes the same steps to the same displacements (1e-13 nm apart here, over 0.76 nm of
+    motion and 45 released loops), with a tenth of the iterations or fewer (32 against
+    1 576: most steps need none, their start passing Newton's test)."""
+    cfg = sb.ChainConfig(**YIELDING).resolved()
+    plain = eqx.tree_at(lambda c: c.dynamic, cfg, dataclasses.replace(cfg.dynamic, guide=False))
+    tables, state = programs.setup(jax.random.PRNGKey(0), cfg)
+    qs = Phase(
+        chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
+        done=lambda s: quasistatic_done(s, cfg),
+    )
+    dyn = programs.start_dynamic(drive(qs, state), tables, cfg)
+    yield_strain = float(cfg.fibril.yield_strain)
+    probe = dyn
+    while not np.any(np.asarray(probe.history.max_strain) > yield_strain):
+        probe = programs.dynamic_chunk(probe, tables, plain, n_trials=50)
+    start = dataclasses.replace(dyn, t_end=dyn.t + 0.9 * (probe.t - dyn.t))
+    a = programs.dynamic_chunk(start, tables, plain, n_trials=100_000)
+    b = programs.dynamic_chunk(start, tables, cfg, n_trials=100_000)
+    assert float(a.t) == float(b.t) == float(start.t_end)
+    assert int(a.n_trials) == int(b.n_trials) and int(a.n_accepted) == int(b.n_accepted)
+    assert int(jnp.sum(a.bonds.n_intact != dyn.bonds.n_intact)) > 10  # loops released
+    assert float(jnp.max(jnp.abs(a.u - dyn.u))) > 0.5  # nm
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-11)
+    np.testing.assert_array_equal(b.bonds.attached, a.bonds.attached)
+    np.testing.assert_array_equal(b.bonds.n_intact, a.bonds.n_intact)
+    assert int(b.n_iter - dyn.n_iter) <= int(a.n_iter - dyn.n_iter) / 10
+    assert int(b.n_guide_fits) > 0

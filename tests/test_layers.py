@@ -97,7 +97,10 @@ def test_no_import_circle():
         deps.pop(m, None)
     # a module's package __init__ runs before it: importing a sibling through the
     # package is no circle, so package inits are left out of the graph's edges into them
-    deps = {m: {t for t in ts if t not in FACADE and not m.startswith(t + ".")} for m, ts in deps.items()}
+    deps = {
+        m: {t for t in ts if t not in FACADE and not m.startswith(t + ".")}
+        for m, ts in deps.items()
+    }
     state, stack, circles = {}, [], []
 
     def visit(m):

@@ -176,6 +176,11 @@ def test_entry_points_need_float64():
             "ChainConfig.fibril must be a FibrilParams",
         ),
         (
+            lambda: sb.DynamicParams(guide=1),
+            TypeError,
+            "DynamicParams.guide must be True or False, got 1",
+        ),
+        (
             lambda: sb.PolymerParams(kT=np.float64(-1.0)),
             ValueError,
             "PolymerParams.kT must be finite and > 0, got -1.0",

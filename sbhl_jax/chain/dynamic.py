@@ -59,7 +59,18 @@ from ..polymer.kinetics import BondState, BondTables, after_reads, commit
 from ..polymer.step_control import predictive_dt
 from .equilibrium import assemble, energy_account, evaluate, reaction_force, spring_forces, strains
 from .fibril import SpringHistory, law_jumps, spring_tangent, update_history
-from .held import DEGREE, BlockFit, block_hold, fit_blocks, fit_force, off_bracket
+from .held import (
+    DEGREE,
+    REFIT_BLOCKS,
+    BlockFit,
+    block_hold,
+    fit_blocks,
+    fit_force,
+    off_bracket,
+    refit,
+    resize,
+    update,
+)
 from .layout import attached_per_block
 from .quasistatic import QSState, dt_cap, relaxation, released_energy
 from .stepping import (
@@ -96,14 +107,17 @@ class NewmarkSolution(NamedTuple):
     extra: tuple
 
 
-def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None):
+def newmark_step(
+    evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, guess=None, refine=None
+):
     """One Newmark step of  m ü = F(u)  for the free dofs (a `NewmarkSolution`).
 
     evaluate(u) -> (F [d], scale, (lower, diag, upper) of dF/du, *extra), the extra items
     anything evaluated with F (the polymers' forces). `trust(u, du)` optionally shrinks a
     Newton update (a factor in (0, 1]); `guess` is Newton's starting u_{t+Δt} (default:
-    the constant-acceleration predictor). With `mass` 0 Newton solves the equilibrium
-    F(u) = 0 (the velocity and acceleration then mean nothing).
+    the constant-acceleration predictor), `refine(u_pred, c, u_start)` optionally a
+    better one (`_guide`). With `mass` 0 Newton solves the equilibrium F(u) = 0 (the
+    velocity and acceleration then mean nothing).
     """
     beta, gamma = p.beta, p.gamma
     u_pred = u + dt * v + dt**2 * (0.5 - beta) * a
@@ -114,6 +128,8 @@ def newmark_step(evaluate, u, v, a, dt, mass, p: DynamicParams, *, trust=None, g
         tang, extra = None, ()
     else:
         u_start = u_pred + c * a if guess is None else guess
+        if refine is not None:
+            u_start = refine(u_pred, c, u_start)
         u1, a1, converged, it, worst, tang, extra = _newton(
             evaluate, u_pred, u_start, c, mass, p, trust
         )
@@ -154,15 +170,16 @@ def _corrector(evaluate, u_pred, v_pred, a, dt, mass, p: DynamicParams):
     return u_pred + c * a1, a1, converged, it, worst
 
 
-def _newton(evaluate, u_pred, u_start, c, mass, p: DynamicParams, trust):
+def _newton(evaluate, u_pred, u_start, c, mass, p: DynamicParams, trust, share=1.0):
     """Newton on the correction w = u_{t+Δt} - u_start from a starting point:
 
         g(w) = m (u_start - u_pred)/(β Δt²) + m w/(β Δt²) - F(u_start + w) = 0.
 
     The unknown is a small displacement, so neither a tiny Δt (m/(β Δt²) huge) nor the
     aliased accelerations of ringing at Δt above 1/ω (|β Δt² a| huge) costs digits of u,
-    as Newton on u or on a would. (u1, a1, converged, iterations, worst, the tangent of g
-    at u1, the extra items `evaluate` gave there)."""
+    as Newton on u or on a would. `share`: of the tolerances (`newton_rtol`, `newton_utol`).
+    (u1, a1, converged, iterations, worst, the tangent of g at u1, the extra items
+    `evaluate` gave there)."""
     m_eff = mass / c
     g_start = m_eff * (u_start - u_pred)
 
@@ -178,7 +195,7 @@ def _newton(evaluate, u_pred, u_start, c, mass, p: DynamicParams, trust):
 
     def done(g, scale, dw):
         # force residual small, or the last update below `newton_utol`
-        return (err(g, scale) <= p.newton_rtol) | (dw <= p.newton_utol)
+        return (err(g, scale) <= share * p.newton_rtol) | (dw <= share * p.newton_utol)
 
     def cond(s):
         _, g, scale, _, _, dw, it = s
@@ -257,9 +274,17 @@ class DynState(ChainState):
     n_held: jax.Array
     n_segments: jax.Array
     held_events: jax.Array
+    # the guide fits (`_guide`): each block's polymer force as a polynomial on a bracket,
+    # for its bonds as they are; each block's half-width for its next fit (nm); the blocks
+    # whose fit is out of date (their bonds changed); blocks fitted
+    guide: BlockFit
+    guide_halfwidth: jax.Array
+    guide_stale: jax.Array
+    guide_wait: jax.Array
+    n_guide_fits: jax.Array
 
     #: leaves at the end of the state that a checkpoint of an earlier layout lacks
-    appended_leaves: ClassVar[int] = 9
+    appended_leaves: ClassVar[int] = 16
 
 
 def _chain_dofs(u0_next, history, bonds, tables, config, forces=False, fit=None):
@@ -351,6 +376,11 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         n_held=jnp.asarray(0, jnp.int32),
         n_segments=jnp.asarray(0, jnp.int32),
         held_events=jnp.asarray(0, jnp.int32),
+        guide=BlockFit(qs.u, qs.u, jnp.zeros((DEGREE + 1, n), dtype)),
+        guide_halfwidth=jnp.full((n,), 10.0 * p.displacement_step, dtype),
+        guide_stale=jnp.ones((n,), bool),
+        guide_wait=jnp.asarray(0, jnp.int32),
+        n_guide_fits=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
         **fresh_tally(6, dtype),
         n_out=jnp.asarray(0, jnp.int32),
@@ -382,6 +412,8 @@ class NewmarkTrial(eqx.Module):
     # [w, n] pN, every polymer's force at u from Newton's last evaluation, for the
     # step's kinetics (the Newton scheme's; None for the other)
     polymer_force: jax.Array | None
+    # the state's guide fields after the trial's refits (`_guide`; {} without guide)
+    guide: dict
 
 
 def relaxing(config) -> bool:
@@ -392,12 +424,15 @@ def relaxing(config) -> bool:
     return p.relax_transits is not None and p.scheme == "newton"
 
 
-def _newmark_trial(state: DynState, tables: BondTables, config, t1, fit=None) -> NewmarkTrial:
+def _newmark_trial(
+    state: DynState, tables: BondTables, config, t1, fit=None, guided=False
+) -> NewmarkTrial:
     """The Newmark step (A2.2-A2.3) of the free blocks to t1, the edge at u_0 = v_0 t1;
     where `state.relaxed`, the equilibrium there instead (Newton with no inertia): the
     velocities are then the step's mean ones (zero for a step from a moving state, whose
     motion the step's account books as relaxation), the accelerations zero. With a `fit`
-    (a held segment's), the polymer forces are the fit's and none comes back."""
+    (a held segment's), the polymer forces are the fit's and none comes back. `guided`
+    (static): Newton starts from the guide fits' solution (`_guide`)."""
     p, load, fib = config.dynamic, config.loading, config.fibril
     u0_next = load.speed * t1
     newton = p.scheme == "newton" and fit is None
@@ -422,6 +457,9 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1, fit=None) ->
         at_rest = state.relaxed & state.in_equilibrium
         guess = jnp.where(state.relaxed, jnp.where(at_rest, predicted, translated), guess)
     mass = jnp.where(state.relaxed, 0.0, fib.block_mass) if relax else fib.block_mass
+    refine, guide = None, {}
+    if guided and newton and guide_on(config):
+        refine, guide = _guide(state, tables, config, u0_next, guess, dt, mass, trust)
     sol = newmark_step(
         evaluate_free,
         state.u[1:],
@@ -432,6 +470,7 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1, fit=None) ->
         p,
         trust=trust,
         guess=guess,
+        refine=refine,
     )
     uf, vf, af = sol.u, sol.velocity, sol.acceleration
     if relax:
@@ -447,6 +486,7 @@ def _newmark_trial(state: DynState, tables: BondTables, config, t1, fit=None) ->
         worst=sol.worst,
         tangent=sol.tangent if relax else None,
         polymer_force=sol.extra[0] if newton else None,
+        guide=guide,
     )
 
 
@@ -619,7 +659,9 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     # the steps are the controller's: they carry no derivative (MODEL.md, "Derivatives")
     t1 = jax.lax.stop_gradient(jnp.minimum(state.t + state.dt, state.t_end))
     dt = t1 - state.t
-    nm = _newmark_trial(state, tables, config, t1)
+    # the tangent runs start Newton as it always starts: a fit's solution would carry the
+    # fit's derivatives into the start point (its brackets are the controller's choice)
+    nm = _newmark_trial(state, tables, config, t1, guided=not boundaries)
     u1, converged = nm.u, nm.converged
     kt = _kinetics(state, nm, tables, config, dt, boundaries)
     trial = kt.trial
@@ -682,6 +724,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     )
     causes = [~converged, kt.verdicts.bad_event, trial.double_event, trial.deferred]
     hand = _hand_over(state, ok, leave, passed, crossed, acc.history, t_break, t1, config)
+    guide = nm.guide and _update_guide(nm.guide, state.bonds, acc.bonds, trial, ok, tables, config)
     # the next step's cap is its own mode's: the quasistatic solver's between equilibria
     dt_max = jnp.where(hand["relaxed"], dt_cap(config), p.dt_max) if hand else p.dt_max
     return dataclasses.replace(
@@ -697,6 +740,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         **tally(state, ok, causes + [kt.verdicts.coarse_integral, coarse_motion]),
         **_result(state, nm, converged, finite, at_floor, t1, config),
         **row,
+        **guide,
     )
 
 
@@ -792,38 +836,36 @@ def held_on(config) -> bool:
     return p.held_rtol is not None and p.scheme == "newton"
 
 
-def _resize(err, tol, least, most):
-    """The factor on a bracket's half-width h that brings a fit's error (∝ h^(DEGREE+1))
-    to about half its tolerance, within [least, most]."""
-    ratio = tol / jnp.maximum(err, jnp.finfo(err.dtype).tiny)
-    return jnp.clip(0.9 * ratio ** (1.0 / (DEGREE + 1)), least, most)
-
-
 def _fit_held(state: DynState, tables, config):
     """(the segment's `BlockFit`, whether every block's error is within `held_rtol` of the
     force scale (the springs' largest force), the half-widths for the next segment, the
-    polymers' forces at the brackets' ends (`held.fit_blocks`)). A
-    block over it has its half-width shrunk and the fit is made again, `FIT_TRIES` times
-    at most."""
+    polymers' forces at the brackets' ends [2, M] (`held.fit_blocks`)). A block over it
+    is fitted again on a shrunk bracket, `FIT_TRIES` fits at most (`held.refit`: its
+    polymers alone are evaluated again)."""
     p = config.dynamic
     scale = jnp.max(jnp.abs(spring_forces(state.u, state.history, config.fibril)))
     tol = p.held_rtol * jnp.maximum(scale, 1.0)
-
-    def attempt(halfwidth):
-        return fit_blocks(state.u, state.velocity, halfwidth, state.bonds, tables, config.polymer)
-
-    def cond(c):
-        _, err, _, _, k = c
-        return jnp.any(err > tol) & (k < FIT_TRIES)
-
-    def body(c):
-        _, err, _, halfwidth, k = c
-        halfwidth = jnp.where(err > tol, halfwidth * _resize(err, tol, 0.1, 0.9), halfwidth)
-        return (*attempt(halfwidth), halfwidth, k + 1)
-
-    first = state.held_halfwidth
-    fit, err, ends, halfwidth, _ = jax.lax.while_loop(cond, body, (*attempt(first), first, 1))
-    return fit, jnp.all(err <= tol), halfwidth * _resize(err, tol, 0.5, 2.0), ends
+    u, v, first = state.u, state.velocity, state.held_halfwidth
+    fit, err, ends = fit_blocks(u, v, first, state.bonds, tables, config.polymer)
+    miss = err > tol
+    again = refit(
+        fit,
+        miss,
+        u,
+        v,
+        jnp.where(miss, first * resize(err, tol, 0.1, 0.9), first),
+        state.bonds,
+        tables,
+        config.polymer,
+        tol,
+        FIT_TRIES - 1,
+        u.shape[0],
+        err=err,
+        ends=ends.reshape((2,) + tables.shape),
+    )
+    # the blocks fitted once get their next half-width here, those fitted again in `refit`
+    halfwidth = jnp.where(miss, again.halfwidth, first * resize(err, tol, 0.5, 2.0))
+    return again.fit, jnp.all(again.err <= tol), halfwidth, again.ends.reshape(2, -1)
 
 
 def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config):
@@ -933,6 +975,7 @@ def _catch_up(start: DynState, end: DynState, tables, config, boundaries) -> Dyn
         n_attached=n_att,
         block_detach_time=detach_times(end, ok, att, end.t),
         held_events=end.held_events + jnp.where(ok, kt.trial.n_events, 0),
+        **_update_guide(_guide_fields(end), start.bonds, bonds, kt.trial, ok, tables, config),
     )
 
 
@@ -968,6 +1011,114 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
         held_skip=jnp.where(short, HELD_SKIP, 0).astype(jnp.int32),
         n_segments=state.n_segments + (steps > 0),
     )
+
+
+# --------------------------------------------------------------------------
+# Guide fits: Newton's start point from the blocks' fits
+# --------------------------------------------------------------------------
+
+#: of Newton's tolerances (`newton_rtol`, `newton_utol`), the share the guide fits' error
+#: and their Newton take each, so that the start point they give passes Newton's test
+#: with its first evaluation
+GUIDE_SHARE = 0.25
+#: passes of `held.refit` in a step at most (`held.REFIT_BLOCKS` blocks each): a step
+#: starts from the fits only when none is stale, and one that moved many blocks off their
+#: brackets (a slip's recoil) has them refitted over the next steps, not at once
+GUIDE_PASSES = 2
+#: where more blocks are stale than those passes fit, all blocks are fitted at once (the
+#: chain settling after a slip), then not again for this many trial steps: a step that
+#: moves many blocks off their brackets every time spends no more than a fraction of an
+#: evaluation a step on fits it cannot use
+GUIDE_WAIT = 16
+
+
+def guide_on(config) -> bool:
+    """Whether Newmark and equilibrium steps of at least `held_dt` start Newton from the
+    guide fits (`DynamicParams.guide`; the Newton scheme's)."""
+    p = config.dynamic
+    return p.guide and p.scheme == "newton"
+
+
+def _guide(state: DynState, tables, config, u0_next, guess, dt, mass, trust):
+    """(refine, the guide fields): Newton's start point from the guide fits, for a step
+    of at least `held_dt` (s). Each block's polymer force is kept as a polynomial on a
+    bracket (`held.refit`, within `GUIDE_SHARE` of `newton_rtol` of the force scale), made
+    anew where the block's bonds changed (`_restale`) or its start point or displacement
+    left the bracket; Newton on the fits (the chain's arithmetic, no polymer evaluated)
+    solves the step to `GUIDE_SHARE` of the tolerances, and its solution, where it
+    converged on the brackets, is the start of Newton on every polymer. That Newton then
+    needs no update where the fits are within their tolerance (one evaluation of every
+    polymer, at the start point, for the test, the tangent and the kinetics, instead of
+    three): the step is solved to the same test, from another start."""
+    p, fib = config.dynamic, config.fibril
+    use = dt >= p.held_dt
+    start = jnp.concatenate([u0_next[None], guess])
+    stale = state.guide_stale | off_bracket(state.guide, start) | off_bracket(state.guide, state.u)
+    scale = jnp.maximum(jnp.max(jnp.abs(spring_forces(state.u, state.history, fib))), 1.0)
+    tol = GUIDE_SHARE * p.newton_rtol * scale
+    many = jnp.sum(stale) > GUIDE_PASSES * REFIT_BLOCKS
+    every = use & many & (state.guide_wait == 0)
+    # (passes, not a `lax.cond` on a fit of every block: a conditional copies the bonds
+    # it reads, every step, whether it runs or not)
+    passes = jnp.where(every, -(-state.u.shape[0] // REFIT_BLOCKS), GUIDE_PASSES)
+    again = refit(
+        state.guide,
+        stale & use,
+        start,
+        state.velocity,
+        state.guide_halfwidth,
+        state.bonds,
+        tables,
+        config.polymer,
+        tol,
+        FIT_TRIES,
+        passes,
+    )
+    fit, halfwidth = again.fit, again.halfwidth
+    stale = jnp.where(use, again.stale, stale)
+    use = use & ~jnp.any(stale)
+    evaluate_fit, _ = _chain_dofs(u0_next, state.history, None, None, config, fit=fit)
+
+    def refine(u_pred, c, u_start):
+        def solve(_):
+            u, _, converged, *_ = _newton(
+                evaluate_fit, u_pred, u_start, c, mass, p, trust, GUIDE_SHARE
+            )
+            on = ~jnp.any(off_bracket(fit, jnp.concatenate([u0_next[None], u])))
+            return jnp.where(converged & on, u, u_start)
+
+        return jax.lax.cond(use, solve, lambda _: u_start, None)
+
+    fields = {
+        "guide": fit,
+        "guide_halfwidth": halfwidth,
+        "guide_stale": stale,
+        "guide_wait": jnp.where(every, GUIDE_WAIT, jnp.maximum(state.guide_wait - 1, 0)),
+        "n_guide_fits": state.n_guide_fits + again.count,
+    }
+    return refine, fields
+
+
+def _guide_fields(state: DynState) -> dict:
+    return {
+        "guide": state.guide,
+        "guide_halfwidth": state.guide_halfwidth,
+        "guide_stale": state.guide_stale,
+        "guide_wait": state.guide_wait,
+        "n_guide_fits": state.n_guide_fits,
+    }
+
+
+def _update_guide(
+    guide: dict, before: BondState, after: BondState, trial, accepted, tables, config
+):
+    """The guide fields with the fits made for the bonds `after` instead of `before`, the
+    bonds that `trial`'s events changed where `accepted` (`held.update`)."""
+    slots = jnp.where(accepted, trial.slots, before.attached.shape[0])
+    fit, stale = update(
+        guide["guide"], guide["guide_stale"], before, after, slots, tables, config.polymer
+    )
+    return {**guide, "guide": fit, "guide_stale": stale}
 
 
 def run_chunk(

@@ -93,6 +93,29 @@ def _kinks(u, la, att, params):
     return below, above
 
 
+def _fit_columns(u, velocity, halfwidth, la, att, params):
+    """`fit_blocks` for the blocks whose polymers' available lengths and attachment are
+    la, att [w, k] (u, velocity, halfwidth [k]): (fit, error estimate [k], the polymers'
+    forces at the nodes and the ends [DEGREE + 3, w, k])."""
+    lean = LEAN * jnp.sign(velocity)
+    below, above = _kinks(u, la, att, params)
+    lo = jnp.maximum(u - halfwidth * (1.0 - lean), below)
+    hi = jnp.minimum(u + halfwidth * (1.0 + lean), above)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    t = jnp.asarray(np.concatenate([_NODES, [-1.0, 1.0]]), u.dtype)  # the nodes, then the ends
+    x = mid[None, None, :] + half[None, None, :] * t[:, None, None]
+    forces = jnp.where(att, wlc_force(x, la[None], params), 0.0)  # [N + 2, w, k]
+    values = jnp.sum(forces, axis=1)
+    nodes, ends = values[: DEGREE + 1], values[DEGREE + 1 :]
+    cheb = jnp.abs(jnp.asarray(_TO_CHEB, u.dtype) @ nodes)
+    fit = BlockFit(lo, hi, jnp.asarray(_TO_POWERS, u.dtype) @ nodes)
+    ratio = jnp.minimum(cheb[-1] / jnp.maximum(cheb[-2], jnp.finfo(u.dtype).tiny), 0.9)
+    estimate = (cheb[-1] + cheb[-2]) / (1.0 - ratio)
+    # and checked where an interpolant at these nodes errs most, at the bracket's ends
+    missed = jnp.max(jnp.abs(jnp.stack([fit_force(fit, lo)[0], fit_force(fit, hi)[0]]) - ends), 0)
+    return fit, jnp.maximum(estimate, missed), forces
+
+
 def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, params):
     """(the `BlockFit` of every block on a bracket of width 2·`halfwidth` [n] (nm) around
     u [n], leaning `LEAN` of it the way the block moves (`velocity` [n]) and cut where a
@@ -105,23 +128,129 @@ def fit_blocks(u, velocity, halfwidth, bonds: BondState, tables: BondTables, par
     ends, whose forces [2, M] (pN; slot j·n + b the j-th polymer of block b) come back
     third, for `block_hold`."""
     la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
-    lean = LEAN * jnp.sign(velocity)
-    below, above = _kinks(u, la, att, params)
-    lo = jnp.maximum(u - halfwidth * (1.0 - lean), below)
-    hi = jnp.minimum(u + halfwidth * (1.0 + lean), above)
-    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    t = jnp.asarray(np.concatenate([_NODES, [-1.0, 1.0]]), u.dtype)  # the nodes, then the ends
-    x = mid[None, None, :] + half[None, None, :] * t[:, None, None]
-    forces = jnp.where(att, wlc_force(x, la[None], params), 0.0)  # [N + 2, w, n]
-    values = jnp.sum(forces, axis=1)
-    nodes, ends = values[: DEGREE + 1], values[DEGREE + 1 :]
-    cheb = jnp.abs(jnp.asarray(_TO_CHEB, u.dtype) @ nodes)
-    fit = BlockFit(lo, hi, jnp.asarray(_TO_POWERS, u.dtype) @ nodes)
-    ratio = jnp.minimum(cheb[-1] / jnp.maximum(cheb[-2], jnp.finfo(u.dtype).tiny), 0.9)
-    estimate = (cheb[-1] + cheb[-2]) / (1.0 - ratio)
-    # and checked where an interpolant at these nodes errs most, at the bracket's ends
-    missed = jnp.max(jnp.abs(jnp.stack([fit_force(fit, lo)[0], fit_force(fit, hi)[0]]) - ends), 0)
-    return fit, jnp.maximum(estimate, missed), forces[DEGREE + 1 :].reshape(2, -1)
+    fit, err, forces = _fit_columns(u, velocity, halfwidth, la, att, params)
+    return fit, err, forces[DEGREE + 1 :].reshape(2, -1)
+
+
+def update(fit: BlockFit, stale, before: BondState, after: BondState, slots, tables, params):
+    """(`fit` for the bonds `after` instead of `before`, the blocks to be refitted [n]):
+    the polymers of `slots` [E] (a step's event slots, the only ones whose available
+    length or attachment can change; M or more: none) each add the interpolant of their
+    force's change, at their block's Chebyshev nodes, to their block's fit (the fit is
+    linear in the node values). A block whose bracket now holds a kink of a changed
+    polymer (a formed bond shortens La) is flagged to be refitted."""
+    w, n = tables.shape
+    valid = slots < w * n
+    idx = jnp.where(valid, slots, 0)
+    block = idx % n  # slot j·n + b holds the j-th polymer of block b
+    la0, la1 = before.available_length[idx], after.available_length[idx]
+    att0, att1 = before.attached[idx], after.attached[idx]
+    lo, hi = fit.lo[block], fit.hi[block]
+    x = 0.5 * (lo + hi) + 0.5 * (hi - lo) * jnp.asarray(_NODES, lo.dtype)[:, None]  # [N, E]
+    f0 = jnp.where(att0, wlc_force(x, la0, params), 0.0)
+    f1 = jnp.where(att1, wlc_force(x, la1, params), 0.0)
+    delta = jnp.where(valid, jnp.asarray(_TO_POWERS, lo.dtype) @ (f1 - f0), 0.0)
+    coef = fit.coef.at[:, block].add(delta)  # a block with several changes adds them all
+    # a kink of a changed polymer inside its block's bracket (x = 0 never moves)
+    reg = params.z_reg * la1
+    kink = valid & att1 & (((reg > lo) & (reg < hi)) | ((-reg > lo) & (-reg < hi)))
+    return BlockFit(fit.lo, fit.hi, coef), stale | jnp.zeros((n,), bool).at[block].max(kink)
+
+
+#: blocks fitted together in one pass of `refit` (a pass evaluates their polymers at the
+#: DEGREE + 3 points: 4 blocks of the paper's 500 polymers cost a fifth of one evaluation
+#: of a 200-block chain's polymers)
+REFIT_BLOCKS = 4
+
+
+def resize(err, tol, least, most):
+    """The factor on a bracket's half-width h that brings a fit's error (∝ h^(DEGREE+1))
+    to about half its tolerance, within [least, most] (arrays or scalars)."""
+    ratio = tol / jnp.maximum(err, jnp.finfo(err.dtype).tiny)
+    return jnp.clip(0.9 * ratio ** (1.0 / (DEGREE + 1)), least, most)
+
+
+class Refit(eqx.Module):
+    """What `refit` returns: the fit, each block's error estimate [n] (pN) and half-width
+    for its next fit [n] (nm), the blocks still stale [n], the polymers' forces at the
+    brackets' ends [2, w, n] (pN; None where not asked for) and the blocks fitted."""
+
+    fit: BlockFit
+    err: jax.Array
+    halfwidth: jax.Array
+    stale: jax.Array
+    ends: jax.Array | None
+    count: jax.Array
+
+
+def refit(
+    fit: BlockFit,
+    stale,
+    u,
+    velocity,
+    halfwidth,
+    bonds,
+    tables,
+    params,
+    tol,
+    tries,
+    passes,
+    *,
+    err=None,
+    ends=None,
+):
+    """`fit` with the blocks flagged `stale` [n] fitted anew on brackets of half-width
+    `halfwidth` [n] (`fit_blocks`' brackets), `REFIT_BLOCKS` at a time, in `passes` passes
+    at most: the polymers of those blocks alone are evaluated. A block whose error
+    estimate exceeds `tol` (pN) is fitted again on a bracket shrunk to meet it, `tries`
+    fits at most; one within it gets the half-width that brings its next fit's error to
+    about half the tolerance. `err` [n] and `ends` ([2, w, n], the polymers' forces at the
+    brackets' ends): the other blocks' values, updated for those fitted (a `Refit`)."""
+    la_all, att_all = columns(bonds.available_length, tables), columns(bonds.attached, tables)
+    n = u.shape[0]
+
+    def cond(c):
+        return jnp.any(c[0].stale) & (c[1] < passes)
+
+    def body(c):
+        r, k, left = c
+        (idx,) = jnp.nonzero(r.stale, size=REFIT_BLOCKS, fill_value=-1)
+        idx = jnp.where(idx < 0, idx[0], idx)  # a pass of fewer blocks fits one twice
+        h = r.halfwidth[idx]
+        sub, e, forces = _fit_columns(
+            u[idx], velocity[idx], h, la_all[:, idx], att_all[:, idx], params
+        )
+        # a miss is fitted again on a narrower bracket
+        miss = (e > tol) & (left[idx] > 1)
+        factor = resize(e, tol, jnp.where(miss, 0.1, 0.5), jnp.where(miss, 0.9, 2.0))
+        # `set`, not `add`: a block picked twice gets the same values twice
+        r = Refit(
+            BlockFit(
+                r.fit.lo.at[idx].set(sub.lo),
+                r.fit.hi.at[idx].set(sub.hi),
+                r.fit.coef.at[:, idx].set(sub.coef),
+            ),
+            r.err.at[idx].set(e),
+            r.halfwidth.at[idx].set(h * factor),
+            r.stale.at[idx].set(miss),
+            None if r.ends is None else r.ends.at[:, :, idx].set(forces[DEGREE + 1 :]),
+            r.count + jnp.minimum(jnp.sum(r.stale, dtype=jnp.int32), REFIT_BLOCKS),
+        )
+        return r, k + 1, left.at[idx].set(left[idx] - 1)
+
+    start = Refit(
+        fit,
+        jnp.zeros_like(u) if err is None else err,
+        halfwidth,
+        stale,
+        ends,
+        jnp.asarray(0, jnp.int32),
+    )
+    left = jnp.full((n,), tries, jnp.int32)
+    r, _, _ = jax.lax.while_loop(cond, body, (start, jnp.asarray(0, jnp.int32), left))
+    # a block out of tries keeps its last fit, with its error; still stale: those the
+    # passes did not reach, or a miss not yet retried
+    return r
 
 
 def block_hold(ends, bonds: BondState, tables: BondTables, params, tol):
