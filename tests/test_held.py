@@ -97,8 +97,14 @@ def test_no_integral_can_reach_its_threshold_within_the_hold_time():
     )
     fit, _, ends = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 2.0), bonds, tables, p)
     tol = cfg.solver.integration_tol
-    hold = float(jnp.min(block_hold(ends, bonds, tables, p, tol)))
+    per_block = block_hold(ends, bonds, tables, p, tol)
+    hold = float(jnp.min(per_block))
     assert 0.0 < hold < np.inf
+    # some blocks' alone (a renewed bracket's), from their polymers' forces
+    some = jnp.asarray([2, 0])
+    w, n = tables.shape
+    mine = block_hold(ends.reshape(2, w, n)[:, :, some], bonds, tables, p, tol, blocks=some)
+    np.testing.assert_array_equal(mine, per_block[some])
     # any path of the blocks within their brackets: the integrals stay below threshold,
     # and one trapezoid over the whole time errs by at most `tol`
     la, att = columns(bonds.available_length, tables), columns(bonds.attached, tables)
@@ -155,10 +161,14 @@ def test_held_steps_follow_the_steps_that_evaluate_every_polymer(ringing):
     """Over a slip's ringing (nanometres of motion in steps of ~1e-12 s) the held steps
     take the same steps to the same displacements as the full steps, to rounding: the
     polynomial errs by less than Newton's tolerance. The rate integrals, caught up by one
-    trapezoid, differ by far less than `integration_tol`."""
+    trapezoid, differ by far less than `integration_tol`. On brackets a twentieth as wide
+    the blocks leave them dozens of times: each gets a new bracket and the segment goes on,
+    to the same numbers."""
     tables, dyn, held, full = ringing
-    for span in (5e-11, 2e-10):
-        start = dataclasses.replace(dyn, t_end=dyn.t + span)
+    for span, shrink in ((5e-11, 1.0), (2e-10, 1.0), (2e-10, 0.05)):
+        start = dataclasses.replace(
+            dyn, t_end=dyn.t + span, held_halfwidth=shrink * dyn.held_halfwidth
+        )
         a = programs.dynamic_chunk(start, tables, full, n_trials=100_000)
         b = programs.dynamic_chunk(start, tables, held, n_trials=100_000)
         assert float(a.t) == float(b.t) == float(start.t_end)
@@ -176,6 +186,9 @@ def test_held_steps_follow_the_steps_that_evaluate_every_polymer(ringing):
         assert float(jnp.max(jnp.abs(b.bonds.integral_s - a.bonds.integral_s))) < 1e-3 * tol
         assert int(b.held_events) == 0
         assert float(b.external_work) == pytest.approx(float(a.external_work), rel=1e-12)
+        assert int(b.n_segments - dyn.n_segments) == 1
+        if shrink < 1.0:
+            assert int(b.n_renewals - dyn.n_renewals) > 10
 
 
 @pytest.mark.slow

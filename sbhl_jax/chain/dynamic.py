@@ -282,9 +282,11 @@ class DynState(ChainState):
     guide_stale: jax.Array
     guide_wait: jax.Array
     n_guide_fits: jax.Array
+    # brackets a held segment renewed (`_renew`)
+    n_renewals: jax.Array
 
     #: leaves at the end of the state that a checkpoint of an earlier layout lacks
-    appended_leaves: ClassVar[int] = 16
+    appended_leaves: ClassVar[int] = 17
 
 
 def _chain_dofs(u0_next, history, bonds, tables, config, forces=False, fit=None):
@@ -381,6 +383,7 @@ def init_from_quasistatic(qs: QSState, tables: BondTables, config) -> DynState:
         guide_stale=jnp.ones((n,), bool),
         guide_wait=jnp.asarray(0, jnp.int32),
         n_guide_fits=jnp.asarray(0, jnp.int32),
+        n_renewals=jnp.asarray(0, jnp.int32),
         n_iter=jnp.asarray(0, jnp.int32),
         **fresh_tally(6, dtype),
         n_out=jnp.asarray(0, jnp.int32),
@@ -872,13 +875,14 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
     """One Newmark trial step with the bonds held: `step` with the blocks' polymer forces
     from `fit` and no kinetics (the segment's catch-up does them), ending at `t_stop` at
     the latest. (the state; whether the step stayed on the fit's brackets: one that left
-    them is dropped, uncounted, and ends the segment)."""
+    them is dropped, uncounted; the blocks it took off them [n])."""
     p, fib = config.dynamic, config.fibril
     t1 = jax.lax.stop_gradient(jnp.minimum(jnp.minimum(state.t + state.dt, state.t_end), t_stop))
     dt = t1 - state.t
     nm = _newmark_trial(state, None, config, t1, fit)
     u1, converged = nm.u, nm.converged
-    on = ~jnp.any(off_bracket(fit, u1))
+    off = off_bracket(fit, u1)
+    on = ~jnp.any(off)
     used, coarse_motion = _motion_used(state, nm, None, dt, config)
     at_floor = dt <= p.dt_min * (1 + 1e-9)
     finite = jnp.all(jnp.isfinite(u1))
@@ -937,15 +941,19 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
     }
     # a step off the brackets is the fit's limit, not a trial: the segment ends before it
     counted = {k: jnp.where(on, v, getattr(state, k)) for k, v in counted.items()}
-    return dataclasses.replace(
-        new,
-        dt=jnp.where(on, _next_dt(dt, used, converged, ok, land, p, dt_max), state.dt),
-        **hand,
-        t_break=t_break,
-        t_end=t_end,
-        **counted,
-        **row,
-    ), on
+    return (
+        dataclasses.replace(
+            new,
+            dt=jnp.where(on, _next_dt(dt, used, converged, ok, land, p, dt_max), state.dt),
+            **hand,
+            t_break=t_break,
+            t_end=t_end,
+            **counted,
+            **row,
+        ),
+        on,
+        off,
+    )
 
 
 def _catch_up(start: DynState, end: DynState, tables, config, boundaries) -> DynState:
@@ -979,27 +987,104 @@ def _catch_up(start: DynState, end: DynState, tables, config, boundaries) -> Dyn
     )
 
 
+class _Brackets(eqx.Module):
+    """A held segment's fits and what bounds its length: the fit, each block's half-width
+    for a new bracket (nm), the range each block's brackets have covered since the
+    segment began [n] (nm) with its polymers' forces at the range's ends [2, w, n] (pN),
+    and each block's hold over that range from the segment's start [n] (s)."""
+
+    fit: BlockFit
+    halfwidth: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    ends: jax.Array
+    hold: jax.Array
+
+
+def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
+    """(`seg` with new brackets for the blocks a held step took off theirs (`off` [n]), at
+    most `REFIT_BLOCKS`, around their displacements in `state`; whether their fits meet
+    `held_rtol`). Each such block's covered range grows to hold its new bracket, and its
+    hold is bounded anew over that range from the segment's start: the rates are
+    monotonic in the force, so a bound at the range's ends covers any path in it, and the
+    catch-up's one trapezoid over the whole segment stays within `integration_tol`."""
+    p, n = config.dynamic, state.u.shape[0]
+    pick = off & (jnp.cumsum(off) <= REFIT_BLOCKS)
+    (idx,) = jnp.nonzero(pick, size=REFIT_BLOCKS, fill_value=-1)
+    idx = jnp.where(idx < 0, idx[0], idx)
+    scale = jnp.max(jnp.abs(spring_forces(state.u, state.history, config.fibril)))
+    tol = p.held_rtol * jnp.maximum(scale, 1.0)
+    r = refit(
+        seg.fit,
+        pick,
+        state.u,
+        state.velocity,
+        seg.halfwidth,
+        state.bonds,
+        tables,
+        config.polymer,
+        tol,
+        FIT_TRIES,
+        FIT_TRIES,
+        err=jnp.zeros((n,), state.u.dtype),
+        ends=seg.ends,
+    )
+    lower, higher = r.fit.lo < seg.lo, r.fit.hi > seg.hi  # the range grows only at a refit
+    ends = jnp.stack(
+        [jnp.where(lower, r.ends[0], seg.ends[0]), jnp.where(higher, r.ends[1], seg.ends[1])]
+    )
+    tol_i = config.solver.integration_tol
+    hold = block_hold(ends[:, :, idx], state.bonds, tables, config.polymer, tol_i, blocks=idx)
+    seg = _Brackets(
+        r.fit,
+        r.halfwidth,
+        jnp.minimum(seg.lo, r.fit.lo),
+        jnp.maximum(seg.hi, r.fit.hi),
+        ends,
+        seg.hold.at[idx].set(hold),
+    )
+    return seg, jnp.all(r.err <= tol) & ~jnp.any(r.stale)
+
+
 def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     """Newmark steps with the bonds held, from `state` for as long as the bonds can be
-    held (half the least `held.block_hold`), every block stays on its bracket, the steps
-    stay Newmark steps and the phase runs; then the catch-up. Not cut at a chunk's end:
-    where a segment ends must not depend on the chunking (the run is the same whatever
-    its chunks). A segment that cannot start (its fit misses the tolerance, or the bonds
-    cannot be held for `HELD_MIN_STEPS` steps) or ends within them leaves the next
-    `HELD_SKIP` trials to full steps."""
+    held (half the least `held.block_hold`), the steps stay Newmark steps and the phase
+    runs; a block that leaves its bracket gets a new one (`_renew`), and the segment ends
+    where that fails or the next step leaves a bracket again at once; then the catch-up.
+    Not cut at a chunk's end: where a segment ends must not depend on the chunking (the
+    run is the same whatever its chunks). A segment that cannot start (its fit misses
+    the tolerance, or the bonds cannot be held for `HELD_MIN_STEPS` steps) or ends
+    within them leaves the next `HELD_SKIP` trials to full steps."""
     fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
-    hold = 0.5 * jnp.min(block_hold(ends, state.bonds, tables, config.polymer, tol))
-    t_stop = state.t + hold
+    hold = block_hold(ends, state.bonds, tables, config.polymer, tol)
+    seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold)
     att = attached_per_block(state.bonds, tables)
+    none = jnp.zeros(state.u.shape, bool)
 
-    def cond(c):
-        s, on = c
-        return on & running(s, config) & (s.t < t_stop) & ~s.relaxed
+    def t_stop(seg):
+        return state.t + 0.5 * jnp.min(seg.hold)
 
-    go = good & (hold >= HELD_MIN_STEPS * state.dt)
-    end, _ = jax.lax.while_loop(
-        cond, lambda c: _held_step(c[0], fit, t_stop, att, tables, config), (state, go)
+    def going(s, seg):
+        return running(s, config) & (s.t < t_stop(seg)) & ~s.relaxed
+
+    def held_steps(c):
+        s, _, _, seg = c
+        return (*_held_step(s, seg.fit, t_stop(seg), att, tables, config), seg)
+
+    def brackets(c):
+        s0, seg, _, k = c
+        s, on, off, _ = jax.lax.while_loop(
+            lambda c: c[1] & going(c[0], c[3]), held_steps, (s0, True, none, seg)
+        )
+        # renewed where the steps since the last renewal went somewhere
+        left = ~on & going(s, seg) & (s.n_held > s0.n_held)
+        seg, ok = _renew(seg, s, off & left, tables, config)
+        return s, seg, left & ok, k + (left & ok)
+
+    go = good & (0.5 * jnp.min(hold) >= HELD_MIN_STEPS * state.dt)
+    end, seg, _, renewed = jax.lax.while_loop(
+        lambda c: c[2] & going(c[0], c[1]), brackets, (state, seg, go, jnp.asarray(0, jnp.int32))
     )
     steps = end.n_held - state.n_held
     # a segment cut short by the phase's end says nothing of the next
@@ -1010,6 +1095,7 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
         held_halfwidth=halfwidth,
         held_skip=jnp.where(short, HELD_SKIP, 0).astype(jnp.int32),
         n_segments=state.n_segments + (steps > 0),
+        n_renewals=state.n_renewals + renewed,
     )
 
 

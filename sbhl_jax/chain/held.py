@@ -253,11 +253,16 @@ def refit(
     return r
 
 
-def block_hold(ends, bonds: BondState, tables: BondTables, params, tol):
+def block_hold(ends, bonds: BondState, tables: BondTables, params, tol, blocks=None):
     """How long (s) each block's bonds can be held while it stays on its bracket [n]:
     `kinetics.hold_time` of its polymers' forces at the bracket's ends (`ends` [2, M],
     pN, from `fit_blocks`; a polymer's force grows with the extension), the least over
-    them."""
+    them. `blocks` [K]: those blocks' alone, `ends` [2, w, K] their polymers' forces."""
     w, n = tables.shape
-    slots = hold_time(bonds, tables, ends[0], ends[1], params, tol)
-    return jnp.min(slots.reshape(w, n), axis=0)
+    if blocks is None:
+        slots = hold_time(bonds, tables, ends[0], ends[1], params, tol)
+        return jnp.min(slots.reshape(w, n), axis=0)
+    index = (jnp.arange(w)[:, None] * n + blocks[None, :]).reshape(-1)
+    ends = ends.reshape(2, -1)
+    slots = hold_time(bonds, tables, ends[0], ends[1], params, tol, index=index)
+    return jnp.min(slots.reshape(w, -1), axis=0)

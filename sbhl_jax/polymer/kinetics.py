@@ -968,9 +968,10 @@ def trial_step(
     )
 
 
-def hold_time(state: BondState, tables: BondTables, force_low, force_high, params, tol):
+def hold_time(state: BondState, tables: BondTables, force_low, force_high, params, tol, index=None):
     """How long (s, per slot [M]) the bonds of `state` can be held, unchanged, while each
-    slot's force stays within [`force_low`, `force_high`] (pN, [M]): a bound on the time
+    slot's force stays within [`force_low`, `force_high`] (pN, [M]; with `index`, an
+    index array of slots, those slots' alone, [K] each): a bound on the time
     before its rate integrals could reach their thresholds, and on the step whose
     trapezoid correction |g1 - g0| Δt/2 (`integration_tol`-like `tol`, units of I) stays
     within `tol`.
@@ -981,15 +982,17 @@ def hold_time(state: BondState, tables: BondTables, force_low, force_high, param
     trapezoid over the whole time errs by at most half that. Detached slots, and
     sacrificial integrals of polymers without bonds, never limit it (inf); a slot at its
     threshold gives 0."""
-    p = slot_params(params, tables, slice(None))
+    at = slice(None) if index is None else index
+    p = slot_params(params, tables, at)
     dtype = state.integral_s.dtype
     lo, hi = (jnp.asarray(f, dtype) for f in (force_low, force_high))
-    has_bonds = state.attached & (state.n_intact > 0)
-    n_b = state.n_intact.astype(dtype)
+    attached, n_intact = state.attached[at], state.n_intact[at]
+    has_bonds = attached & (n_intact > 0)
+    n_b = n_intact.astype(dtype)
     g_s = k_break(hi, p) * n_b  # I_s rises at most this fast
     g_abs = g_s
     if params.formation:
-        n_free = tables.contour_length / params.persistence_length - 2.0 * n_b
+        n_free = tables.contour_length[at] / params.persistence_length - 2.0 * n_b
         g_abs = g_s + k_form(lo, p) * jnp.maximum(n_free, 0.0)
     g_e = k_end(hi, p)
     tiny = jnp.finfo(dtype).tiny
@@ -997,12 +1000,12 @@ def hold_time(state: BondState, tables: BondTables, force_low, force_high, param
     def limit(room, rate, where):
         return jnp.where(where, room / jnp.maximum(rate, tiny), jnp.inf)
 
-    room_s = jnp.maximum(state.theta_now - state.integral_s, 0.0)
-    room_e = jnp.maximum(tables.theta_e - state.integral_e, 0.0)
+    room_s = jnp.maximum(state.theta_now[at] - state.integral_s[at], 0.0)
+    room_e = jnp.maximum(tables.theta_e[at] - state.integral_e[at], 0.0)
     g_any = jnp.maximum(jnp.where(has_bonds, g_abs, 0.0), g_e)
     return jnp.minimum(
-        jnp.minimum(limit(room_s, g_s, has_bonds), limit(room_e, g_e, state.attached)),
-        limit(2.0 * tol, g_any, state.attached),
+        jnp.minimum(limit(room_s, g_s, has_bonds), limit(room_e, g_e, attached)),
+        limit(2.0 * tol, g_any, attached),
     )
 
 

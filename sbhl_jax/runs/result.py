@@ -161,6 +161,8 @@ def _stats(state: QSState, dyn: DynState | None) -> dict:
                 "dynamic_held_steps": dyn.n_held,
                 "dynamic_held_segments": dyn.n_segments,
                 "dynamic_held_events": dyn.held_events,
+                # brackets renewed within held segments (blocks that left theirs)
+                "dynamic_held_renewals": dyn.n_renewals,
                 # blocks whose guide fit was made (DynamicParams.guide)
                 "dynamic_guide_fits": dyn.n_guide_fits,
                 # s between dynamic outputs at the end (output_interval, doubled each time
