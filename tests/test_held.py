@@ -135,18 +135,24 @@ def test_no_integral_can_reach_its_threshold_within_the_hold_time():
     np.testing.assert_allclose(per_slot, jnp.minimum(room, room_e), rtol=1e-12)
 
 
-@pytest.fixture(scope="module")
-def ringing():
-    """The yielding chain in the Newmark steps after a slip (steps of ~1e-12 s), and its
-    config with held segments and without."""
+def _switched(**dynamic):
+    """The yielding chain at its switch to the dynamic solver: (tables, the dynamic state,
+    the default config, the config with the `DynamicParams` fields `dynamic`)."""
     cfg = sb.ChainConfig(**YIELDING).resolved()
-    full = eqx.tree_at(lambda c: c.dynamic, cfg, dataclasses.replace(cfg.dynamic, held_rtol=None))
+    other = eqx.tree_at(lambda c: c.dynamic, cfg, dataclasses.replace(cfg.dynamic, **dynamic))
     tables, state = programs.setup(jax.random.PRNGKey(0), cfg)
     qs = Phase(
         chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
         done=lambda s: quasistatic_done(s, cfg),
     )
-    dyn = programs.start_dynamic(drive(qs, state), tables, full)
+    return tables, programs.start_dynamic(drive(qs, state), tables, cfg), cfg, other
+
+
+@pytest.fixture(scope="module")
+def ringing():
+    """The yielding chain in the Newmark steps after a slip (steps of ~1e-12 s), and its
+    config with held segments and without."""
+    tables, dyn, cfg, full = _switched(held_rtol=None)
     yield_strain = float(cfg.fibril.yield_strain)
     for _ in range(200):
         dyn = programs.dynamic_chunk(dyn, tables, full, n_trials=20)
@@ -287,14 +293,7 @@ def test_newton_started_from_the_guide_fits_takes_the_same_steps_to_the_same_cha
     takes the same steps to the same displacements (1e-13 nm apart here, over 0.76 nm of
     motion and 45 released loops), with a tenth of the iterations or fewer (32 against
     1 576: most steps need none, their start passing Newton's test)."""
-    cfg = sb.ChainConfig(**YIELDING).resolved()
-    plain = eqx.tree_at(lambda c: c.dynamic, cfg, dataclasses.replace(cfg.dynamic, guide=False))
-    tables, state = programs.setup(jax.random.PRNGKey(0), cfg)
-    qs = Phase(
-        chunk=lambda s: programs.quasistatic_chunk(s, tables, cfg, n_trials=2000),
-        done=lambda s: quasistatic_done(s, cfg),
-    )
-    dyn = programs.start_dynamic(drive(qs, state), tables, cfg)
+    tables, dyn, cfg, plain = _switched(guide=False)
     yield_strain = float(cfg.fibril.yield_strain)
     probe = dyn
     while not np.any(np.asarray(probe.history.max_strain) > yield_strain):
