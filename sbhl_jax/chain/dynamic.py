@@ -276,7 +276,8 @@ class DynState(ChainState):
     held_events: jax.Array
     # the guide fits (`_guide`): each block's polymer force as a polynomial on a bracket,
     # for its bonds as they are; each block's half-width for its next fit (nm); the blocks
-    # whose fit is out of date (their bonds changed); blocks fitted
+    # whose fit is out of date (a kink entered its bracket, or the block left it); trial
+    # steps before every block may be fitted at once again (`GUIDE_WAIT`); blocks fitted
     guide: BlockFit
     guide_halfwidth: jax.Array
     guide_stale: jax.Array
