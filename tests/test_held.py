@@ -13,10 +13,11 @@ import pytest
 from conftest import tree_allclose
 
 import sbhl_jax as sb
-from sbhl_jax.chain.equilibrium import block_polymer_force
+from sbhl_jax.chain.equilibrium import block_polymer_force, polymer_force_tangent
 from sbhl_jax.chain.held import DEGREE, block_hold, fit_blocks, fit_force, refit, update
 from sbhl_jax.chain.layout import columns
-from sbhl_jax.polymer.kinetics import hold_time, k_break, k_end, slot_params
+from sbhl_jax.chain.stepping import ENERGY_FIELDS, kinetics_trial, settled_block_force
+from sbhl_jax.polymer.kinetics import commit, hold_time, k_break, k_end, slot_params
 from sbhl_jax.polymer.wlc import wlc_force
 from sbhl_jax.runs import programs
 from sbhl_jax.runs.driver import Phase, drive, quasistatic_done
@@ -195,6 +196,26 @@ def test_held_steps_follow_the_steps_that_evaluate_every_polymer(ringing):
         assert int(b.n_segments - dyn.n_segments) == 1
         if shrink < 1.0:
             assert int(b.n_renewals - dyn.n_renewals) > 10
+        _held_rows_match(a, b, int(dyn.n_out), float(held.dynamic.held_rtol))
+
+
+def _held_rows_match(a, b, first, rtol):
+    """The rows a held segment wrote (`b`, from row `first` on) hold the full steps'
+    (`a`): its polymer forces are the fits' (within `held_rtol` of the force scale), its
+    polymers' stored energy the segment's first one plus the fits' work over every step
+    (within that times the motion; 1e-14 of the energy here)."""
+    rows = slice(first, int(a.n_out))
+    assert int(b.n_out) == int(a.n_out) > first + 4
+    np.testing.assert_array_equal(b.out.time[rows], a.out.time[rows])
+    scale = float(jnp.max(jnp.abs(a.out.spring_force[rows])))
+    np.testing.assert_allclose(
+        b.out.polymer_force[rows], a.out.polymer_force[rows], rtol=0, atol=rtol * scale
+    )
+    stored = ENERGY_FIELDS.index("stored_polymers")
+    e_a, e_b = a.out.energy[rows, stored], b.out.energy[rows, stored]
+    path = float(jnp.sum(jnp.abs(jnp.diff(a.out.block_displacement[rows], axis=0))))
+    np.testing.assert_allclose(e_b, e_a, rtol=0, atol=rtol * scale * path)
+    assert float(jnp.max(jnp.abs(e_b - e_a))) < 1e-12 * float(jnp.max(jnp.abs(e_a)))
 
 
 @pytest.mark.slow
@@ -284,6 +305,33 @@ def test_refitting_some_blocks_evaluates_theirs_alone_to_the_same_fit():
     r = refit(ref, stale, u, v, h, bonds, tables, p, tol, 4, 8, err=err)
     assert np.all(np.asarray(r.err)[::2] <= tol) and np.all(np.asarray(r.halfwidth)[::2] < 0.05)
     np.testing.assert_array_equal(r.err[1::2], err[1::2])
+
+
+def test_a_full_steps_row_takes_its_polymer_forces_from_newton_and_the_events(ringing):
+    """A full step's row takes each block's polymer force from Newton's last evaluation
+    with the step's events applied to it (`settled_block_force`, no pass over every
+    polymer): after a step long enough to break loops and end bonds in most blocks, the
+    forces are those of the committed bonds, summed over every polymer, to rounding."""
+    tables, dyn, cfg, _ = ringing
+    u1 = dyn.u + 0.5 * jnp.arange(dyn.u.shape[0])  # nm: the far blocks stretched further
+
+    @jax.jit
+    def step(bonds):
+        force = polymer_force_tangent(u1, bonds, tables, cfg.polymer)[0]
+        loading = jnp.ones(u1.shape, bool)
+        kt = kinetics_trial(bonds, tables, cfg, u1, 1.0, loading, polymer_force=force)
+        after = commit(bonds, kt.trial, tables, 1.0, jnp.asarray(True), 1.0)
+        settled = settled_block_force(force, bonds, kt.trial, u1, tables, cfg.polymer)
+        return after, settled, jnp.sum(force, axis=0)
+
+    after, settled, unsettled = step(dyn.bonds)
+    changed = jnp.sum(columns(after.n_intact != dyn.bonds.n_intact, tables), axis=0)
+    lost = jnp.sum(columns(after.attached != dyn.bonds.attached, tables), axis=0)
+    assert int(jnp.sum(changed > 0)) > 5 and int(jnp.sum(lost)) > 0
+    exact = block_polymer_force(u1, after, tables, cfg.polymer)[0]
+    np.testing.assert_allclose(settled, exact, rtol=0, atol=1e-12 * float(jnp.max(exact)))
+    # the events' own share, which the rows need
+    assert float(jnp.max(jnp.abs(unsettled - exact))) > 1e-3 * float(jnp.max(exact))
 
 
 @pytest.mark.slow

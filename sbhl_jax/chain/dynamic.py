@@ -63,9 +63,11 @@ from .held import (
     DEGREE,
     REFIT_BLOCKS,
     BlockFit,
+    block_energy,
     block_hold,
     fit_blocks,
     fit_force,
+    fit_work,
     off_bracket,
     refit,
     resize,
@@ -85,6 +87,7 @@ from .stepping import (
     fresh_tally,
     kinetics_trial,
     record_if_due,
+    settled_block_force,
     tally,
 )
 
@@ -619,11 +622,14 @@ def _kinetics(state: DynState, nm: NewmarkTrial, tables, config, dt, boundaries)
     )
 
 
-def _row(state: DynState, write, t1, u1, velocity, bonds, history, tables, config, **account):
+def _row(
+    state: DynState, write, t1, u1, velocity, bonds, history, tables, config, force, **account
+):
     """The output fields after a trial step to t1 (s), u1 [n]: the row written where
     `write`, its energy account (evaluated only then) from the step's work and
     dissipation (`account`: `energy_account`'s keywords), the buffer thinned when full,
-    and the time of the last row. Shared by the full and the held steps."""
+    and the time of the last row. Shared by the full and the held steps, which give each
+    block's polymer force at u1 (`force` [n] pN: `record`'s; None: summed here)."""
     p = config.dynamic
 
     def energy():
@@ -632,7 +638,7 @@ def _row(state: DynState, write, t1, u1, velocity, bonds, history, tables, confi
         )
 
     recorded = record_if_due(
-        state, write, energy, t1, u1, bonds, history, tables, config, MODE_DYNAMIC
+        state, write, energy, t1, u1, bonds, history, tables, config, MODE_DYNAMIC, force=force
     )
     return {
         **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
@@ -697,6 +703,12 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     t_next = state.t_out + state.dt_out
     ended = (t1 >= t_end) | (n_att == 0)
     write = ok & ((t1 >= t_next * (1 - 1e-15)) | ended)
+    # the row's polymer forces: Newton's last evaluation, at u1, with the events applied
+    force = None
+    if nm.polymer_force is not None:
+        force = settled_block_force(
+            nm.polymer_force, state.bonds, trial, u1, tables, config.polymer
+        )
     row = _row(
         state,
         write,
@@ -707,6 +719,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         acc.history,
         tables,
         config,
+        force,
         external_work=acc.external_work,
         dissipated_polymers=acc.dissipated_polymers,
         dissipated_relaxation=relax["dissipated_relaxation"],
@@ -872,11 +885,12 @@ def _fit_held(state: DynState, tables, config):
     return again.fit, jnp.all(again.err <= tol), halfwidth, again.ends.reshape(2, -1)
 
 
-def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config):
+def _held_step(state: DynState, fit: BlockFit, energy, t_stop, att_block, tables, config):
     """One Newmark trial step with the bonds held: `step` with the blocks' polymer forces
     from `fit` and no kinetics (the segment's catch-up does them), ending at `t_stop` at
-    the latest. (the state; whether the step stayed on the fit's brackets: one that left
-    them is dropped, uncounted; the blocks it took off them [n])."""
+    the latest; `energy` [n] (pN·nm) is each block's polymers' stored energy at
+    `state.u`. (the state; whether the step stayed on the fit's brackets: one that left
+    them is dropped, uncounted; the blocks it took off them [n]; `energy` after it.)"""
     p, fib = config.dynamic, config.fibril
     t1 = jax.lax.stop_gradient(jnp.minimum(jnp.minimum(state.t + state.dt, state.t_end), t_stop))
     dt = t1 - state.t
@@ -893,7 +907,11 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
     ok = converged & finite & (~coarse_motion | at_floor) & on
 
     history = update_history(strains(u1, fib), state.history, fib)
-    f0 = fit_force(fit, u1)[0][0]  # the edge block's polymers, held
+    force = fit_force(fit, u1)[0]
+    f0 = force[0]  # the edge block's polymers, held
+    # the bonds held, the polymers' stored energy changes by the fit's work alone (within
+    # `held_rtol` of the force scale times the motion): a row costs no pass over them
+    energy1 = energy + fit_work(fit, state.u, u1)
 
     def reaction(h):  # R = s_0 + F_p,0
         return spring_forces(u1[:2], jax.tree.map(lambda a: a[:1], h), fib)[0] + f0
@@ -902,7 +920,8 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
         u1[0] - state.u[0]
     )
     t_break, t_end = _phase_end(state, ok, history, att_block, t1, p)
-    # a row reads no rate integral: the held bonds give it exactly, as the run would
+    # a row reads no rate integral: the held bonds give its counts and crack exactly, the
+    # fit its forces and energy
     write = ok & ((t1 >= (state.t_out + state.dt_out) * (1 - 1e-15)) | (t1 >= t_end))
     row = _row(
         state,
@@ -914,9 +933,11 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
         history,
         tables,
         config,
+        force,
         external_work=work,
         dissipated_polymers=state.dissipated_polymers,
         dissipated_relaxation=state.dissipated_relaxation,
+        stored_polymers=jnp.sum(energy1),
     )
     new = accept(
         state,
@@ -954,6 +975,7 @@ def _held_step(state: DynState, fit: BlockFit, t_stop, att_block, tables, config
         ),
         on,
         off,
+        jnp.where(ok, energy1, energy),
     )
 
 
@@ -992,7 +1014,8 @@ class _Brackets(eqx.Module):
     """A held segment's fits and what bounds its length: the fit, each block's half-width
     for a new bracket (nm), the range each block's brackets have covered since the
     segment began [n] (nm) with its polymers' forces at the range's ends [2, w, n] (pN),
-    and each block's hold over that range from the segment's start [n] (s)."""
+    each block's hold over that range from the segment's start [n] (s), and each block's
+    polymers' stored energy at the segment's last state [n] (pN·nm)."""
 
     fit: BlockFit
     halfwidth: jax.Array
@@ -1000,6 +1023,7 @@ class _Brackets(eqx.Module):
     hi: jax.Array
     ends: jax.Array
     hold: jax.Array
+    energy: jax.Array
 
 
 def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
@@ -1043,6 +1067,7 @@ def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
         jnp.maximum(seg.hi, r.fit.hi),
         ends,
         seg.hold.at[idx].set(hold),
+        seg.energy,
     )
     return seg, jnp.all(r.err <= tol) & ~jnp.any(r.stale)
 
@@ -1059,7 +1084,8 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
     hold = block_hold(ends, state.bonds, tables, config.polymer, tol)
-    seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold)
+    energy = block_energy(state.u, state.bonds, tables, config.polymer)
+    seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold, energy)
     att = attached_per_block(state.bonds, tables)
     none = jnp.zeros(state.u.shape, bool)
 
@@ -1071,11 +1097,12 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
 
     def held_steps(c):
         s, _, _, seg = c
-        return (*_held_step(s, seg.fit, t_stop(seg), att, tables, config), seg)
+        s, on, off, energy = _held_step(s, seg.fit, seg.energy, t_stop(seg), att, tables, config)
+        return s, on, off, eqx.tree_at(lambda b: b.energy, seg, energy)
 
     def brackets(c):
         s0, seg, _, k = c
-        s, on, off, _ = jax.lax.while_loop(
+        s, on, off, seg = jax.lax.while_loop(
             lambda c: c[1] & going(c[0], c[3]), held_steps, (s0, True, none, seg)
         )
         # renewed where the steps since the last renewal went somewhere

@@ -221,14 +221,20 @@ def energy_account(
     kinetic=0.0,
     dissipated_relaxation=0.0,
     width=None,
+    stored_polymers=None,
 ):
+    """The energy account (`Energy`, pN·nm) at u [n]; `stored_polymers`, if given, is
+    the polymers' stored energy already known to the caller (a held segment's), else it
+    is summed over every polymer here."""
     fib = config.fibril
     volume = fib.area * fib.block_length
     eps = strains(u, fib)
+    if stored_polymers is None:
+        stored_polymers = block_polymer_energy(u, bonds, tables, config.polymer, width)
     return Energy(
         external_work=external_work,
         stored_springs=volume * jnp.sum(stored_energy(eps, history, fib)),
-        stored_polymers=block_polymer_energy(u, bonds, tables, config.polymer, width),
+        stored_polymers=stored_polymers,
         kinetic=jnp.asarray(kinetic, u.dtype),
         dissipated_polymers=dissipated_polymers,
         dissipated_fibril=volume * jnp.sum(dissipated_energy(history, fib)),

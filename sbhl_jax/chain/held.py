@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..polymer.kinetics import BondState, BondTables, hold_time
-from ..polymer.wlc import wlc_force
+from ..polymer.wlc import wlc_energy, wlc_force
 from .layout import columns
 
 #: the bracket leans this fraction of its half-width the way the block moves
@@ -73,6 +73,28 @@ def fit_force(fit: BlockFit, u):
         df = df * t + f
         f = f * t + a
     return f, df / half
+
+
+def fit_work(fit: BlockFit, u0, u1):
+    """[n] pN·nm: the work ∫ F_p,i du from u0 to u1 [n] (both on the brackets) of the
+    fit: the change of each block's polymers' stored energy, the bonds held."""
+    half = 0.5 * (fit.hi - fit.lo)
+    mid = 0.5 * (fit.lo + fit.hi)
+
+    def antiderivative(t):  # Σ a_k t^(k+1)/(k+1), Horner
+        a = fit.coef[DEGREE] / (DEGREE + 1)
+        for k in range(DEGREE - 1, -1, -1):
+            a = a * t + fit.coef[k] / (k + 1)
+        return a * t
+
+    return half * (antiderivative((u1 - mid) / half) - antiderivative((u0 - mid) / half))
+
+
+def block_energy(u, bonds: BondState, tables: BondTables, params):
+    """[n] pN·nm: each block's polymers' stored energy at displacements u [n]."""
+    la = columns(bonds.available_length, tables)
+    att = columns(bonds.attached, tables)
+    return jnp.sum(jnp.where(att, wlc_energy(u[None, :], la, params), 0.0), axis=0)
 
 
 def off_bracket(fit: BlockFit, u):

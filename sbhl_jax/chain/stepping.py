@@ -22,6 +22,7 @@ from equinox import AbstractVar
 from ..outcome import RESULTS, step_result
 from ..polymer.kinetics import BondState, BondTables, after_reads, commit, trial_step
 from ..polymer.step_control import EventVerdicts, judge
+from ..polymer.wlc import wlc_force
 from .config import ChainConfig
 from .equilibrium import block_polymer_force, reaction_force, spring_forces, strains
 from .fibril import SpringHistory, update_history
@@ -72,11 +73,15 @@ def empty_outputs(rows: int, n_blocks: int, dtype) -> Outputs:
     )
 
 
-def record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, width=None):
+def record(
+    out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, width=None, force=None
+):
     """`out` with row i holding the chain at time t (s): displacements u [n] (nm), the
-    bonds, the spring history and the energy account `energy` (equilibrium.Energy)."""
+    bonds, the spring history and the energy account `energy` (equilibrium.Energy);
+    `force`, if given, is every block's polymer force F_p,i [n] (pN) at u already known
+    to the caller, else it is summed over every polymer here."""
     fib = config.fibril
-    f, _ = block_polymer_force(u, bonds, tables, config.polymer, width)
+    f = block_polymer_force(u, bonds, tables, config.polymer, width)[0] if force is None else force
     e = jnp.stack([getattr(energy, k) for k in ENERGY_FIELDS])
 
     def put(buf, v):
@@ -96,6 +101,23 @@ def record(out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, 
         energy=put(out.energy, e),
         mode=put(out.mode, jnp.asarray(mode, jnp.int32)),
     )
+
+
+def settled_block_force(polymer_force, before: BondState, trial, u, tables: BondTables, params):
+    """F_p,i [n] (pN) at u [n] after a trial step's events, without a pass over every
+    polymer: the block sums of `polymer_force` [w, n] (each polymer's force at u with the
+    bonds `before` the step: Newton's last evaluation) and each event slot's change of
+    force there (its available length and attachment after the events, `trial`'s
+    `event_values`; every other slot is as it was)."""
+    n = tables.shape[1]
+    slot = jnp.minimum(trial.slots, tables.n_slots - 1)  # n_slots: no event slot
+    block = slot % n  # slot j·n + b is a polymer of block b
+    x = u[block]
+    ev = trial.event_values
+    was = jnp.where(before.attached[slot], wlc_force(x, before.available_length[slot], params), 0)
+    now = jnp.where(ev.attached, wlc_force(x, ev.available_length, params), 0.0)
+    change = jnp.where(trial.slots < tables.n_slots, now - was, 0.0)
+    return jnp.sum(polymer_force, axis=0) + jnp.zeros((n,), change.dtype).at[block].add(change)
 
 
 class ChainState(eqx.Module):
@@ -274,12 +296,16 @@ def record_if_due(
     config: ChainConfig,
     mode: int,
     width=None,
+    force=None,
 ) -> dict:
     """`out` with row `n_out` recorded where `write`, and `n_out` counted on; `energy()`
-    gives the energy account, evaluated only where a row is written (`lax.cond`)."""
+    gives the energy account, evaluated only where a row is written (`lax.cond`);
+    `force`: `record`'s."""
 
     def write_row(o):
-        return record(o, state.n_out, t1, u1, bonds, history, tables, config, energy(), mode, width)
+        return record(
+            o, state.n_out, t1, u1, bonds, history, tables, config, energy(), mode, width, force
+        )
 
     return {
         "out": jax.lax.cond(write, write_row, lambda o: o, state.out),
