@@ -57,6 +57,7 @@ from ..outcome import RESULTS
 from ..params import DynamicParams
 from ..polymer.kinetics import BondState, BondTables, after_reads, commit
 from ..polymer.step_control import predictive_dt
+from ..polymer.wlc import wlc_force
 from .equilibrium import assemble, energy_account, evaluate, reaction_force, spring_forces, strains
 from .fibril import SpringHistory, law_jumps, spring_tangent, update_history
 from .held import (
@@ -73,7 +74,7 @@ from .held import (
     resize,
     update,
 )
-from .layout import attached_per_block
+from .layout import attached_per_block, columns
 from .quasistatic import QSState, dt_cap, relaxation, released_energy
 from .stepping import (
     MODE_DYNAMIC,
@@ -1052,20 +1053,31 @@ def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
         FIT_TRIES,
         FIT_TRIES,
         err=jnp.zeros((n,), state.u.dtype),
-        ends=seg.ends,
     )
-    lower, higher = r.fit.lo < seg.lo, r.fit.hi > seg.hi  # the range grows only at a refit
+    # the renewed blocks' polymers' forces at their new brackets' ends, as `refit` made
+    # them (their columns alone: a select over every block's [2, w, n] cost 0.4 ms)
+    lo, hi = r.fit.lo[idx], r.fit.hi[idx]
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    x = mid + half * jnp.asarray([-1.0, 1.0], lo.dtype)[:, None]  # [2, k]
+    la, att = (
+        columns(a, tables)[:, idx] for a in (state.bonds.available_length, state.bonds.attached)
+    )
+    new = jnp.where(att, wlc_force(x[:, None, :], la[None], config.polymer), 0.0)  # [2, w, k]
+    lower, higher = lo < seg.lo[idx], hi > seg.hi[idx]  # the range grows only at a refit
     ends = jnp.stack(
-        [jnp.where(lower, r.ends[0], seg.ends[0]), jnp.where(higher, r.ends[1], seg.ends[1])]
+        [
+            jnp.where(lower, new[0], seg.ends[0][:, idx]),
+            jnp.where(higher, new[1], seg.ends[1][:, idx]),
+        ]
     )
     tol_i = config.solver.integration_tol
-    hold = block_hold(ends[:, :, idx], state.bonds, tables, config.polymer, tol_i, blocks=idx)
+    hold = block_hold(ends, state.bonds, tables, config.polymer, tol_i, blocks=idx)
     seg = _Brackets(
         r.fit,
         r.halfwidth,
         jnp.minimum(seg.lo, r.fit.lo),
         jnp.maximum(seg.hi, r.fit.hi),
-        ends,
+        seg.ends.at[:, :, idx].set(ends),
         seg.hold.at[idx].set(hold),
         seg.energy,
     )
