@@ -57,15 +57,22 @@ from ..outcome import RESULTS
 from ..params import DynamicParams
 from ..polymer.kinetics import BondState, BondTables, after_reads, commit
 from ..polymer.step_control import predictive_dt
-from ..polymer.wlc import wlc_force
-from .equilibrium import assemble, energy_account, evaluate, reaction_force, spring_forces, strains
+from .equilibrium import (
+    assemble,
+    block_polymer_energy,
+    energy_account,
+    evaluate,
+    reaction_force,
+    spring_forces,
+    strains,
+)
 from .fibril import SpringHistory, law_jumps, spring_tangent, update_history
 from .held import (
     DEGREE,
     REFIT_BLOCKS,
     BlockFit,
-    block_energy,
     block_hold,
+    end_forces,
     fit_blocks,
     fit_force,
     fit_work,
@@ -74,7 +81,7 @@ from .held import (
     resize,
     update,
 )
-from .layout import attached_per_block, columns
+from .layout import attached_per_block
 from .quasistatic import QSState, dt_cap, relaxation, released_energy
 from .stepping import (
     MODE_DYNAMIC,
@@ -630,7 +637,8 @@ def _row(
     `write`, its energy account (evaluated only then) from the step's work and
     dissipation (`account`: `energy_account`'s keywords), the buffer thinned when full,
     and the time of the last row. Shared by the full and the held steps, which give each
-    block's polymer force at u1 (`force` [n] pN: `record`'s; None: summed here)."""
+    block's polymer force at u1 (`force() -> [n]` pN, evaluated only then; None: summed
+    over every polymer)."""
     p = config.dynamic
 
     def energy():
@@ -707,9 +715,12 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
     # the row's polymer forces: Newton's last evaluation, at u1, with the events applied
     force = None
     if nm.polymer_force is not None:
-        force = settled_block_force(
-            nm.polymer_force, state.bonds, trial, u1, tables, config.polymer
-        )
+
+        def force():
+            return settled_block_force(
+                nm.polymer_force, state.bonds, trial, u1, tables, config.polymer
+            )
+
     row = _row(
         state,
         write,
@@ -934,7 +945,7 @@ def _held_step(state: DynState, fit: BlockFit, energy, t_stop, att_block, tables
         history,
         tables,
         config,
-        force,
+        lambda: force,
         external_work=work,
         dissipated_polymers=state.dissipated_polymers,
         dissipated_relaxation=state.dissipated_relaxation,
@@ -1054,16 +1065,10 @@ def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
         FIT_TRIES,
         err=jnp.zeros((n,), state.u.dtype),
     )
-    # the renewed blocks' polymers' forces at their new brackets' ends, as `refit` made
-    # them (their columns alone: a select over every block's [2, w, n] cost 0.4 ms)
-    lo, hi = r.fit.lo[idx], r.fit.hi[idx]
-    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    x = mid + half * jnp.asarray([-1.0, 1.0], lo.dtype)[:, None]  # [2, k]
-    la, att = (
-        columns(a, tables)[:, idx] for a in (state.bonds.available_length, state.bonds.attached)
-    )
-    new = jnp.where(att, wlc_force(x[:, None, :], la[None], config.polymer), 0.0)  # [2, w, k]
-    lower, higher = lo < seg.lo[idx], hi > seg.hi[idx]  # the range grows only at a refit
+    # the renewed blocks' polymers' forces at their new brackets' ends, their columns
+    # alone (a select over every block's [2, w, n] cost a quarter of a renewal)
+    new = end_forces(r.fit, idx, state.bonds, tables, config.polymer)
+    lower, higher = r.fit.lo[idx] < seg.lo[idx], r.fit.hi[idx] > seg.hi[idx]  # at a refit
     ends = jnp.stack(
         [
             jnp.where(lower, new[0], seg.ends[0][:, idx]),
@@ -1096,7 +1101,7 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
     hold = block_hold(ends, state.bonds, tables, config.polymer, tol)
-    energy = block_energy(state.u, state.bonds, tables, config.polymer)
+    energy = block_polymer_energy(state.u, state.bonds, tables, config.polymer, axis=0)
     seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold, energy)
     att = attached_per_block(state.bonds, tables)
     none = jnp.zeros(state.u.shape, bool)

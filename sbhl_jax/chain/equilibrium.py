@@ -47,10 +47,12 @@ def block_polymer_force(u, bonds: BondState, tables: BondTables, params, width=N
     return jnp.sum(f, axis=0), jnp.sum(k, axis=0)
 
 
-def block_polymer_energy(u, bonds: BondState, tables: BondTables, params, width=None):
+def block_polymer_energy(u, bonds: BondState, tables: BondTables, params, width=None, axis=None):
+    """The polymers' stored energy (pN·nm) at displacements u [n]: in all (`axis` None) or
+    each block's [n] (`axis` 0)."""
     la = columns(bonds.available_length, tables, width)
     att = columns(bonds.attached, tables, width)
-    return jnp.sum(jnp.where(att, wlc_energy(u[None, :], la, params), 0.0))
+    return jnp.sum(jnp.where(att, wlc_energy(u[None, :], la, params), 0.0), axis=axis)
 
 
 def strains(u, fibril: FibrilParams):

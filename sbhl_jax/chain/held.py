@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..polymer.kinetics import BondState, BondTables, hold_time
-from ..polymer.wlc import wlc_energy, wlc_force
+from ..polymer.wlc import wlc_force
 from .layout import columns
 
 #: the bracket leans this fraction of its half-width the way the block moves
@@ -90,11 +90,15 @@ def fit_work(fit: BlockFit, u0, u1):
     return half * (antiderivative((u1 - mid) / half) - antiderivative((u0 - mid) / half))
 
 
-def block_energy(u, bonds: BondState, tables: BondTables, params):
-    """[n] pN·nm: each block's polymers' stored energy at displacements u [n]."""
-    la = columns(bonds.available_length, tables)
-    att = columns(bonds.attached, tables)
-    return jnp.sum(jnp.where(att, wlc_energy(u[None, :], la, params), 0.0), axis=0)
+def end_forces(fit: BlockFit, blocks, bonds: BondState, tables: BondTables, params):
+    """[2, w, K] pN: the forces of the polymers of `blocks` [K] at their brackets' lower
+    and upper ends, evaluated as `fit_blocks` evaluates them (the same points)."""
+    lo, hi = fit.lo[blocks], fit.hi[blocks]
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    x = mid + half * jnp.asarray([-1.0, 1.0], lo.dtype)[:, None]  # [2, K], as in _fit_columns
+    la = columns(bonds.available_length, tables)[:, blocks]
+    att = columns(bonds.attached, tables)[:, blocks]
+    return jnp.where(att, wlc_force(x[:, None, :], la[None], params), 0.0)
 
 
 def off_bracket(fit: BlockFit, u):

@@ -299,12 +299,13 @@ def record_if_due(
     force=None,
 ) -> dict:
     """`out` with row `n_out` recorded where `write`, and `n_out` counted on; `energy()`
-    gives the energy account, evaluated only where a row is written (`lax.cond`);
-    `force`: `record`'s."""
+    gives the energy account, evaluated only where a row is written (`lax.cond`), and
+    `force()`, if given, `record`'s `force`, likewise."""
 
     def write_row(o):
+        f = None if force is None else force()
         return record(
-            o, state.n_out, t1, u1, bonds, history, tables, config, energy(), mode, width, force
+            o, state.n_out, t1, u1, bonds, history, tables, config, energy(), mode, width, f
         )
 
     return {
