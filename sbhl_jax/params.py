@@ -10,6 +10,7 @@ over, differentiated and saved. Fields that change array shapes or code paths
 from __future__ import annotations
 
 import equinox as eqx
+import numpy as np
 
 from ._validation import (
     check_choice,
@@ -353,8 +354,8 @@ class DynamicParams(eqx.Module):
         settle_time: Simulated time after the first spring failure, s.
         max_duration: Longest dynamic phase, s; None: no limit but the loading's
             duration.
-        follow_runaway: Static: switch at a crack runaway and follow it dynamically.
-        stop_at_detachment: Static: end at the first block lost.
+        follow_runaway: Switch at a crack runaway and follow it dynamically.
+        stop_at_detachment: End at the first block lost.
         relax_transits: Transit times L_f/sqrt(E/ρ) of dynamic motion after a jump of
             a yielded spring's law before the chain is followed by equilibrium steps;
             None: never.
@@ -384,7 +385,7 @@ class DynamicParams(eqx.Module):
             [0, 1), a count is negative, `output_rows` < 4, `runaway_window` < 1, or
             `dt_min` exceeds `dt_max`.
         TypeError: a numeric field is not a number, a count not an integer, or
-            `follow_runaway` or `guide` not a bool.
+            `follow_runaway`, `stop_at_detachment` or `guide` not a bool.
     """
 
     mode: str = eqx.field(default="auto", static=True)
@@ -412,8 +413,8 @@ class DynamicParams(eqx.Module):
     # s, longest dynamic phase; None: no limit but the loading's duration, so that every
     # case of the paper runs to its end (the fibril breaks, or the interface detaches)
     max_duration: float | None = None
-    follow_runaway: bool = eqx.field(default=False, static=True)
-    stop_at_detachment: bool = eqx.field(default=False, static=True)  # end at the first block lost
+    follow_runaway: bool = False
+    stop_at_detachment: bool = False  # end at the first block lost
     # transit times of dynamic motion after a yielded spring's slip before equilibrium
     # steps take over (None: never); a run file written without it reads the default
     relax_transits: float | None = eqx.field(default=2.0, metadata={"omit_at_default": True})
@@ -493,10 +494,11 @@ class DynamicParams(eqx.Module):
             )
         if not isinstance(self.guide, bool):
             raise TypeError(f"DynamicParams.guide must be True or False, got {show(self.guide)}")
-        if not isinstance(self.follow_runaway, bool):
-            raise TypeError(
-                f"DynamicParams.follow_runaway must be True or False, got {show(self.follow_runaway)}"
-            )
+        # traced switches, not static ones: runs that differ in them share their programs
+        for name in ("follow_runaway", "stop_at_detachment"):
+            flag = getattr(self, name)  # a bool, or a batch's bool array
+            if is_concrete(flag) and getattr(flag, "dtype", type(flag)) not in (bool, np.bool_):
+                raise TypeError(f"DynamicParams.{name} must be True or False, got {show(flag)}")
         if is_concrete(self.dt_min) and is_concrete(self.dt_max):
             if float(self.dt_min) > float(self.dt_max):
                 raise ValueError(

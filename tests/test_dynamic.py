@@ -12,6 +12,7 @@ import pytest
 import sbhl_jax as sb
 from sbhl_jax.chain.dynamic import kinetic_energy, newmark_step
 from sbhl_jax.params import DynamicParams
+from sbhl_jax.runs import programs
 from sbhl_jax.study import metrics
 
 SCHEMES = ("newton", "predictor_corrector")
@@ -117,7 +118,9 @@ def test_dynamic_run_energy_balance_with_events():
     err = float(res.energy["balance_error"][k - 1])
     assert w > 0 and abs(err) <= 1e-3 * w, (err, w)
     assert float(res.energy["dissipated_polymers"][k - 1]) > 0.5 * w
-    # the same run told to stop at the first block lost ends exactly there
+    # the same run told to stop at the first block lost ends exactly there, on the same
+    # programs (the switch is traced, not static)
+    compiled = programs.dynamic_chunk.n_compiled()
     stop = sb.simulate(
         eqx.tree_at(
             lambda c: c.dynamic, cfg, DynamicParams(**{**_dyn_kw(cfg), "stop_at_detachment": True})
@@ -129,6 +132,7 @@ def test_dynamic_run_energy_balance_with_events():
     assert float(stop.time[ks - 1]) == pytest.approx(first, rel=1e-12)
     assert int(np.sum(np.isfinite(np.asarray(stop.block_detach_time)))) >= 1
     assert int(stop.n_attached[ks - 1]) > 0
+    assert programs.dynamic_chunk.n_compiled() == compiled
 
 
 def _dyn_kw(cfg):

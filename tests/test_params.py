@@ -181,6 +181,16 @@ def test_entry_points_need_float64():
             "DynamicParams.guide must be True or False, got 1",
         ),
         (
+            lambda: sb.DynamicParams(stop_at_detachment="yes"),
+            TypeError,
+            "DynamicParams.stop_at_detachment must be True or False, got 'yes'",
+        ),
+        (
+            lambda: sb.DynamicParams(follow_runaway=np.float64(1.0)),
+            TypeError,
+            "DynamicParams.follow_runaway must be True or False, got 1.0",
+        ),
+        (
             lambda: sb.PolymerParams(kT=np.float64(-1.0)),
             ValueError,
             "PolymerParams.kT must be finite and > 0, got -1.0",

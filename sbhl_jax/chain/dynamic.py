@@ -600,10 +600,9 @@ def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicPara
     )
     t_break = jnp.where(broke_now, t1, state.t_break)
     t_end = jnp.where(broke_now, jnp.minimum(state.t_end, t1 + p.settle_time), state.t_end)
-    if p.stop_at_detachment:
-        # the interface has started to fail: the failure mode is decided (failure maps)
-        detached_now = accepted & jnp.any((att_block == 0) & jnp.isnan(state.block_detach_time))
-        t_end = jnp.where(detached_now, jnp.minimum(t_end, t1), t_end)
+    # the interface has started to fail: the failure mode is decided (failure maps)
+    detached_now = accepted & jnp.any((att_block == 0) & jnp.isnan(state.block_detach_time))
+    t_end = jnp.where(p.stop_at_detachment & detached_now, jnp.minimum(t_end, t1), t_end)
     return t_break, t_end
 
 
