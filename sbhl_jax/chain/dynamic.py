@@ -1067,13 +1067,8 @@ def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
     # the renewed blocks' polymers' forces at their new brackets' ends, their columns
     # alone (a select over every block's [2, w, n] cost a quarter of a renewal)
     new = end_forces(r.fit, idx, state.bonds, tables, config.polymer)
-    lower, higher = r.fit.lo[idx] < seg.lo[idx], r.fit.hi[idx] > seg.hi[idx]  # at a refit
-    ends = jnp.stack(
-        [
-            jnp.where(lower, new[0], seg.ends[0][:, idx]),
-            jnp.where(higher, new[1], seg.ends[1][:, idx]),
-        ]
-    )
+    grown = jnp.stack([r.fit.lo[idx] < seg.lo[idx], r.fit.hi[idx] > seg.hi[idx]])  # at a refit
+    ends = jnp.where(grown[:, None, :], new, seg.ends[:, :, idx])  # [2, w, K]
     tol_i = config.solver.integration_tol
     hold = block_hold(ends, state.bonds, tables, config.polymer, tol_i, blocks=idx)
     seg = _Brackets(
