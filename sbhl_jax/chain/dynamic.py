@@ -630,14 +630,25 @@ def _kinetics(state: DynState, nm: NewmarkTrial, tables, config, dt, boundaries)
 
 
 def _row(
-    state: DynState, write, t1, u1, velocity, bonds, history, tables, config, force, **account
+    state: DynState,
+    write,
+    t1,
+    u1,
+    velocity,
+    bonds,
+    history,
+    tables,
+    config,
+    force,
+    attached,
+    **account,
 ):
     """The output fields after a trial step to t1 (s), u1 [n]: the row written where
     `write`, its energy account (evaluated only then) from the step's work and
     dissipation (`account`: `energy_account`'s keywords), the buffer thinned when full,
     and the time of the last row. Shared by the full and the held steps, which give each
     block's polymer force at u1 (`force() -> [n]` pN, evaluated only then; None: summed
-    over every polymer)."""
+    over every polymer) and its attached polymers (`attached` [n], `bonds`')."""
     p = config.dynamic
 
     def energy():
@@ -646,7 +657,18 @@ def _row(
         )
 
     recorded = record_if_due(
-        state, write, energy, t1, u1, bonds, history, tables, config, MODE_DYNAMIC, force=force
+        state,
+        write,
+        energy,
+        t1,
+        u1,
+        bonds,
+        history,
+        tables,
+        config,
+        MODE_DYNAMIC,
+        force=force,
+        attached=attached,
     )
     return {
         **_thin_when_full(recorded["out"], recorded["n_out"], state.dt_out, p.output_rows),
@@ -731,6 +753,7 @@ def step(state: DynState, tables: BondTables, config, boundaries=False) -> DynSt
         tables,
         config,
         force,
+        acc.attached_per_block,
         external_work=acc.external_work,
         dissipated_polymers=acc.dissipated_polymers,
         dissipated_relaxation=relax["dissipated_relaxation"],
@@ -785,14 +808,20 @@ def _relaxation(state: DynState, nm: NewmarkTrial, trial, tables, config, accept
             "dissipated_relaxation": state.dissipated_relaxation,
             "in_equilibrium": jnp.asarray(False),
         }
-    jacobian = tuple(-t for t in nm.tangent)  # J, the tangent of the step's equilibrium
-    ringing, _ = released_energy(fib.block_mass * state.acceleration[1:], jacobian)
-    entry = kinetic_energy(state.velocity, config) + ringing
-    settling, _ = relaxation(trial, tables, jacobian, fib.n_blocks)
-    booked = jnp.where(state.in_equilibrium, 0.0, entry) + settling
+
+    def booked():
+        jacobian = tuple(-t for t in nm.tangent)  # J, the tangent of the step's equilibrium
+        ringing, _ = released_energy(fib.block_mass * state.acceleration[1:], jacobian)
+        entry = kinetic_energy(state.velocity, config) + ringing
+        settling, _ = relaxation(trial, tables, jacobian, fib.n_blocks)
+        return jnp.where(state.in_equilibrium, 0.0, entry) + settling
+
     step_relaxed = accepted & state.relaxed
+    # evaluated at the equilibrium steps alone (two tridiagonal solves and the event
+    # slots' sums: a few percent of a Newmark step otherwise)
+    gained = jax.lax.cond(step_relaxed, booked, lambda: jnp.zeros_like(state.dissipated_relaxation))
     return {
-        "dissipated_relaxation": state.dissipated_relaxation + jnp.where(step_relaxed, booked, 0.0),
+        "dissipated_relaxation": state.dissipated_relaxation + gained,
         "in_equilibrium": jnp.where(accepted, state.relaxed, state.in_equilibrium),
     }
 
@@ -945,6 +974,7 @@ def _held_step(state: DynState, fit: BlockFit, energy, t_stop, att_block, tables
         tables,
         config,
         lambda: force,
+        att_block,  # the bonds held
         external_work=work,
         dissipated_polymers=state.dissipated_polymers,
         dissipated_relaxation=state.dissipated_relaxation,

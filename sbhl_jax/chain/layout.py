@@ -93,11 +93,16 @@ def per_slot(per_block, tables: BondTables, width: int | None = None):
 
 
 def attached_per_block(bonds: BondState, tables: BondTables, width=None):
+    """[n] int32: the attached polymers of each block (of the first `width` columns)."""
     return jnp.sum(columns(bonds.attached, tables, width), axis=0, dtype=jnp.int32)
 
 
 def crack_length(bonds: BondState, tables: BondTables, fibril: FibrilParams, width=None):
     """a·(j+1) for the farthest block j with blocks 0..j all detached; 0 if block 0 holds (SPEC 5)."""
-    detached = attached_per_block(bonds, tables, width) == 0
-    leading = jnp.cumprod(detached.astype(jnp.int32))
+    return crack_from_attached(attached_per_block(bonds, tables, width), fibril)
+
+
+def crack_from_attached(att_block, fibril: FibrilParams):
+    """`crack_length` from each block's attached polymers `att_block` [n]."""
+    leading = jnp.cumprod((att_block == 0).astype(jnp.int32))
     return fibril.block_length * jnp.sum(leading)

@@ -480,6 +480,7 @@ def step(
             config,
             MODE_QUASISTATIC,
             width,
+            attached=acc.attached_per_block,
         ),
         **conclude(
             state,

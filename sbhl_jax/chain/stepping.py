@@ -26,7 +26,7 @@ from ..polymer.wlc import wlc_force
 from .config import ChainConfig
 from .equilibrium import block_polymer_force, reaction_force, spring_forces, strains
 from .fibril import SpringHistory, update_history
-from .layout import active_slots, attached_per_block, crack_length, per_slot
+from .layout import active_slots, attached_per_block, crack_from_attached, per_slot
 
 MODE_QUASISTATIC = 0
 MODE_DYNAMIC = 1
@@ -74,14 +74,29 @@ def empty_outputs(rows: int, n_blocks: int, dtype) -> Outputs:
 
 
 def record(
-    out: Outputs, i, t, u, bonds, history, tables, config, energy, mode, width=None, force=None
+    out: Outputs,
+    i,
+    t,
+    u,
+    bonds,
+    history,
+    tables,
+    config,
+    energy,
+    mode,
+    width=None,
+    force=None,
+    attached=None,
 ):
     """`out` with row i holding the chain at time t (s): displacements u [n] (nm), the
     bonds, the spring history and the energy account `energy` (equilibrium.Energy);
     `force`, if given, is every block's polymer force F_p,i [n] (pN) at u already known
-    to the caller, else it is summed over every polymer here."""
+    to the caller, else it is summed over every polymer here; `attached`, if given, each
+    block's attached polymers [n] (the step's account has them), else counted here."""
     fib = config.fibril
     f = block_polymer_force(u, bonds, tables, config.polymer, width)[0] if force is None else force
+    if attached is None:
+        attached = attached_per_block(bonds, tables, width)
     e = jnp.stack([getattr(energy, k) for k in ENERGY_FIELDS])
 
     def put(buf, v):
@@ -90,11 +105,9 @@ def record(
     return Outputs(
         time=put(out.time, t),
         edge_displacement=put(out.edge_displacement, u[0]),
-        crack_length=put(out.crack_length, crack_length(bonds, tables, fib, width)),
+        crack_length=put(out.crack_length, crack_from_attached(attached, fib)),
         interface_force=put(out.interface_force, jnp.sum(f)),
-        n_attached=put(
-            out.n_attached, jnp.sum(attached_per_block(bonds, tables, width), dtype=jnp.int32)
-        ),
+        n_attached=put(out.n_attached, jnp.sum(attached, dtype=jnp.int32)),
         block_displacement=put(out.block_displacement, u),
         spring_force=put(out.spring_force, spring_forces(u, history, fib)),
         polymer_force=put(out.polymer_force, f),
@@ -297,15 +310,28 @@ def record_if_due(
     mode: int,
     width=None,
     force=None,
+    attached=None,
 ) -> dict:
     """`out` with row `n_out` recorded where `write`, and `n_out` counted on; `energy()`
     gives the energy account, evaluated only where a row is written (`lax.cond`), and
-    `force()`, if given, `record`'s `force`, likewise."""
+    `force()`, if given, `record`'s `force`, likewise; `attached`: `record`'s."""
 
     def write_row(o):
         f = None if force is None else force()
         return record(
-            o, state.n_out, t1, u1, bonds, history, tables, config, energy(), mode, width, f
+            o,
+            state.n_out,
+            t1,
+            u1,
+            bonds,
+            history,
+            tables,
+            config,
+            energy(),
+            mode,
+            width,
+            f,
+            attached,
         )
 
     return {
