@@ -97,12 +97,13 @@ def attached_per_block(bonds: BondState, tables: BondTables, width=None):
     return jnp.sum(columns(bonds.attached, tables, width), axis=0, dtype=jnp.int32)
 
 
-def crack_length(bonds: BondState, tables: BondTables, fibril: FibrilParams, width=None):
-    """a·(j+1) for the farthest block j with blocks 0..j all detached; 0 if block 0 holds (SPEC 5)."""
-    return crack_from_attached(attached_per_block(bonds, tables, width), fibril)
+def leading_detached(att_block):
+    """int32: j+1 for the farthest block j with blocks 0..j all detached (0 if block 0
+    holds), from each block's attached polymers `att_block` [n]: the crack tip's block."""
+    return jnp.sum(jnp.cumprod((att_block == 0).astype(jnp.int32)), dtype=jnp.int32)
 
 
-def crack_from_attached(att_block, fibril: FibrilParams):
-    """`crack_length` from each block's attached polymers `att_block` [n]."""
-    leading = jnp.cumprod((att_block == 0).astype(jnp.int32))
-    return fibril.block_length * jnp.sum(leading)
+def crack_length(att_block, fibril: FibrilParams):
+    """a·(j+1) (nm) for the farthest block j with blocks 0..j all detached; 0 if block 0
+    holds (SPEC 5), from each block's attached polymers `att_block` [n]."""
+    return fibril.block_length * leading_detached(att_block)

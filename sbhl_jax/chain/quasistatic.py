@@ -41,7 +41,7 @@ from ..polymer.step_control import next_dt
 from .config import ChainConfig
 from .equilibrium import energy_account, newton_equilibrium, strains
 from .fibril import SpringHistory, init_history
-from .layout import active_slots, attached_per_block, per_slot
+from .layout import active_slots, attached_per_block, leading_detached, per_slot
 from .stepping import ENERGY_FIELDS as ENERGY_FIELDS
 from .stepping import (
     MODE_QUASISTATIC,
@@ -124,7 +124,7 @@ def _advance_jumps(jumps: CrackJumps, att_block, detach_time, accepted, config: 
     """(new jumps, whether this step's jump is a runaway), SPEC 8 as in `metrics.stable_regime`,
     on the same jump times: the tip's arrival, the latest detachment of the leading blocks."""
     p, a = config.dynamic, config.fibril.block_length
-    tip = jnp.sum(jnp.cumprod(att_block == 0), dtype=jnp.int32)
+    tip = leading_detached(att_block)
     jump = accepted & (tip > jumps.tip)
     leading = jnp.arange(att_block.shape[0]) < tip
     t1 = jnp.max(jnp.where(leading & jnp.isfinite(detach_time), detach_time, -jnp.inf))

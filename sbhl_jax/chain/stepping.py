@@ -26,7 +26,7 @@ from ..polymer.wlc import wlc_force
 from .config import ChainConfig
 from .equilibrium import block_polymer_force, reaction_force, spring_forces, strains
 from .fibril import SpringHistory, update_history
-from .layout import active_slots, attached_per_block, crack_from_attached, per_slot
+from .layout import active_slots, attached_per_block, crack_length, per_slot
 
 MODE_QUASISTATIC = 0
 MODE_DYNAMIC = 1
@@ -105,7 +105,7 @@ def record(
     return Outputs(
         time=put(out.time, t),
         edge_displacement=put(out.edge_displacement, u[0]),
-        crack_length=put(out.crack_length, crack_from_attached(attached, fib)),
+        crack_length=put(out.crack_length, crack_length(attached, fib)),
         interface_force=put(out.interface_force, jnp.sum(f)),
         n_attached=put(out.n_attached, jnp.sum(attached, dtype=jnp.int32)),
         block_displacement=put(out.block_displacement, u),
