@@ -85,6 +85,45 @@ def test_a_bracket_stops_where_a_polymers_force_law_is_not_analytic():
     assert np.all(np.asarray(err) > 1.0)  # pN: far over any tolerance the solver uses
 
 
+def test_an_unloading_block_bounds_no_hold():
+    """A block unloading over its whole bracket bounds no hold (inf): its rate integrals
+    stand still, for any time, at forces whose rates would cross every threshold at once;
+    the other blocks keep their bound."""
+    tables, bonds, cfg, shortest = _layer()
+    p = cfg.polymer
+    u = 0.9 * shortest  # stiff polymers: fast rates
+    bonds = dataclasses.replace(
+        bonds, integral_s=0.999 * bonds.theta_now, integral_e=0.999 * tables.theta_e
+    )
+    fit, _, ends = fit_blocks(u, jnp.zeros_like(u), jnp.full(u.shape, 2.0), bonds, tables, p)
+    tol = cfg.solver.integration_tol
+    bound = block_hold(ends, bonds, tables, p, tol)
+    frozen = jnp.asarray([False, True, False, True])
+    held = block_hold(ends, bonds, tables, p, tol, frozen=frozen)
+    assert bool(jnp.all(jnp.isfinite(bound))) and float(jnp.max(bound)) < 1e-3
+    np.testing.assert_array_equal(held, jnp.where(frozen, jnp.inf, bound))
+    some = jnp.asarray([1, 2])
+    w, n = tables.shape
+    mine = block_hold(
+        ends.reshape(2, w, n)[:, :, some], bonds, tables, p, tol, blocks=some, frozen=frozen[some]
+    )
+    np.testing.assert_array_equal(mine, held[some])
+    # the premise: over a second (10^3 holds of the loading blocks), the unloading blocks'
+    # integrals do not move and none of their bonds breaks
+    kt = kinetics_trial(bonds, tables, cfg, fit.hi, 1.0, ~frozen)
+    still = columns(jnp.ones_like(bonds.attached), tables) & frozen[None, :]
+    still = still.reshape(-1)[: kt.trial.state.integral_s.shape[0]]
+    for name in ("integral_s", "integral_e"):
+        start = getattr(bonds, name)[: still.shape[0]]
+        np.testing.assert_array_equal(
+            jnp.where(still, getattr(kt.trial.state, name), 0.0), jnp.where(still, start, 0.0)
+        )
+    t = kt.trial
+    hit = (t.slots < tables.n_slots) & (t.hit_s | t.hit_e)
+    blocks = np.asarray(t.slots)[np.asarray(hit)] % n  # slot = row * n + block
+    assert blocks.size > 0 and not np.any(np.asarray(frozen)[blocks])  # only loading ones
+
+
 def test_no_integral_can_reach_its_threshold_within_the_hold_time():
     tables, bonds, cfg, shortest = _layer()
     u = 0.6 * shortest

@@ -1067,13 +1067,15 @@ class _Brackets(eqx.Module):
     energy: jax.Array
 
 
-def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
+def _renew(seg: _Brackets, state: DynState, off, u_peak, tables, config) -> tuple:
     """(`seg` with new brackets for the blocks a held step took off theirs (`off` [n]), at
     most `REFIT_BLOCKS`, around their displacements in `state`; whether their fits meet
     `held_rtol`). Each such block's covered range grows to hold its new bracket, and its
     hold is bounded anew over that range from the segment's start: the rates are
     monotonic in the force, so a bound at the range's ends covers any path in it, and the
-    catch-up's one trapezoid over the whole segment stays within `integration_tol`."""
+    catch-up's one trapezoid over the whole segment stays within `integration_tol`; a
+    range below the segment start's `u_peak` [n] less `unload_hysteresis` unloads
+    throughout and bounds nothing (`held.block_hold`)."""
     p, n = config.dynamic, state.u.shape[0]
     pick = off & (jnp.cumsum(off) <= REFIT_BLOCKS)
     (idx,) = jnp.nonzero(pick, size=REFIT_BLOCKS, fill_value=-1)
@@ -1100,12 +1102,14 @@ def _renew(seg: _Brackets, state: DynState, off, tables, config) -> tuple:
     grown = jnp.stack([r.fit.lo[idx] < seg.lo[idx], r.fit.hi[idx] > seg.hi[idx]])  # at a refit
     ends = jnp.where(grown[:, None, :], new, seg.ends[:, :, idx])  # [2, w, K]
     tol_i = config.solver.integration_tol
-    hold = block_hold(ends, state.bonds, tables, config.polymer, tol_i, blocks=idx)
+    hi = jnp.maximum(seg.hi, r.fit.hi)
+    frozen = hi[idx] < u_peak[idx] - p.unload_hysteresis
+    hold = block_hold(ends, state.bonds, tables, config.polymer, tol_i, blocks=idx, frozen=frozen)
     seg = _Brackets(
         r.fit,
         r.halfwidth,
         jnp.minimum(seg.lo, r.fit.lo),
-        jnp.maximum(seg.hi, r.fit.hi),
+        hi,
         seg.ends.at[:, :, idx].set(ends),
         seg.hold.at[idx].set(hold),
         seg.energy,
@@ -1124,7 +1128,12 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     within them leaves the next `HELD_SKIP` trials to full steps."""
     fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
-    hold = block_hold(ends, state.bonds, tables, config.polymer, tol)
+    # a block whose whole bracket lies below its largest displacement less the hysteresis
+    # unloads throughout (`_kinetics`, `_catch_up`): its integrals stand still, and its
+    # bonds bound no hold (the recoil after a failure, where the loaded bonds of the
+    # unloading blocks would otherwise stop every segment from starting)
+    frozen = fit.hi < state.u_peak - config.dynamic.unload_hysteresis
+    hold = block_hold(ends, state.bonds, tables, config.polymer, tol, frozen=frozen)
     energy = block_polymer_energy(state.u, state.bonds, tables, config.polymer, axis=0)
     seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold, energy)
     att = attached_per_block(state.bonds, tables)
@@ -1148,7 +1157,7 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
         )
         # renewed where the steps since the last renewal went somewhere
         left = ~on & going(s, seg) & (s.n_held > s0.n_held)
-        seg, ok = _renew(seg, s, off & left, tables, config)
+        seg, ok = _renew(seg, s, off & left, state.u_peak, tables, config)
         return s, seg, left & ok, k + (left & ok)
 
     go = good & (0.5 * jnp.min(hold) >= HELD_MIN_STEPS * state.dt)

@@ -279,16 +279,22 @@ def refit(
     return r
 
 
-def block_hold(ends, bonds: BondState, tables: BondTables, params, tol, blocks=None):
+def block_hold(ends, bonds: BondState, tables: BondTables, params, tol, blocks=None, frozen=None):
     """How long (s) each block's bonds can be held while it stays on its bracket [n]:
     `kinetics.hold_time` of its polymers' forces at the bracket's ends (`ends` [2, M],
     pN, from `fit_blocks`; a polymer's force grows with the extension), the least over
-    them. `blocks` [K]: those blocks' alone, `ends` [2, w, K] their polymers' forces."""
+    them. `blocks` [K]: those blocks' alone, `ends` [2, w, K] their polymers' forces.
+    `frozen` ([n], or [K] with `blocks`): blocks that unload over the whole bracket (it
+    lies below their largest displacement less `unload_hysteresis`): their rate
+    integrals stand still, in the steps and in the segment's catch-up alike, so nothing
+    bounds their hold (inf)."""
     w, n = tables.shape
     if blocks is None:
         slots = hold_time(bonds, tables, ends[0], ends[1], params, tol)
-        return jnp.min(slots.reshape(w, n), axis=0)
-    index = (jnp.arange(w)[:, None] * n + blocks[None, :]).reshape(-1)
-    ends = ends.reshape(2, -1)
-    slots = hold_time(bonds, tables, ends[0], ends[1], params, tol, index=index)
-    return jnp.min(slots.reshape(w, -1), axis=0)
+        hold = jnp.min(slots.reshape(w, n), axis=0)
+    else:
+        index = (jnp.arange(w)[:, None] * n + blocks[None, :]).reshape(-1)
+        ends = ends.reshape(2, -1)
+        slots = hold_time(bonds, tables, ends[0], ends[1], params, tol, index=index)
+        hold = jnp.min(slots.reshape(w, -1), axis=0)
+    return hold if frozen is None else jnp.where(frozen, jnp.inf, hold)
