@@ -244,11 +244,12 @@ def test_detachment_likelihood_is_conditioned_on_the_loops_first():
     4000 stochastic pulls of the same polymer (`sb.pull`) measure independently."""
     p = sb.PolymerParams(formation=False, alpha_end=3.0)
     la, mask = jnp.array([60.0, 80.0]), jnp.ones(2, bool)
-    x_loop = np.linspace(0.3, 59.7, 300)
+    # trapezoids on 150 x 1250 points: on twice as many each way the masses move by 3e-7
+    x_loop = np.linspace(0.3, 59.7, 150)
 
     def mass(end_after_loops):
         def given_loop(a):
-            x_end = jnp.linspace(a + 1e-3, 79.8, 2500)
+            x_end = jnp.linspace(a + 1e-3, 79.8, 1250)
             nll = jax.vmap(
                 lambda b: losses.rupture_nll(
                     p, la, jnp.stack([a, b]), mask, 1000.0, end_after_loops=end_after_loops

@@ -110,7 +110,7 @@ def test_an_unloading_block_bounds_no_hold():
     np.testing.assert_array_equal(mine, held[some])
     # the premise: over a second (10^3 holds of the loading blocks), the unloading blocks'
     # integrals do not move and none of their bonds breaks
-    kt = kinetics_trial(bonds, tables, cfg, fit.hi, 1.0, ~frozen)
+    kt = jax.jit(kinetics_trial)(bonds, tables, cfg, fit.hi, 1.0, ~frozen)
     still = columns(jnp.ones_like(bonds.attached), tables) & frozen[None, :]
     still = still.reshape(-1)[: kt.trial.state.integral_s.shape[0]]
     for name in ("integral_s", "integral_e"):
