@@ -15,7 +15,7 @@ from conftest import tree_allclose
 import sbhl_jax as sb
 from sbhl_jax.chain.equilibrium import block_polymer_force, polymer_force_tangent
 from sbhl_jax.chain.held import DEGREE, block_hold, fit_blocks, fit_force, refit, update
-from sbhl_jax.chain.layout import columns
+from sbhl_jax.chain.layout import columns, per_slot
 from sbhl_jax.chain.stepping import ENERGY_FIELDS, kinetics_trial, settled_block_force
 from sbhl_jax.polymer.kinetics import commit, hold_time, k_break, k_end, slot_params
 from sbhl_jax.polymer.wlc import wlc_force
@@ -111,17 +111,16 @@ def test_an_unloading_block_bounds_no_hold():
     # the premise: over a second (10^3 holds of the loading blocks), the unloading blocks'
     # integrals do not move and none of their bonds breaks
     kt = jax.jit(kinetics_trial)(bonds, tables, cfg, fit.hi, 1.0, ~frozen)
-    still = columns(jnp.ones_like(bonds.attached), tables) & frozen[None, :]
-    still = still.reshape(-1)[: kt.trial.state.integral_s.shape[0]]
+    still = np.asarray(per_slot(frozen, tables))  # [M]: the unloading blocks' slots
+    assert kt.trial.state.integral_s.shape == still.shape  # every slot advanced
     for name in ("integral_s", "integral_e"):
-        start = getattr(bonds, name)[: still.shape[0]]
         np.testing.assert_array_equal(
-            jnp.where(still, getattr(kt.trial.state, name), 0.0), jnp.where(still, start, 0.0)
+            np.asarray(getattr(kt.trial.state, name))[still],
+            np.asarray(getattr(bonds, name))[still],
         )
     t = kt.trial
-    hit = (t.slots < tables.n_slots) & (t.hit_s | t.hit_e)
-    blocks = np.asarray(t.slots)[np.asarray(hit)] % n  # slot = row * n + block
-    assert blocks.size > 0 and not np.any(np.asarray(frozen)[blocks])  # only loading ones
+    hit = np.asarray(t.slots)[np.asarray((t.slots < tables.n_slots) & (t.hit_s | t.hit_e))]
+    assert hit.size > 0 and not np.any(still[hit])  # only the loading blocks' bonds break
 
 
 def test_no_integral_can_reach_its_threshold_within_the_hold_time():

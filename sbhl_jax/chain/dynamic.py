@@ -606,15 +606,19 @@ def _phase_end(state: DynState, accepted, history, att_block, t1, p: DynamicPara
     return t_break, t_end
 
 
+def _loading(u, u_peak, config):
+    """[n] bool: the blocks at displacements u [n] that load their polymers. A block loads
+    unless it has retreated by more than `unload_hysteresis` from its largest
+    displacement `u_peak` [n]: the ringing that every rupture sets off (1e-5 nm) must not
+    freeze the rate integrals every other step. Unloading, its rate integrals stand still."""
+    return u > u_peak - config.dynamic.unload_hysteresis
+
+
 def _kinetics(state: DynState, nm: NewmarkTrial, tables, config, dt, boundaries):
     """The bond kinetics of the trial step to `nm.u` (`stepping.kinetics_trial`)."""
-    p, u1 = config.dynamic, nm.u
-    # a block loads its polymers unless it has retreated by more than
-    # `unload_hysteresis` from its largest displacement: the ringing that every
-    # rupture sets off (1e-5 nm) must not freeze the rate integrals every other step
-    # (between equilibria, as in the quasistatic solver, when it moves forward)
-    loading = u1 > state.u_peak - p.unload_hysteresis
-    if relaxing(config):
+    u1 = nm.u
+    loading = _loading(u1, state.u_peak, config)
+    if relaxing(config):  # between equilibria, as in the quasistatic solver: moving forward
         loading = jnp.where(state.relaxed & state.in_equilibrium, u1 > state.u, loading)
     # Newton's last evaluation was at u1: its polymer forces spare the kinetics a WLC pass
     return kinetics_trial(
@@ -1025,10 +1029,9 @@ def _catch_up(start: DynState, end: DynState, tables, config, boundaries) -> Dyn
     whole segment by one trapezoid (`kinetics_trial`, the loading flags of one step from
     `start`); its events (none, by the hold's bound, `held_events` counts any) committed,
     and the reaction after them (the segment's steps wrote its output rows)."""
-    p = config.dynamic
     dt = end.t - start.t
     moved = dt > 0.0
-    loading = end.u > start.u_peak - p.unload_hysteresis
+    loading = _loading(end.u, start.u_peak, config)
     kt = kinetics_trial(
         start.bonds, tables, config, end.u, dt, loading, u0=start.u, boundaries=boundaries
     )
@@ -1074,8 +1077,8 @@ def _renew(seg: _Brackets, state: DynState, off, u_peak, tables, config) -> tupl
     hold is bounded anew over that range from the segment's start: the rates are
     monotonic in the force, so a bound at the range's ends covers any path in it, and the
     catch-up's one trapezoid over the whole segment stays within `integration_tol`; a
-    range below the segment start's `u_peak` [n] less `unload_hysteresis` unloads
-    throughout and bounds nothing (`held.block_hold`)."""
+    range where the block unloads from the segment start's `u_peak` [n] on (`_loading`)
+    bounds nothing (`held.block_hold`)."""
     p, n = config.dynamic, state.u.shape[0]
     pick = off & (jnp.cumsum(off) <= REFIT_BLOCKS)
     (idx,) = jnp.nonzero(pick, size=REFIT_BLOCKS, fill_value=-1)
@@ -1103,7 +1106,7 @@ def _renew(seg: _Brackets, state: DynState, off, u_peak, tables, config) -> tupl
     ends = jnp.where(grown[:, None, :], new, seg.ends[:, :, idx])  # [2, w, K]
     tol_i = config.solver.integration_tol
     hi = jnp.maximum(seg.hi, r.fit.hi)
-    frozen = hi[idx] < u_peak[idx] - p.unload_hysteresis
+    frozen = ~_loading(hi[idx], u_peak[idx], config)
     hold = block_hold(ends, state.bonds, tables, config.polymer, tol_i, blocks=idx, frozen=frozen)
     seg = _Brackets(
         r.fit,
@@ -1128,11 +1131,11 @@ def _held_segment(state: DynState, tables, config, boundaries) -> DynState:
     within them leaves the next `HELD_SKIP` trials to full steps."""
     fit, good, halfwidth, ends = _fit_held(state, tables, config)
     tol = config.solver.integration_tol
-    # a block whose whole bracket lies below its largest displacement less the hysteresis
-    # unloads throughout (`_kinetics`, `_catch_up`): its integrals stand still, and its
-    # bonds bound no hold (the recoil after a failure, where the loaded bonds of the
-    # unloading blocks would otherwise stop every segment from starting)
-    frozen = fit.hi < state.u_peak - config.dynamic.unload_hysteresis
+    # a block that unloads even at its bracket's upper end unloads throughout, in the
+    # steps and in the catch-up (`_loading`): its integrals stand still, and its bonds
+    # bound no hold (the recoil after a failure, where the loaded bonds of the unloading
+    # blocks would otherwise stop every segment from starting)
+    frozen = ~_loading(fit.hi, state.u_peak, config)
     hold = block_hold(ends, state.bonds, tables, config.polymer, tol, frozen=frozen)
     energy = block_polymer_energy(state.u, state.bonds, tables, config.polymer, axis=0)
     seg = _Brackets(fit, halfwidth, fit.lo, fit.hi, ends.reshape((2,) + tables.shape), hold, energy)
