@@ -70,15 +70,25 @@ if __name__ == "__main__":
         f"\n{n_rep} replicates of {n_curves} curves (3 speeds, AR(1) noise ρ = {RHO}, σ = {NOISE} pN, "
         f"per-curve b spread {SPREAD} in log), shared-b fit; coverage of nominal 68 % intervals:\n"
     )
-    methods = [m for m in ("sandwich", "sandwich_cr2", "sandwich_cr1", "bootstrap", "hessian") if m in cov]
+    methods = [
+        m for m in ("sandwich", "sandwich_cr2", "sandwich_cr1", "bootstrap", "hessian") if m in cov
+    ]
     print("| parameter | " + " | ".join(methods) + " | mean, sd of log error |")
     print("|---|" + "---|" * (len(methods) + 1))
     for i, n in enumerate(NAMES):
-        print(f"| {n} | " + " | ".join(f"{cov[m][i]:.2f}" for m in methods) + f" | {errs[:, i].mean():+.3f}, {errs[:, i].std():.3f} |")
+        print(
+            f"| {n} | "
+            + " | ".join(f"{cov[m][i]:.2f}" for m in methods)
+            + f" | {errs[:, i].mean():+.3f}, {errs[:, i].std():.3f} |"
+        )
     print("| all (pooled) | " + " | ".join(f"{cov[m].mean():.2f}" for m in methods) + " | |")
     print("\nmedian σ of log θ by method, against the empirical sd of the log error:\n")
     print("| parameter | " + " | ".join(methods) + " | empirical |")
     print("|---|" + "---|" * (len(methods) + 1))
     for i, n in enumerate(NAMES):
-        print(f"| {n} | " + " | ".join(f"{ses[m][i]:.3f}" for m in methods) + f" | {errs[:, i].std():.3f} |")
+        print(
+            f"| {n} | "
+            + " | ".join(f"{ses[m][i]:.3f}" for m in methods)
+            + f" | {errs[:, i].std():.3f} |"
+        )
     print(f"\n{time.perf_counter() - t0:.0f} s")

@@ -55,6 +55,7 @@ def branch_samples(prepared):
     """Per curve and branch, the (x, F) samples the per-peak fit uses (the library's)."""
     return sb.afm.variants.branch_samples(prepared, min_points=MIN_POINTS)
 
+
 def branch_rms(res, samples):
     """RMS (pN) of data minus the global model on the per-peak fit's samples."""
     by_name = {n: i for i, n in enumerate(res.names)}

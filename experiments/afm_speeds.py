@@ -47,8 +47,14 @@ if __name__ == "__main__":
             warnings.simplefilter("ignore")
             res = sb.fit_afm(curves, peaks, start=TRUE, noise=10.0, variant="shared")
         rows[label] = (res, time.perf_counter() - t0)
-    print(f"\n{N} curves, {sum(len(p) for p in peaks)} ruptures; error (fitted/true - 1) and σ(log), sandwich\n")
+    print(
+        f"\n{N} curves, {sum(len(p) for p in peaks)} ruptures; error (fitted/true - 1) and σ(log), sandwich\n"
+    )
     print_recovery(rows, truth)
     for pair in ("alpha0/dx_break", "alpha_end/dx_end"):
-        print(f"| corr {pair} | " + " | ".join(f"{r.report['bell_correlation'][pair]:+.3f}" for r, _ in rows.values()) + " |")
+        print(
+            f"| corr {pair} | "
+            + " | ".join(f"{r.report['bell_correlation'][pair]:+.3f}" for r, _ in rows.values())
+            + " |"
+        )
     print("| seconds | " + " | ".join(f"{t:.0f}" for _, t in rows.values()) + " |")

@@ -59,9 +59,7 @@ STUDIES = {
     ),
 }
 # the scalars of crack_metrics, less the times a study does not tabulate
-SCALARS = tuple(
-    k for k in metrics.SCALAR_METRICS if k not in ("critical_time", "instability_time")
-)
+SCALARS = tuple(k for k in metrics.SCALAR_METRICS if k not in ("critical_time", "instability_time"))
 
 
 def config_for(study, value, n_blocks):
