@@ -17,11 +17,15 @@ from sbhl_jax.runs.host import add_xla_flags  # imports jax; XLA starts at its f
 #: the library keeps XLA's defaults. LLVM at -O1, as the library's programs run once per
 #: run (`programs.ONCE`): a chain's setup compiles in a third of the CPU time, its step
 #: program in about the same, to the same numbers (no fast-math at either level). Eigen's
-#: kernels on one thread: the suite runs one worker per core (`-n 2`).
+#: kernels on one thread: the suite runs one worker per core (`-n 2`). Without the while
+#: loops' hoisting and simplification passes: they are half of XLA's HLO passes on a
+#: chain's step program (2-3 s of 5-6 s), and they move work, not numbers.
 TEST_XLA_FLAGS = {
     "--xla_cpu_use_fusion_emitters": "false",
     "--xla_backend_optimization_level": "1",
     "--xla_cpu_multi_thread_eigen": "false",
+    "--xla_disable_hlo_passes": "while-loop-invariant-code-motion,simplify-while-loops,"
+    "while-loop-constant-sinking",
 }
 add_xla_flags(TEST_XLA_FLAGS)
 
@@ -94,18 +98,18 @@ def afm_dir():
 
 
 @pytest.fixture(scope="package")  # the whole tests folder
-def subprocess_env(tmp_path_factory):
+def subprocess_env(compilation_cache):
     """Environment for tests that run the package in a subprocess: this checkout on the path,
-    and one JAX compilation cache shared by those subprocesses, so each program compiles once."""
-    import os
-
-    cache = tmp_path_factory.mktemp("jax_cache")
+    and the run's one compilation cache (`compilation_cache`), so that a program compiled
+    by a test, a worker or a subprocess is compiled once (the XLA flags, inherited through
+    XLA_FLAGS, are part of its key)."""
+    cache = compilation_cache
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ)
     env.update(
         PYTHONPATH=str(root) + os.pathsep + env.get("PYTHONPATH", ""),
         JAX_COMPILATION_CACHE_DIR=str(cache),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.1",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         MPLBACKEND="Agg",
     )
