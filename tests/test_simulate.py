@@ -160,13 +160,14 @@ def test_results_identical_for_any_chunk_size():
 
 @pytest.mark.slow
 def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
-    """Through both phases. The batch steps every column (the single run narrows), and
-    the ensemble's config is shared, not stacked: the same steps, their sums ordered
-    otherwise by XLA (measured: within 3e-12 of each array's largest value)."""
+    """Through both phases. The vmapped ensemble is the batch of its config broadcast,
+    bit for bit (on the batch's programs), at other chunk boundaries; the batch steps
+    every column (the single run narrows): the same steps, their sums ordered otherwise
+    by XLA (measured: within 3e-12 of each array's largest value)."""
     cfg, keys = switching_config(), jax.random.split(jax.random.PRNGKey(5), 2)
     batch = sb.simulate_batch([cfg, cfg], keys, chunk_size=700)
     assert int(batch.stats["dynamic_trial_steps"][0]) > 0
-    assert_rounding_close(batch, sb.simulate_ensemble(cfg, keys, parallel="vmap"))
+    assert_identical(batch, sb.simulate_ensemble(cfg, keys, parallel="vmap", chunk_size=450))
     for i, key in enumerate(keys):
         one = sb.simulate(cfg, key, chunk_size=300)
         assert_rounding_close(one, jax.tree.map(lambda a: a[i], batch))

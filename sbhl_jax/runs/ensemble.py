@@ -13,7 +13,7 @@ from .._validation import require_x64
 from ..chain.config import ChainConfig
 from .parallel import map_runs
 from .result import SimulationResult
-from .simulate import check_config, run_batch, simulate
+from .simulate import broadcast_config, check_config, run_batch, simulate
 
 #: Below this many polymer slots a run takes about a second: worker processes (which
 #: start and compile in seconds) would cost more than they save, so such an ensemble
@@ -162,8 +162,7 @@ def simulate_ensemble(
         return _stack_results(runs)
     return run_batch(
         keys,
-        config,
-        None,
+        broadcast_config(config, keys.shape[0]),
         chunk_size=chunk_size,
         progress=progress,
         throw=throw,

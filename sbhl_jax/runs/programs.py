@@ -11,9 +11,8 @@ phase starts from has the types of every later one (`strong_types`): a program c
 from the first state is the program of every chunk.
 
 Batches (`simulate_batch`, the vmapped ensemble) run the programs `batch_*`, vmapped but
-for the dynamic chunk, which steps the runs one after another (`lax.map`): `config_axis`
-0 for one config per run (stacked, `stack_configs`), None for one config shared by every
-run.
+for the dynamic chunk, which steps the runs one after another (`lax.map`), on one config
+per run (stacked, `stack_configs`; an ensemble's one config broadcast).
 """
 
 from __future__ import annotations
@@ -114,66 +113,40 @@ start_dynamic = Program("start_dynamic", jax.jit(dynamic_first_state, compiler_o
 dynamic_running = Program("dynamic_running", jax.jit(lambda dyn: dynamic.running(dyn, None)))
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
-def batch_setup(keys, config, config_axis):
-    return jax.vmap(first_state, in_axes=(0, config_axis))(keys, config)
+@functools.partial(jax.jit, compiler_options=ONCE)
+def batch_setup(keys, config):
+    return jax.vmap(first_state)(keys, config)
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",))
-def batch_quasistatic_chunk(state, tables, config, n_trials, config_axis):
+@jax.jit
+def batch_quasistatic_chunk(state, tables, config, n_trials):
     # every column (level None): the runs of a batch narrow at different steps
-    def one(s, t, c):
-        return quasistatic.run_chunk(s, t, c, n_trials)
-
-    return jax.vmap(one, in_axes=(0, 0, config_axis))(state, tables, config)
+    return jax.vmap(lambda s, t, c: quasistatic.run_chunk(s, t, c, n_trials))(state, tables, config)
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",))
-def batch_dynamic_chunk(state, tables, config, n_trials, config_axis):
+@jax.jit
+def batch_dynamic_chunk(state, tables, config, n_trials):
     # one run after another (`lax.map`), not vmapped: a run's dynamic phase takes full
     # steps, held segments and equilibrium steps at times of its own, and a vmapped loop
     # takes every run through every branch that any run of the batch takes, a held step
     # then costing a full one and a segment's fit every run's
-    if config_axis is None:
-        return jax.lax.map(lambda a: dynamic.run_chunk(*a, config, n_trials), (state, tables))
     return jax.lax.map(lambda a: dynamic.run_chunk(*a, n_trials), (state, tables, config))
 
 
-@functools.partial(jax.jit, static_argnames=("config_axis",), compiler_options=ONCE)
-def batch_start_dynamic(state, tables, config, config_axis):
-    return jax.vmap(dynamic_first_state, in_axes=(0, 0, config_axis))(state, tables, config)
+@functools.partial(jax.jit, compiler_options=ONCE)
+def batch_start_dynamic(state, tables, config):
+    return jax.vmap(dynamic_first_state)(state, tables, config)
 
 
-def shared_config_programs(config, n_trials):
+def batch_programs(config, n_trials):
     """(setup(keys), quasistatic chunk(state, tables), dynamic chunk(state, tables),
-    start_dynamic(state, tables)): the vmapped programs of a batch of runs of one config,
-    whose values are the programs' constants (compiled for each config).
-
-    The batch programs above take the config as an argument; with its values folded in
-    XLA orders some sums otherwise (differences of about 1e-12 of an array's scale), and
-    an ensemble of one config gives the numbers of a vmap of that config's own program."""
-    qs_chunk = jax.jit(
-        jax.vmap(lambda s, t, n: quasistatic.run_chunk(s, t, config, n), in_axes=(0, 0, None))
-    )
-    dyn_chunk = jax.jit(
-        jax.vmap(lambda s, t, n: dynamic.run_chunk(s, t, config, n), in_axes=(0, 0, None))
-    )
+    start_dynamic(state, tables)) of a batch of stacked configs, one per run
+    (`stack_configs`): the module-level `batch_*` programs, the config an argument."""
     return (
-        jax.jit(jax.vmap(lambda k: first_state(k, config)), compiler_options=ONCE),
-        lambda s, t: qs_chunk(s, t, n_trials),
-        lambda s, t: dyn_chunk(s, t, n_trials),
-        jax.jit(jax.vmap(lambda s, t: dynamic_first_state(s, t, config)), compiler_options=ONCE),
-    )
-
-
-def stacked_config_programs(config, n_trials):
-    """The same programs for stacked configs, one per run (`stack_configs`), the config an
-    argument of the module-level `batch_*` programs."""
-    return (
-        lambda keys: batch_setup(keys, config, config_axis=0),
-        lambda s, t: batch_quasistatic_chunk(s, t, config, n_trials=n_trials, config_axis=0),
-        lambda s, t: batch_dynamic_chunk(s, t, config, n_trials=n_trials, config_axis=0),
-        lambda s, t: batch_start_dynamic(s, t, config, config_axis=0),
+        lambda keys: batch_setup(keys, config),
+        lambda s, t: batch_quasistatic_chunk(s, t, config, n_trials),
+        lambda s, t: batch_dynamic_chunk(s, t, config, n_trials),
+        lambda s, t: batch_start_dynamic(s, t, config),
     )
 
 

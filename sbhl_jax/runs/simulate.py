@@ -107,16 +107,13 @@ def simulate(
 
 
 def run_batch(
-    keys, config, config_axis, *, chunk_size=2000, progress=False, throw=True, shard=False
+    keys, config, *, chunk_size=2000, progress=False, throw=True, shard=False
 ) -> SimulationResult:
-    """A vmapped batch of runs, one per key, of one `config` (`config_axis` None) or of
-    stacked configs, one per key (`config_axis` 0, `stack_configs`); results gain a leading
-    axis. `shard`: split the batch across the local devices where there are several and
-    they divide it."""
-    make = (
-        programs.shared_config_programs if config_axis is None else programs.stacked_config_programs
-    )
-    setup, qs_chunk, dyn_chunk, start_dynamic = make(config, chunk_size)
+    """A vmapped batch of runs, one per key, of stacked configs, one per key
+    (`stack_configs`; an ensemble's one config broadcast, `broadcast_config`); results
+    gain a leading axis. `shard`: split the batch across the local devices where there
+    are several and they divide it."""
+    setup, qs_chunk, dyn_chunk, start_dynamic = programs.batch_programs(config, chunk_size)
     tables, state = setup(keys)
     devices = jax.local_devices()
     if shard and len(devices) > 1 and keys.shape[0] % len(devices) == 0:
@@ -242,4 +239,11 @@ def simulate_batch(
     keys = jnp.stack([jax.random.PRNGKey(0)] * n) if keys is None else jnp.asarray(keys)
     if keys.shape[0] != n:
         raise ValueError(f"simulate_batch: {n} configs but {keys.shape[0]} keys")
-    return run_batch(keys, batch, 0, chunk_size=chunk_size, progress=progress, throw=throw)
+    return run_batch(keys, batch, chunk_size=chunk_size, progress=progress, throw=throw)
+
+
+def broadcast_config(config: ChainConfig, n: int) -> ChainConfig:
+    """`config` (resolved) as the stacked config of `n` runs of it: every leaf with a
+    leading axis of length n, so that an ensemble of one config runs the programs of
+    `simulate_batch` (and gets its numbers bit for bit)."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n, *jnp.shape(x))), config)
