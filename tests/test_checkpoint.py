@@ -39,13 +39,14 @@ class StopsAfter(Checkpoint):
 
 
 def dynamic_chain():
-    # inertia from t = 0, pulled fast through polymer ruptures (as in test_dynamic.py), 1 ms
+    # inertia from t = 0, pulled fast through polymer ruptures: the chain of
+    # test_dynamic.py's energy balance (the same programs), its dynamic phase cut at 1 ms
     return sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=6, length=120.0),
         population=sb.PopulationParams(density=1.5, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e5, duration=1e-3),
+        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
         dynamic=sb.DynamicParams(
-            mode="dynamic", max_duration=1e-3, output_interval=2e-5, output_rows=100
+            mode="dynamic", max_duration=1e-3, output_interval=2e-5, output_rows=400
         ),
     )
 
@@ -69,7 +70,7 @@ def test_dynamic_phase_resumes_to_identical_arrays(tmp_path):
 def test_checkpoint_of_another_run_is_refused(tmp_path):
     cfg, key = dynamic_chain().resolved(), jax.random.PRNGKey(1)
     Checkpoint(tmp_path).open(cfg, key)
-    other = dataclasses.replace(cfg, loading=sb.LoadingParams(speed=2e5, duration=1e-3))
+    other = dataclasses.replace(cfg, loading=sb.LoadingParams(speed=2e5, duration=5e-3))
     with pytest.raises(CheckpointMismatch, match=r"loading.speed: 100000.0 -> 200000.0"):
         Checkpoint(tmp_path).open(other, key)
     with pytest.raises(CheckpointMismatch, match="another seed"):

@@ -183,12 +183,13 @@ def test_switch_near_yield_fibril_breaks_first():
     # T6 on a reduced chain: unmineralized, a thin fibril (yield force 0.12 µN) on a
     # dense polymer layer that holds more: the quasistatic run switches to dynamic
     # at (1 - δ) ε_y; only the first spring yields and breaks, the rest unload
-    # elastically, and no block detaches
+    # elastically, and no block detaches. (The chain of the mineralized test below,
+    # unmineralized: the same programs.)
     cfg = _small_chain(
         fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
-        population=dict(density=10.0, n_bonds=2),
+        population=dict(density=15.0, n_bonds=2),
         # no max_duration: the default dynamic phase runs until the fibril has failed
-        dynamic=DynamicParams(settle_time=2e-10, output_interval=1e-11, output_rows=4000),
+        dynamic=DynamicParams(settle_time=2e-10),
     )
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)
@@ -198,9 +199,12 @@ def test_switch_near_yield_fibril_breaks_first():
     # a capped dynamic phase says so instead
     # (and with a buffer of 8 rows for some 10⁴ output times it keeps its whole history,
     # thinned, the last step included)
+    # (the chain of tests/test_simulate.py's switching_config, at D = 10/nm)
     capped = sb.simulate(
-        dataclasses.replace(
-            cfg, dynamic=DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8)
+        _small_chain(
+            fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
+            population=dict(density=10.0, n_bonds=2),
+            dynamic=DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8),
         ),
         jax.random.PRNGKey(0),
     )
