@@ -229,12 +229,15 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
     monkeypatch.setattr(programs, "compile_levels", spy)
     monkeypatch.setattr(programs.host, "usable_cores", lambda: [0, 1])
     solver = sb.SolverParams(dt_max=5e-4, min_level_slots=1)  # narrow even this chain
+    # the chain of test_dynamic.py's energy balance (its programs), 0.1 ms of it
     cfg = sb.ChainConfig(
         fibril=sb.FibrilParams(n_blocks=6, length=120.0),
         population=sb.PopulationParams(density=1.5, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e5, duration=1e-4),
+        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
         solver=solver,
-        dynamic=sb.DynamicParams(mode="dynamic", max_duration=1e-4, output_rows=50),
+        dynamic=sb.DynamicParams(
+            mode="dynamic", max_duration=1e-4, output_interval=2e-5, output_rows=400
+        ),
     )
     sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=200)
     assert calls == []
