@@ -136,8 +136,6 @@ def test_dynamic_run_energy_balance_with_events():
 
 
 def _dyn_kw(cfg):
-    import dataclasses
-
     return {f.name: getattr(cfg.dynamic, f.name) for f in dataclasses.fields(cfg.dynamic)}
 
 
