@@ -152,3 +152,16 @@ def test_rate_factors_of_a_population_are_checked():
     pop = sb.Population(lc, h, alpha0_scale=2.0)  # a scalar: the same for every polymer
     np.testing.assert_array_equal(pop.alpha0_scale, [2.0, 2.0])
     assert pop.alpha_end_scale is None
+
+
+def test_the_compiled_draw_is_the_draw_op_by_op():
+    """`sample_population` runs its draw as one program; op by op (`__wrapped__`, each
+    operation dispatched alone) it gives the same contour lengths and loops bit for bit."""
+    from sbhl_jax.polymer.population import _sample
+
+    key = jax.random.PRNGKey(3)
+    for n, n_bonds, width in ((37, 3, 40), (2000, 8, 2000), (5, 0, 5)):
+        compiled = _sample(key, n, n_bonds, sb.PopulationParams(), width, n_bonds, 64)
+        op_by_op = _sample.__wrapped__(key, n, n_bonds, sb.PopulationParams(), width, n_bonds, 64)
+        for a, b in zip(jax.tree.leaves(compiled), jax.tree.leaves(op_by_op), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

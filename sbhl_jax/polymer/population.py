@@ -9,6 +9,8 @@ number pad to one shape and a sweep over D or N is one vmapped batch.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -216,10 +218,18 @@ def sample_population(
         )
     if is_concrete(n_bonds) and int(n_bonds) > max_bonds:
         raise ValueError(f"sample_population: n_bonds ({n_bonds}) exceeds max_bonds ({max_bonds})")
-    return _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redraws)
+    slot_keys, fields = _sample(
+        key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redraws
+    )
+    # the rate factors' exponentials outside the draw's program: compiled within it, XLA's
+    # exp may round otherwise in the last bit, lane by lane
+    return Population(**fields, **_rate_scales(slot_keys, params))
 
 
+# one program per shape (the draw's ops one by one would each be a program of their own)
+@functools.partial(jax.jit, static_argnames=("max_polymers", "max_bonds", "max_redraws"))
 def _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redraws):
+    """(slot keys, the Population's fields but the rate factors) of `sample_population`."""
     n_bonds = jnp.asarray(n_bonds, dtype=jnp.int32)
     # each slot has its own key stream, so slot i is the same whatever max_polymers
     slot_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(max_polymers))
@@ -258,12 +268,11 @@ def _sample(key, n_polymers, n_bonds, params, max_polymers, max_bonds, max_redra
     )
     h = h * scale[:, None]
     exists = jnp.arange(max_polymers) < n_polymers
-    return Population(
+    return slot_keys, dict(
         contour_length=lc,
         hidden_lengths=h,
         n_bonds=jnp.full((max_polymers,), n_bonds, dtype=jnp.int32),
         exists=exists,
-        **_rate_scales(slot_keys, params),
     )
 
 
