@@ -59,6 +59,46 @@ def tree_allclose(a, b, *, rtol: float = 0.0, atol: float = 0.0, scale: float = 
         np.testing.assert_allclose(x, y, rtol=rtol, atol=tol, err_msg=where)
 
 
+# Chains that several test files run, built here once: a chain of the same static choices
+# and shapes is the same compiled program, which the run's one cache (`compilation_cache`)
+# then gives every file after the first.
+
+
+def switching_chain():
+    """A thin unmineralized fibril on a dense layer (D = 10/nm): the quasistatic run
+    switches near yield, and a dynamic phase capped at 1 ns follows (8 output rows)."""
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
+        population=sb.PopulationParams(density=10.0, n_bonds=2),
+        dynamic=sb.DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8),
+    )
+
+
+def yielding_chain(mineralization=1.0, dynamic=None):
+    """A thin fibril on a denser layer (D = 15/nm) that holds more than its yield force:
+    mineralized, it yields and flows until the interface lets go; unmineralized, spring 0
+    yields and fails. `dynamic`: its DynamicParams (None: the defaults)."""
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=10, length=200.0, side=20.0, mineralization=mineralization),
+        population=sb.PopulationParams(density=15.0, n_bonds=2),
+        **({} if dynamic is None else {"dynamic": dynamic}),
+    )
+
+
+def fast_dynamic_chain(max_duration, solver=None):
+    """6 blocks pulled at 10⁵ nm/s, inertia from t = 0 through polymer ruptures, its
+    dynamic phase `max_duration` (s) at most; `solver`: its SolverParams (None: defaults)."""
+    return sb.ChainConfig(
+        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
+        population=sb.PopulationParams(density=1.5, n_bonds=2),
+        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
+        dynamic=sb.DynamicParams(
+            mode="dynamic", max_duration=max_duration, output_interval=2e-5, output_rows=400
+        ),
+        **({} if solver is None else {"solver": solver}),
+    )
+
+
 @pytest.fixture(scope="package", autouse=True)  # the whole tests folder
 def compilation_cache(tmp_path_factory):
     """One persistent compilation cache for all of a test run, in the run's temporary

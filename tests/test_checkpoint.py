@@ -10,6 +10,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from conftest import fast_dynamic_chain
 
 import sbhl_jax as sb
 from sbhl_jax.runs.checkpoint import Checkpoint, CheckpointMismatch
@@ -39,16 +40,7 @@ class StopsAfter(Checkpoint):
 
 
 def dynamic_chain():
-    # inertia from t = 0, pulled fast through polymer ruptures: the chain of
-    # test_dynamic.py's energy balance (the same programs), its dynamic phase cut at 1 ms
-    return sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
-        population=sb.PopulationParams(density=1.5, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
-        dynamic=sb.DynamicParams(
-            mode="dynamic", max_duration=1e-3, output_interval=2e-5, output_rows=400
-        ),
-    )
+    return fast_dynamic_chain(1e-3)  # its dynamic phase cut at 1 ms
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import fast_dynamic_chain, switching_chain, yielding_chain
 
 import sbhl_jax as sb
 from sbhl_jax.chain.dynamic import kinetic_energy, newmark_step
@@ -103,12 +104,7 @@ def _small_chain(**kw):
 @pytest.mark.slow
 def test_dynamic_run_energy_balance_with_events():
     # dynamic from t = 0 at a high pulling speed, through every event to full detachment
-    cfg = _small_chain(
-        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
-        dynamic=DynamicParams(
-            mode="dynamic", max_duration=5e-3, output_interval=2e-5, output_rows=400
-        ),
-    )
+    cfg = fast_dynamic_chain(5e-3)
     res = sb.simulate(cfg, jax.random.PRNGKey(1))
     k = int(res.n_outputs)
     assert int(res.dynamic_result) == 0
@@ -181,14 +177,9 @@ def test_switch_near_yield_fibril_breaks_first():
     # T6 on a reduced chain: unmineralized, a thin fibril (yield force 0.12 µN) on a
     # dense polymer layer that holds more: the quasistatic run switches to dynamic
     # at (1 - δ) ε_y; only the first spring yields and breaks, the rest unload
-    # elastically, and no block detaches. (The chain of the mineralized test below,
-    # unmineralized: the same programs.)
-    cfg = _small_chain(
-        fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
-        population=dict(density=15.0, n_bonds=2),
-        # no max_duration: the default dynamic phase runs until the fibril has failed
-        dynamic=DynamicParams(settle_time=2e-10),
-    )
+    # elastically, and no block detaches (the mineralized test's chain, unmineralized;
+    # no max_duration: the default dynamic phase runs until the fibril has failed)
+    cfg = yielding_chain(mineralization=0.0, dynamic=DynamicParams(settle_time=2e-10))
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)
     assert int(res.result) == int(sb.RESULTS.switched)
@@ -197,15 +188,8 @@ def test_switch_near_yield_fibril_breaks_first():
     # a capped dynamic phase says so instead
     # (and with a buffer of 8 rows for some 10⁴ output times it keeps its whole history,
     # thinned, the last step included)
-    # (the chain of tests/test_simulate.py's switching_config, at D = 10/nm)
-    capped = sb.simulate(
-        _small_chain(
-            fibril=dict(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
-            population=dict(density=10.0, n_bonds=2),
-            dynamic=DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8),
-        ),
-        jax.random.PRNGKey(0),
-    )
+    # (the same fibril on the sparser layer of `switching_chain`, D = 10/nm)
+    capped = sb.simulate(switching_chain(), jax.random.PRNGKey(0))
     assert int(capped.ending) == sb.ENDINGS.time_limit and np.isnan(float(capped.break_time))
     kc = int(capped.n_outputs)
     t_c, mode_c = np.asarray(capped.time[:kc]), np.asarray(capped.mode[:kc])
@@ -338,10 +322,7 @@ def test_a_yielding_mineralized_fibril_is_followed_to_the_end_of_its_run():
     # times, the chain between slips by equilibrium steps: the run reaches its ending
     # (here every polymer lets go) in some 10⁴ steps, where Newmark steps alone covered
     # 0.8 ms of the 124 ms in 10⁵ steps at ~1e-12 s
-    cfg = _small_chain(
-        fibril=dict(n_blocks=10, length=200.0, side=20.0, mineralization=1.0),
-        population=dict(density=15.0, n_bonds=2),
-    )
+    cfg = yielding_chain()
     res = sb.simulate(cfg, jax.random.PRNGKey(0))
     k = int(res.n_outputs)
     assert int(res.result) == int(sb.RESULTS.switched) and int(res.dynamic_result) == 0

@@ -8,6 +8,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from conftest import switching_chain, yielding_chain
 
 import sbhl_jax as sb
 from sbhl_jax.study.derivatives import with_values
@@ -104,13 +105,8 @@ def test_tangents_pass_the_switch_to_the_dynamic_solver():
     """A thin unmineralized fibril switches near yield; the tangents of the run's
     dissipated energy pass the quasistatic chunks, the switch and the dynamic chunks, and a
     metric the run does not define is NaN with its reason."""
-    config = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
-        population=sb.PopulationParams(density=10.0, n_bonds=2),
-        dynamic=sb.DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8),
-    )
     s = sb.sensitivity(
-        config,
+        switching_chain(),
         jax.random.PRNGKey(0),
         wrt=("polymer.alpha0",),
         metrics=("initiation_time", "dissipated_energy", "critical_length"),
@@ -129,12 +125,8 @@ def test_metrics_that_a_yielding_fibril_decides_have_no_derivative_but_a_reason(
     recorded at the ends of its steps, and the fibril's plastic work follows its slips;
     both come back NaN with the reason, not as the zero or jump-blind numbers the tangents
     would give."""
-    config = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=10, length=200.0, side=20.0, mineralization=1.0),
-        population=sb.PopulationParams(density=15.0, n_bonds=2),
-    )
     s = sb.sensitivity(
-        config,
+        yielding_chain(),
         jax.random.PRNGKey(0),
         wrt=("polymer.persistence_length",),
         metrics=("initiation_time", "dissipated_energy"),

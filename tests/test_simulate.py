@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import tree_allclose
+from conftest import fast_dynamic_chain, switching_chain, tree_allclose
 
 import sbhl_jax as sb
 from sbhl_jax.runs import programs
@@ -40,16 +40,6 @@ def narrowing_config():
         loading=sb.LoadingParams(duration=0.25),
         solver=sb.SolverParams(dt_max=5e-4, min_level_slots=1),
     ).resolved()
-
-
-def switching_config():
-    """A thin unmineralized fibril on a dense layer (tests/test_dynamic.py, T6): the
-    quasistatic run switches near yield, and a capped dynamic phase follows (1 ns)."""
-    return sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=10, length=200.0, mineralization=0.0, side=20.0),
-        population=sb.PopulationParams(density=10.0, n_bonds=2),
-        dynamic=sb.DynamicParams(max_duration=1e-9, output_interval=1e-13, output_rows=8),
-    )
 
 
 def assert_identical(a, b):
@@ -108,7 +98,7 @@ def test_phases_run_in_order_each_from_the_state_before(capsys):
 
 @pytest.mark.slow
 def test_a_switching_run_goes_through_both_phases_in_order(tmp_path, capsys):
-    cfg, key = switching_config(), jax.random.PRNGKey(0)
+    cfg, key = switching_chain(), jax.random.PRNGKey(0)
     ckpt = Recording(tmp_path)
     res = sb.simulate(cfg, key, chunk_size=400, progress=True, checkpoint=ckpt)
     assert int(res.result) == int(sb.RESULTS.switched)
@@ -164,7 +154,7 @@ def test_one_run_a_batch_and_a_vmapped_ensemble_take_the_same_steps():
     bit for bit (on the batch's programs), at other chunk boundaries; the batch steps
     every column (the single run narrows): the same steps, their sums ordered otherwise
     by XLA (measured: within 3e-12 of each array's largest value)."""
-    cfg, keys = switching_config(), jax.random.split(jax.random.PRNGKey(5), 2)
+    cfg, keys = switching_chain(), jax.random.split(jax.random.PRNGKey(5), 2)
     batch = sb.simulate_batch([cfg, cfg], keys, chunk_size=700)
     assert int(batch.stats["dynamic_trial_steps"][0]) > 0
     assert_identical(batch, sb.simulate_ensemble(cfg, keys, parallel="vmap", chunk_size=450))
@@ -229,16 +219,7 @@ def test_no_level_programs_compiled_for_a_run_without_quasistatic_steps(monkeypa
     monkeypatch.setattr(programs, "compile_levels", spy)
     monkeypatch.setattr(programs.host, "usable_cores", lambda: [0, 1])
     solver = sb.SolverParams(dt_max=5e-4, min_level_slots=1)  # narrow even this chain
-    # the chain of test_dynamic.py's energy balance (its programs), 0.1 ms of it
-    cfg = sb.ChainConfig(
-        fibril=sb.FibrilParams(n_blocks=6, length=120.0),
-        population=sb.PopulationParams(density=1.5, n_bonds=2),
-        loading=sb.LoadingParams(speed=1e5, duration=5e-3),
-        solver=solver,
-        dynamic=sb.DynamicParams(
-            mode="dynamic", max_duration=1e-4, output_interval=2e-5, output_rows=400
-        ),
-    )
+    cfg = fast_dynamic_chain(1e-4, solver)
     sb.simulate(cfg, jax.random.PRNGKey(1), chunk_size=200)
     assert calls == []
     quasistatic = dataclasses.replace(cfg, dynamic=sb.DynamicParams(mode="quasistatic"))
