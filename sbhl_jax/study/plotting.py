@@ -1,4 +1,5 @@
-"""Figures and tables of pulling experiments (matplotlib, Agg backend; no display needed)."""
+"""Figures and tables of pulling experiments (matplotlib's object API: no display, no
+pyplot)."""
 
 from __future__ import annotations
 
@@ -8,15 +9,6 @@ import pathlib
 import numpy as np
 
 SPEED_COLOURS = {1e2: "tab:green", 1e3: "tab:blue", 1e4: "tab:red"}
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def plot_force_extension(ax, results, labels, colours=None, unit="pN"):
@@ -64,12 +56,19 @@ def write_events_csv(path, results, labels, label_name="speed_nm_per_s"):
 
 
 def save(fig, path):
+    """Write `fig` to `path` (its format from the suffix, 150 dpi); returns the path."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150, bbox_inches="tight")
-    _pyplot().close(fig)
     return path
 
 
-def figure(*args, **kwargs):
-    return _pyplot().subplots(*args, **kwargs)
+def figure(*args, figsize=None, **kwargs):
+    """(figure, axes) as `pyplot.subplots(*args, **kwargs)` gives them, on a figure of its
+    own: matplotlib's `Figure`, drawn by Agg when saved. pyplot is left alone: the
+    process's backend stays the user's (a notebook's inline plots keep working after a
+    run directory is drawn), and no figure is kept open in pyplot's registry."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kwargs)
