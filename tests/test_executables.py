@@ -1,6 +1,6 @@
 """Compiled programs kept on disk (runs/executables.py): a new process loads a run's
 programs without tracing them and gets the same numbers; the key follows what a program
-depends on; only executables compiled in the process are saved."""
+depends on; what is saved is what XLA compiled, never a copy read from JAX's cache."""
 
 import os
 import subprocess
@@ -73,15 +73,17 @@ def test_a_new_process_loads_the_programs_of_a_run_and_gets_the_same_numbers(
     digest_2, _, compiles_2, saved_2 = run()
     assert digest_2 == digest and saved_2 == saved
     assert compiles_2 <= compiles - len(saved)
-    # without the store, JAX's cache gives the programs it holds; those are not saved (an
-    # executable read from JAX's cache serialises without its kernels), the rest are, and
-    # the next process runs what was saved to the same numbers
+    # without the store (a package edited or upgraded, its programs unchanged), JAX's
+    # cache gives the programs it holds, and an executable read from it serialises without
+    # its kernels: each is compiled once more, by XLA, and saved, to the same numbers; the
+    # next process loads every one of them again
     for f in saved:
         (store / f).unlink()
     digest_3, _, _, saved_3 = run()
-    assert digest_3 == digest and "quasistatic_chunk" not in {f.split("-")[0] for f in saved_3}
-    digest_4, _, _, _ = run()
-    assert digest_4 == digest
+    assert digest_3 == digest and saved_3 == saved
+    digest_4, _, compiles_4, saved_4 = run()
+    assert digest_4 == digest and saved_4 == saved
+    assert compiles_4 <= compiles - len(saved)
 
 
 def test_the_key_holds_the_static_arguments_the_types_and_the_shapes(monkeypatch):

@@ -15,7 +15,10 @@ the program depends on, computed without tracing:
   jaxlib and equinox, the backend (platform, its version, the devices) and the CPU's
   instruction-set flags (a cache copied to another machine is compiled anew).
 
-A key not in the store is compiled as before, through the persistent cache, and saved.
+A key not in the store is compiled as before, through the persistent cache, and saved;
+where that cache gave the executable (an edited or upgraded package whose programs did
+not change), it is compiled once more by XLA to be saved: the first process after such a
+change compiles as a new install does, and every later one loads.
 The store is a folder `executables/` inside the library's cache folder, used when the
 cache is the library's own (`_cache.enable_compilation_cache`, the default of every entry
 point); with the cache off, or a cache the user configured for JAX, a `Program` compiles
@@ -29,6 +32,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
+import math
 import os
 import pathlib
 import pickle
@@ -170,7 +174,11 @@ class Program:
         if compiled is None:
             _listen()
             _thread.jax_cache_hits = 0
-            compiled = self.jitted.lower(*args, **kwargs).compile()
+            lowered = self.jitted.lower(*args, **kwargs)
+            compiled = lowered.compile()
+            if _thread.jax_cache_hits:  # JAX's cache gave it: compiled again, to be saved
+                _thread.jax_cache_hits = 0
+                compiled = _compiled_by_xla(lowered)
             if _thread.jax_cache_hits == 0:
                 _save(path, compiled)
         return compiled
@@ -178,10 +186,27 @@ class Program:
 
 # An executable that JAX's persistent cache gave (itself deserialised) serialises without
 # its kernels, and loaded from such a file it fails at its first call: only executables
-# compiled in this process are saved. A program JAX's cache holds is therefore saved once
-# that cache no longer gives it (a new program, or a cache cleared).
+# XLA compiled in this process are saved. A program that JAX's cache holds and the store
+# does not (the package edited or upgraded, its programs unchanged) is compiled once more,
+# by XLA (`_compiled_by_xla`), and saved: without that every later process would trace,
+# lower and read it from JAX's cache (0.2-0.5 s a program) instead of loading it.
 _thread = threading.local()
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"
+
+#: the option of that second compile: it changes nothing XLA compiles (a dump is written
+#: only where XLA_FLAGS names a folder) but the key JAX's cache files it under, and
+#: nothing is ever filed under that key (`_compiled_by_xla`), so XLA compiles it
+FRESH = {"xla_enable_dumping": False}
+
+
+def _compiled_by_xla(lowered):
+    """`lowered` compiled by XLA, not read from JAX's cache: under a key of that cache of
+    its own (`FRESH`) that this thread never writes (JAX's minimum compile time for an
+    entry set to infinity, as a context: other threads keep the cache's settings)."""
+    from jax._src import config as jax_config  # the setting as a thread's context
+
+    with jax_config.persistent_cache_min_compile_time_secs(math.inf):
+        return lowered.compile(compiler_options=FRESH)
 
 
 @functools.cache
